@@ -1,0 +1,94 @@
+"""The model configuration: frozen, saved in every checkpoint and manifest, shared by all stages."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import ContractError, InputError
+
+FLOW_BACKENDS = ("raft_large", "raft_small", "dis")
+RAFT_BACKENDS = ("raft_large", "raft_small")
+DIS_PRESETS = ("ultrafast", "fast", "medium")
+
+# The seed's conv stack: (out_channels, kernel, stride, padding) per layer, ReLU after each.
+CONV_LAYERS = ((64, 5, 2, 2), (128, 5, 2, 2), (256, 5, 2, 2), (512, 3, 2, 1), (1024, 3, 4, 1))
+
+# RAFT works at 1/8 resolution and pools its correlation volume three more times by 2.
+RAFT_MULTIPLE = 8
+RAFT_MIN_SIZE = 64
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """The frozen optical-flow front-end and its settings."""
+
+    backend: str = "raft_large"
+    iters: int = 12
+    weights: str = "default"
+    dis_preset: str = "medium"
+
+    def __post_init__(self) -> None:
+        if self.backend not in FLOW_BACKENDS:
+            raise InputError(f"unknown flow backend {self.backend!r}; expected one of {', '.join(FLOW_BACKENDS)}")
+        if self.dis_preset not in DIS_PRESETS:
+            raise InputError(f"unknown DIS preset {self.dis_preset!r}; expected one of {', '.join(DIS_PRESETS)}")
+        if self.iters < 1:
+            raise InputError(f"flow iterations must be >= 1, got {self.iters}")
+
+    @property
+    def is_raft(self) -> bool:
+        return self.backend in RAFT_BACKENDS
+
+
+def conv_output_size(size: int) -> int:
+    """Spatial size after the seed's conv stack, for one axis."""
+    for _, kernel, stride, padding in CONV_LAYERS:
+        size = (size + 2 * padding - kernel) // stride + 1
+    return size
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Resolution, front-end and head sizes: everything needed to rebuild a model."""
+
+    width: int = 640
+    height: int = 192
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    hidden_size: int = 1000
+    num_layers: int = 2
+    dropout: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.flow.is_raft:
+            for name, value in (("width", self.width), ("height", self.height)):
+                if value % RAFT_MULTIPLE or value < RAFT_MIN_SIZE:
+                    raise InputError(
+                        f"{self.flow.backend} needs {name} to be a multiple of {RAFT_MULTIPLE} and at least "
+                        f"{RAFT_MIN_SIZE}, got {value}"
+                    )
+        for name, value in (("width", self.width), ("height", self.height)):
+            if conv_output_size(value) < 1:
+                raise InputError(f"{name} {value} is too small for the conv stack (total stride 64)")
+        if self.hidden_size < 1 or self.num_layers < 1:
+            raise InputError(f"hidden_size and num_layers must be >= 1, got {self.hidden_size}, {self.num_layers}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise InputError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def feature_size(self) -> int:
+        """LSTM input size: 1024 channels times the conv stack's output grid (30720 at 640x192)."""
+        return CONV_LAYERS[-1][0] * conv_output_size(self.height) * conv_output_size(self.width)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Rebuild from :meth:`to_dict` output; unknown or missing keys are a contract error."""
+        try:
+            flow = FlowConfig(**data["flow"])
+            return cls(**{**data, "flow": flow})
+        except (KeyError, TypeError) as exc:
+            raise ContractError(f"model config does not match ModelConfig ({exc}): {data!r}") from None

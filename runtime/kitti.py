@@ -1,0 +1,133 @@
+"""The KITTI odometry folder layout: calibration, timestamps, image lists and camera-k poses.
+
+Layout::
+
+    DATA/sequences/XX/image_{0,1,2,3}/NNNNNN.png
+    DATA/sequences/XX/calib.txt      # P0..P3 (3x4 projection matrices, rectified)
+    DATA/sequences/XX/times.txt      # one timestamp in seconds per frame
+    DATA/poses/XX.txt                # camera-0 poses, KITTI pose format (optional: test sequences)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import change_camera_frame
+from .poses_io import read_kitti_poses
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """Read ``calib.txt`` into {name: (3, 4)} projection matrices (keys like 'P0'...'P3', 'Tr')."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing calibration file")
+    calib = {}
+    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        name, _, values = line.partition(":")
+        try:
+            numbers = np.array([float(v) for v in values.split()])
+        except ValueError:
+            raise InputError(f"{path}:{line_no}: non-numeric calibration values") from None
+        if numbers.size != 12:
+            raise InputError(f"{path}:{line_no}: expected 12 numbers for {name.strip()}, got {numbers.size}")
+        calib[name.strip()] = numbers.reshape(3, 4)
+    return calib
+
+
+def camera_offset(calib: dict[str, np.ndarray], camera: int) -> np.ndarray:
+    """``T_cam0_camk``: camera k's pose in camera 0's frame, from the rectified projection matrices.
+
+    Rectified KITTI cameras share camera 0's rotation, and ``P_k = K [I | t_k]`` with
+    ``t_k = K^-1 P_k[:, 3]`` mapping camera-0 points to camera-k points (``x_k = x_0 + t_k``), so
+    camera k sits at ``-t_k`` in camera 0's frame.
+    """
+    key = f"P{camera}"
+    if key not in calib:
+        raise InputError(f"calibration has no {key} for camera {camera}; it has {', '.join(sorted(calib))}")
+    P = calib[key]
+    t_k = np.linalg.solve(P[:, :3], P[:, 3])
+    T = np.eye(4)
+    T[:3, 3] = -t_k
+    return T
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files in a folder, sorted by name."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: missing image folder")
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """Read ``times.txt`` (one timestamp in seconds per line)."""
+    path = Path(path)
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=1)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable timestamps ({exc})") from None
+
+
+@dataclass(frozen=True)
+class KittiSequence:
+    """One sequence of a KITTI odometry folder, seen through one camera."""
+
+    root: Path
+    sequence: str
+    camera: int
+    image_paths: tuple[Path, ...]
+    times_s: np.ndarray
+    T_cam0_cam: np.ndarray
+    poses_world_cam: np.ndarray | None  # (N, 4, 4) in this camera's frame, or None without ground truth
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+
+def sequence_dir(root: str | Path, sequence: str) -> Path:
+    return Path(root) / "sequences" / sequence
+
+
+def is_sequence_dir(path: str | Path) -> bool:
+    """Whether ``path`` looks like ``DATA/sequences/XX`` (has times.txt and an image_N folder)."""
+    path = Path(path)
+    return (path / "times.txt").is_file() and any((path / f"image_{k}").is_dir() for k in range(4))
+
+
+def open_sequence(root: str | Path, sequence: str, *, camera: int = 0, require_poses: bool = True) -> KittiSequence:
+    """Open ``root/sequences/<sequence>`` for ``camera``; poses are converted into that camera's frame."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: data folder does not exist")
+    seq_dir = sequence_dir(root, sequence)
+    if not seq_dir.is_dir():
+        raise InputError(f"{seq_dir}: missing sequence folder")
+    image_paths = list_images(seq_dir / f"image_{camera}")
+    if not image_paths:
+        raise InputError(f"{seq_dir / f'image_{camera}'}: no images")
+    T_cam0_cam = camera_offset(read_calib(seq_dir / "calib.txt"), camera)
+    times_path = seq_dir / "times.txt"
+    if times_path.is_file():
+        times = read_times(times_path)
+        if len(times) != len(image_paths):
+            raise InputError(f"{times_path}: {len(times)} timestamps for {len(image_paths)} images")
+    else:
+        times = np.arange(len(image_paths)) * 0.1  # KITTI records at 10 Hz
+    poses_path = root / "poses" / f"{sequence}.txt"
+    poses = None
+    if poses_path.is_file():
+        poses = read_kitti_poses(poses_path)
+        if len(poses) != len(image_paths):
+            raise InputError(f"{poses_path}: {len(poses)} poses for {len(image_paths)} images in {seq_dir}")
+        poses = change_camera_frame(poses, T_cam0_cam)
+    elif require_poses:
+        raise InputError(f"{poses_path}: missing ground-truth poses for sequence {sequence}")
+    return KittiSequence(root, sequence, camera, tuple(image_paths), times, T_cam0_cam, poses)
