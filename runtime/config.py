@@ -15,9 +15,9 @@ DIS_PRESETS = ("ultrafast", "fast", "medium")
 # The seed's conv stack: (out_channels, kernel, stride, padding) per layer, ReLU after each.
 CONV_LAYERS = ((64, 5, 2, 2), (128, 5, 2, 2), (256, 5, 2, 2), (512, 3, 2, 1), (1024, 3, 4, 1))
 
-# RAFT works at 1/8 resolution and pools its correlation volume three more times by 2.
+# RAFT works at 1/8 resolution and its correlation pyramid needs feature maps of at least 16 (torchvision).
 RAFT_MULTIPLE = 8
-RAFT_MIN_SIZE = 64
+RAFT_MIN_SIZE = 128
 
 
 @dataclass(frozen=True)
@@ -31,9 +31,13 @@ class FlowConfig:
 
     def __post_init__(self) -> None:
         if self.backend not in FLOW_BACKENDS:
-            raise InputError(f"unknown flow backend {self.backend!r}; expected one of {', '.join(FLOW_BACKENDS)}")
+            raise InputError(
+                f"unknown flow backend {self.backend!r}; expected one of {', '.join(FLOW_BACKENDS)}"
+            )
         if self.dis_preset not in DIS_PRESETS:
-            raise InputError(f"unknown DIS preset {self.dis_preset!r}; expected one of {', '.join(DIS_PRESETS)}")
+            raise InputError(
+                f"unknown DIS preset {self.dis_preset!r}; expected one of {', '.join(DIS_PRESETS)}"
+            )
         if self.iters < 1:
             raise InputError(f"flow iterations must be >= 1, got {self.iters}")
 
@@ -72,7 +76,9 @@ class ModelConfig:
             if conv_output_size(value) < 1:
                 raise InputError(f"{name} {value} is too small for the conv stack (total stride 64)")
         if self.hidden_size < 1 or self.num_layers < 1:
-            raise InputError(f"hidden_size and num_layers must be >= 1, got {self.hidden_size}, {self.num_layers}")
+            raise InputError(
+                f"hidden_size and num_layers must be >= 1, got {self.hidden_size}, {self.num_layers}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise InputError(f"dropout must be in [0, 1), got {self.dropout}")
 

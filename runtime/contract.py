@@ -167,7 +167,9 @@ def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manif
     """Read and check a model folder: manifest version, graph files present and unmodified, I/O shapes."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
-        raise InputError(f"model folder {model_dir} does not exist (export one with `vo-export RUN --out DIR`)")
+        raise InputError(
+            f"model folder {model_dir} does not exist (export one with `vo-export RUN --out DIR`)"
+        )
     path = model_dir / MANIFEST_FILE
     if not path.is_file():
         raise ContractError(f"{model_dir}: no {MANIFEST_FILE}; not an exported deepvo model")
@@ -188,5 +190,7 @@ def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manif
             if not file.is_file():
                 raise ContractError(f"{model_dir}: {role} graph file {name} is missing")
             if verify_hashes and sha256_file(file) != digest:
-                raise ContractError(f"{model_dir}: {name} does not match its sha256 in the manifest (modified?)")
+                raise ContractError(
+                    f"{model_dir}: {name} does not match its sha256 in the manifest (modified?)"
+                )
     return manifest

@@ -137,7 +137,9 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     """Geodesic angle in radians of (..., 3, 3) rotations, robust near zero and pi."""
     R = np.asarray(R, dtype=np.float64)
     # arccos((trace-1)/2) loses half the digits near 0; atan2 of the skew part and trace does not.
-    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    skew = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
     sin2 = np.linalg.norm(skew, axis=-1)
     cos2 = np.trace(R, axis1=-2, axis2=-1) - 1.0
     return np.arctan2(sin2, cos2)

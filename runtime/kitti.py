@@ -102,7 +102,9 @@ def is_sequence_dir(path: str | Path) -> bool:
     return (path / "times.txt").is_file() and any((path / f"image_{k}").is_dir() for k in range(4))
 
 
-def open_sequence(root: str | Path, sequence: str, *, camera: int = 0, require_poses: bool = True) -> KittiSequence:
+def open_sequence(
+    root: str | Path, sequence: str, *, camera: int = 0, require_poses: bool = True
+) -> KittiSequence:
     """Open ``root/sequences/<sequence>`` for ``camera``; poses are converted into that camera's frame."""
     root = Path(root)
     if not root.is_dir():

@@ -63,7 +63,9 @@ def _check_rotations(path: Path, R: np.ndarray, line_numbers: np.ndarray) -> Non
 
 def _data_line_numbers(path: Path) -> np.ndarray:
     lines = Path(path).read_text().splitlines()
-    return np.array([i for i, line in enumerate(lines, 1) if line.strip() and not line.strip().startswith("#")])
+    return np.array(
+        [i for i, line in enumerate(lines, 1) if line.strip() and not line.strip().startswith("#")]
+    )
 
 
 def read_kitti_poses(path: str | Path) -> np.ndarray:
@@ -119,5 +121,7 @@ def format_tum_row(timestamp_s: float, T_world_cam: np.ndarray) -> str:
 def write_tum_trajectory(path: str | Path, timestamps_s: np.ndarray, poses_world_cam: np.ndarray) -> None:
     """Write N timestamps and poses as a TUM file."""
     if len(timestamps_s) != len(poses_world_cam):
-        raise ValueError(f"expected one timestamp per pose, got {len(timestamps_s)} and {len(poses_world_cam)}")
+        raise ValueError(
+            f"expected one timestamp per pose, got {len(timestamps_s)} and {len(poses_world_cam)}"
+        )
     Path(path).write_text("".join(format_tum_row(t, T) + "\n" for t, T in zip(timestamps_s, poses_world_cam)))

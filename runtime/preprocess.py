@@ -20,7 +20,9 @@ def preprocess_frame(frame: np.ndarray, *, width: int, height: int) -> np.ndarra
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
-        raise InputError(f"expected a frame of shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
+        raise InputError(
+            f"expected a frame of shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}"
+        )
     if image.shape[0] < 2 or image.shape[1] < 2:
         raise InputError(f"frame of shape {image.shape} is too small to resize")
     if image.dtype == np.uint8:
@@ -37,7 +39,9 @@ def preprocess_frame(frame: np.ndarray, *, width: int, height: int) -> np.ndarra
     h, w = image.shape[:2]
     if (w, h) != (width, height):
         shrinking = width * height < w * h
-        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+        image = cv2.resize(
+            image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
+        )
     if image.ndim == 2:
         rgb = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
     elif image.shape[2] == 4:

@@ -1,0 +1,168 @@
+"""onnxruntime sessions for an exported model, checked against the contract, and the rolling step.
+
+``VisualOdometer`` is the one place that turns consecutive preprocessed frames into relative
+motions: flow (ONNX graph or DIS, as the manifest says), one head step with the LSTM state fed
+back, and the state reset the model was trained with. vo-run streams through it, and vo-export's
+parity check rolls a sequence through it, so the check covers exactly what users run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from .contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest
+from .errors import ContractError, InputError
+from .flow_dis import DisFlow
+
+PROVIDERS = ("auto", "cpu", "cuda")
+_ORT_PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
+
+
+def resolve_providers(provider: str) -> list[str]:
+    """onnxruntime provider list for ``auto|cpu|cuda``; ``auto`` takes CUDA where this build has it."""
+    if provider not in PROVIDERS:
+        raise InputError(f"unknown provider {provider!r}; expected one of {', '.join(PROVIDERS)}")
+    available = ort.get_available_providers()
+    if provider == "auto":
+        provider = "cuda" if _ORT_PROVIDERS["cuda"] in available else "cpu"
+    if _ORT_PROVIDERS[provider] not in available:
+        raise InputError(
+            f"provider {provider} is not available in this onnxruntime build (it has {', '.join(available)}); "
+            "install onnxruntime-gpu for cuda"
+        )
+    # CPU stays as the fallback for any node the CUDA provider does not implement.
+    return [_ORT_PROVIDERS[provider]] + ([] if provider == "cpu" else [_ORT_PROVIDERS["cpu"]])
+
+
+class NonFiniteOutput(ContractError):
+    """The head returned NaN or infinity; the state was reset and the step must be held."""
+
+
+class GraphSession:
+    """One onnxruntime session whose input and output names and shapes match the contract."""
+
+    def __init__(
+        self,
+        *,
+        path: str | Path,
+        expected_inputs: dict[str, list[int]],
+        expected_outputs: dict[str, list[int]],
+        provider: str = "auto",
+        threads: int | None = None,
+    ) -> None:
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=resolve_providers(provider))
+        except InputError:
+            raise
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph/NoSuchFile types
+            raise ContractError(f"{path}: onnxruntime cannot load the graph ({exc})") from None
+        self.path = Path(path)
+        self._check("inputs", self.session.get_inputs(), expected_inputs)
+        self._check("outputs", self.session.get_outputs(), expected_outputs)
+        self.output_names = list(expected_outputs)
+
+    def _check(self, kind: str, actual, expected: dict[str, list[int]]) -> None:
+        got = {a.name: list(a.shape) for a in actual}
+        if got != expected:
+            raise ContractError(f"{self.path.name}: expected {kind} {expected}, got {got}")
+
+    @property
+    def providers(self) -> list[str]:
+        return self.session.get_providers()
+
+    def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return self.session.run(self.output_names, feeds)
+
+
+class VisualOdometer:
+    """Consecutive preprocessed frames -> motions ``[yaw, pitch, roll, tx, ty, tz]`` (T_prev_curr)."""
+
+    def __init__(self, *, model_dir: str | Path, provider: str = "auto", threads: int | None = None) -> None:
+        self.model_dir = Path(model_dir)
+        self.manifest: Manifest = load_manifest(self.model_dir)
+        config = self.manifest.model
+        self.width, self.height = config.width, config.height
+        self.flow_session: GraphSession | None = None
+        self.dis: DisFlow | None = None
+        if self.manifest.has_flow_graph:
+            self.flow_session = self._session("flow", provider, threads)
+        else:
+            self.dis = DisFlow(preset=config.flow.dis_preset)
+        self.head_session = self._session("head", provider, threads)
+        self.reset_period = self.manifest.state_reset_period
+        self._state_shape = (config.num_layers, 1, config.hidden_size)
+        self.reset()
+
+    def _session(self, role: str, provider: str, threads: int | None) -> GraphSession:
+        entry = self.manifest.graphs[role]
+        inputs, outputs = self.manifest.expected_io(role)
+        return GraphSession(
+            path=self.model_dir / entry.file,
+            expected_inputs=inputs,
+            expected_outputs=outputs,
+            provider=provider,
+            threads=threads,
+        )
+
+    @property
+    def providers(self) -> list[str]:
+        return self.head_session.providers
+
+    def reset(self) -> None:
+        """Zero the LSTM state and forget the previous frame (a new stream)."""
+        self.h = np.zeros(self._state_shape, np.float32)
+        self.c = np.zeros(self._state_shape, np.float32)
+        self.steps_since_reset = 0
+        self._prev: np.ndarray | None = None
+
+    def reset_state(self) -> None:
+        """Zero the LSTM state but keep the previous frame, so the next step still has a pair."""
+        self.h.fill(0.0)
+        self.c.fill(0.0)
+        self.steps_since_reset = 0
+
+    def prime(self, frame_chw: np.ndarray) -> None:
+        """Take the first frame of a stream (or a new previous frame after a skipped one)."""
+        self._prev = self._flow_input(frame_chw)
+
+    def _flow_input(self, frame_chw: np.ndarray) -> np.ndarray:
+        # DIS works on gray; computing it here means each frame is converted once, not once per pair.
+        if self.dis is not None:
+            return self.dis.gray(frame_chw)
+        return frame_chw[None]  # (1, 3, H, W)
+
+    def flow(self, prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+        """Flow between two flow inputs (from ``_flow_input``) -> (1, 2, H, W) float32."""
+        if self.dis is not None:
+            return self.dis.flow_gray(prev, curr)[None]
+        return self.flow_session.run(dict(zip(FLOW_INPUTS, (prev, curr))))[0]
+
+    def head_step(self, flow: np.ndarray) -> np.ndarray:
+        """One head step with the rolling state and the trained reset period -> (6,) motion."""
+        if self.reset_period and self.steps_since_reset >= self.reset_period:
+            self.reset_state()
+        angles, translations, h, c = self.head_session.run(dict(zip(HEAD_INPUTS, (flow, self.h, self.c))))
+        motion = np.concatenate([angles[0], translations[0]]).astype(np.float64)
+        if not np.all(np.isfinite(motion)) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(c))):
+            # A non-finite output must never reach a trajectory: drop the poisoned state and report it.
+            self.reset_state()
+            raise NonFiniteOutput(f"head produced a non-finite output after {self.steps_since_reset} steps")
+        self.h, self.c = h, c
+        self.steps_since_reset += 1
+        return motion
+
+    def step(self, frame_chw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Next preprocessed (3, H, W) frame -> ((6,) motion from the previous frame, (1, 2, H, W) flow)."""
+        if self._prev is None:
+            raise InputError("VisualOdometer.step needs a previous frame: call prime() with the first frame")
+        curr = self._flow_input(frame_chw)
+        flow = self.flow(self._prev, curr)
+        self._prev = curr
+        return self.head_step(flow), flow
