@@ -18,6 +18,8 @@ CONV_LAYERS = ((64, 5, 2, 2), (128, 5, 2, 2), (256, 5, 2, 2), (512, 3, 2, 1), (1
 # RAFT works at 1/8 resolution and its correlation pyramid needs feature maps of at least 16 (torchvision).
 RAFT_MULTIPLE = 8
 RAFT_MIN_SIZE = 128
+# Below this, DIS's coarsest pyramid level is a handful of pixels and the flow is meaningless.
+MIN_SIZE = 32
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,8 @@ class ModelConfig:
                         f"{RAFT_MIN_SIZE}, got {value}"
                     )
         for name, value in (("width", self.width), ("height", self.height)):
-            if conv_output_size(value) < 1:
-                raise InputError(f"{name} {value} is too small for the conv stack (total stride 64)")
+            if value < MIN_SIZE:
+                raise InputError(f"{name} must be at least {MIN_SIZE} px for optical flow, got {value}")
         if self.hidden_size < 1 or self.num_layers < 1:
             raise InputError(
                 f"hidden_size and num_layers must be >= 1, got {self.hidden_size}, {self.num_layers}"

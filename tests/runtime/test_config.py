@@ -1,0 +1,54 @@
+"""ModelConfig: derived sizes, validation and the dict round trip saved in checkpoints and manifests."""
+
+from __future__ import annotations
+
+import pytest
+
+from deepvo.runtime.config import FlowConfig, ModelConfig, conv_output_size
+from deepvo.runtime.errors import ContractError, InputError
+
+
+def test_seed_feature_size_is_30720():
+    assert (conv_output_size(192), conv_output_size(640)) == (3, 10)
+    assert ModelConfig().feature_size == 1024 * 3 * 10
+
+
+def test_dict_round_trip():
+    config = ModelConfig(
+        width=384, height=128, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16
+    )
+    assert ModelConfig.from_dict(config.to_dict()) == config
+
+
+def test_from_dict_rejects_foreign_keys():
+    data = ModelConfig().to_dict() | {"colour": "red"}
+    with pytest.raises(ContractError, match="does not match ModelConfig"):
+        ModelConfig.from_dict(data)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"width": 100}, "multiple of 8"),
+        ({"height": 64}, "at least 128"),
+        ({"hidden_size": 0}, "hidden_size"),
+        ({"dropout": 1.0}, "dropout"),
+    ],
+)
+def test_invalid_model_configs(kwargs, message):
+    with pytest.raises(InputError, match=message):
+        ModelConfig(flow=FlowConfig(backend="raft_small"), **kwargs)
+
+
+def test_dis_allows_small_non_multiple_sizes_but_not_tiny_ones():
+    assert ModelConfig(width=100, height=40, flow=FlowConfig(backend="dis")).feature_size == 1024 * 1 * 2
+    with pytest.raises(InputError, match="at least 32 px"):
+        ModelConfig(width=100, height=16, flow=FlowConfig(backend="dis"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"), [({"backend": "flownet"}, "unknown flow backend"), ({"iters": 0}, "iterations")]
+)
+def test_invalid_flow_configs(kwargs, message):
+    with pytest.raises(InputError, match=message):
+        FlowConfig(**kwargs)
