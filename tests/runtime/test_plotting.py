@@ -42,9 +42,11 @@ def test_plot_is_a_png_with_both_trajectories(tmp_path, n_frames):
     assert out.read_bytes()[:8] == PNG_SIGNATURE
     image = matplotlib_image.imread(out)  # (H, W, 4) floats in [0, 1]
     assert image.shape == (650, 1300, 4)
-    # Drawn, not blank: hundreds of pixels in each trajectory's colour (lines, end markers, error curves).
-    assert colour_pixels(image, GT_COLOUR) > 300
-    assert colour_pixels(image, PRED_COLOUR) > 300
+    # Both trajectories are drawn in the left panel: the markers and legend alone give ~330 pixels of each
+    # colour, a 60 m line adds ~600 more.
+    top_down = image[:, :700]
+    assert colour_pixels(top_down, GT_COLOUR) > 600
+    assert colour_pixels(top_down, PRED_COLOUR) > 600
 
 
 def test_unwritable_plot_path_is_an_input_error(tmp_path):
