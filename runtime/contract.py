@@ -104,6 +104,8 @@ class Manifest:
     parity: dict[str, Any] | None = None
     created: str = ""
     preprocessing: dict[str, Any] = field(default_factory=lambda: dict(PREPROCESSING))
+    # How the graphs were made (exporter, seconds, bytes per file): informative, never checked.
+    export: dict[str, Any] = field(default_factory=dict)
 
     @property
     def has_flow_graph(self) -> bool:
@@ -122,10 +124,13 @@ class Manifest:
             "versions": self.versions,
             "parity": self.parity,
             "created": self.created,
+            "export": self.export,
         }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "manifest") -> Manifest:
+        if not isinstance(data, dict):
+            raise ContractError(f"{source}: expected a JSON object, got {type(data).__name__}")
         if data.get("format") != MANIFEST_FORMAT:
             raise ContractError(f"{source}: expected format {MANIFEST_FORMAT!r}, got {data.get('format')!r}")
         if data.get("format_version") != MANIFEST_VERSION:
@@ -157,6 +162,7 @@ class Manifest:
             parity=data["parity"],
             created=str(data["created"]),
             preprocessing=dict(data["preprocessing"]),
+            export=dict(data.get("export") or {}),
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
@@ -185,6 +191,8 @@ def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manif
                 f"{path}: {role} graph I/O {entry.inputs} -> {entry.outputs} does not match the model config, "
                 f"expected {expected_in} -> {expected_out}"
             )
+        if entry.file not in entry.sha256:
+            raise ContractError(f"{path}: {role} graph file {entry.file} has no sha256 in the manifest")
         for name, digest in entry.sha256.items():
             file = model_dir / name
             if not file.is_file():

@@ -152,8 +152,11 @@ class VisualOdometer:
         motion = np.concatenate([angles[0], translations[0]]).astype(np.float64)
         if not np.all(np.isfinite(motion)) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(c))):
             # A non-finite output must never reach a trajectory: drop the poisoned state and report it.
+            steps = self.steps_since_reset
             self.reset_state()
-            raise NonFiniteOutput(f"head produced a non-finite output after {self.steps_since_reset} steps")
+            raise NonFiniteOutput(
+                f"head produced a non-finite output after {steps} steps since the last reset"
+            )
         self.h, self.c = h, c
         self.steps_since_reset += 1
         return motion

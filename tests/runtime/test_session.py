@@ -1,0 +1,261 @@
+"""onnxruntime sessions against the contract, provider choice, and the odometer's rolling state.
+
+The graphs are built with the onnx helper API (no torch): a flow graph whose flow is
+``image2[:, :2] - image1[:, :2]`` and a head whose outputs expose its state, so every expected
+value is known in closed form.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper  # noqa: E402
+
+from deepvo.runtime import session as session_module  # noqa: E402
+from deepvo.runtime.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.contract import (  # noqa: E402
+    FLOW_GRAPH_FILE,
+    HEAD_GRAPH_FILE,
+    MANIFEST_FILE,
+    GraphEntry,
+    Manifest,
+    flow_io_shapes,
+    head_io_shapes,
+    sha256_file,
+)
+from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.flow_dis import DisFlow  # noqa: E402
+from deepvo.runtime.session import (  # noqa: E402
+    GraphSession,
+    NonFiniteOutput,
+    VisualOdometer,
+    resolve_providers,
+)
+
+RAFT = ModelConfig(width=128, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=4)
+DIS = ModelConfig(width=64, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=4)
+CPU_ONLY = ["CPUExecutionProvider"]
+WITH_CUDA = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+
+
+def value_info(name: str, shape: list[int]):
+    return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+
+def save(graph, path: Path) -> None:
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    onnx.save_model(model, str(path))
+
+
+def ints(name: str, values: list[int]):
+    return helper.make_tensor(name, TensorProto.INT64, [len(values)], values)
+
+
+def flow_graph(config: ModelConfig):
+    """flow = image2[:, :2] - image1[:, :2]."""
+    inputs, outputs = flow_io_shapes(config)
+    nodes = [
+        helper.make_node("Slice", ["image1", "zero", "two", "one"], ["a"]),
+        helper.make_node("Slice", ["image2", "zero", "two", "one"], ["b"]),
+        helper.make_node("Sub", ["b", "a"], ["flow"]),
+    ]
+    constants = [ints("zero", [0]), ints("two", [2]), ints("one", [1])]
+    return helper.make_graph(
+        nodes,
+        "flow",
+        [value_info(n, s) for n, s in inputs.items()],
+        [value_info(n, s) for n, s in outputs.items()],
+        constants,
+    )
+
+
+def head_graph(config: ModelConfig):
+    """h_out = h + 1 (steps since the last reset), c_out = c + mean(flow); angles and translations
+    are the first three entries of layer 0 of h_out and c_out."""
+    inputs, outputs = head_io_shapes(config)
+    state = [config.num_layers, config.hidden_size]
+    nodes = [
+        helper.make_node("Add", ["h", "one_f"], ["h_out"]),
+        helper.make_node("ReduceMean", ["flow"], ["flow_mean"], keepdims=0),
+        helper.make_node("Add", ["c", "flow_mean"], ["c_out"]),
+        helper.make_node("Reshape", ["h_out", "state_2d"], ["h_2d"]),
+        helper.make_node("Reshape", ["c_out", "state_2d"], ["c_2d"]),
+        helper.make_node("Slice", ["h_2d", "starts", "ends"], ["angles"]),
+        helper.make_node("Slice", ["c_2d", "starts", "ends"], ["translations"]),
+    ]
+    constants = [
+        helper.make_tensor("one_f", TensorProto.FLOAT, [], [1.0]),
+        ints("state_2d", state),
+        ints("starts", [0, 0]),
+        ints("ends", [1, 3]),
+    ]
+    return helper.make_graph(
+        nodes,
+        "head",
+        [value_info(n, s) for n, s in inputs.items()],
+        [value_info(n, s) for n, s in outputs.items()],
+        constants,
+    )
+
+
+def write_model(folder: Path, config: ModelConfig, *, state_reset_period: int = 0) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    graphs = {}
+    roles = [("head", HEAD_GRAPH_FILE, head_graph, head_io_shapes)]
+    if config.flow.is_raft:
+        roles.append(("flow", FLOW_GRAPH_FILE, flow_graph, flow_io_shapes))
+    for role, file, build, shapes in roles:
+        save(build(config), folder / file)
+        inputs, outputs = shapes(config)
+        graphs[role] = GraphEntry(
+            file=file, sha256={file: sha256_file(folder / file)}, inputs=inputs, outputs=outputs
+        )
+    manifest = Manifest(
+        model=config, camera=0, state_reset_period=state_reset_period, graphs=graphs, opset=17
+    )
+    (folder / MANIFEST_FILE).write_text(json.dumps(manifest.to_dict()))
+    return folder
+
+
+def frames(config: ModelConfig, count: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(-1, 1, (3, config.height, config.width)).astype(np.float32) for _ in range(count)]
+
+
+@pytest.fixture
+def cpu_only(monkeypatch):
+    monkeypatch.setattr(session_module.ort, "get_available_providers", lambda: CPU_ONLY)
+
+
+def test_unknown_provider():
+    with pytest.raises(InputError, match="unknown provider 'tpu'; expected one of auto, cpu, cuda"):
+        resolve_providers("tpu")
+
+
+def test_cuda_unavailable_is_an_input_error(cpu_only):
+    with pytest.raises(InputError, match="provider cuda is not available .* install onnxruntime-gpu"):
+        resolve_providers("cuda")
+
+
+def test_auto_falls_back_to_cpu(cpu_only):
+    assert resolve_providers("auto") == CPU_ONLY
+    assert resolve_providers("cpu") == CPU_ONLY
+
+
+def test_cuda_keeps_cpu_as_the_fallback(monkeypatch):
+    monkeypatch.setattr(session_module.ort, "get_available_providers", lambda: WITH_CUDA)
+    assert resolve_providers("auto") == WITH_CUDA
+    assert resolve_providers("cuda") == WITH_CUDA
+    assert resolve_providers("cpu") == CPU_ONLY
+
+
+def test_graph_session_checks_names_and_shapes(tmp_path):
+    save(head_graph(RAFT), tmp_path / "head.onnx")
+    inputs, outputs = head_io_shapes(RAFT)
+    session = GraphSession(
+        path=tmp_path / "head.onnx", expected_inputs=inputs, expected_outputs=outputs, provider="cpu"
+    )
+    assert session.providers == CPU_ONLY
+    wrong_hidden = {**inputs, "h": [2, 1, 8]}
+    with pytest.raises(ContractError, match="head.onnx: expected inputs .* got"):
+        GraphSession(
+            path=tmp_path / "head.onnx",
+            expected_inputs=wrong_hidden,
+            expected_outputs=outputs,
+            provider="cpu",
+        )
+    renamed = {("hidden" if k == "h_out" else k): v for k, v in outputs.items()}
+    with pytest.raises(ContractError, match="expected outputs"):
+        GraphSession(
+            path=tmp_path / "head.onnx", expected_inputs=inputs, expected_outputs=renamed, provider="cpu"
+        )
+
+
+def test_graph_session_rejects_an_unloadable_graph(tmp_path):
+    (tmp_path / "head.onnx").write_bytes(b"not a graph")
+    inputs, outputs = head_io_shapes(RAFT)
+    with pytest.raises(ContractError, match="onnxruntime cannot load the graph"):
+        GraphSession(path=tmp_path / "head.onnx", expected_inputs=inputs, expected_outputs=outputs)
+
+
+def test_odometer_with_an_unavailable_provider(tmp_path, cpu_only):
+    with pytest.raises(InputError, match="provider cuda is not available"):
+        VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cuda")
+
+
+def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
+    assert odometer.flow_session is not None and odometer.dis is None
+    sequence = frames(RAFT, 4)
+    odometer.prime(sequence[0])
+    expected_c = 0.0
+    for step, (prev, curr) in enumerate(zip(sequence, sequence[1:]), start=1):
+        motion, flow = odometer.step(curr)
+        np.testing.assert_allclose(flow[0], curr[:2] - prev[:2], atol=1e-6)
+        expected_c += float(np.mean(curr[:2] - prev[:2], dtype=np.float64))
+        np.testing.assert_allclose(motion[:3], step)
+        np.testing.assert_allclose(motion[3:], expected_c, atol=1e-5)
+    assert odometer.steps_since_reset == 3
+
+
+def test_step_needs_a_primed_frame(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
+    with pytest.raises(InputError, match="call prime\\(\\) with the first frame"):
+        odometer.step(frames(RAFT, 1)[0])
+
+
+def test_dis_model_computes_flow_with_opencv(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS), provider="cpu")
+    assert odometer.flow_session is None and odometer.dis.preset == "fast"
+    first, second = frames(DIS, 2)
+    odometer.prime(first)
+    _, flow = odometer.step(second)
+    np.testing.assert_array_equal(flow[0], DisFlow(preset="fast")(first, second))
+
+
+def test_state_resets_every_period_steps(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=3), provider="cpu")
+    flow = np.ones((1, 2, DIS.height, DIS.width), np.float32)
+    yaws = [odometer.head_step(flow)[0] for _ in range(8)]
+    # The reset comes before the step that would exceed the period, so each run of steps is exactly 3.
+    assert yaws == [1, 2, 3, 1, 2, 3, 1, 2]
+
+
+def test_no_reset_without_a_period(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=0), provider="cpu")
+    flow = np.zeros((1, 2, DIS.height, DIS.width), np.float32)
+    assert [odometer.head_step(flow)[0] for _ in range(5)] == [1, 2, 3, 4, 5]
+
+
+def test_reset_keeps_the_previous_frame_only_when_asked(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
+    sequence = frames(RAFT, 3)
+    odometer.prime(sequence[0])
+    odometer.step(sequence[1])
+    odometer.reset_state()
+    motion, _ = odometer.step(sequence[2])
+    assert motion[0] == 1
+    odometer.reset()
+    with pytest.raises(InputError, match="needs a previous frame"):
+        odometer.step(sequence[0])
+
+
+def test_non_finite_output_resets_the_state_and_is_reported(tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS), provider="cpu")
+    flow = np.ones((1, 2, DIS.height, DIS.width), np.float32)
+    odometer.head_step(flow)
+    odometer.head_step(flow)
+    poisoned = flow.copy()
+    poisoned[0, 0, 3, 5] = np.nan
+    with pytest.raises(NonFiniteOutput, match="non-finite output after 2 steps"):
+        odometer.head_step(poisoned)
+    assert odometer.steps_since_reset == 0
+    assert np.all(odometer.h == 0) and np.all(odometer.c == 0)
+    motion = odometer.head_step(flow)
+    np.testing.assert_allclose(motion, [1, 1, 1, 1, 1, 1])
