@@ -32,7 +32,7 @@ def _figure_classes():
 def _draw_top_down(ax, gt_positions_xyz: np.ndarray, pred_positions_xyz: np.ndarray, result) -> None:
     # KITTI cameras look along z with x to the right, so x-z is the bird's-eye view of the road.
     ax.plot(gt_positions_xyz[:, 0], gt_positions_xyz[:, 2], color=GT_COLOUR, lw=2, label="ground truth")
-    scale = "" if result.scale is None else f", scale {result.scale:.3f}"
+    scale = ", failed: unaligned" if result.scale is None else f", scale {result.scale:.3f}"
     ax.plot(
         pred_positions_xyz[:, 0],
         pred_positions_xyz[:, 2],

@@ -1,0 +1,116 @@
+"""vo-eval: KITTI odometry errors, ATE and RPE of a predicted trajectory against its ground truth."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from .cli_common import make_app, reports_errors
+from .errors import InputError
+from .evaluation import aligned_positions, associate_timestamps, evaluate, format_table
+from .plotting import save_evaluation_plot
+from .poses_io import read_kitti_poses, read_tum_trajectory
+
+app = make_app("Score a predicted trajectory against its ground truth.")
+
+
+class PoseFormat(str, Enum):
+    kitti = "kitti"
+    tum = "tum"
+
+
+class Align(str, Enum):
+    none = "none"
+    scale = "scale"
+    se3 = "se3"
+    sim3 = "sim3"
+
+
+COMMAND_HELP = (
+    "Score a predicted trajectory against ground truth: KITTI t_rel (%) and r_rel (deg/100m) over 100-800 m "
+    "segments as the KITTI devkit defines them (starts every 10 frames, errors pooled over all segments), "
+    "ATE RMSE (m) and frame-to-frame RPE (m, deg). A metric that cannot be computed, e.g. t_rel on a "
+    "sequence shorter than 100 m, is null and the reason is printed."
+)
+ALIGN_HELP = (
+    "How to align the prediction to the ground truth (on positions, both starting at their first pose). "
+    "none: the raw prediction, as the KITTI devkit scores it. scale: least-squares scale. se3: Umeyama "
+    "rotation+translation (ATE only; relative errors cannot see it). sim3: Umeyama with scale (like "
+    "evo_ape -as). The default is none because DeepVO regresses metric translations: its scale is part of "
+    "what is being measured, and aligning it away would hide the scale drift learned monocular VO suffers "
+    "from. For a scale-free monocular method, pass sim3 (or scale); the estimated scale then also applies to "
+    "t_rel and RPE."
+)
+
+
+def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> tuple[np.ndarray, np.ndarray]:
+    if pose_format is PoseFormat.kitti:
+        gt_poses, pred_poses = read_kitti_poses(gt), read_kitti_poses(pred)
+        if len(gt_poses) != len(pred_poses):
+            raise InputError(
+                f"expected one predicted pose per ground-truth pose in KITTI files, got {len(pred_poses)} in "
+                f"{pred} and {len(gt_poses)} in {gt} (use --format tum to associate by timestamp)"
+            )
+        return gt_poses, pred_poses
+    if t_tol < 0:
+        raise InputError(f"expected --t-tol >= 0 seconds, got {t_tol}")
+    gt_stamps, gt_poses = read_tum_trajectory(gt)
+    pred_stamps, pred_poses = read_tum_trajectory(pred)
+    gt_idx, pred_idx = associate_timestamps(gt_stamps, pred_stamps, tol_s=t_tol)
+    if len(gt_idx) < 2:
+        raise InputError(
+            f"expected at least 2 predicted timestamps within {t_tol} s of a ground-truth one, got "
+            f"{len(gt_idx)} of {len(pred_stamps)} ({pred} against {gt})"
+        )
+    typer.echo(f"associated {len(gt_idx)} of {len(pred_stamps)} predicted poses within {t_tol} s")
+    return gt_poses[gt_idx], pred_poses[pred_idx]
+
+
+@app.command(help=COMMAND_HELP)
+@reports_errors("vo-eval")
+def vo_eval(
+    gt: Annotated[Path, typer.Option("--gt", help="Ground-truth trajectory file.")],
+    pred: Annotated[Path, typer.Option("--pred", help="Predicted trajectory file.")],
+    pose_format: Annotated[
+        PoseFormat,
+        typer.Option(
+            "--format",
+            help="kitti: 12 numbers per line, one line per frame, equal counts. "
+            "tum: 't tx ty tz qx qy qz qw', associated by timestamp.",
+        ),
+    ] = PoseFormat.kitti,
+    align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align.none,
+    t_tol: Annotated[
+        float, typer.Option("--t-tol", help="TUM only: largest timestamp difference (s) to associate.")
+    ] = 0.02,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Write a PNG: top-down x-z view and errors per length.")
+    ] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
+) -> None:
+    """Print the metrics table; optionally write the JSON report and the plot."""
+    gt_poses, pred_poses = _read_pair(gt, pred, pose_format, t_tol)
+    result = evaluate(gt_poses, pred_poses, align=align.value)
+    typer.echo(format_table(result))
+    if json_out is not None:
+        try:
+            json_out.write_text(json.dumps(result.to_json_dict(), indent=2) + "\n")
+        except OSError as exc:
+            raise InputError(f"{json_out}: cannot write the JSON report ({exc.strerror or exc})") from None
+        typer.echo(f"wrote {json_out}")
+    if plot is not None:
+        # An alignment that failed (a static prediction) leaves nothing better than the raw positions to show.
+        plot_align = align.value if result.scale is not None else "none"
+        gt_xyz, pred_xyz = aligned_positions(gt_poses, pred_poses, align=plot_align)
+        save_evaluation_plot(plot, gt_positions_xyz=gt_xyz, pred_positions_xyz=pred_xyz, result=result)
+        typer.echo(f"wrote {plot}")
+
+
+def main() -> None:
+    """The ``vo-eval`` console script."""
+    app()
