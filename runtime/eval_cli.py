@@ -13,7 +13,7 @@ import typer
 from .cli_common import make_app, reports_errors
 from .errors import InputError
 from .evaluation import aligned_positions, associate_timestamps, evaluate, format_table
-from .plotting import save_evaluation_plot
+from .plotting import require_matplotlib, save_evaluation_plot
 from .poses_io import read_kitti_poses, read_tum_trajectory
 
 app = make_app("Score a predicted trajectory against its ground truth.")
@@ -94,6 +94,14 @@ def vo_eval(
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
 ) -> None:
     """Print the metrics table; optionally write the JSON report and the plot."""
+    # Refuse unusable outputs before any work, so a bad path is the only line printed.
+    for option, path in (("--json", json_out), ("--plot", plot)):
+        if path is not None and not path.parent.is_dir():
+            raise InputError(f"{option} {path}: expected an existing folder to write into, got {path.parent}")
+        if path is not None and path.is_dir():
+            raise InputError(f"{option} {path}: expected a file name, got an existing folder")
+    if plot is not None:
+        require_matplotlib()
     gt_poses, pred_poses = _read_pair(gt, pred, pose_format, t_tol)
     result = evaluate(gt_poses, pred_poses, align=align.value)
     typer.echo(format_table(result))

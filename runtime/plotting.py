@@ -18,7 +18,8 @@ GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"
 
 
-def _figure_classes():
+def require_matplotlib():
+    """matplotlib's (Figure, FigureCanvasAgg), or an InputError naming the extra to install."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -80,7 +81,7 @@ def save_evaluation_plot(
     result: EvaluationResult,
 ) -> Path:
     """Write a PNG: the x-z trajectories on the left, t_rel and r_rel per segment length on the right."""
-    Figure, FigureCanvasAgg = _figure_classes()
+    Figure, FigureCanvasAgg = require_matplotlib()
     fig = Figure(figsize=(13, 6.5), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(2, 2, width_ratios=(1.3, 1.0))
