@@ -1,0 +1,149 @@
+"""Tiny valid model folders built with the onnx helper API (no torch), for runtime tests.
+
+The head computes something known in closed form, so trajectories can be checked exactly:
+
+* ``angles = motion[:3]`` and ``translations = motion[3:] + state_gain * steps * [0, 1, 0]``, where
+  ``steps`` is the number of head steps since the last state reset (``h_out = h + 1``, so
+  ``max(h)`` counts them): with ``state_gain`` set, resets show in the trajectory;
+* ``nan_at=k`` makes the step taken with ``k`` steps since the reset non-finite;
+* ``flow_gain`` adds ``flow_gain * mean(flow)`` to ``tx``, so the flow input matters.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepvo.runtime.config import FlowConfig, ModelConfig
+from deepvo.runtime.contract import (
+    HEAD_GRAPH_FILE,
+    MANIFEST_FILE,
+    GraphEntry,
+    Manifest,
+    head_io_shapes,
+    sha256_file,
+)
+
+CONSTANT_MOTION = (0.01, 0.0, 0.0, 0.0, 0.0, 1.0)  # yaw 0.01 rad and 1 m forward per frame
+TINY_CONFIG = ModelConfig(
+    width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="ultrafast"), hidden_size=4, num_layers=2
+)
+
+
+def head_model(config: ModelConfig, *, motion, state_gain: float, nan_at: int | None, flow_gain: float):
+    from onnx import TensorProto, helper
+
+    inputs, outputs = head_io_shapes(config)
+
+    def const(name: str, values, shape):
+        return helper.make_tensor(name, TensorProto.FLOAT, shape, list(values))
+
+    nodes = [
+        helper.make_node("Add", ["h", "one"], ["h_out"]),
+        helper.make_node("Identity", ["c"], ["c_out"]),
+        helper.make_node("ReduceMax", ["h"], ["steps"], keepdims=0),
+        helper.make_node("Mul", ["steps", "state_gain"], ["state_term"]),  # (1, 3)
+        helper.make_node("ReduceMean", ["flow"], ["flow_mean"], keepdims=0),
+        helper.make_node("Mul", ["flow_mean", "flow_gain"], ["flow_term"]),  # (1, 3)
+        helper.make_node("Add", ["base_t", "state_term"], ["t1"]),
+        helper.make_node("Add", ["t1", "flow_term"], ["t2"]),
+        helper.make_node("Identity", ["base_angles"], ["angles"]),
+    ]
+    initializers = [
+        const("one", [1.0], []),
+        const("base_angles", motion[:3], [1, 3]),
+        const("base_t", motion[3:], [1, 3]),
+        const("state_gain", [0.0, state_gain, 0.0], [1, 3]),
+        const("flow_gain", [flow_gain, 0.0, 0.0], [1, 3]),
+    ]
+    if nan_at is None:
+        nodes.append(helper.make_node("Identity", ["t2"], ["translations"]))
+    else:
+        # 0 * log(nan_at - 0.5 - steps) is 0 until steps reaches nan_at, then NaN.
+        nodes += [
+            helper.make_node("Sub", ["nan_threshold", "steps"], ["margin"]),
+            helper.make_node("Log", ["margin"], ["log_margin"]),
+            helper.make_node("Mul", ["log_margin", "zero"], ["nan_term"]),
+            helper.make_node("Add", ["t2", "nan_term"], ["translations"]),
+        ]
+        initializers += [const("nan_threshold", [nan_at - 0.5], []), const("zero", [0.0], [])]
+    graph = helper.make_graph(
+        nodes,
+        "head",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in inputs.items()],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in outputs.items()],
+        initializers,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def write_model(
+    folder: Path,
+    *,
+    config: ModelConfig = TINY_CONFIG,
+    motion=CONSTANT_MOTION,
+    state_reset_period: int = 0,
+    state_gain: float = 0.0,
+    nan_at: int | None = None,
+    flow_gain: float = 0.0,
+    camera: int = 0,
+) -> Path:
+    """Write a DIS-backed model folder (manifest + head.onnx) and return it."""
+    import onnx
+
+    folder.mkdir(parents=True, exist_ok=True)
+    model = head_model(config, motion=motion, state_gain=state_gain, nan_at=nan_at, flow_gain=flow_gain)
+    onnx.checker.check_model(model)
+    onnx.save_model(model, str(folder / HEAD_GRAPH_FILE))
+    inputs, outputs = head_io_shapes(config)
+    head = GraphEntry(
+        file=HEAD_GRAPH_FILE,
+        sha256={HEAD_GRAPH_FILE: sha256_file(folder / HEAD_GRAPH_FILE)},
+        inputs=inputs,
+        outputs=outputs,
+    )
+    manifest = Manifest(
+        model=config, camera=camera, state_reset_period=state_reset_period, graphs={"head": head}, opset=17
+    )
+    (folder / MANIFEST_FILE).write_text(json.dumps(manifest.to_dict(), indent=2))
+    return folder
+
+
+@pytest.fixture(scope="session")
+def make_model(tmp_path_factory) -> Callable[..., Path]:
+    """``make_model(**options)`` -> a fresh tiny model folder (see :func:`write_model` for options)."""
+    pytest.importorskip("onnx")
+
+    def make(**options) -> Path:
+        return write_model(tmp_path_factory.mktemp("model"), **options)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_model(make_model) -> Path:
+    """A 64x192 DIS model moving 1 m forward and yawing 0.01 rad per frame."""
+    return make_model()
+
+
+def textured_frames(
+    count: int, *, height: int = 96, width: int = 160, shift_px: int = 2, seed: int = 0
+) -> list:
+    """``count`` BGR uint8 frames of one smooth random texture panning right by ``shift_px`` per frame."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    texture = cv2.GaussianBlur(
+        rng.integers(0, 256, (height, width + shift_px * count, 3), dtype=np.uint8), (5, 5), 0
+    )
+    return [np.ascontiguousarray(texture[:, k * shift_px : k * shift_px + width]) for k in range(count)]
+
+
+@pytest.fixture(scope="session")
+def make_frames() -> Callable[..., list]:
+    """``make_frames(count, ...)`` -> textured BGR frames (see :func:`textured_frames`)."""
+    return textured_frames
