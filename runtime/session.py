@@ -8,6 +8,7 @@ parity check rolls a sequence through it, so the check covers exactly what users
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,8 @@ class VisualOdometer:
         self.head_session = self._session("head", provider, threads)
         self.reset_period = self.manifest.state_reset_period
         self._state_shape = (config.num_layers, 1, config.hidden_size)
+        # Seconds the last step() spent on flow and on the head, for per-stage latency reports.
+        self.last_step_s = {"flow": 0.0, "head": 0.0}
         self.reset()
 
     def _session(self, role: str, provider: str, threads: int | None) -> GraphSession:
@@ -165,7 +168,13 @@ class VisualOdometer:
         """Next preprocessed (3, H, W) frame -> ((6,) motion from the previous frame, (1, 2, H, W) flow)."""
         if self._prev is None:
             raise InputError("VisualOdometer.step needs a previous frame: call prime() with the first frame")
+        start = time.perf_counter()
         curr = self._flow_input(frame_chw)
         flow = self.flow(self._prev, curr)
         self._prev = curr
-        return self.head_step(flow), flow
+        flow_done = time.perf_counter()
+        self.last_step_s["flow"] = flow_done - start
+        try:
+            return self.head_step(flow), flow
+        finally:
+            self.last_step_s["head"] = time.perf_counter() - flow_done
