@@ -1,0 +1,168 @@
+"""The streaming loop: frames in, one pose per decoded frame out, in constant memory.
+
+Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
+head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
+reset period), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
+decoded frame is the identity pose. Only running totals are kept (distance, counts, stage
+seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
+
+Failures never end the trajectory silently:
+
+* an undecodable frame is skipped and counted; the next good frame pairs with the last good one.
+  That pair spans a longer interval, and its flow shows the longer motion, so the step still
+  covers the gap; starting over from the new frame instead would drop the gap's motion;
+* a non-finite head output is never written: the odometer has already reset its state, the pose
+  is held (that frame's row repeats the previous pose) and a warning names the frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from itertools import islice
+
+import numpy as np
+
+from .errors import InputError
+from .geodesy import CameraGeoreference
+from .geometry import PoseIntegrator
+from .preprocess import preprocess_frame
+from .session import NonFiniteOutput, VisualOdometer
+from .sources import Frame
+from .writers import PoseRecord, TrajectoryWriters
+
+STAGES = ("decode", "preprocess", "flow", "head", "write")
+# Past this many warnings of one kind, only the final count is reported.
+WARNINGS_PER_KIND = 10
+
+
+@dataclass
+class RunStats:
+    """Running totals of one stream; nothing per frame is kept."""
+
+    frames: int = 0  # poses written: one per decoded frame
+    steps: int = 0  # head steps taken (frames after the first)
+    skipped: int = 0  # frames the source or the preprocessor could not use
+    held: int = 0  # frames whose head output was non-finite: pose held
+    distance_m: float = 0.0
+    elapsed_s: float = 0.0
+    interrupted: bool = False
+    first_problem: str = ""
+    stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    def stage_ms(self) -> dict[str, float]:
+        """Mean milliseconds per frame of each stage (flow and head per step)."""
+        counts = {"flow": self.steps, "head": self.steps}
+        return {s: 1000.0 * t / max(1, counts.get(s, self.frames)) for s, t in self.stage_s.items()}
+
+    def summary(self) -> list[str]:
+        """The end-of-run report, one line each."""
+        lines = [
+            f"{self.frames} frames in {self.elapsed_s:.1f} s ({self.fps:.1f} fps), distance {self.distance_m:.2f} m"
+            + (", interrupted" if self.interrupted else "")
+        ]
+        if self.skipped or self.held:
+            lines.append(
+                f"{self.skipped} frames skipped (undecodable), {self.held} held (non-finite head output)"
+            )
+        lines.append(
+            "latency per frame: " + ", ".join(f"{s} {ms:.2f} ms" for s, ms in self.stage_ms().items())
+        )
+        return lines
+
+
+class _Warnings:
+    """Reports the first few warnings of each kind, then only counts them."""
+
+    def __init__(self, emit: Callable[[str], None]) -> None:
+        self.emit = emit
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, kind: str, message: str) -> None:
+        n = self.counts[kind] = self.counts.get(kind, 0) + 1
+        if n <= WARNINGS_PER_KIND:
+            self.emit(
+                message + (f" (further {kind} warnings are only counted)" if n == WARNINGS_PER_KIND else "")
+            )
+
+
+def run_stream(
+    *,
+    frames: Iterable[Frame],
+    odometer: VisualOdometer,
+    writers: TrajectoryWriters,
+    georef: CameraGeoreference | None = None,
+    max_frames: int | None = None,
+    on_frame: Callable[[RunStats, Frame], None] | None = None,
+    warn: Callable[[str], None] = lambda message: None,
+) -> RunStats:
+    """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
+
+    Ctrl-C (KeyboardInterrupt) ends the loop like the end of the stream: the returned stats say
+    ``interrupted``; the caller closes the writers. A stream without one usable frame is an
+    :class:`InputError`.
+    """
+    stats = RunStats()
+    warnings = _Warnings(warn)
+    integrator = PoseIntegrator()
+    odometer.reset()
+    position = np.zeros(3)
+    width, height = odometer.width, odometer.height
+    stage = stats.stage_s
+    start = tick = time.perf_counter()
+    try:
+        for frame in islice(frames, max_frames):
+            now = time.perf_counter()
+            stage["decode"] += now - tick
+            chw = None
+            if frame.image is not None:
+                try:
+                    chw = preprocess_frame(frame.image, width=width, height=height)
+                except InputError as exc:
+                    frame = Frame(frame.index, frame.time_s, None, f"frame {frame.index}: {exc}")
+            if chw is None:
+                stats.skipped += 1
+                stats.first_problem = stats.first_problem or frame.problem
+                warnings("skip", f"skipped {frame.problem}")
+                tick = time.perf_counter()
+                stage["preprocess"] += tick - now
+                continue
+            tick = time.perf_counter()
+            stage["preprocess"] += tick - now
+            if stats.frames == 0:
+                odometer.prime(chw)
+            else:
+                stats.steps += 1
+                try:
+                    motion, _ = odometer.step(chw)
+                    integrator.step(motion)
+                except NonFiniteOutput as exc:
+                    stats.held += 1
+                    warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
+                stage["flow"] += odometer.last_step_s["flow"]
+                stage["head"] += odometer.last_step_s["head"]
+            now = time.perf_counter()
+            T_world_cam = integrator.T_world_cam
+            stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
+            position = T_world_cam[:3, 3].copy()
+            lat_lon = georef.lat_lon(position) if georef is not None else None
+            writers.write(PoseRecord(frame.index, frame.time_s, T_world_cam, stats.distance_m, lat_lon))
+            stats.frames += 1
+            tick = time.perf_counter()
+            stage["write"] += tick - now
+            stats.elapsed_s = tick - start
+            if on_frame is not None:
+                on_frame(stats, frame)
+            tick = time.perf_counter()
+    except KeyboardInterrupt:
+        stats.interrupted = True
+    stats.elapsed_s = time.perf_counter() - start
+    if stats.frames == 0 and not stats.interrupted:
+        detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
+        raise InputError(f"no usable frame in the source{detail}")
+    return stats
