@@ -1,0 +1,203 @@
+"""The training loop: learning, the frozen front-end, cache equivalence, resume, stateful mode."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from deepvo.training import train as train_module  # noqa: E402
+from deepvo.training.cache import FlowCache  # noqa: E402
+from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
+from deepvo.training.data import open_sequences  # noqa: E402
+from deepvo.training.model import DeepVO, DeepVOHead  # noqa: E402
+from deepvo.training.train import carry_state, train  # noqa: E402
+
+
+def read_metrics(run_dir):
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def assert_same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for name in sa:
+        assert torch.equal(sa[name], sb[name]), name
+
+
+def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train_config):
+    config = train_config(lr=1e-3, max_epochs=6, batch_size=3, early_stop_patience=10)
+    result = train(dis_config(dropout=0.0), config, out_dir=tmp_path / "run")
+
+    rows = read_metrics(tmp_path / "run")
+    assert [int(r["epoch"]) for r in rows] == list(range(1, 7))
+    assert float(rows[-1]["train_loss"]) < 0.8 * float(rows[0]["train_loss"])
+    assert {"val_loss", "val_drift_pct", "lr", "seconds", "drift_pct_01"} <= set(rows[0])
+    assert float(rows[-1]["val_drift_pct"]) >= 0
+    assert result.epochs == 6 and not result.stopped_early
+    for name in ("config.json", "best.pt", "last.pt"):
+        assert (tmp_path / "run" / name).is_file()
+    assert load_checkpoint(tmp_path / "run" / "last.pt").epoch == 6
+
+
+def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_config):
+    torch.manual_seed(0)
+    before = DeepVO(config=raft_config(), load_flow_weights=False).flow.state_dict()
+    config = train_config(lr=1e-2, max_epochs=1, limit_train_batches=2, seed=0)
+    train(raft_config(), config, out_dir=tmp_path / "run")
+
+    after = load_checkpoint(tmp_path / "run" / "last.pt").model
+    for name, tensor in before.items():
+        assert torch.equal(tensor, after.flow.state_dict()[name]), name
+    # The head did learn, so the comparison above is not between two untouched models.
+    torch.manual_seed(0)
+    untouched = DeepVO(config=raft_config(), load_flow_weights=False)
+    changed = [
+        n for n, t in untouched.head.state_dict().items() if not torch.equal(t, after.head.state_dict()[n])
+    ]
+    assert changed
+
+
+def test_cached_and_uncached_runs_train_the_same_model(tmp_path, dis_config, train_config):
+    plain = train(dis_config(), train_config(), out_dir=tmp_path / "plain")
+    cache_dir = tmp_path / "cache"
+    cached = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "cached")
+
+    assert [r["train_loss"] for r in plain.history] == [r["train_loss"] for r in cached.history]
+    assert [r["val_loss"] for r in plain.history] == [r["val_loss"] for r in cached.history]
+    assert_same_weights(
+        load_checkpoint(tmp_path / "plain" / "last.pt").model,
+        load_checkpoint(tmp_path / "cached" / "last.pt").model,
+    )
+    assert len(list(cache_dir.rglob("*.flow"))) == 2 * 12  # every pair of 00 and 01
+
+
+def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config, train_config, capsys):
+    cache_dir = tmp_path / "cache"
+    reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "first")
+    entries = sorted(cache_dir.rglob("*.flow"))
+    flipped, truncated = entries[0], entries[1]
+    original = flipped.read_bytes()
+    corrupt = bytearray(original)
+    # Same size, wrong payload: only the checksum can tell.
+    corrupt[-100:] = bytes(255 - b for b in corrupt[-100:])
+    flipped.write_bytes(bytes(corrupt))
+    truncated.write_bytes(truncated.read_bytes()[:-10])
+    capsys.readouterr()
+
+    again = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "again")
+
+    assert "1 pairs computed" in capsys.readouterr().err  # the truncated one, found by the fill pass
+    assert flipped.read_bytes() == original  # the flipped one, rewritten when first read
+    assert [r["train_loss"] for r in again.history] == [r["train_loss"] for r in reference.history]
+    assert [r["val_loss"] for r in again.history] == [r["val_loss"] for r in reference.history]
+
+
+def test_resume_continues_from_the_saved_epoch(tmp_path, dis_config, train_config):
+    straight = train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "straight")
+    train(dis_config(), train_config(max_epochs=1), out_dir=tmp_path / "split")
+    saved = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert saved.epoch == 1
+    resumed = train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "split", resume_from=saved)
+
+    assert [int(r["epoch"]) for r in read_metrics(tmp_path / "split")] == [1, 2, 3]
+    assert resumed.epochs == 3
+    assert [r["train_loss"] for r in resumed.history] == [r["train_loss"] for r in straight.history]
+    assert_same_weights(
+        load_checkpoint(tmp_path / "split" / "last.pt").model,
+        load_checkpoint(tmp_path / "straight" / "last.pt").model,
+    )
+
+
+def test_interrupt_saves_a_loadable_last_checkpoint(tmp_path, monkeypatch, dis_config, train_config):
+    real_run_epoch = train_module.run_epoch
+    calls = []
+
+    def interrupt_in_second_epoch(**kwargs):
+        calls.append(kwargs["label"])
+        if len(calls) == 3:  # epoch 1 train, epoch 1 val, epoch 2 train
+            raise KeyboardInterrupt
+        return real_run_epoch(**kwargs)
+
+    monkeypatch.setattr(train_module, "run_epoch", interrupt_in_second_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "run")
+    saved = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert saved.epoch == 1 and saved.extra["interrupted"]
+
+
+def test_stateful_training_carries_the_state_across_chunks(tmp_path, monkeypatch, dis_config, train_config):
+    received, returned, chunk_ids = [], [], []
+    real_forward = DeepVOHead.forward
+    real_carry = train_module.carry_state
+
+    def recording_forward(self, flow, state=None):
+        angles, translations, new_state = real_forward(self, flow, state)
+        if self.training:
+            received.append(state)
+            returned.append(tuple(s.detach().clone() for s in new_state))
+        return angles, translations, new_state
+
+    def recording_carry(state, previous, current, *, steps):
+        chunk_ids.append(current)
+        return real_carry(state, previous, current, steps=steps)
+
+    monkeypatch.setattr(DeepVOHead, "forward", recording_forward)
+    monkeypatch.setattr(train_module, "carry_state", recording_carry)
+    # 00 and 02 have 3 chunks each: 2 streams of 3 chunks, walked side by side over 3 batches.
+    config = train_config(stateful=True, train_seqs=("00", "02"), batch_size=2, max_epochs=1)
+    train(dis_config(), config, out_dir=tmp_path / "run")
+
+    assert len(received) == 3 and received[0] is None
+    continued = 0
+    for t in (1, 2):
+        (prev_seq, prev_start), (seq, start) = chunk_ids[t - 1], chunk_ids[t]
+        for row in range(2):
+            h_in, c_in = (s[:, row] for s in received[t])
+            if seq[row] == prev_seq[row] and start[row] == prev_start[row] + 4:
+                continued += 1
+                h_prev, c_prev = (s[:, row] for s in returned[t - 1])
+                assert torch.equal(h_in, h_prev) and torch.equal(c_in, c_prev)
+                assert h_in.abs().sum() > 0
+            else:
+                assert not h_in.any() and not c_in.any()
+    assert continued >= 2  # of the 4 row transitions, at most 2 cross a sequence boundary
+    assert load_checkpoint(tmp_path / "run" / "last.pt").state_reset_period == 0
+
+
+def test_chunked_training_starts_every_chunk_from_zero_state(tmp_path, monkeypatch, dis_config, train_config):
+    received = []
+    real_forward = DeepVOHead.forward
+
+    def recording_forward(self, flow, state=None):
+        if self.training:
+            received.append(state)
+        return real_forward(self, flow, state)
+
+    monkeypatch.setattr(DeepVOHead, "forward", recording_forward)
+    train(dis_config(), train_config(max_epochs=1), out_dir=tmp_path / "run")
+    assert received and all(state is None for state in received)
+    assert load_checkpoint(tmp_path / "run" / "last.pt").state_reset_period == 4
+
+
+def test_carry_state_zeroes_rows_that_do_not_continue():
+    state = (torch.ones(2, 3, 4), torch.full((2, 3, 4), 2.0))
+    previous = (torch.tensor([0, 0, 1]), torch.tensor([0, 8, 4]))
+    # Row 0 continues, row 1 starts a new sequence, row 2 continues.
+    current = (torch.tensor([0, 1, 1]), torch.tensor([4, 0, 8]))
+    h, c = carry_state(state, previous, current, steps=4)
+    assert h[:, :, 0].tolist() == [[1, 0, 1], [1, 0, 1]]
+    assert c[:, :, 0].tolist() == [[2, 0, 2], [2, 0, 2]]
+    assert carry_state(None, previous, current, steps=4) is None
+
+
+def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
+    config = dis_config()
+    model = DeepVO(config=config)
+    seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
+    cache = FlowCache(root=tmp_path, config=config, flow_state=model.flow.state_dict())
+    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 12
+    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 0

@@ -1,0 +1,172 @@
+"""The training configuration and the presets in models/presets (model + train settings by name)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from deepvo.runtime.config import FlowConfig, ModelConfig
+from deepvo.runtime.errors import ContractError, InputError
+
+# The presets ship in the source tree beside the packages (models/presets/NAME.json).
+PRESETS_DIR = Path(__file__).resolve().parents[1] / "models" / "presets"
+PRESET_SECTIONS = ("model", "train")
+
+# The seed's KITTI split.
+SEED_TRAIN_SEQS = ("00", "02", "08", "09")
+SEED_VAL_SEQS = ("03", "04", "06", "07", "10")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Data, chunking, optimisation and run settings; saved in every checkpoint beside the ModelConfig."""
+
+    data: str = ""
+    train_seqs: tuple[str, ...] = SEED_TRAIN_SEQS
+    val_seqs: tuple[str, ...] = SEED_VAL_SEQS
+    camera: int = 0
+    chunk_frames: int = 5
+    overlap: int = 1
+    stateful: bool = False
+    batch_size: int = 8
+    workers: int = 2
+    lr: float = 1e-4
+    max_epochs: int = 100
+    lr_patience: int = 3
+    early_stop_patience: int = 6
+    angle_weight: float = 100.0
+    translation_weight: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = True
+    limit_train_batches: int | None = None
+    limit_val_batches: int | None = None
+    cache_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        # JSON gives lists; the frozen config keeps tuples so it stays hashable and comparable.
+        object.__setattr__(self, "train_seqs", tuple(str(s) for s in self.train_seqs))
+        object.__setattr__(self, "val_seqs", tuple(str(s) for s in self.val_seqs))
+        if not self.train_seqs or not self.val_seqs:
+            raise InputError(
+                f"expected at least one train and one val sequence, got {self.train_seqs} and {self.val_seqs}"
+            )
+        if self.chunk_frames < 2:
+            raise InputError(f"chunk frames must be >= 2 (one frame pair), got {self.chunk_frames}")
+        if not 0 <= self.overlap < self.chunk_frames:
+            raise InputError(f"overlap must be in [0, {self.chunk_frames - 1}], got {self.overlap}")
+        if self.stateful and self.overlap != 1:
+            # Carried state needs each chunk to start on the previous chunk's last frame: no pair twice or skipped.
+            raise InputError(f"stateful training needs overlap 1 (consecutive chunks), got {self.overlap}")
+        for name in ("batch_size", "max_epochs", "lr_patience", "early_stop_patience"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0 or self.camera not in (0, 1, 2, 3):
+            raise InputError(f"expected workers >= 0 and camera 0-3, got {self.workers} and {self.camera}")
+        for name in ("limit_train_batches", "limit_val_batches"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise InputError(f"{name} must be >= 1 when given, got {value}")
+        if self.lr <= 0 or self.angle_weight < 0 or self.translation_weight < 0:
+            raise InputError(
+                f"expected lr > 0 and loss weights >= 0, got {self.lr}, {self.angle_weight}, {self.translation_weight}"
+            )
+
+    @property
+    def state_reset_period(self) -> int:
+        """Steps between LSTM state resets a runtime must use: one chunk's pairs, or 0 (never) when stateful."""
+        return 0 if self.stateful else self.chunk_frames - 1
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["train_seqs"] = list(self.train_seqs)
+        out["val_seqs"] = list(self.val_seqs)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Rebuild from :meth:`to_dict` output (a checkpoint); unknown keys are a contract error."""
+        try:
+            return cls(**data)
+        except TypeError as exc:
+            raise ContractError(f"train config does not match TrainConfig ({exc}): {data!r}") from None
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in PRESETS_DIR.glob("*.json"))
+
+
+def preset_path(name_or_path: str) -> Path:
+    """models/presets/NAME.json for a bare name, else the JSON file the argument names."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" or len(path.parts) > 1:
+        if not path.is_file():
+            raise InputError(f"preset file {path} does not exist")
+        return path
+    path = PRESETS_DIR / f"{name_or_path}.json"
+    if not path.is_file():
+        raise InputError(
+            f"unknown preset {name_or_path!r}; available: {', '.join(available_presets())} "
+            "(or a path to a JSON file)"
+        )
+    return path
+
+
+def load_preset(name_or_path: str) -> dict[str, dict[str, Any]]:
+    """A preset as {'model': {...}, 'train': {...}} (either may be empty), keys checked against the configs."""
+    path = preset_path(name_or_path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"preset {path} is not readable JSON ({exc})") from None
+    if not isinstance(data, dict) or set(data) - set(PRESET_SECTIONS):
+        raise InputError(
+            f"preset {path}: expected an object with keys {' and '.join(PRESET_SECTIONS)}, "
+            f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}"
+        )
+    sections = {name: dict(data.get(name) or {}) for name in PRESET_SECTIONS}
+    known = {
+        "model": {f.name for f in dataclasses.fields(ModelConfig)},
+        "train": {f.name for f in dataclasses.fields(TrainConfig)},
+    }
+    for name, values in sections.items():
+        unknown = set(values) - known[name]
+        if unknown:
+            raise InputError(
+                f"preset {path}: unknown {name} settings {', '.join(sorted(unknown))}; "
+                f"expected some of {', '.join(sorted(known[name]))}"
+            )
+    flow = sections["model"].get("flow", {})
+    unknown_flow = set(flow) - {f.name for f in dataclasses.fields(FlowConfig)}
+    if unknown_flow:
+        raise InputError(f"preset {path}: unknown flow settings {', '.join(sorted(unknown_flow))}")
+    return sections
+
+
+def build_model_config(base: dict[str, Any], overrides: dict[str, Any]) -> ModelConfig:
+    """A ModelConfig from preset values and flag overrides; flow keys (backend, iters, ...) may be flat."""
+    flow_names = {f.name for f in dataclasses.fields(FlowConfig)}
+    flow = dict(base.get("flow", {}))
+    model = {k: v for k, v in base.items() if k != "flow"}
+    for key, value in overrides.items():
+        (flow if key in flow_names else model)[key] = value
+    try:
+        return ModelConfig(**model, flow=FlowConfig(**flow))
+    except TypeError as exc:
+        raise InputError(f"invalid model settings ({exc})") from None
+
+
+def build_train_config(base: dict[str, Any], overrides: dict[str, Any]) -> TrainConfig:
+    """A TrainConfig from preset (or checkpoint) values with flag overrides on top."""
+    try:
+        return TrainConfig(**{**base, **overrides})
+    except TypeError as exc:
+        raise InputError(f"invalid train settings ({exc})") from None
+
+
+def run_config_dict(model_config: ModelConfig, train_config: TrainConfig) -> dict[str, Any]:
+    """The run's config.json: the preset layout, so a run's config can itself be passed as --preset."""
+    return {"model": model_config.to_dict(), "train": train_config.to_dict()}

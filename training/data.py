@@ -1,0 +1,188 @@
+"""KITTI sequences cut into chunks of consecutive frames, and the samplers that batch them.
+
+A chunk of ``n`` frames gives ``n - 1`` frame pairs and as many targets: the relative motions
+``T_prev_curr`` as 6-vectors (runtime.geometry.absolute_to_relative), in the chosen camera's frame.
+Consecutive chunks share ``overlap`` frames; with overlap 1 they tile a sequence's pairs exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.geometry import absolute_to_relative
+from deepvo.runtime.kitti import open_sequence
+from deepvo.runtime.preprocess import preprocess_frame
+
+if TYPE_CHECKING:
+    from .cache import FlowCache
+
+
+def read_frame(path: str | Path, *, width: int, height: int) -> np.ndarray:
+    """An image file -> (3, height, width) float32 RGB in [-1, 1], the runtime's preprocessing."""
+    # UNCHANGED keeps gray as gray and 16-bit as 16-bit; preprocess_frame handles each of them.
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"{path}: unreadable image")
+    return preprocess_frame(image, width=width, height=height)
+
+
+@dataclass(frozen=True)
+class SequenceData:
+    """One training sequence: its frames and ground truth in the training camera's frame."""
+
+    name: str
+    image_paths: tuple[Path, ...]
+    poses_world_cam: np.ndarray  # (N, 4, 4)
+    motions_6: np.ndarray  # (N-1, 6) float32 [yaw, pitch, roll, tx, ty, tz] of T_prev_curr
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+
+def open_sequences(
+    data: str | Path, names: Sequence[str], *, camera: int, chunk_frames: int
+) -> list[SequenceData]:
+    """Open each named sequence of a KITTI folder; each must hold ground truth and at least one chunk."""
+    if not str(data):
+        raise InputError("no data folder given; expected --data DIR (a KITTI odometry layout)")
+    sequences = []
+    for name in names:
+        kitti = open_sequence(data, name, camera=camera, require_poses=True)
+        if len(kitti) < chunk_frames:
+            raise InputError(
+                f"sequence {name} in {data} has {len(kitti)} frames, shorter than one chunk of {chunk_frames}"
+            )
+        motions = absolute_to_relative(kitti.poses_world_cam).astype(np.float32)
+        sequences.append(SequenceData(name, kitti.image_paths, kitti.poses_world_cam, motions))
+    return sequences
+
+
+def chunk_starts(n_frames: int, *, chunk_frames: int, overlap: int) -> list[int]:
+    """First frame of each whole chunk; the tail shorter than a chunk is left out."""
+    stride = chunk_frames - overlap
+    return list(range(0, n_frames - chunk_frames + 1, stride))
+
+
+class ChunkDataset(Dataset):
+    """Chunks of every sequence in order: frames (or cached flow) and their n-1 target motions."""
+
+    def __init__(
+        self,
+        *,
+        sequences: list[SequenceData],
+        chunk_frames: int,
+        overlap: int,
+        width: int,
+        height: int,
+        cache: FlowCache | None = None,
+    ) -> None:
+        self.sequences = sequences
+        self.chunk_frames = chunk_frames
+        self.width, self.height = width, height
+        self.cache = cache
+        # (sequence index, first frame), sequence by sequence: the stream sampler relies on this order.
+        self.items = [
+            (s, start)
+            for s, seq in enumerate(sequences)
+            for start in chunk_starts(len(seq), chunk_frames=chunk_frames, overlap=overlap)
+        ]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        s, start = self.items[index]
+        seq = self.sequences[s]
+        stop = start + self.chunk_frames
+        item: dict[str, torch.Tensor | int] = {
+            "sequence": s,
+            "start": start,
+            "targets": torch.from_numpy(seq.motions_6[start : stop - 1]),  # (T, 6)
+        }
+        paths = seq.image_paths[start:stop]
+        if self.cache is not None:
+            flows = [self.cache.load(a, b) for a, b in zip(paths[:-1], paths[1:])]
+            item["flow"] = torch.from_numpy(np.stack(flows))  # (T, 2, H, W)
+        else:
+            frames = [read_frame(p, width=self.width, height=self.height) for p in paths]
+            item["frames"] = torch.from_numpy(np.stack(frames))  # (T+1, 3, H, W)
+        return item
+
+
+class StreamSampler(Sampler[int]):
+    """Batches of B parallel streams: row b of each batch is the chunk after row b of the previous one.
+
+    The chunk list (sequences in order, chunks in order within each) is cut into ``B * replicas``
+    equal stretches; each rank takes B of them and walks them side by side, so the LSTM state of a
+    row can be carried to the next batch. Only a stretch's first chunk and a chunk that starts a new
+    sequence inside a stretch break continuity (the loop sees that from the chunk ids). With
+    ``shuffle`` the sequence order and the cut points change every epoch.
+    """
+
+    def __init__(
+        self,
+        *,
+        dataset: ChunkDataset,
+        batch_size: int,
+        num_replicas: int = 1,
+        rank: int = 0,
+        shuffle: bool = True,
+        seed: int = 0,
+    ) -> None:
+        self.dataset = dataset
+        self.batch_size = batch_size
+        self.num_replicas = num_replicas
+        self.rank = rank
+        self.shuffle = shuffle
+        self.seed = seed
+        self.epoch = 0
+        self.stretch_chunks = len(dataset) // (batch_size * num_replicas)
+        if self.stretch_chunks == 0:
+            raise InputError(
+                f"stateful training needs at least batch size x processes = {batch_size * num_replicas} chunks, "
+                f"got {len(dataset)}; lower --batch-size or add frames"
+            )
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def streams(self) -> list[list[int]]:
+        """This rank's B streams of dataset indices, each a run of consecutive chunks."""
+        order = list(range(len(self.dataset)))
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            by_sequence: dict[int, list[int]] = {}
+            for i, (s, _) in enumerate(self.dataset.items):
+                by_sequence.setdefault(s, []).append(i)
+            seq_order = torch.randperm(len(by_sequence), generator=g).tolist()
+            order = [i for k in seq_order for i in by_sequence[list(by_sequence)[k]]]
+            shift = int(torch.randint(len(order), (1,), generator=g))
+            order = order[shift:] + order[:shift]
+        L = self.stretch_chunks
+        first = self.rank * self.batch_size
+        return [order[(first + b) * L : (first + b + 1) * L] for b in range(self.batch_size)]
+
+    def __iter__(self) -> Iterator[int]:
+        streams = self.streams()
+        for t in range(self.stretch_chunks):
+            for stream in streams:
+                yield stream[t]
+
+    def __len__(self) -> int:
+        return self.stretch_chunks * self.batch_size
+
+
+def num_batches(dataset_len: int, batch_size: int, limit: int | None) -> int:
+    """Batches per epoch, after ``--limit-*-batches``."""
+    n = math.ceil(dataset_len / batch_size)
+    return n if limit is None else min(n, limit)
