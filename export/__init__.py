@@ -1,0 +1,1 @@
+"""deepvo export: a checkpoint -> an ONNX model folder the runtime loads, and its parity check (needs the `export` extra)."""

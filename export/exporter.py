@@ -1,0 +1,260 @@
+"""Write an exported model folder: the ONNX graphs, their external data and ``manifest.json``.
+
+The exporter is pinned to TorchScript (``torch.onnx.export(..., dynamo=False)``), tried against
+the dynamo exporter on torch 2.14: the dynamo exporter translates at opset 18 and its down-conversion
+to 17 produced an invalid graph for RAFT (a ``Split`` keeping opset 18's ``num_outputs``
+attribute), and it took about 4x longer. Tracing is exact here because every shape is fixed:
+RAFT's iteration loop unrolls to the checkpoint's iteration count and nn.LSTM becomes one ONNX
+``LSTM`` node.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+import uuid
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+import torchvision
+
+from deepvo.runtime.contract import (
+    FLOW_GRAPH_FILE,
+    HEAD_GRAPH_FILE,
+    MANIFEST_FILE,
+    MANIFEST_FORMAT,
+    MANIFEST_VERSION,
+    META_FORMAT,
+    META_MODEL_CONFIG,
+    META_ROLE,
+    META_STATE_RESET,
+    META_VERSION,
+    GraphEntry,
+    Manifest,
+    flow_io_shapes,
+    head_io_shapes,
+    sha256_file,
+)
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.training.model import DeepVO
+
+from .graphs import example_inputs, graph_modules
+
+# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises,
+# 20 the newest the TorchScript exporter writes.
+DEFAULT_OPSET = 17
+MIN_OPSET, MAX_OPSET = 17, 20
+EXPORTER = "torch.onnx.export(dynamo=False)"
+GRAPH_FILES = {"flow": FLOW_GRAPH_FILE, "head": HEAD_GRAPH_FILE}
+# Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
+# the small shape constants stay inline where onnx tools can read them.
+EXTERNAL_DATA_THRESHOLD = 1024
+
+
+def check_opset(opset: int) -> int:
+    if not MIN_OPSET <= opset <= MAX_OPSET:
+        raise InputError(f"opset must be between {MIN_OPSET} and {MAX_OPSET}, got {opset}")
+    return opset
+
+
+def versions() -> dict[str, str]:
+    """The library versions that made the graphs, for the manifest."""
+    try:
+        deepvo_version = metadata.version("deepvo")
+    except metadata.PackageNotFoundError:
+        deepvo_version = "unknown"
+    return {
+        "deepvo": deepvo_version,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def graph_io(model: onnx.ModelProto) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """(inputs, outputs) {name: shape} as the graph itself declares them."""
+
+    def shapes(values) -> dict[str, list[int]]:
+        return {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in values}
+
+    return shapes(model.graph.input), shapes(model.graph.output)
+
+
+def graph_metadata(role: str, model: DeepVO, state_reset_period: int) -> dict[str, str]:
+    """The metadata_props that let a graph file describe itself without its manifest."""
+    return {
+        META_FORMAT: MANIFEST_FORMAT,
+        META_VERSION: str(MANIFEST_VERSION),
+        META_ROLE: role,
+        META_MODEL_CONFIG: json.dumps(model.config.to_dict(), sort_keys=True),
+        META_STATE_RESET: str(state_reset_period),
+    }
+
+
+def export_graph(
+    role: str, model: DeepVO, folder: Path, *, opset: int, state_reset_period: int
+) -> tuple[GraphEntry, dict[str, int]]:
+    """Trace one graph into ``folder``; -> its manifest entry and {file: bytes}."""
+    module, input_names, output_names = graph_modules(model)[role]
+    file = GRAPH_FILES[role]
+    raw_dir = Path(tempfile.mkdtemp(prefix=f".{role}-trace-", dir=folder))
+    try:
+        with warnings.catch_warnings():
+            # Shapes are fixed, so the tracer's "might not generalize" notes do not apply, and
+            # the legacy exporter is chosen deliberately (module docstring).
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            # InstanceNorm has no running statistics, so "train=True" computes the same in eval; RAFT
+            # builds a scalar with torch.tensor(tensor); the LSTM state is a graph input, as advised.
+            warnings.filterwarnings("ignore", message=".*instance_norm.*train=True")
+            warnings.filterwarnings("ignore", message="To copy construct from a tensor")
+            warnings.filterwarnings(
+                "ignore", message="Exporting a model to ONNX with a batch_size other than 1"
+            )
+            torch.onnx.export(
+                module,
+                example_inputs(role, model.config),
+                str(raw_dir / file),
+                input_names=list(input_names),
+                output_names=list(output_names),
+                opset_version=opset,
+                dynamo=False,
+                do_constant_folding=True,
+            )
+        graph = onnx.load(str(raw_dir / file))
+    finally:
+        shutil.rmtree(raw_dir, ignore_errors=True)
+    onnx.helper.set_model_props(graph, graph_metadata(role, model, state_reset_period))
+    data_file = f"{file}.data"
+    onnx.save_model(
+        graph,
+        str(folder / file),
+        save_as_external_data=True,
+        all_tensors_to_one_file=True,
+        location=data_file,
+        size_threshold=EXTERNAL_DATA_THRESHOLD,
+    )
+    # The path form: the checker then reads the external data and checks it too.
+    onnx.checker.check_model(str(folder / file), full_check=True)
+    inputs, outputs = graph_io(graph)
+    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(model.config)
+    if (inputs, outputs) != expected:
+        raise ContractError(f"exported {file} has I/O {inputs} -> {outputs}, the contract expects {expected}")
+    files = [file] + ([data_file] if (folder / data_file).is_file() else [])
+    for f in files:
+        # onnx writes external data owner-only; the graph and its weights should be equally readable.
+        (folder / f).chmod(0o666 & ~_umask())
+    entry = GraphEntry(
+        file=file, sha256={f: sha256_file(folder / f) for f in files}, inputs=inputs, outputs=outputs
+    )
+    return entry, {f: (folder / f).stat().st_size for f in files}
+
+
+def export_model(
+    model: DeepVO,
+    folder: str | Path,
+    *,
+    camera: int,
+    state_reset_period: int,
+    opset: int = DEFAULT_OPSET,
+    source: dict[str, Any] | None = None,
+) -> Manifest:
+    """Write the graphs and ``manifest.json`` of ``model`` into the existing folder ``folder``.
+
+    ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info.
+    """
+    folder = Path(folder)
+    check_opset(opset)
+    model = model.eval()
+    graphs: dict[str, GraphEntry] = {}
+    seconds: dict[str, float] = {}
+    sizes: dict[str, int] = {}
+    for role in graph_modules(model):
+        start = time.perf_counter()
+        graphs[role], files = export_graph(
+            role, model, folder, opset=opset, state_reset_period=state_reset_period
+        )
+        seconds[role] = round(time.perf_counter() - start, 3)
+        sizes.update(files)
+    manifest = Manifest(
+        model=model.config,
+        camera=camera,
+        state_reset_period=state_reset_period,
+        graphs=graphs,
+        opset=opset,
+        versions=versions(),
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        export={"exporter": EXPORTER, "seconds": seconds, "bytes": sizes, "source": source or {}},
+    )
+    write_manifest(folder, manifest)
+    return manifest
+
+
+def write_manifest(folder: str | Path, manifest: Manifest) -> None:
+    """Write ``manifest.json`` whole (a rename), so a reader never sees half of it."""
+    path = Path(folder) / MANIFEST_FILE
+    partial = path.with_name(f".{MANIFEST_FILE}.partial")
+    partial.write_text(json.dumps(manifest.to_dict(), indent=2) + "\n")
+    partial.replace(path)
+
+
+def _is_replaceable(out: Path) -> bool:
+    """Only an earlier export or an empty folder may be replaced: never a folder of other files."""
+    return not out.exists() or (out.is_dir() and ((out / MANIFEST_FILE).is_file() or not any(out.iterdir())))
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def staged_folder(out: str | Path) -> Iterator[Path]:
+    """A new folder beside ``out`` that replaces ``out`` only when the block completes.
+
+    The export is written into ``.NAME.*.partial`` and renamed into place at the end, so a
+    crash or a failed parity check never leaves a folder that looks like a complete export; an
+    earlier export is moved aside first and removed after the swap.
+    """
+    out = Path(out)
+    if not _is_replaceable(out):
+        raise InputError(f"--out {out} exists and is not an exported model; refusing to replace it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    except OSError as exc:
+        raise InputError(f"cannot write an export at {out} ({exc.strerror or exc})") from None
+    # mkdtemp makes a private folder; the export should get the permissions any new folder gets.
+    staging.chmod(0o777 & ~_umask())
+    try:
+        yield staging
+        old = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.old") if out.exists() else None
+        if old is not None:
+            out.rename(old)
+        try:
+            staging.rename(out)
+        except OSError:
+            if old is not None:
+                old.rename(out)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
