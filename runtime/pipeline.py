@@ -100,12 +100,14 @@ def run_stream(
     max_frames: int | None = None,
     on_frame: Callable[[RunStats, Frame], None] | None = None,
     warn: Callable[[str], None] = lambda message: None,
+    stop_requested: Callable[[], bool] = lambda: False,
 ) -> RunStats:
     """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
 
-    Ctrl-C (KeyboardInterrupt) ends the loop like the end of the stream: the returned stats say
-    ``interrupted``; the caller closes the writers. A stream without one usable frame is an
-    :class:`InputError`.
+    ``stop_requested`` is polled between frames, so a stop never splits a frame across the
+    files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
+    the returned stats say ``interrupted`` and the caller closes the writers. A stream without
+    one usable frame is an :class:`InputError`.
     """
     stats = RunStats()
     warnings = _Warnings(warn)
@@ -117,6 +119,9 @@ def run_stream(
     start = tick = time.perf_counter()
     try:
         for frame in islice(frames, max_frames):
+            if stop_requested():
+                stats.interrupted = True
+                break
             now = time.perf_counter()
             stage["decode"] += now - tick
             chw = None

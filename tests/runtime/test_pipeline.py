@@ -126,6 +126,18 @@ def test_ctrl_c_ends_the_stream_cleanly(tmp_path, tiny_model, make_frames):
     assert len(read_kitti_poses(paths.kitti)) == 4
 
 
+def test_a_requested_stop_ends_between_frames(tmp_path, tiny_model, make_frames):
+    polls = []
+
+    def stop_after_three() -> bool:
+        polls.append(1)
+        return len(polls) > 3
+
+    stats, paths, _ = run(tmp_path, tiny_model, as_stream(make_frames(10)), stop_requested=stop_after_three)
+    assert stats.interrupted and stats.frames == 3
+    assert len(read_kitti_poses(paths.kitti)) == len(read_tum_trajectory(paths.tum)[0]) == 3
+
+
 def test_positions_are_georeferenced(tmp_path, tiny_model, make_frames):
     origin = GeoOrigin(lat_deg=49.049526, lon_deg=8.396598, heading_deg=90.0)
     _, paths, _ = run(
