@@ -1,0 +1,376 @@
+"""vo-run end to end: real inputs, torch-free, outputs, kill -9 and Ctrl-C safety, and every bad input.
+
+Most runs go through the real entry point (``main()``) in a subprocess where ``torch`` cannot be
+imported, as on a runtime-only install. The import hook refuses torch and records the attempt;
+``sys.modules['torch'] = None`` cannot be used for a whole run, because scipy's array-API helper
+(behind ``Rotation``) reads ``sys.modules['torch'].Tensor`` whenever that key exists. The plain
+``None`` check still covers importing every vo-run module.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from deepvo.runtime.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.pipeline import RunStats
+from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.run_cli import ProgressLine, app
+from deepvo.runtime.sources import Frame
+from deepvo.runtime.writers import CSV_COLUMNS
+
+pytest.importorskip("onnx")
+
+TORCH_FREE_MAIN = """
+import atexit, os, sys
+
+attempts = []
+
+
+class NoTorch:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "torchvision"):
+            attempts.append(name)
+            raise ImportError(f"torch is not installed here ({name})")
+
+
+@atexit.register
+def report():
+    if attempts:
+        print("TORCH IMPORTED:", attempts, file=sys.stderr, flush=True)
+        os._exit(3)
+
+
+sys.meta_path.insert(0, NoTorch())
+from deepvo.runtime.run_cli import main
+
+main()
+"""
+RUNTIME_MODULES = ("geodesy", "paths", "pipeline", "run_cli", "session", "sources", "writers")
+DASH = Path("video") / "solidWhiteRight.mp4"
+KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
+ORIGIN = ["--origin", "49.049526,8.396598", "--heading", "350"]
+
+
+def vo_run(*args, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    full_env = {k: v for k, v in os.environ.items() if k != "DEEPVO_MODEL"} | (env or {})
+    return subprocess.run(
+        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        timeout=timeout,
+    )
+
+
+def start_vo_run(*args) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def write_video(path: Path, frames: list[np.ndarray], *, fourcc: str = "mp4v", fps: float = 10.0) -> Path:
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def check_outputs(prefix: Path, n_frames: int, *, geo: bool) -> None:
+    """All files hold ``n_frames`` poses, parse with the project's readers, and agree with each other."""
+    rows = read_csv(Path(f"{prefix}.csv"))
+    assert len(rows) == n_frames
+    assert list(rows[0]) == list(CSV_COLUMNS) + (["lat", "lon"] if geo else [])
+    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+    stamps, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
+    assert len(kitti) == len(tum) == n_frames
+    np.testing.assert_array_equal(kitti[0], np.eye(4))
+    np.testing.assert_allclose(tum, kitti, atol=1e-8)
+    np.testing.assert_allclose([[float(r[c]) for c in "xyz"] for r in rows], kitti[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose([float(r["time_s"]) for r in rows], stamps, atol=1e-6)
+    geojson = Path(f"{prefix}.geojson")
+    if not geo:
+        assert not geojson.exists()
+        return
+    doc = json.loads(geojson.read_text())
+    (feature,) = doc["features"]
+    coords = feature["geometry"]["coordinates"]
+    assert feature["geometry"]["type"] == "LineString" and len(coords) == n_frames
+    np.testing.assert_allclose(coords, [[float(r["lon"]), float(r["lat"])] for r in rows], atol=1e-8)
+    assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is True
+
+
+def test_help_documents_units_and_the_default_model():
+    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    text = " ".join(result.output.split())
+    for phrase in (
+        "DEGREES",
+        "DEEPVO_MODEL",
+        "models/default",
+        "--origin",
+        "--heading",
+        "--max-frames",
+        "--fps",
+    ):
+        assert phrase in text
+
+
+def test_vo_run_modules_import_with_torch_blocked():
+    code = "import sys; sys.modules['torch'] = None\n" + "".join(
+        f"import deepvo.runtime.{name}\n" for name in RUNTIME_MODULES
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+
+
+def test_torch_import_attempts_are_caught(tmp_path):
+    # Guards the hook itself: a run that imports torch must fail.
+    code = TORCH_FREE_MAIN.replace("from deepvo.runtime.run_cli import main", "import torch.nn")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode != 0 and "torch is not installed here" in result.stderr
+
+
+def test_installed_console_script():
+    script = shutil.which("vo-run")
+    if script is None:
+        pytest.skip("vo-run is not installed in this environment")
+    result = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "SOURCE" in result.stdout
+
+
+def test_dash_video_torch_free_all_four_outputs(shared_data, tiny_model, tmp_path):
+    result = vo_run(
+        shared_data / DASH, "--model", tiny_model, "--out", tmp_path / "dash", "--max-frames", 15, *ORIGIN
+    )
+    assert result.returncode == 0, result.stderr
+    check_outputs(tmp_path / "dash", 15, geo=True)
+    stamps, _ = read_tum_trajectory(tmp_path / "dash.tum.txt")
+    np.testing.assert_allclose(stamps, np.arange(15) * 0.04, atol=1e-6)  # the video's own 25 fps clock
+    doc = json.loads((tmp_path / "dash.geojson").read_text())
+    props = doc["features"][0]["properties"]
+    assert props["source"] == str(shared_data / DASH) and props["model"] == str(tiny_model)
+    assert props["heading"] == 350.0 and props["distance_m"] == pytest.approx(14.0)
+    lon, lat = doc["features"][0]["geometry"]["coordinates"][0]
+    assert (lat, lon) == pytest.approx((49.049526, 8.396598))
+    for stage in ("decode", "flow", "head"):
+        assert f"{stage} " in result.stderr
+    assert "15 frames" in result.stderr and "fps" in result.stderr
+
+
+def test_synthetic_mp4_default_prefix_and_model_from_env(tiny_model, tmp_path, make_frames):
+    video = write_video(tmp_path / "drive.mp4", make_frames(12, height=48, width=80))
+    result = vo_run(video, env={"DEEPVO_MODEL": str(tiny_model)})
+    assert result.returncode == 0, result.stderr
+    check_outputs(tmp_path / "drive", 12, geo=False)
+    assert "GeoJSON skipped" in result.stderr
+
+
+def test_kitti_sequence_uses_times_txt(shared_data, tiny_model, tmp_path):
+    seq = shared_data / KITTI_SEQ
+    result = CliRunner().invoke(
+        app, [str(seq), "--model", str(tiny_model), "--out", str(tmp_path / "k"), "--max-frames", "6"]
+    )
+    assert result.exit_code == 0, result.output
+    check_outputs(tmp_path / "k", 6, geo=False)
+    stamps, _ = read_tum_trajectory(tmp_path / "k.tum.txt")
+    np.testing.assert_allclose(stamps, np.loadtxt(seq / "times.txt")[:6], atol=1e-6)
+
+
+def test_gray_16bit_odd_size_folder_and_single_path_overrides(tiny_model, tmp_path, make_frames):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, frame in enumerate(make_frames(5, height=37, width=53)):
+        cv2.imwrite(
+            str(folder / f"{k:04d}.png"), cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(np.uint16) * 257
+        )
+    other = tmp_path / "elsewhere" / "poses.txt"
+    args = [str(folder), "--model", str(tiny_model), "--kitti", str(other), "--fps", "5", *ORIGIN]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    # Default prefix for a folder: FOLDER/../FOLDERNAME.
+    assert read_kitti_poses(other).shape == (5, 4, 4)
+    assert not (tmp_path / "frames.kitti.txt").exists()
+    assert len(read_csv(tmp_path / "frames.csv")) == 5
+    stamps, _ = read_tum_trajectory(tmp_path / "frames.tum.txt")
+    np.testing.assert_allclose(stamps, np.arange(5) / 5.0)
+    assert json.loads((tmp_path / "frames.geojson").read_text())["features"][0]["properties"]["frames"] == 5
+
+
+def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, frame in enumerate(make_frames(5)):
+        cv2.imwrite(str(folder / f"{k:04d}.png"), frame)
+    (folder / "0002.png").write_bytes(b"broken")
+    result = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model)])
+    assert result.exit_code == 0, result.output
+    assert "skipped 0002.png: cannot decode" in result.output
+    assert "1 frames skipped" in result.output
+    assert [int(r["frame"]) for r in read_csv(tmp_path / "frames.csv")] == [0, 1, 3, 4]
+
+
+@pytest.fixture(scope="module")
+def long_folder(tmp_path_factory, make_frames) -> Path:
+    """A folder long enough that a run is still going when the test interrupts it."""
+    folder = tmp_path_factory.mktemp("long") / "frames"
+    folder.mkdir()
+    frames = make_frames(8, height=24, width=40)
+    for k in range(2000):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), frames[k % 8])
+    return folder
+
+
+def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().count("\n") > rows:
+            return
+        assert process.poll() is None, process.communicate()
+        time.sleep(0.05)
+    process.kill()
+    pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
+
+
+def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
+    prefix = tmp_path / "killed"
+    process = start_vo_run(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    wait_for_rows(Path(f"{prefix}.csv"), 30, process)
+    process.send_signal(signal.SIGKILL)
+    process.communicate(timeout=30)
+    assert process.returncode == -signal.SIGKILL  # killed mid-run, not finished
+    rows = read_csv(Path(f"{prefix}.csv"))
+    assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
+    assert all(np.isfinite([float(v) for v in row.values()]).all() for row in rows)
+    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+    _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
+    doc = json.loads(Path(f"{prefix}.geojson").read_text())
+    assert doc["features"][0]["geometry"]["type"] == "LineString"
+    assert doc["features"][0]["properties"]["complete"] is False
+    # The kill lands between files' writes at most: counts differ by the one frame in flight.
+    counts = [len(rows), len(kitti), len(tum)]
+    assert min(counts) >= 30 and max(counts) - min(counts) <= 1
+    assert doc["features"][0]["properties"]["frames"] <= max(counts) < 2000
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_closes_everything_cleanly(tiny_model, tmp_path, long_folder, sig):
+    prefix = tmp_path / "stopped"
+    process = start_vo_run(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    wait_for_rows(Path(f"{prefix}.csv"), 20, process)
+    process.send_signal(sig)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    n = len(read_csv(Path(f"{prefix}.csv")))
+    assert 20 <= n < 2000
+    check_outputs(prefix, n, geo=True)
+
+
+def make_broken_model(source: Path, tmp_path: Path, how: str) -> Path:
+    model = tmp_path / f"model_{how}"
+    shutil.copytree(source, model)
+    if how == "incomplete":
+        (model / HEAD_GRAPH_FILE).unlink()
+    elif how == "tampered":
+        with open(model / HEAD_GRAPH_FILE, "ab") as f:
+            f.write(b"\0")
+    elif how == "version":
+        manifest = json.loads((model / MANIFEST_FILE).read_text())
+        manifest["format_version"] = 99
+        (model / MANIFEST_FILE).write_text(json.dumps(manifest))
+    return model
+
+
+BAD_INPUTS = {
+    "missing source": (lambda t, m: ["nowhere.mp4", "--model", m], "source nowhere.mp4 does not exist"),
+    "not a video": (lambda t, m: [t["text"], "--model", m], "not a video"),
+    "zero frames": (lambda t, m: [t["empty"], "--model", m], "no frames"),
+    "camera index": (lambda t, m: ["97", "--model", m], "camera 97 cannot be opened"),
+    "camera device": (lambda t, m: ["/dev/video97", "--model", m], "camera /dev/video97 cannot be opened"),
+    "missing model": (lambda t, m: [t["video"], "--model", t["nomodel"]], "does not exist"),
+    "no default model": (lambda t, m: [t["video"]], "no --model given"),
+    "incomplete model": (lambda t, m: [t["video"], "--model", t["incomplete"]], "head.onnx is missing"),
+    "tampered model": (lambda t, m: [t["video"], "--model", t["tampered"]], "does not match its sha256"),
+    "other manifest version": (
+        lambda t, m: [t["video"], "--model", t["version"]],
+        "expected manifest version 1",
+    ),
+    "unknown provider": (
+        lambda t, m: [t["video"], "--model", m, "--provider", "tpu"],
+        "unknown provider 'tpu'",
+    ),
+    "bad origin": (lambda t, m: [t["video"], "--model", m, "--origin", "north"], "--origin expects LAT,LON"),
+    "origin off the globe": (lambda t, m: [t["video"], "--model", m, "--origin", "95,8"], "latitude"),
+}
+
+
+@pytest.fixture(scope="module")
+def bad_input_targets(tmp_path_factory, tiny_model, make_frames) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("bad")
+    text = tmp / "notes.mp4"
+    text.write_text("this is not a video")
+    empty = tmp / "empty.avi"
+    cv2.VideoWriter(str(empty), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24)).release()
+    targets = {
+        "text": text,
+        "empty": empty,
+        "video": write_video(tmp / "ok.mp4", make_frames(3, height=24, width=40)),
+        "nomodel": tmp / "no_such_model",
+    }
+    for how in ("incomplete", "tampered", "version"):
+        targets[how] = make_broken_model(tiny_model, tmp, how)
+    return targets
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_input_is_one_line_and_exit_1(case, bad_input_targets, tiny_model):
+    build_args, message = BAD_INPUTS[case]
+    result = vo_run(*build_args(bad_input_targets, tiny_model), env={"DEEPVO_MODEL": "/no/such/model/folder"})
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1, result.stderr
+    assert len(lines) == 1 and lines[0].startswith("vo-run: error: "), result.stderr
+    assert message in lines[0]
+    assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_progress_bar_and_live_status_line():
+    stats = RunStats(frames=50, distance_m=12.5, elapsed_s=2.0)
+    frame = Frame(49, 4.9, None)
+    bar = ProgressLine(stream=sys.stderr, total=200, enabled=False).render(stats, frame)
+    assert bar.startswith("[" + "#" * 8 + "." * 22 + "] 50/200") and "25.0 fps" in bar and "12.5 m" in bar
+    status = ProgressLine(stream=sys.stderr, total=None, enabled=False).render(stats, frame)
+    assert status.startswith("frame 49") and "25.0 fps" in status
+
+
+def test_progress_line_redraws_in_place(tmp_path):
+    with open(tmp_path / "tty.txt", "w") as stream:
+        line = ProgressLine(stream=stream, total=None, enabled=True, interval_s=0.0)
+        line.update(RunStats(frames=1, elapsed_s=1.0), Frame(0, 0.0, None))
+        line.update(RunStats(frames=2, elapsed_s=1.0), Frame(1, 0.1, None))
+        line.clear()
+    text = (tmp_path / "tty.txt").read_bytes().decode()
+    assert "\n" not in text and text.count("\r") == 4 and "frame 1" in text
