@@ -211,20 +211,14 @@ class FlowCache:
         done = written = 0
         for block_index, (seq, first, stop) in enumerate(blocks):
             done += stop - first
-            if block_index % world_size != rank:
-                continue
             paths = seq.image_paths
-            missing = [i for i in range(first, stop) if not self.is_complete(paths[i], paths[i + 1])]
+            mine = block_index % world_size == rank
+            missing = [i for i in range(first, stop) if mine and not self.is_complete(paths[i], paths[i + 1])]
             if missing:
                 lo, hi = missing[0], missing[-1] + 1
-                frames = torch.from_numpy(
-                    np.stack(
-                        [
-                            read_frame(p, width=self.config.width, height=self.config.height)
-                            for p in paths[lo : hi + 1]
-                        ]
-                    )
-                ).to(device)  # (hi-lo+1, 3, H, W)
+                width, height = self.config.width, self.config.height
+                frames = np.stack([read_frame(p, width=width, height=height) for p in paths[lo : hi + 1]])
+                frames = torch.from_numpy(frames).to(device)  # (hi-lo+1, 3, H, W)
                 index = torch.tensor([i - lo for i in missing], device=device)
                 flows = flow(frames[index], frames[index + 1])  # (len(missing), 2, H, W)
                 for i, flow_2hw in zip(missing, flows):

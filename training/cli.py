@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -152,12 +153,13 @@ def command(
             file=sys.stderr,
         )
         raise typer.Exit(130) from None
-    how = "early stop" if result.stopped_early else "done"
-    print(
-        f"vo-train: {how} after {result.epochs} epochs, best val loss {result.best_val_loss:.4f}; "
-        f"{out / 'best.pt'}",
-        file=sys.stderr,
-    )
+    if int(os.environ.get("RANK", 0)) == 0:  # under torchrun, one summary for all ranks
+        how = "early stop" if result.stopped_early else "done"
+        print(
+            f"vo-train: {how} after {result.epochs} epoch{'s' * (result.epochs != 1)}, "
+            f"best val loss {result.best_val_loss:.4f}; {out / 'best.pt'}",
+            file=sys.stderr,
+        )
 
 
 def main() -> None:

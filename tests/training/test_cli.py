@@ -1,0 +1,126 @@
+"""vo-train's command line: presets and flags, one-line errors for bad input, torchrun with DDP on CPU."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
+from deepvo.training.cli import app  # noqa: E402
+
+TINY_DIS = ["--preset", "dis", "--width", "192", "--height", "64", "--hidden-size", "16"]
+QUICK = ["--max-epochs", "1", "--workers", "0", "--batch-size", "2", "--device", "cpu"]
+
+
+def run_cli(*args: str):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_preset_with_flag_overrides_writes_the_run(tmp_path, synth_data):
+    out = tmp_path / "run"
+    result = run_cli(
+        "--data", synth_data, "--train-seqs", "00", "--val-seqs", "01", *TINY_DIS, *QUICK, "--lr", "0.001",
+        "--out", out,
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "config.json").read_text())
+    # From the preset: the DIS front-end; from the flags: the resolution, hidden size and learning rate.
+    assert config["model"]["flow"]["backend"] == "dis"
+    assert (config["model"]["width"], config["model"]["height"], config["model"]["hidden_size"]) == (
+        192,
+        64,
+        16,
+    )
+    assert config["train"]["lr"] == 0.001 and config["train"]["train_seqs"] == ["00"]
+    assert [line.split(",")[0] for line in (out / "metrics.csv").read_text().splitlines()] == ["epoch", "1"]
+    checkpoint = load_checkpoint(out / "best.pt")
+    assert checkpoint.model_config.hidden_size == 16 and checkpoint.camera == 0
+
+
+def test_resume_flag_continues_the_saved_run(tmp_path, synth_data):
+    out = tmp_path / "run"
+    base = ["--data", synth_data, "--train-seqs", "00", "--val-seqs", "01", *TINY_DIS, *QUICK, "--out", out]
+    assert run_cli(*base).exit_code == 0
+    result = run_cli("--out", out, "--resume", "--max-epochs", "2")
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(out / "last.pt").epoch == 2
+    assert len((out / "metrics.csv").read_text().splitlines()) == 3
+    changed = run_cli("--out", out, "--resume", "--hidden-size", "32", "--max-epochs", "3")
+    assert changed.exit_code == 1 and "cannot change the model" in changed.stderr
+
+
+@pytest.fixture
+def garbage_weights(tmp_path):
+    path = tmp_path / "weights.pt"
+    path.write_bytes(b"not a state dict")
+    return path
+
+
+@pytest.fixture
+def blocked_cache(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    return blocker / "cache"  # a folder inside a regular file cannot be created
+
+
+@pytest.mark.parametrize(
+    ("case", "expected"),
+    [
+        ("missing data", "data folder does not exist"),
+        ("missing sequence", "missing sequence folder"),
+        ("short sequence", "shorter than one chunk"),
+        ("unknown preset", "available: dis, edge, seed"),
+        ("bad resolution", "multiple of 8"),
+        ("unreadable weights", "unreadable"),
+        ("cache not writable", "is not writable"),
+        ("nothing to resume", "does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_1(
+    case, expected, tmp_path, synth_data, garbage_weights, blocked_cache
+):
+    data = ["--data", synth_data, "--train-seqs", "00", "--val-seqs", "01"]
+    args = {
+        "missing data": ["--data", tmp_path / "nowhere", *TINY_DIS],
+        "missing sequence": ["--data", synth_data, "--train-seqs", "00", "--val-seqs", "42", *TINY_DIS],
+        "short sequence": [*data, *TINY_DIS, "--chunk-frames", "20"],
+        "unknown preset": [*data, "--preset", "nope"],
+        "bad resolution": [*data, "--backend", "raft_small", "--raft-weights", "none", "--width", "100"],
+        "unreadable weights": [*data, "--backend", "raft_small", "--raft-weights", garbage_weights, "--width", "384",
+                               "--height", "128"],
+        "cache not writable": [*data, *TINY_DIS, "--cache-dir", blocked_cache],
+        "nothing to resume": ["--resume"],
+    }[case]  # fmt: skip
+    result = run_cli(*args, *QUICK, "--out", tmp_path / "run")
+    assert result.exit_code == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vo-train: error: "), result.stderr
+    assert expected in lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_torchrun_ddp_on_cpu_with_two_processes(tmp_path, synth_data):
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+        "-m", "deepvo.training.cli",
+        "--data", synth_data, "--train-seqs", "00", "--val-seqs", "01", *TINY_DIS, *QUICK, "--batch-size", "1",
+        "--cache-dir", cache, "--out", out,
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(c) for c in command], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    # Rank 0 alone logs; each rank walks half of the 3 training chunks (DistributedSampler pads to 2 each).
+    assert done.stderr.count("epoch 1/1: train") == 1
+    assert "epoch 1/1 train 2/2" in done.stderr
+    assert len(list(cache.rglob("*.flow"))) == 24  # both ranks filled their share of one cache
+    assert load_checkpoint(out / "last.pt").epoch == 1
+    assert len((out / "metrics.csv").read_text().splitlines()) == 2
