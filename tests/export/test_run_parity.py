@@ -1,0 +1,151 @@
+"""vo-run on graphs exported by vo-export reproduces the PyTorch model's own trajectory.
+
+The reference is training's ``predict_motions`` over the very frames vo-run decodes, with the
+checkpoint's state reset period; vo-run's trajectory is read back from its KITTI output. Both
+sides must agree per step within the export parity tolerance (``export.parity.FLOAT32``) and
+along the whole path within the end-point bound that tolerance implies.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from deepvo.export.parity import FLOAT32, trajectory_limit  # noqa: E402
+from deepvo.runtime.geometry import absolute_to_relative, path_length, relative_to_absolute  # noqa: E402
+from deepvo.runtime.kitti import list_images  # noqa: E402
+from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
+from deepvo.runtime.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.run_cli import app  # noqa: E402
+from deepvo.runtime.sources import read_image  # noqa: E402
+from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
+from deepvo.training.predict import predict_motions  # noqa: E402
+
+# vo-run in a process where torch cannot be imported, as on a runtime-only install.
+TORCH_FREE_MAIN = """
+import sys
+
+
+class NoTorch:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "torchvision"):
+            raise ImportError(f"torch is not installed here ({name})")
+
+
+sys.meta_path.insert(0, NoTorch())
+from deepvo.runtime.run_cli import main
+
+main()
+"""
+
+
+def reference_motions(
+    checkpoint_path: Path, images: list[np.ndarray], *, state_reset_period: int | None = None
+):
+    checkpoint = load_checkpoint(checkpoint_path)
+    config = checkpoint.model_config
+    frames = [preprocess_frame(image, width=config.width, height=config.height) for image in images]
+    period = checkpoint.state_reset_period if state_reset_period is None else state_reset_period
+    return predict_motions(checkpoint.model, frames, state_reset_period=period), checkpoint
+
+
+def assert_same_trajectory(poses_run: np.ndarray, motions_ref: np.ndarray) -> None:
+    assert len(poses_run) == len(motions_ref) + 1
+    np.testing.assert_array_equal(poses_run[0], np.eye(4))
+    step_limit = FLOAT32.pose.limit(float(np.abs(motions_ref).max()))
+    assert np.abs(absolute_to_relative(poses_run) - motions_ref).max() <= step_limit
+    poses_ref = relative_to_absolute(motions_ref)
+    end_limit = trajectory_limit(len(motions_ref), step_limit, float(path_length(poses_ref[:, :3, 3])[-1]))
+    assert np.linalg.norm(poses_run[:, :3, 3] - poses_ref[:, :3, 3], axis=1).max() <= end_limit
+
+
+def run_on_kitti_folder(sequence: Path, model_dir: Path, prefix: Path) -> np.ndarray:
+    args = [str(sequence), "--model", str(model_dir), "--out", str(prefix), "--provider", "cpu"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+
+
+@pytest.mark.parametrize("backend", ["dis", "raft"])
+def test_vo_run_on_a_kitti_folder_matches_pytorch(backend, request, kitti_clip, tmp_path):
+    checkpoint_path = request.getfixturevalue(f"{backend}_checkpoint")
+    sequence = kitti_clip / "sequences" / "00"
+    poses_run = run_on_kitti_folder(sequence, request.getfixturevalue(f"{backend}_export"), tmp_path / "run")
+    images = [read_image(p) for p in list_images(sequence / "image_0")]
+    motions_ref, checkpoint = reference_motions(checkpoint_path, images)
+    # The roll crosses several state resets, so they are part of what matches.
+    assert 0 < checkpoint.state_reset_period < len(motions_ref) // 2
+    assert_same_trajectory(poses_run, motions_ref)
+    stamps, _ = read_tum_trajectory(tmp_path / "run.tum.txt")
+    np.testing.assert_allclose(stamps, np.loadtxt(sequence / "times.txt"), atol=1e-6)
+
+
+def test_the_comparison_tells_a_missing_state_reset_apart(dis_checkpoint, dis_export, kitti_clip, tmp_path):
+    # Guards the comparison itself: the same model run without its resets must not pass.
+    sequence = kitti_clip / "sequences" / "00"
+    poses_run = run_on_kitti_folder(sequence, dis_export, tmp_path / "run")
+    images = [read_image(p) for p in list_images(sequence / "image_0")]
+    motions_no_reset, _ = reference_motions(dis_checkpoint, images, state_reset_period=0)
+    step_limit = FLOAT32.pose.limit(float(np.abs(motions_no_reset).max()))
+    assert np.abs(absolute_to_relative(poses_run) - motions_no_reset).max() > step_limit
+
+
+def test_torch_free_vo_run_on_a_synthetic_mp4_matches_pytorch(
+    dis_checkpoint, dis_export, kitti_clip, tmp_path
+):
+    images = [read_image(p) for p in list_images(kitti_clip / "sequences" / "00" / "image_0")]
+    video = tmp_path / "drive.mp4"
+    h, w = images[0].shape[:2]
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
+    for image in images:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    args = [str(video), "--model", str(dis_export), "--origin", "49.049526,8.396598", "--heading", "350"]
+    result = subprocess.run(
+        [sys.executable, "-c", TORCH_FREE_MAIN, *args], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt"):
+        assert (tmp_path / f"drive{suffix}").stat().st_size > 0
+    # The reference sees the frames exactly as vo-run decoded them (mp4 is lossy).
+    capture = cv2.VideoCapture(str(video))
+    decoded = []
+    while (frame := capture.read())[0]:
+        decoded.append(frame[1])
+    assert len(decoded) == len(images)
+    motions_ref, _ = reference_motions(dis_checkpoint, decoded)
+    assert_same_trajectory(read_kitti_poses(tmp_path / "drive.kitti.txt"), motions_ref)
+
+
+def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_export, tmp_path):
+    synth = pytest.importorskip(
+        "deepvo.runtime.synth", reason="the synthetic generator (vo-synth) is not built yet"
+    )
+    checkpoint = load_checkpoint(dis_checkpoint)
+    config = checkpoint.model_config
+    synth.generate_dataset(
+        tmp_path / "data",
+        sequences=["00"],
+        frames=21,
+        seed=3,
+        width=config.width,
+        height=config.height,
+        video=False,
+    )
+    sequence = tmp_path / "data" / "sequences" / "00"
+    result = CliRunner().invoke(
+        app, [str(sequence), "--model", str(dis_export), "--out", str(tmp_path / "run")]
+    )
+    assert result.exit_code == 0, result.output
+    images = [read_image(p) for p in list_images(sequence / f"image_{checkpoint.camera}")]
+    motions_ref, _ = reference_motions(dis_checkpoint, images)
+    assert_same_trajectory(read_kitti_poses(tmp_path / "run.kitti.txt"), motions_ref)
