@@ -30,6 +30,8 @@ from deepvo.runtime.sources import read_image  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402
 
+DASH_FRAMES = 6
+ORIGIN = ("--origin", "49.049526,8.396598", "--heading", "350")
 # vo-run in a process where torch cannot be imported, as on a runtime-only install.
 TORCH_FREE_MAIN = """
 import sys
@@ -99,9 +101,29 @@ def test_the_comparison_tells_a_missing_state_reset_apart(dis_checkpoint, dis_ex
     assert np.abs(absolute_to_relative(poses_run) - motions_no_reset).max() > step_limit
 
 
-def test_torch_free_vo_run_on_a_synthetic_mp4_matches_pytorch(
-    dis_checkpoint, dis_export, kitti_clip, tmp_path
-):
+def run_torch_free(*args) -> None:
+    result = subprocess.run(
+        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+
+
+def decode_video(path: Path, max_frames: int | None = None) -> list[np.ndarray]:
+    """The frames exactly as vo-run decodes them (mp4 is lossy, so the reference must see these)."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while (max_frames is None or len(frames) < max_frames) and (frame := capture.read())[0]:
+        frames.append(frame[1])
+    capture.release()
+    return frames
+
+
+def assert_all_outputs(prefix: Path) -> None:
+    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt"):
+        assert Path(f"{prefix}{suffix}").stat().st_size > 0
+
+
+def test_torch_free_vo_run_on_an_mp4_matches_pytorch(dis_checkpoint, dis_export, kitti_clip, tmp_path):
     images = [read_image(p) for p in list_images(kitti_clip / "sequences" / "00" / "image_0")]
     video = tmp_path / "drive.mp4"
     h, w = images[0].shape[:2]
@@ -109,21 +131,26 @@ def test_torch_free_vo_run_on_a_synthetic_mp4_matches_pytorch(
     for image in images:
         writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
     writer.release()
-    args = [str(video), "--model", str(dis_export), "--origin", "49.049526,8.396598", "--heading", "350"]
-    result = subprocess.run(
-        [sys.executable, "-c", TORCH_FREE_MAIN, *args], capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, result.stderr
-    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt"):
-        assert (tmp_path / f"drive{suffix}").stat().st_size > 0
-    # The reference sees the frames exactly as vo-run decoded them (mp4 is lossy).
-    capture = cv2.VideoCapture(str(video))
-    decoded = []
-    while (frame := capture.read())[0]:
-        decoded.append(frame[1])
+    run_torch_free(video, "--model", dis_export, *ORIGIN)
+    assert_all_outputs(tmp_path / "drive")
+    decoded = decode_video(video)
     assert len(decoded) == len(images)
     motions_ref, _ = reference_motions(dis_checkpoint, decoded)
     assert_same_trajectory(read_kitti_poses(tmp_path / "drive.kitti.txt"), motions_ref)
+
+
+@pytest.mark.parametrize("backend", ["dis", "raft"])
+def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(backend, request, shared_data, tmp_path):
+    video = shared_data / "video" / "solidWhiteRight.mp4"
+    model_dir = request.getfixturevalue(f"{backend}_export")
+    run_torch_free(
+        video, "--model", model_dir, "--out", tmp_path / "dash", "--max-frames", DASH_FRAMES, *ORIGIN
+    )
+    assert_all_outputs(tmp_path / "dash")
+    motions_ref, _ = reference_motions(
+        request.getfixturevalue(f"{backend}_checkpoint"), decode_video(video, DASH_FRAMES)
+    )
+    assert_same_trajectory(read_kitti_poses(tmp_path / "dash.kitti.txt"), motions_ref)
 
 
 def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_export, tmp_path):
@@ -132,20 +159,18 @@ def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_e
     )
     checkpoint = load_checkpoint(dis_checkpoint)
     config = checkpoint.model_config
+    root = tmp_path / "data"
     synth.generate_dataset(
-        tmp_path / "data",
-        sequences=["00"],
-        frames=21,
-        seed=3,
-        width=config.width,
-        height=config.height,
-        video=False,
+        root, sequences=["00"], frames=11, seed=3, width=config.width, height=config.height, video=True
     )
-    sequence = tmp_path / "data" / "sequences" / "00"
-    result = CliRunner().invoke(
-        app, [str(sequence), "--model", str(dis_export), "--out", str(tmp_path / "run")]
-    )
-    assert result.exit_code == 0, result.output
+    # The KITTI folder, through the manifest's camera...
+    sequence = root / "sequences" / "00"
+    poses_run = run_on_kitti_folder(sequence, dis_export, tmp_path / "run")
     images = [read_image(p) for p in list_images(sequence / f"image_{checkpoint.camera}")]
-    motions_ref, _ = reference_motions(dis_checkpoint, images)
-    assert_same_trajectory(read_kitti_poses(tmp_path / "run.kitti.txt"), motions_ref)
+    assert_same_trajectory(poses_run, reference_motions(dis_checkpoint, images)[0])
+    # ...and the generator's mp4, torch-free.
+    video = root / "videos" / "00.mp4"
+    run_torch_free(video, "--model", dis_export, "--out", tmp_path / "video", *ORIGIN)
+    assert_all_outputs(tmp_path / "video")
+    motions_ref, _ = reference_motions(dis_checkpoint, decode_video(video))
+    assert_same_trajectory(read_kitti_poses(tmp_path / "video.kitti.txt"), motions_ref)
