@@ -1,0 +1,65 @@
+"""The traced wrappers compute exactly what the model computes, with the contract's I/O."""
+
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from deepvo.export.graphs import FlowGraph, HeadStepGraph, example_inputs, graph_modules  # noqa: E402
+from deepvo.runtime.config import ModelConfig  # noqa: E402
+from deepvo.runtime.contract import FLOW_INPUTS, HEAD_INPUTS, HEAD_OUTPUTS, head_io_shapes  # noqa: E402
+from deepvo.training.model import DeepVO  # noqa: E402
+
+
+def model(config: ModelConfig, seed: int = 0) -> DeepVO:
+    torch.manual_seed(seed)
+    return DeepVO(config=config, load_flow_weights=False).eval()
+
+
+def test_raft_models_get_both_graphs_and_dis_models_only_the_head(tiny_raft_config, tiny_dis_config):
+    raft = graph_modules(model(tiny_raft_config))
+    assert list(raft) == ["flow", "head"]
+    assert isinstance(raft["flow"][0], FlowGraph) and raft["flow"][1] == FLOW_INPUTS
+    dis = graph_modules(model(tiny_dis_config))
+    assert list(dis) == ["head"]
+    assert isinstance(dis["head"][0], HeadStepGraph)
+    assert dis["head"][1:] == (HEAD_INPUTS, HEAD_OUTPUTS)
+
+
+def test_flow_graph_is_the_front_end(tiny_raft_config):
+    deepvo = model(tiny_raft_config)
+    image1, image2 = example_inputs("flow", tiny_raft_config)
+    assert image1.shape == (1, 3, 128, 384) and image1.min() >= -1 and image1.max() <= 1
+    assert not torch.equal(image1, image2)
+    flow = FlowGraph(flow=deepvo.flow)(image1, image2)
+    assert flow.shape == (1, 2, 128, 384)
+    torch.testing.assert_close(flow, deepvo.flow(image1, image2), rtol=0, atol=0)
+
+
+def test_head_step_matches_the_head_over_a_sequence(tiny_dis_config):
+    deepvo = model(tiny_dis_config)
+    step = HeadStepGraph(head=deepvo.head).eval()
+    flows = torch.randn(1, 3, 2, tiny_dis_config.height, tiny_dis_config.width)  # (B, T, 2, H, W)
+    with torch.no_grad():
+        angles, translations, (h_seq, c_seq) = deepvo.head(flows)
+        _, h, c = example_inputs("head", tiny_dis_config)
+        assert [list(t.shape) for t in (h, c)] == [head_io_shapes(tiny_dis_config)[0]["h"]] * 2
+        for t in range(3):
+            step_angles, step_translations, h, c = step(flows[:, t], h, c)
+            assert step_angles.shape == step_translations.shape == (1, 3)
+            torch.testing.assert_close(step_angles, angles[:, t])
+            torch.testing.assert_close(step_translations, translations[:, t])
+    torch.testing.assert_close(h, h_seq)
+    torch.testing.assert_close(c, c_seq)
+
+
+def test_head_step_ignores_dropout_in_eval(tiny_dis_config):
+    deepvo = model(tiny_dis_config)
+    deepvo.train()  # the wrappers are traced in eval mode whatever mode the model was left in
+    module = graph_modules(deepvo)["head"][0]
+    inputs = example_inputs("head", tiny_dis_config)
+    with torch.no_grad():
+        first, second = module(*inputs), module(*inputs)
+    for a, b in zip(first, second):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
