@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import gc
 import tracemalloc
 
 import numpy as np
@@ -166,11 +167,12 @@ def test_memory_stays_flat_over_the_stream(tmp_path, tiny_model, make_frames):
             georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
             tracemalloc.start()
             run_stream(frames=stream(n), odometer=odometer, writers=writers, georef=georef)
+            gc.collect()  # count what is kept, not garbage a collection happened to leave behind
             current, _ = tracemalloc.get_traced_memory()
             tracemalloc.stop()
         return current
 
     traced_growth(50)  # warm caches
-    short, long = traced_growth(100), traced_growth(600)
-    # 500 more frames: a per-frame list of poses alone would be >= 64 kB.
-    assert long - short < 16_000
+    short, long = traced_growth(100), traced_growth(1100)
+    # 1000 more frames: keeping each frame's pose alone would hold >= 200 kB; the noise is ~10 kB.
+    assert long - short < 40_000
