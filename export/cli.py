@@ -89,13 +89,17 @@ def vo_export(
         f"state reset every {checkpoint.state_reset_period or 'never'} steps"
     )
 
+    # Frames first: bad --data should fail before minutes of export, not after.
+    if not parity_wanted:
+        frames, frames_source = [], ""
+    elif data is not None:
+        frames = read_frames(data, sequence, camera=checkpoint.camera, count=steps + 1, config=config)
+        frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
+    else:
+        frames = synthetic_frames(count=steps + 1, config=config, camera=checkpoint.camera)
+        frames_source = "synthetic drive (deepvo.runtime.synth)"
+
     def parity(model_dir: Path):
-        if data is not None:
-            frames = read_frames(data, sequence, camera=checkpoint.camera, count=steps + 1, config=config)
-            frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
-        else:
-            frames = synthetic_frames(count=steps + 1, config=config)
-            frames_source = "synthetic frames (deepvo.runtime.synth)"
         report = check_parity(
             checkpoint.model,
             model_dir,

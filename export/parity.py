@@ -32,6 +32,7 @@ from deepvo.runtime.kitti import open_sequence
 from deepvo.runtime.preprocess import preprocess_frame
 from deepvo.runtime.session import NonFiniteOutput, VisualOdometer
 from deepvo.runtime.sources import read_image
+from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
 
@@ -210,15 +211,21 @@ def read_frames(
     return frames
 
 
-def synthetic_frames(*, count: int, config: ModelConfig, seed: int = 0) -> list[np.ndarray]:
-    """``count`` frames of one synthetic drive from the runtime's generator, at the model's resolution."""
-    from deepvo.runtime.synth import generate_dataset
+# The synthetic generator renders KITTI's camera 0 (gray) and camera 2 (colour).
+SYNTHETIC_CAMERAS = (0, 2)
 
+
+def synthetic_frames(*, count: int, config: ModelConfig, camera: int = 0, seed: int = 0) -> list[np.ndarray]:
+    """``count`` frames of one synthetic drive from the runtime's generator, at the model's resolution.
+
+    The camera the model was trained on where the generator renders it (gray 0, colour 2), else camera 0.
+    """
     with tempfile.TemporaryDirectory(prefix="deepvo-parity-") as tmp:
         generate_dataset(
             tmp, sequences=["00"], frames=count, seed=seed, width=config.width, height=config.height
         )
-        return read_frames(tmp, "00", camera=0, count=count, config=config)
+        camera = camera if camera in SYNTHETIC_CAMERAS else 0
+        return read_frames(tmp, "00", camera=camera, count=count, config=config)
 
 
 def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
