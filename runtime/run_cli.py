@@ -18,8 +18,16 @@ from .geodesy import CameraGeoreference, GeoOrigin, parse_origin
 from .paths import MODEL_ENV, checkout_model_dir, default_model_dir
 from .pipeline import RunStats, run_stream
 from .session import PROVIDERS, VisualOdometer, resolve_providers
-from .sources import SOURCE_HELP, Frame, VideoSource, open_source, parse_source
-from .writers import OutputPaths, TrajectoryWriters
+from .sources import (
+    MAX_CAMERA_READ_FAILURES,
+    SOURCE_HELP,
+    CameraSource,
+    Frame,
+    VideoSource,
+    open_source,
+    parse_source,
+)
+from .writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
 
 PROG = "vo-run"
 EXIT_INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C
@@ -44,7 +52,9 @@ OUT_HELP = (
 )
 ORIGIN_HELP = (
     "LAT,LON (WGS84 decimal degrees) of the camera at frame 0: adds lat,lon to the CSV and writes the GeoJSON "
-    "(skipped without it). Exact ellipsoidal conversion, no flat-earth approximation."
+    "(skipped without it). Exact ellipsoidal conversion, no flat-earth approximation. The GeoJSON LineString "
+    f"holds [longitude, latitude] (no altitude) for up to {MAX_GEOJSON_VERTICES} frames, then every 2nd, 4th, ... "
+    "frame."
 )
 HEADING_HELP = (
     "Compass heading of the camera's forward axis at frame 0, degrees clockwise from north (with --origin)."
@@ -201,7 +211,10 @@ def vo_run(
         )
         if geo_origin is None:
             _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
-        progress = ProgressLine(stream=sys.stderr, total=frames.frame_count, enabled=sys.stderr.isatty())
+        total = frames.frame_count
+        if total is not None and max_frames is not None:
+            total = min(total, max_frames)
+        progress = ProgressLine(stream=sys.stderr, total=total, enabled=sys.stderr.isatty())
 
         def warn(message: str) -> None:
             progress.clear()
@@ -219,9 +232,14 @@ def vo_run(
                 stop_requested=lambda: stop.requested,
             )
         progress.clear()
-    missing = frames.missing_at_end if isinstance(frames, VideoSource) else 0
-    if missing:
-        _say(f"warning: the video ended {missing} frames before its announced {frames.frame_count}")
+    if isinstance(frames, VideoSource) and frames.missing_at_end:
+        _say(
+            f"warning: the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
+        )
+    if isinstance(frames, CameraSource) and frames.stopped:
+        _say(
+            f"warning: {frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
+        )
     for line in stats.summary():
         _say(line)
     _say("wrote " + ", ".join(str(p) for p in writers.paths))

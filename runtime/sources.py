@@ -174,7 +174,12 @@ class VideoSource(FrameSource):
         count = self.capture.get(cv2.CAP_PROP_FRAME_COUNT)
         # Containers without an index report 0, -1 or garbage here; treat those as unknown.
         self.frame_count = int(count) if 0 < count < 1e9 else None
+        # A corrupt first frame must not pass for an empty video: look on while the count allows.
+        self._first_position = 0
         ok, self._first = self.capture.read()
+        while not ok and self._first_position + 1 < min(self.frame_count or 0, MAX_VIDEO_READ_FAILURES):
+            self._first_position += 1
+            ok, self._first = self.capture.read()
         if not ok:
             self.capture.release()
             raise InputError(
@@ -194,10 +199,12 @@ class VideoSource(FrameSource):
         time_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
         # Some streams report no clock (0) or repeat stamps; keep time strictly increasing.
         step = 1.0 / self.video_fps if self.video_fps > 0 else 1.0
-        return time_s if index == 0 or time_s > last_time_s else last_time_s + step
+        return time_s if time_s > last_time_s else last_time_s + step
 
     def __iter__(self) -> Iterator[Frame]:
-        position, failures, last_time_s = 0, 0, -math.inf  # position: the frame the last read returned
+        # position: the frame the last read returned; the frames before the first good one failed.
+        position = failures = self._first_position
+        last_time_s = -math.inf
         image, ok = self._first, True
         while True:
             if ok:

@@ -154,12 +154,12 @@ def test_dash_video_all_frames_with_its_own_clock(shared_data):
 
 def test_corrupt_video_frames_are_skipped_and_counted(tmp_path, make_frames):
     video = write_mjpg(tmp_path / "bad.avi", make_frames(12))
-    corrupt_jpeg_frames(video, [4, 5, 11])
+    corrupt_jpeg_frames(video, [0, 4, 5, 11])
     source = open_source(parse_source(str(video)), fps=5.0)
     frames = list(source)
     assert [f.index for f in frames] == list(range(11))
-    assert [k for k, f in enumerate(frames) if f.image is None] == [4, 5]
-    assert all(math.isnan(frames[k].time_s) for k in (4, 5))
+    assert [k for k, f in enumerate(frames) if f.image is None] == [0, 4, 5]
+    assert all(math.isnan(frames[k].time_s) for k in (0, 4, 5))
     assert frames[6].time_s == pytest.approx(6 / 5.0)
     # The last frame failed too: that is the stream ending early, not a skip followed by more video.
     assert source.missing_at_end == 1
