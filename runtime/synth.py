@@ -1196,17 +1196,21 @@ def generate_dataset(
 
 
 def measure_render_rate(*, width: int = 1241, height: int = 376, frames: int = 40, seed: int = 0) -> dict:
-    """Frames per second of :meth:`Renderer.render` on one core, over a short drive (setup excluded)."""
+    """Frames per second of :meth:`Renderer.render` on one core over a short drive, setup excluded.
+
+    ``fps`` is by the wall clock; ``cpu_fps`` by this process's CPU time, which a machine busy
+    with other work inflates less (the renderer is single-threaded once OpenCV is held to one).
+    """
     seq = make_sequence(seed=seed, sequence="bench", frames=frames)
     renderer = Renderer(scene=seq.scene, intrinsics=KITTI_INTRINSICS.scaled(width=width, height=height))
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         renderer.render(seq.poses_world_cam[0])
-        started = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         for T_world_cam in seq.poses_world_cam:
             renderer.render(T_world_cam)
-        elapsed = time.perf_counter() - started
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
         cv2.setNumThreads(threads)
-    return {"fps": frames / elapsed, "width": width, "height": height}
+    return {"fps": frames / wall, "cpu_fps": frames / cpu, "width": width, "height": height}

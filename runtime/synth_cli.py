@@ -1,0 +1,73 @@
+"""``vo-synth``: write synthetic driving sequences in the KITTI odometry layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .cli_common import make_app, reports_errors
+from .errors import InputError
+from .synth import KITTI_INTRINSICS, generate_dataset
+
+app = make_app(
+    "Render synthetic KITTI-format sequences: OUT/sequences/XX/{image_0 (gray), image_2 (colour), calib.txt, "
+    "times.txt}, OUT/poses/XX.txt (camera 0), optional OUT/videos/XX.mp4 (camera 2, 10 fps) and "
+    "OUT/sequences/XX/flow_0/NNNNNN.npy ((2, H, W) float32 flow from frame N to N+1, NaN where invalid)."
+)
+
+
+def parse_sequences(text: str) -> list[str]:
+    """'00,01' -> ['00', '01']; names are checked by the generator."""
+    names = [name.strip() for name in text.split(",")]
+    if not text.strip() or any(not name for name in names):
+        raise InputError(f"bad --sequences {text!r}; expected comma-separated names like 00,01")
+    return names
+
+
+@app.command()
+@reports_errors("vo-synth")
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder (created if missing).", show_default=False)],
+    sequences: Annotated[
+        str, typer.Option("--sequences", help="Comma-separated sequence names, e.g. 00,01.")
+    ] = "00",
+    frames: Annotated[int, typer.Option("--frames", help="Frames per sequence (10 Hz), at least 2.")] = 300,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="With each sequence name, fixes its world.")] = 0,
+    width: Annotated[
+        int, typer.Option("--width", help="Image width; intrinsics scale with it.")
+    ] = KITTI_INTRINSICS.width,
+    height: Annotated[
+        int, typer.Option("--height", help="Image height; intrinsics scale with it.")
+    ] = KITTI_INTRINSICS.height,
+    video: Annotated[
+        bool, typer.Option("--video", help="Also write OUT/videos/XX.mp4 (camera 2, 10 fps).")
+    ] = False,
+    flow: Annotated[
+        bool, typer.Option("--flow", help="Also write exact camera-0 flow per frame pair.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress on stderr.")] = False,
+) -> None:
+    """Render the sequences and print the folders written."""
+    written = generate_dataset(
+        out,
+        sequences=parse_sequences(sequences),
+        frames=frames,
+        seed=seed,
+        width=width,
+        height=height,
+        video=video,
+        flow=flow,
+        progress=not quiet,
+    )
+    for seq_dir in written:
+        typer.echo(str(seq_dir))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
