@@ -8,6 +8,7 @@ import pytest
 
 from deepvo.runtime import synth
 from deepvo.runtime.errors import InputError
+from deepvo.runtime.flow_dis import DisFlow
 from deepvo.runtime.geometry import invert, matrix_to_euler, relative_motions, rotation_angle
 from deepvo.runtime.kitti import camera_offset, open_sequence, read_calib, read_times
 from deepvo.runtime.poses_io import read_kitti_poses
@@ -181,6 +182,20 @@ def test_ground_truth_flow_warps_next_frame_onto_this_one(sequence, frame):
     half[:3, 3] = 0.5 * (invert(poses[frame + 1]) @ poses[frame])[:3, 3]
     wrong = synth.flow_from_depth(depth_k, half, SMALL, depth_next=depth_next)
     assert warp_error(image_k, image_next, wrong)[2] > 1.5 * mean
+
+
+def test_dis_flow_can_track_the_textures(sequence):
+    renderer = synth.Renderer(scene=sequence.scene, intrinsics=SMALL)
+    poses = sequence.poses_world_cam
+    image_k, depth_k = renderer.render(poses[70])
+    image_next, depth_next = renderer.render(poses[71])
+    truth = synth.flow_from_depth(depth_k, invert(poses[71]) @ poses[70], SMALL, depth_next=depth_next)
+    gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (image_k, image_next)]
+    estimate = DisFlow(preset="medium").flow_gray(*gray)
+    valid = np.isfinite(truth[0])
+    epe = np.linalg.norm(estimate - truth, axis=0)[valid]
+    magnitude = np.linalg.norm(truth, axis=0)[valid]
+    assert np.median(epe) < 0.5 and epe.mean() < 0.2 * magnitude.mean(), (np.median(epe), epe.mean())
 
 
 def test_rendering_is_deterministic_and_sequences_differ(sequence):
