@@ -78,7 +78,7 @@ def vo_export(
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
     from .exporter import check_opset, export_model, staged_folder, write_manifest
-    from .parity import ParityError, check_parity, read_frames, synthetic_frames
+    from .parity import ParityError, check_parity, read_frames, reset_text, synthetic_frames
 
     check_opset(opset)
     checkpoint = load_checkpoint(resolve_checkpoint(source))
@@ -86,7 +86,7 @@ def vo_export(
     typer.echo(
         f"checkpoint {checkpoint.path} (epoch {checkpoint.epoch}): {config.flow.backend} "
         f"{config.width}x{config.height}, hidden {config.hidden_size}, "
-        f"state reset every {checkpoint.state_reset_period or 'never'} steps"
+        f"{reset_text(checkpoint.state_reset_period)}"
     )
 
     # Frames first: bad --data should fail before minutes of export, not after.

@@ -27,7 +27,7 @@ import torch
 from deepvo.runtime.config import ModelConfig
 from deepvo.runtime.contract import load_manifest
 from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.geometry import relative_to_absolute
+from deepvo.runtime.geometry import path_length, relative_to_absolute
 from deepvo.runtime.kitti import open_sequence
 from deepvo.runtime.preprocess import preprocess_frame
 from deepvo.runtime.session import NonFiniteOutput, VisualOdometer
@@ -36,7 +36,7 @@ from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
 
-# The issue asks for a head roll of at least 20 steps with the state fed back.
+# Long enough for state errors to compound and, at the usual chunk sizes, to cross several resets.
 MIN_STEPS = 20
 # Head steps run past the first state reset, so the reset itself is compared, not only the roll.
 STEPS_AFTER_RESET = 5
@@ -100,6 +100,10 @@ TF32 = Tolerances(
     state=Tolerance(atol=1e-3, rtol=1e-2),
 )
 TOLERANCES = {"cpu": FLOAT32, "cuda": TF32}
+
+
+def reset_text(period: int) -> str:
+    return f"state reset every {period} steps" if period else "state never reset"
 
 
 def trajectory_limit(steps: int, step_limit: float, path_length_m: float) -> float:
@@ -169,7 +173,7 @@ class ParityReport:
         widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
         lines = [
             f"parity: {self.frames}; {self.steps} frame pairs, head rolled {self.head_steps} steps, "
-            f"state reset every {self.state_reset_period or 'never'} steps"
+            f"{reset_text(self.state_reset_period)}"
         ]
         lines += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
         lines += [f"note: {note}" for note in self.notes]
@@ -295,6 +299,68 @@ def check_model_matches(model: DeepVO, manifest, *, state_reset_period: int, cam
             )
 
 
+@dataclass(frozen=True)
+class _Reference:
+    """The PyTorch side of a parity check, computed once for every provider."""
+
+    flows: np.ndarray  # (steps, 2, H, W) per pair
+    head: dict[str, np.ndarray]  # per head step: angles, translations (3,), h, c (layers, 1, hidden)
+    head_flows: list[np.ndarray]  # the (2, H, W) flow fed at each head step
+    positions_xyz: np.ndarray  # (steps + 1, 3) end-to-end trajectory
+    motions: np.ndarray  # (steps, 6)
+
+
+def _reference(model: DeepVO, frames: list[np.ndarray], *, period: int) -> _Reference:
+    steps = len(frames) - 1
+    flows = _torch_flows(model, frames)
+    head_steps = max(steps, period + STEPS_AFTER_RESET) if period else steps
+    # The head roll recycles the pairs' flows when it must run past a reset longer than the clip.
+    head_flows = [flows[i % steps] for i in range(head_steps)]
+    motions = predict_motions_from_flow(
+        model.head, (torch.from_numpy(f) for f in flows), state_reset_period=period
+    )
+    return _Reference(
+        flows=np.stack(flows).astype(np.float64),
+        head=_torch_head_roll(model, head_flows, period=period),
+        head_flows=head_flows,
+        positions_xyz=relative_to_absolute(motions)[:, :3, 3],
+        motions=motions,
+    )
+
+
+def _provider_figures(
+    provider: str, odometer: VisualOdometer, frames: list[np.ndarray], ref: _Reference
+) -> list[Figure]:
+    """Every figure of one provider; NonFiniteOutput propagates from the odometer."""
+    tolerances = TOLERANCES[provider]
+    onnx_flows, onnx_motions = _onnx_end_to_end(odometer, frames)
+    onnx_head = _onnx_head_roll(odometer, ref.head_flows)
+
+    flow_diff = np.stack(onnx_flows).astype(np.float64) - ref.flows  # (steps, 2, H, W)
+    flow_max = tolerances.flow_max.limit(float(np.max(np.abs(ref.flows))))
+    flow_epe = tolerances.flow_epe.limit(float(np.mean(np.linalg.norm(ref.flows, axis=1))))
+    figures = [
+        Figure("flow max |diff|", provider, float(np.max(np.abs(flow_diff))), flow_max, "px"),
+        Figure("flow mean EPE", provider, float(np.mean(np.linalg.norm(flow_diff, axis=1))), flow_epe, "px"),
+    ]
+    for name, unit, tolerance in (
+        ("angles", "rad", tolerances.pose),
+        ("translations", "m", tolerances.pose),
+        ("h", "", tolerances.state),
+        ("c", "", tolerances.state),
+    ):
+        limit = tolerance.limit(float(np.max(np.abs(ref.head[name]))))
+        difference = _max_abs(onnx_head[name], ref.head[name])
+        figures.append(Figure(f"head {name} max |diff|", provider, difference, limit, unit))
+
+    onnx_positions = relative_to_absolute(onnx_motions)[:, :3, 3]
+    step_limit = tolerances.pose.limit(float(np.max(np.abs(ref.motions))))
+    end_limit = trajectory_limit(len(ref.motions), step_limit, float(path_length(ref.positions_xyz)[-1]))
+    end_difference = float(np.linalg.norm(onnx_positions[-1] - ref.positions_xyz[-1]))
+    figures.append(Figure("trajectory end position |diff|", provider, end_difference, end_limit, "m"))
+    return figures
+
+
 def check_parity(
     model: DeepVO,
     model_dir: str | Path,
@@ -310,90 +376,23 @@ def check_parity(
         raise InputError(f"parity needs at least 2 frames, got {len(frames)}")
     manifest = load_manifest(model_dir)
     check_model_matches(model, manifest, state_reset_period=state_reset_period, camera=camera)
-    model = model.eval()
-    steps = len(frames) - 1
-    period = state_reset_period
-    head_steps = max(steps, period + STEPS_AFTER_RESET) if period else steps
-
-    torch_flows = _torch_flows(model, frames)
-    # The head roll recycles the pairs' flows when it must run past a reset longer than the clip.
-    head_flows = [torch_flows[i % steps] for i in range(head_steps)]
-    torch_head = _torch_head_roll(model, head_flows, period=period)
-    torch_motions = predict_motions_from_flow(
-        model.head, (torch.from_numpy(f) for f in torch_flows), state_reset_period=period
-    )
-    torch_positions = relative_to_absolute(torch_motions)[:, :3, 3]
-    path_length = float(np.sum(np.linalg.norm(np.diff(torch_positions, axis=0), axis=1)))
-
-    flow_ref = np.stack(torch_flows)  # (steps, 2, H, W)
-    flow_scale_max = float(np.max(np.abs(flow_ref)))
-    flow_scale_mean = float(np.mean(np.linalg.norm(flow_ref, axis=1)))
+    ref = _reference(model.eval(), frames, period=state_reset_period)
     figures: list[Figure] = []
     notes: list[str] = []
     for provider in providers or parity_providers():
-        tolerances = TOLERANCES[provider]
         odometer = VisualOdometer(model_dir=model_dir, provider=provider)
+        if provider == "cuda" and odometer.providers[0] != "CUDAExecutionProvider":
+            notes.append(f"cuda: onnxruntime ran on {odometer.providers[0]}")
         try:
-            onnx_flows, onnx_motions = _onnx_end_to_end(odometer, frames)
-            onnx_head = _onnx_head_roll(odometer, head_flows)
+            figures += _provider_figures(provider, odometer, frames, ref)
         except NonFiniteOutput as exc:
             notes.append(f"{provider}: {exc}")
             figures.append(Figure("head output finite", provider, math.inf, 0.0, ""))
-            continue
-        flow_diff = np.stack(onnx_flows).astype(np.float64) - flow_ref  # (steps, 2, H, W)
-        figures.append(
-            Figure(
-                "flow max |diff|",
-                provider,
-                float(np.max(np.abs(flow_diff))),
-                tolerances.flow_max.limit(flow_scale_max),
-                "px",
-            )
-        )
-        figures.append(
-            Figure(
-                "flow mean EPE",
-                provider,
-                float(np.mean(np.linalg.norm(flow_diff, axis=1))),
-                tolerances.flow_epe.limit(flow_scale_mean),
-                "px",
-            )
-        )
-        for name, unit, tolerance in (
-            ("angles", "rad", tolerances.pose),
-            ("translations", "m", tolerances.pose),
-            ("h", "", tolerances.state),
-            ("c", "", tolerances.state),
-        ):
-            limit = tolerance.limit(float(np.max(np.abs(torch_head[name]))))
-            figures.append(
-                Figure(
-                    f"head {name} max |diff|",
-                    provider,
-                    _max_abs(onnx_head[name], torch_head[name]),
-                    limit,
-                    unit,
-                )
-            )
-        onnx_positions = relative_to_absolute(onnx_motions)[:, :3, 3]
-        step_limit = tolerances.pose.limit(float(np.max(np.abs(torch_motions))))
-        figures.append(
-            Figure(
-                "trajectory end position |diff|",
-                provider,
-                float(np.linalg.norm(onnx_positions[-1] - torch_positions[-1])),
-                trajectory_limit(steps, step_limit, path_length),
-                "m",
-            )
-        )
-        providers_used = odometer.providers
-        if provider == "cuda" and providers_used[0] != "CUDAExecutionProvider":
-            notes.append(f"cuda: onnxruntime ran on {providers_used[0]}")
     return ParityReport(
         figures=tuple(figures),
         frames=frames_source,
-        steps=steps,
-        head_steps=head_steps,
-        state_reset_period=period,
+        steps=len(frames) - 1,
+        head_steps=len(ref.head_flows),
+        state_reset_period=state_reset_period,
         notes=tuple(notes),
     )
