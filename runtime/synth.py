@@ -1084,8 +1084,10 @@ MIN_SIZE = (32, 16)
 MAX_SIZE = (4096, 4096)
 
 
-def check_request(*, sequences: Sequence[str], frames: int, width: int, height: int) -> None:
+def check_request(*, sequences: Sequence[str], frames: int, seed: int, width: int, height: int) -> None:
     """Reject a request ``generate_dataset`` cannot honour, with the reason."""
+    if seed < 0:
+        raise InputError(f"--seed must be 0 or more, got {seed}")
     if not sequences:
         raise InputError("no sequences requested; expected names like 00,01")
     for name in sequences:
@@ -1119,6 +1121,23 @@ def _write(path: Path, write, *args) -> None:
         raise InputError(f"{path}: cannot write")
 
 
+def _check_video(path: Path, frames: int, size: tuple[int, int]) -> None:
+    """Read a written video back: every frame, at the size written."""
+    capture = cv2.VideoCapture(str(path))
+    count, shape = 0, None
+    while capture.isOpened():
+        ok, frame = capture.read()
+        if not ok:
+            break
+        count, shape = count + 1, frame.shape[1::-1]
+    capture.release()
+    if count != frames or shape != size:
+        raise DeepVOError(
+            f"{path}: reads back as {count} frames of {shape}, expected {frames} of {size} "
+            "(is OpenCV's 'mp4v' codec available?)"
+        )
+
+
 def generate_dataset(
     out: Path,
     *,
@@ -1133,7 +1152,7 @@ def generate_dataset(
 ) -> list[Path]:
     """Write synthetic sequences in the KITTI odometry layout (see module doc); return their folders."""
     sequences = list(sequences)
-    check_request(sequences=sequences, frames=frames, width=width, height=height)
+    check_request(sequences=sequences, frames=frames, seed=seed, width=width, height=height)
     out = Path(out)
     _make_dir(out / "poses")
     intrinsics = KITTI_INTRINSICS.scaled(width=width, height=height)
@@ -1142,6 +1161,10 @@ def generate_dataset(
     for name in sequences:
         seq = make_sequence(seed=seed, sequence=name, frames=frames)
         seq_dir = out / "sequences" / name
+        for sub in ("image_0", "image_2", "flow_0"):
+            # Frames of an earlier, longer run would outnumber this run's poses and timestamps.
+            for stale in sorted((seq_dir / sub).glob("[0-9][0-9][0-9][0-9][0-9][0-9].*")):
+                _write(stale, stale.unlink)
         for sub in ("image_0", "image_2") + (("flow_0",) if flow else ()):
             _make_dir(seq_dir / sub)
         calib_path, times_path = seq_dir / "calib.txt", seq_dir / "times.txt"
@@ -1191,6 +1214,8 @@ def generate_dataset(
         finally:
             if writer is not None:
                 writer.release()
+        if writer is not None:
+            _check_video(video_path, frames, even)
         written.append(seq_dir)
     return written
 

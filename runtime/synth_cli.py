@@ -34,7 +34,7 @@ def synth(
         str, typer.Option("--sequences", help="Comma-separated sequence names, e.g. 00,01.")
     ] = "00",
     frames: Annotated[int, typer.Option("--frames", help="Frames per sequence (10 Hz), at least 2.")] = 300,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="With each sequence name, fixes its world.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="With each sequence name, fixes its world.")] = 0,
     width: Annotated[
         int, typer.Option("--width", help="Image width; intrinsics scale with it.")
     ] = KITTI_INTRINSICS.width,

@@ -275,6 +275,7 @@ def test_saved_flow_files(dataset):
         ({"sequences": ["0/1"]}, "bad sequence name"),
         ({"sequences": ["00", "00"]}, "repeat"),
         ({"width": 8}, "out of range"),
+        ({"seed": -1}, "seed must be 0 or more"),
     ],
 )
 def test_bad_requests_are_input_errors(tmp_path, options, message):

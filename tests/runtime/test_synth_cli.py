@@ -70,6 +70,7 @@ def test_flow_option_writes_flow_files(tmp_path):
         (["--sequences", "00,../x"], "bad sequence name '../x'"),
         (["--sequences", "00,"], "bad --sequences"),
         (["--width", "10"], "out of range"),
+        (["--seed", "-3"], "--seed must be 0 or more"),
     ],
 )
 def test_bad_input_is_one_line_error(tmp_path, args, message):
@@ -89,6 +90,15 @@ def test_unwritable_out_is_one_line_error_from_the_entry_point(tmp_path):
         done.stderr.strip().startswith("vo-synth: error: ") and "cannot create output folder" in done.stderr
     )
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_rerun_with_fewer_frames_leaves_a_consistent_layout(tmp_path):
+    common = ["--sequences", "00", "--quiet", "--width", "64", "--height", "32"]
+    assert CliRunner().invoke(app, [str(tmp_path), "--frames", "5", "--flow", *common]).exit_code == 0
+    assert CliRunner().invoke(app, [str(tmp_path), "--frames", "3", *common]).exit_code == 0
+    for camera in (0, 2):
+        assert len(open_sequence(tmp_path, "00", camera=camera)) == 3
+    assert not any((tmp_path / "sequences" / "00" / "flow_0").iterdir())
 
 
 def test_parse_sequences():
