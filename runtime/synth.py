@@ -834,10 +834,11 @@ class Renderer:
         self._yn = (np.arange(k.height) - k.cy) / k.fy  # (H,)
         self._zeros = np.zeros((k.height, k.width), np.float32)
         atlas, ground = scene.atlas, scene.atlas.tiles["ground"]
-        # Ground metres -> atlas coordinates at each mip level, looked up by level.
-        self._ground_scale_lut = atlas.scale_lut / ground.texel_m
-        self._ground_x_lut = ground.x * atlas.scale_lut + atlas.offset_x_lut
-        self._ground_y_lut = ground.y * atlas.scale_lut + atlas.offset_y_lut
+        # Ground position in tile periods -> atlas coordinates at each mip level, looked up by level.
+        self._ground_u_scale = atlas.scale_lut * ground.width
+        self._ground_v_scale = atlas.scale_lut * ground.height
+        self._ground_u_offset = ground.x * atlas.scale_lut + atlas.offset_x_lut
+        self._ground_v_offset = ground.y * atlas.scale_lut + atlas.offset_y_lut
 
     def _affine(self, c: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
         """(H, W) float32 image of c0 * xn + c1 * yn + c2 over pixels (the rows selected)."""
@@ -890,17 +891,18 @@ class Renderer:
             rows = slice(first, None)
             inv_g = self._affine(c_g, rows)
             t_g = 1.0 / np.maximum(inv_g, 1e-4)
-            gx = self._affine(R[0], rows) * t_g + (o[0] % grid.pitch_x)
-            gz = self._affine(R[2], rows) * t_g + (o[2] % grid.pitch_z)
-            gx -= np.floor(gx * (1.0 / grid.pitch_x)) * grid.pitch_x  # the ground tile repeats per block
-            gz -= np.floor(gz * (1.0 / grid.pitch_z)) * grid.pitch_z
+            # Ground hit in periods of the ground tile, which repeats once per block.
+            gx = self._affine(R[0] / grid.pitch_x, rows) * t_g + (o[0] / grid.pitch_x) % 1.0
+            gz = self._affine(R[2] / grid.pitch_z, rows) * t_g + (o[2] / grid.pitch_z) % 1.0
+            gx -= np.floor(gx)
+            gz -= np.floor(gz)
             # Texels per pixel: t / f across the view, growing with t^2 along it at grazing angles.
             # The mip level is taken per row, at the centre column: depth varies little along a
             # row at small roll, and it saves per-pixel work.
             t_row = 1.0 / np.maximum(c_g[0] * self._xn[k.width // 2] + c_g[1] * self._yn[rows] + c_g[2], 1e-4)
             level = _mip_level(t_row * (1.0 + t_row * abs(c_g[1])) / (k.fy * GROUND_TEXEL_M))[:, None]
-            u_g = gx * self._ground_scale_lut[0, level] + self._ground_x_lut[0, level]
-            v_g = gz * self._ground_scale_lut[0, level] + self._ground_y_lut[0, level]
+            u_g = gx * self._ground_u_scale[0, level] + self._ground_u_offset[0, level]
+            v_g = gz * self._ground_v_scale[0, level] + self._ground_v_offset[0, level]
             ground = (inv_g > inv_depth[rows]).astype(np.float32)
             for dst, src in ((map_x[rows], u_g), (map_y[rows], v_g)):
                 dst += ground * (src - dst)
