@@ -27,6 +27,7 @@ from deepvo.export.parity import (  # noqa: E402
     read_frames,
     trajectory_limit,
 )
+from deepvo.runtime.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.runtime.contract import MANIFEST_FILE, sha256_file  # noqa: E402
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
 from deepvo.runtime.session import VisualOdometer  # noqa: E402
@@ -210,6 +211,19 @@ def test_export_from_a_different_setup_is_a_contract_error(
         ContractError, match=f"the export's {field} is .* exported from a different checkpoint"
     ):
         run(dis_checkpoint, folder, dis_frames)
+
+
+def test_raft_large_export_passes(kitti_clip, tmp_path, checkpoint_factory):
+    config = ModelConfig(
+        width=128, height=128, flow=FlowConfig(backend="raft_large", iters=1, weights="none"), hidden_size=16
+    )
+    path = checkpoint_factory(tmp_path / "large.pt", config, seed=0)
+    checkpoint = load_checkpoint(path)
+    (tmp_path / "onnx").mkdir()
+    export_model(checkpoint.model, tmp_path / "onnx", camera=0, state_reset_period=4)
+    frames = read_frames(kitti_clip, "00", camera=0, count=3, config=config)
+    report = run(path, tmp_path / "onnx", frames)
+    assert report.passed, report.table()
 
 
 def test_figure_limits():

@@ -202,6 +202,8 @@ def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(tmp_path):
         np.testing.assert_allclose(motion[:3], step)
         np.testing.assert_allclose(motion[3:], expected_c, atol=1e-5)
     assert odometer.steps_since_reset == 3
+    # Each step records where its time went, for vo-run's latency report.
+    assert set(odometer.last_step_s) == {"flow", "head"} and all(v > 0 for v in odometer.last_step_s.values())
 
 
 def test_step_needs_a_primed_frame(tmp_path):
