@@ -4,8 +4,8 @@ The exporter is pinned to TorchScript (``torch.onnx.export(..., dynamo=False)``)
 the dynamo exporter on torch 2.14: the dynamo exporter translates at opset 18 and its down-conversion
 to 17 produced an invalid graph for RAFT (a ``Split`` keeping opset 18's ``num_outputs``
 attribute), and it took about 4x longer. Tracing is exact here because every shape is fixed:
-RAFT's iteration loop unrolls to the checkpoint's iteration count and nn.LSTM becomes one ONNX
-``LSTM`` node.
+RAFT's iteration loop unrolls to the checkpoint's iteration count and each nn.LSTM layer becomes
+one ONNX ``LSTM`` node.
 """
 
 from __future__ import annotations

@@ -23,9 +23,8 @@ from deepvo.runtime.session import VisualOdometer  # noqa: E402
 
 def vo_export(*args) -> tuple[int, str]:
     result = CliRunner().invoke(cli.app, [str(a) for a in args])
-    assert not isinstance(result.exception, Exception) or isinstance(result.exception, SystemExit), (
-        result.output
-    )
+    # Known errors exit through SystemExit; anything else is a bug the output should show.
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.output
     return result.exit_code, result.output
 
 
