@@ -64,6 +64,8 @@ GROUND_TEXEL_M = 0.04
 FACADE_TEXEL_M = 0.03
 OBJECT_TEXEL_M = 0.02
 MIP_LEVELS = 7
+SHADE_SUFFIX = "_shade"
+SHADE_GAIN = 0.68  # facades turned away from the sun
 
 
 @dataclass(frozen=True)
@@ -570,15 +572,18 @@ class TextureAtlas:
         gh, gw = ground.shape[:2]
         self.tiles: dict[str, Tile] = {"ground": Tile(pad, pad, gw, gh, GROUND_TEXEL_M)}
         fx0 = gw + 2 * pad
+        # Each facade twice: sunlit (row 0) and in shade (row 1), chosen per face by its normal.
         for k in range(self.FACADES):
-            x, y = fx0 + (k % 3) * (fs + 2 * pad) + pad, (k // 3) * (fs + 2 * pad) + pad
-            self.tiles[f"facade{k}"] = Tile(x, y, fs, fs, FACADE_TEXEL_M)
-        oy = 2 * (fs + 2 * pad) + pad
+            x = fx0 + k * (fs + 2 * pad) + pad
+            self.tiles[f"facade{k}"] = Tile(x, pad, fs, fs, FACADE_TEXEL_M)
+            self.tiles[f"facade{k}{SHADE_SUFFIX}"] = Tile(x, fs + 3 * pad, fs, fs, FACADE_TEXEL_M)
+        oy = max(2 * (fs + 2 * pad), gh + 2 * pad) + pad
+        fx0 = pad  # objects go below the ground tile
         self.tiles["pole"] = Tile(fx0 + pad, oy, 256, 512, OBJECT_TEXEL_M)
         self.tiles["van"] = Tile(fx0 + 256 + 3 * pad, oy, 512, 256, OBJECT_TEXEL_M)
         self.tiles["hedge"] = Tile(fx0 + 768 + 5 * pad, oy, 1024, 256, OBJECT_TEXEL_M)
         align = 2 ** (MIP_LEVELS - 1)
-        width = -(-(fx0 + 3 * (fs + 2 * pad)) // align) * align
+        width = -(-(gw + 2 * pad + self.FACADES * (fs + 2 * pad)) // align) * align
         height = -(-max(gh + 2 * pad, oy + 512 + pad) // align) * align
         level0 = np.full((height, width, 3), 128, np.uint8)
 
@@ -592,7 +597,9 @@ class TextureAtlas:
 
         place(self.tiles["ground"], ground, "wrap")
         for k in range(self.FACADES):
-            place(self.tiles[f"facade{k}"], _facade_tile(rng, fs), "edge")
+            lit = _facade_tile(rng, fs)
+            place(self.tiles[f"facade{k}"], lit, "edge")
+            place(self.tiles[f"facade{k}{SHADE_SUFFIX}"], (lit * SHADE_GAIN).astype(np.uint8), "edge")
         for kind in ("pole", "van", "hedge"):
             tile = self.tiles[kind]
             place(tile, _object_tile(rng, kind, tile.width, tile.height), "edge")
@@ -724,8 +731,9 @@ def _walls_from_boxes(
     rng: np.random.Generator, grid: StreetGrid, boxes: list[_Box], atlas: TextureAtlas
 ) -> Walls:
     p0, p1, y_top, u0, v0, texel, two_sided = [], [], [], [], [], [], []
+    sun = rng.uniform(0.0, 2 * np.pi)
+    sun_xz = np.array([np.sin(sun), np.cos(sun)])
     for box in boxes:
-        tile = atlas.tiles[box.tile]
         top = float(grid.ground_y((box.x0 + box.x1) / 2, (box.z0 + box.z1) / 2)) - box.height
         # Corners ordered so each face's outward normal is to the right of its direction.
         corners = [(box.x0, box.z0), (box.x1, box.z0), (box.x1, box.z1), (box.x0, box.z1)]
@@ -737,6 +745,9 @@ def _walls_from_boxes(
         ]
         # Walking x0->x1 at z0 the right-hand side is -z: outward for the z0 face. Same all round.
         for a, b in faces:
+            normal = np.array([b[1] - a[1], a[0] - b[0]])  # outward, to the right of a -> b
+            shaded = box.tile.startswith("facade") and normal @ sun_xz < 0
+            tile = atlas.tiles[box.tile + SHADE_SUFFIX if shaded else box.tile]
             length = np.hypot(b[0] - a[0], b[1] - a[1])
             room = max(0.0, tile.width - length / tile.texel_m)
             p0.append(a)
@@ -824,7 +835,11 @@ def make_sequence(*, seed: int, sequence: str, frames: int) -> SyntheticSequence
 
 
 class Renderer:
-    """Ray-casts a scene for one camera: a BGR image and exact per-pixel depth (inf for sky)."""
+    """Ray-casts a scene for one camera: a BGR image and exact per-pixel depth (inf for sky).
+
+    ``render`` takes the pose of the camera drawn, in the world frame (camera 0's first pose):
+    camera k of the rig at camera-0 pose ``T`` is ``T @ camera_offset_cam0(k)``.
+    """
 
     def __init__(self, *, scene: Scene, intrinsics: CameraIntrinsics) -> None:
         self.scene = scene
