@@ -11,11 +11,7 @@ from .cli_common import make_app, reports_errors
 from .errors import InputError
 from .synth import KITTI_INTRINSICS, generate_dataset
 
-app = make_app(
-    "Render synthetic KITTI-format sequences: OUT/sequences/XX/{image_0 (gray), image_2 (colour), calib.txt, "
-    "times.txt}, OUT/poses/XX.txt (camera 0), optional OUT/videos/XX.mp4 (camera 2, 10 fps) and "
-    "OUT/sequences/XX/flow_0/NNNNNN.npy ((2, H, W) float32 flow from frame N to N+1, NaN where invalid)."
-)
+app = make_app("Render synthetic KITTI-format driving sequences.")
 
 
 def parse_sequences(text: str) -> list[str]:
@@ -49,7 +45,14 @@ def synth(
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress on stderr.")] = False,
 ) -> None:
-    """Render the sequences and print the folders written."""
+    """Render synthetic driving sequences in the KITTI odometry layout and print their folders.
+
+    Writes OUT/sequences/XX/image_0/NNNNNN.png (camera 0, gray), image_2/NNNNNN.png (camera 2,
+    colour), calib.txt (P0..P3) and times.txt (10 Hz), and OUT/poses/XX.txt (camera-0 poses).
+    --video adds OUT/videos/XX.mp4 (camera 2, 10 fps, 'mp4v', size rounded down to even).
+    --flow adds OUT/sequences/XX/flow_0/NNNNNN.npy: (2, H, W) float32 [dx, dy] camera-0 flow
+    from frame N to N+1, NaN where there is none (sky, leaves the image, occluded).
+    """
     written = generate_dataset(
         out,
         sequences=parse_sequences(sequences),
