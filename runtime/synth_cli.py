@@ -47,11 +47,13 @@ def synth(
 ) -> None:
     """Render synthetic driving sequences in the KITTI odometry layout and print their folders.
 
-    Writes OUT/sequences/XX/image_0/NNNNNN.png (camera 0, gray), image_2/NNNNNN.png (camera 2,
-    colour), calib.txt (P0..P3) and times.txt (10 Hz), and OUT/poses/XX.txt (camera-0 poses).
-    --video adds OUT/videos/XX.mp4 (camera 2, 10 fps, 'mp4v', size rounded down to even).
-    --flow adds OUT/sequences/XX/flow_0/NNNNNN.npy: (2, H, W) float32 [dx, dy] camera-0 flow
-    from frame N to N+1, NaN where there is none (sky, leaves the image, occluded).
+    OUT/sequences/XX/: image_0/NNNNNN.png (camera 0, gray), image_2/NNNNNN.png (camera 2, colour),
+    calib.txt (P0..P3), times.txt (10 Hz). OUT/poses/XX.txt: camera-0 poses.
+
+    --video: OUT/videos/XX.mp4, camera 2 at 10 fps ('mp4v', size rounded down to even).
+
+    --flow: OUT/sequences/XX/flow_0/NNNNNN.npy, camera-0 flow from frame N to N+1 as (2, H, W)
+    float32 (dx, dy), NaN where there is none (sky, leaving the image, occluded).
     """
     written = generate_dataset(
         out,
