@@ -148,10 +148,9 @@ def command(
     try:
         result = train(model_config, train_config, out_dir=out, resume_from=checkpoint)
     except KeyboardInterrupt:
-        print(
-            f"vo-train: interrupted; {out / LAST_FILE} holds the run so far (--resume continues)",
-            file=sys.stderr,
-        )
+        last = out / LAST_FILE
+        saved = f"{last} holds the run so far (--resume continues)" if last.is_file() else "nothing saved yet"
+        print(f"vo-train: interrupted; {saved}", file=sys.stderr)
         raise typer.Exit(130) from None
     if int(os.environ.get("RANK", 0)) == 0:  # under torchrun, one summary for all ranks
         how = "early stop" if result.stopped_early else "done"

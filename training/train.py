@@ -300,7 +300,7 @@ def train(
             if dist.is_initialized():
                 dist.all_reduce(written_t)  # also the barrier: no rank trains before the cache is whole
             if master:
-                log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the rest read back")
+                log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the others were cached")
 
         # Loaders: shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful.
         def dataset(seqs: list[SequenceData]) -> ChunkDataset:

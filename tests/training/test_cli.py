@@ -57,6 +57,31 @@ def test_resume_flag_continues_the_saved_run(tmp_path, synth_data):
     assert changed.exit_code == 1 and "cannot change the model" in changed.stderr
 
 
+def test_ctrl_c_saves_last_and_exits_130(tmp_path, synth_data, monkeypatch):
+    from deepvo.training import train as train_module
+
+    real_run_epoch = train_module.run_epoch
+    calls = []
+
+    def interrupt_in_second_epoch(**kwargs):
+        calls.append(kwargs["label"])
+        if len(calls) == 3:  # epoch 1 train, epoch 1 val, epoch 2 train
+            raise KeyboardInterrupt
+        return real_run_epoch(**kwargs)
+
+    monkeypatch.setattr(train_module, "run_epoch", interrupt_in_second_epoch)
+    out = tmp_path / "run"
+    base = ["--data", synth_data, "--train-seqs", "00", "--val-seqs", "01", *TINY_DIS, *QUICK]
+    result = run_cli(*base, "--max-epochs", "3", "--out", out)
+    assert result.exit_code == 130
+    assert "interrupted" in result.stderr and "--resume" in result.stderr
+    saved = load_checkpoint(out / "last.pt")
+    assert saved.epoch == 1 and saved.extra["interrupted"]
+    monkeypatch.setattr(train_module, "run_epoch", real_run_epoch)
+    assert run_cli("--out", out, "--resume").exit_code == 0
+    assert load_checkpoint(out / "last.pt").epoch == 3
+
+
 @pytest.fixture
 def garbage_weights(tmp_path):
     path = tmp_path / "weights.pt"

@@ -112,23 +112,6 @@ def test_resume_continues_from_the_saved_epoch(tmp_path, dis_config, train_confi
     )
 
 
-def test_interrupt_saves_a_loadable_last_checkpoint(tmp_path, monkeypatch, dis_config, train_config):
-    real_run_epoch = train_module.run_epoch
-    calls = []
-
-    def interrupt_in_second_epoch(**kwargs):
-        calls.append(kwargs["label"])
-        if len(calls) == 3:  # epoch 1 train, epoch 1 val, epoch 2 train
-            raise KeyboardInterrupt
-        return real_run_epoch(**kwargs)
-
-    monkeypatch.setattr(train_module, "run_epoch", interrupt_in_second_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "run")
-    saved = load_checkpoint(tmp_path / "run" / "last.pt")
-    assert saved.epoch == 1 and saved.extra["interrupted"]
-
-
 def test_stateful_training_carries_the_state_across_chunks(tmp_path, monkeypatch, dis_config, train_config):
     received, returned, chunk_ids = [], [], []
     real_forward = DeepVOHead.forward
