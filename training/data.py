@@ -7,7 +7,6 @@ Consecutive chunks share ``overlap`` frames; with overlap 1 they tile a sequence
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,8 +163,8 @@ class StreamSampler(Sampler[int]):
             by_sequence: dict[int, list[int]] = {}
             for i, (s, _) in enumerate(self.dataset.items):
                 by_sequence.setdefault(s, []).append(i)
-            seq_order = torch.randperm(len(by_sequence), generator=g).tolist()
-            order = [i for k in seq_order for i in by_sequence[list(by_sequence)[k]]]
+            groups = list(by_sequence.values())
+            order = [i for k in torch.randperm(len(groups), generator=g).tolist() for i in groups[k]]
             shift = int(torch.randint(len(order), (1,), generator=g))
             order = order[shift:] + order[:shift]
         L = self.stretch_chunks
@@ -180,9 +179,3 @@ class StreamSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return self.stretch_chunks * self.batch_size
-
-
-def num_batches(dataset_len: int, batch_size: int, limit: int | None) -> int:
-    """Batches per epoch, after ``--limit-*-batches``."""
-    n = math.ceil(dataset_len / batch_size)
-    return n if limit is None else min(n, limit)

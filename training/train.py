@@ -354,7 +354,8 @@ def train(
             # A resumed run may change settings such as the patience; those flags win over the saved ones.
             scheduler.patience = cfg.lr_patience
             extra = resume_from.extra
-            scaler.load_state_dict(extra["scaler"])
+            if use_amp and extra["scaler"]:  # a run begun on the CPU has no scale to restore
+                scaler.load_state_dict(extra["scaler"])
             start_epoch, best_val, bad_epochs = resume_from.epoch, extra["best_val_loss"], extra["bad_epochs"]
             history = list(extra["history"])
             if master:
