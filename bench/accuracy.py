@@ -4,7 +4,9 @@ Generates synthetic KITTI-format sequences (deepvo.runtime.synth), trains the ``
 of them with the ordinary training loop (validating on another), then predicts a held-out sequence
 the way the runtime does (deepvo.training.predict with the checkpoint's state reset period) and
 scores it against the ground truth. The baseline predicts the mean training motion at every step:
-a car cruising at its average speed and turn rate. Writes a JSON report::
+a car cruising at its average speed and turn rate. The defaults (three training sequences of 160
+frames, Adam at 5e-4 instead of the preset's 1e-4 so that a short CPU run converges, at most 25
+epochs) take about 15 minutes on two CPU cores. Writes a JSON report::
 
     python bench/accuracy.py --out bench/results/accuracy.json
 """
@@ -63,14 +65,14 @@ def command(
     workdir: Annotated[
         Path, typer.Option(help="Synthetic data, flow cache and run folder.")
     ] = DEFAULT_WORKDIR,
-    train_seqs: Annotated[str, typer.Option(help="Training sequences.")] = "00,01,02,03",
-    val_seqs: Annotated[str, typer.Option(help="Validation sequence(s).")] = "04",
-    test_seq: Annotated[str, typer.Option(help="Held-out test sequence.")] = "05",
-    frames: Annotated[int, typer.Option(help="Frames per synthetic sequence.")] = 200,
+    train_seqs: Annotated[str, typer.Option(help="Training sequences.")] = "00,01,02",
+    val_seqs: Annotated[str, typer.Option(help="Validation sequence(s).")] = "03",
+    test_seq: Annotated[str, typer.Option(help="Held-out test sequence.")] = "04",
+    frames: Annotated[int, typer.Option(help="Frames per synthetic sequence.")] = 160,
     width: Annotated[int, typer.Option(help="Image and model width.")] = 384,
     height: Annotated[int, typer.Option(help="Image and model height.")] = 128,
-    max_epochs: Annotated[int, typer.Option(help="Training epochs at most.")] = 15,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
+    max_epochs: Annotated[int, typer.Option(help="Training epochs at most.")] = 25,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (the preset has 1e-4).")] = 5e-4,
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
 ) -> None:
     """Train the dis preset on synthetic data; score it and the baseline on a held-out sequence."""
