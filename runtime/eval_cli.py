@@ -10,9 +10,10 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from .baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from .cli_common import make_app, reports_errors
 from .errors import InputError
-from .evaluation import aligned_positions, associate_timestamps, evaluate, format_table
+from .evaluation import EvaluationResult, aligned_positions, associate_timestamps, evaluate, format_table
 from .plotting import require_matplotlib, save_evaluation_plot
 from .poses_io import read_kitti_poses, read_tum_trajectory
 
@@ -71,6 +72,21 @@ def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> t
     return gt_poses[gt_idx], pred_poses[pred_idx]
 
 
+def _fmt(value: float | None, spec: str) -> str:
+    return "null" if value is None else format(value, spec)
+
+
+def baseline_table(rows: dict[str, EvaluationResult]) -> str:
+    """One line per method: the headline metrics side by side."""
+    lines = [f"{'method':<20} {'t_rel_%':>9} {'r_rel_deg/100m':>15} {'ATE_m':>9} {'RPE_m':>9} {'RPE_deg':>9}"]
+    for name, r in rows.items():
+        lines.append(
+            f"{name:<20} {_fmt(r.t_rel_pct, '9.2f'):>9} {_fmt(r.r_rel_deg_per_100m, '15.2f'):>15} "
+            f"{_fmt(r.ate_rmse_m, '9.3f'):>9} {_fmt(r.rpe_trans_m, '9.4f'):>9} {_fmt(r.rpe_rot_deg, '9.4f'):>9}"
+        )
+    return "\n".join(lines)
+
+
 @app.command(help=COMMAND_HELP)
 @reports_errors("vo-eval")
 def vo_eval(
@@ -92,6 +108,15 @@ def vo_eval(
         Path | None, typer.Option("--plot", help="Write a PNG: top-down x-z view and errors per length.")
     ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
+    baselines_from: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--baselines-from",
+            help="KITTI pose file of a training sequence (repeatable): also score zero motion and constant "
+            "velocity (the mean per-frame motion of these files, the best a model blind to its images can "
+            "learn) on the same ground truth, and print the three side by side.",
+        ),
+    ] = None,
 ) -> None:
     """Print the metrics table; optionally write the JSON report and the plot."""
     # Refuse unusable outputs before any work, so a bad path is the only line printed.
@@ -105,6 +130,16 @@ def vo_eval(
     gt_poses, pred_poses = _read_pair(gt, pred, pose_format, t_tol)
     result = evaluate(gt_poses, pred_poses, align=align.value)
     typer.echo(format_table(result))
+    if baselines_from:
+        velocity = mean_motion(read_kitti_poses(path) for path in baselines_from)
+        rows = {
+            "model": result,
+            "constant velocity": evaluate(
+                gt_poses, constant_motion_trajectory(velocity, len(gt_poses)), align=align.value
+            ),
+            "zero motion": evaluate(gt_poses, zero_motion_trajectory(len(gt_poses)), align=align.value),
+        }
+        typer.echo(f"\nagainst baselines (align {align.value}):\n{baseline_table(rows)}")
     if json_out is not None:
         try:
             json_out.write_text(json.dumps(result.to_json_dict(), indent=2) + "\n")
