@@ -1,10 +1,21 @@
 # The README's two commands: `make demo` (set up and run the main job) and `make test`.
-# Both create their own virtual environment from pyproject.toml on first use and reuse it after.
+# Both create their own virtual environment from pyproject.toml on first use and reuse it after;
+# the demo's stages are file targets, so a second run reuses the data, flow cache, model and outputs.
 
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deepvo-installed
+
+DEMO := build/demo
+DATA := $(DEMO)/data
+RUN := $(DEMO)/run
+MODEL := models/default
+OUT := $(DEMO)/out
+TEST_SEQ := 04
+# KITTI 05's map origin and heading, as in the seed tutorial, so the GeoJSON lands on real streets.
+ORIGIN := 49.049526,8.396598
+HEADING := 350
 
 .PHONY: demo test lint clean
 
@@ -16,12 +27,37 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+	DEEPVO_BLOCK_TORCH=1 $(BIN)/python -m pytest -q tests/runtime
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
-demo: $(STAMP)
-	$(BIN)/vo-synth build/demo/data --sequences 00 --frames 60 --video
+# 1. Synthetic KITTI-format data: training 00-02, validation 03, held-out 04 (with a video).
+$(DATA)/.done: $(STAMP)
+	$(BIN)/vo-synth $(DATA) --sequences 00,01,02,03,$(TEST_SEQ) --frames 200 --seed 0 --width 384 --height 128 --video
+	touch $@
+
+# 2. Train the quickstart preset (DIS flow, small head) with a flow cache.
+$(RUN)/best.pt: $(DATA)/.done models/presets/quickstart.json
+	$(BIN)/vo-train --data $(DATA) --preset quickstart --cache-dir $(DEMO)/cache --out $(RUN)
+
+# 3. Export to ONNX and refuse a graph that disagrees with PyTorch.
+$(MODEL)/manifest.json: $(RUN)/best.pt
+	$(BIN)/vo-export $(RUN) --out $(MODEL) --check-parity
+
+# 4. The torch-free runtime on the held-out video.
+$(OUT)/$(TEST_SEQ).kitti.txt: $(MODEL)/manifest.json
+	$(BIN)/vo-run $(DATA)/videos/$(TEST_SEQ).mp4 --model $(MODEL) --out $(OUT)/$(TEST_SEQ) --origin $(ORIGIN) --heading $(HEADING)
+
+# 5. Score it against its ground truth and against the two baselines.
+demo: $(OUT)/$(TEST_SEQ).kitti.txt
+	$(BIN)/vo-eval --gt $(DATA)/poses/$(TEST_SEQ).txt --pred $(OUT)/$(TEST_SEQ).kitti.txt \
+		--baselines-from $(DATA)/poses/00.txt --baselines-from $(DATA)/poses/01.txt --baselines-from $(DATA)/poses/02.txt \
+		--plot $(OUT)/$(TEST_SEQ).png --json $(OUT)/$(TEST_SEQ).eval.json
+	@echo
+	@echo "trajectory: $(OUT)/$(TEST_SEQ).csv  $(OUT)/$(TEST_SEQ).geojson  $(OUT)/$(TEST_SEQ).kitti.txt  $(OUT)/$(TEST_SEQ).tum.txt"
+	@echo "plot:       $(OUT)/$(TEST_SEQ).png   metrics: $(OUT)/$(TEST_SEQ).eval.json"
+	@echo "model:      $(MODEL) (vo-run's default; try: $(BIN)/vo-run VIDEO.mp4)"
 
 clean:
-	rm -rf build
+	rm -rf build $(MODEL)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -188,5 +189,33 @@ def test_console_script_reports_errors_without_traceback(tmp_path, kitti_pair):
         completed.stderr.strip()
         == f"vo-eval: error: {empty}: empty pose file, expected at least one KITTI row"
     )
-    help_text = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60).stdout
+    # A wide terminal keeps rich from wrapping the help's sentences across box-drawn lines.
+    wide = {**os.environ, "COLUMNS": "400"}
+    help_text = subprocess.run(
+        [str(script), "--help"], capture_output=True, text=True, timeout=60, env=wide
+    ).stdout
     assert "sim3" in help_text and "default is none" in " ".join(help_text.split())
+
+
+def test_baselines_from_training_poses_are_printed_beside_the_model(tmp_path):
+    # Ground truth drives straight at 1.5 m/frame; training drove at 1 m/frame; the model is 10% short.
+    gt = relative_to_absolute(np.tile([0, 0, 0, 0, 0, 1.5], (120, 1)))
+    pred = relative_to_absolute(np.tile([0, 0, 0, 0, 0, 1.35], (120, 1)))
+    train = relative_to_absolute(np.tile([0, 0, 0, 0, 0, 1.0], (50, 1)))
+    for name, poses in (("gt", gt), ("pred", pred), ("train", train)):
+        write_kitti_poses(tmp_path / f"{name}.txt", poses)
+    args = ["--gt", str(tmp_path / "gt.txt"), "--pred", str(tmp_path / "pred.txt")]
+    result = CliRunner().invoke(app, [*args, "--baselines-from", str(tmp_path / "train.txt")])
+    assert result.exit_code == 0, result.output
+    rows = {
+        line[:20].strip(): line[20:].split()
+        for line in result.output.split("against baselines")[1].splitlines()[1:]
+    }
+    assert set(rows) == {"method", "model", "constant velocity", "zero motion"}
+    t_rel = {name: float(values[0]) for name, values in rows.items() if name != "method"}
+    # Straight lines: t_rel is the relative speed error, 10%, 33.3% and 100%, times the devkit's
+    # (L + 1.5 m) / L, since a segment ends on the first frame beyond its length L.
+    assert t_rel["model"] == pytest.approx(10.0, rel=0.015)
+    assert t_rel["constant velocity"] == pytest.approx(100 / 3, rel=0.015)
+    assert t_rel["zero motion"] == pytest.approx(100.0, rel=0.015)
+    assert t_rel["model"] < t_rel["constant velocity"] < t_rel["zero motion"]
