@@ -7,12 +7,15 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deepvo-installed
 
-DEMO := build/demo
+DEMO ?= build/demo
 DATA := $(DEMO)/data
 RUN := $(DEMO)/run
-MODEL := models/default
+MODEL ?= models/default
 OUT := $(DEMO)/out
 TEST_SEQ := 04
+FRAMES ?= 200
+# Extra vo-train flags, e.g. TRAIN_FLAGS='--max-epochs 2' for a quick smoke run.
+TRAIN_FLAGS ?=
 # KITTI 05's map origin and heading, as in the seed tutorial, so the GeoJSON lands on real streets.
 ORIGIN := 49.049526,8.396598
 HEADING := 350
@@ -34,12 +37,12 @@ lint: $(STAMP)
 
 # 1. Synthetic KITTI-format data: training 00-02, validation 03, held-out 04 (with a video).
 $(DATA)/.done: $(STAMP)
-	$(BIN)/vo-synth $(DATA) --sequences 00,01,02,03,$(TEST_SEQ) --frames 200 --seed 0 --width 384 --height 128 --video
+	$(BIN)/vo-synth $(DATA) --sequences 00,01,02,03,$(TEST_SEQ) --frames $(FRAMES) --seed 0 --width 384 --height 128 --video
 	touch $@
 
 # 2. Train the quickstart preset (DIS flow, small head) with a flow cache.
 $(RUN)/best.pt: $(DATA)/.done models/presets/quickstart.json
-	$(BIN)/vo-train --data $(DATA) --preset quickstart --cache-dir $(DEMO)/cache --out $(RUN)
+	$(BIN)/vo-train --data $(DATA) --preset quickstart --cache-dir $(DEMO)/cache --out $(RUN) $(TRAIN_FLAGS)
 
 # 3. Export to ONNX and refuse a graph that disagrees with PyTorch.
 $(MODEL)/manifest.json: $(RUN)/best.pt
