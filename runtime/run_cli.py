@@ -53,7 +53,7 @@ OUT_HELP = (
 ORIGIN_HELP = (
     "LAT,LON (WGS84 decimal degrees) of the camera at frame 0: adds lat,lon to the CSV and writes the GeoJSON "
     "(skipped without it). Exact ellipsoidal conversion, no flat-earth approximation. The GeoJSON LineString "
-    f"holds [longitude, latitude] (no altitude) for up to {MAX_GEOJSON_VERTICES} frames, then every 2nd, 4th, ... "
+    f"holds \\[longitude, latitude] (no altitude) for up to {MAX_GEOJSON_VERTICES} frames, then every 2nd, 4th, ... "
     "frame."
 )
 HEADING_HELP = (
