@@ -1,0 +1,233 @@
+"""What the benches share: the machine they ran on, medians, a freshly exported model and the JSON report.
+
+Not a bench itself; the bench scripts import it from their own folder (``python bench/NAME.py``
+puts ``bench/`` first on the module path).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from deepvo.runtime.config import ModelConfig
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+KITTI_CLIP = SHARED_DATA / "kitti_clip"
+
+
+# The vector and matrix extensions the conv and LSTM kernels can use.
+CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "hypervisor")
+
+
+def _cpuinfo_field(name: str) -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == name:
+                return value.strip()
+    except OSError:
+        pass
+    return None
+
+
+def cpu_model() -> str:
+    return _cpuinfo_field("model name") or platform.processor() or platform.machine()
+
+
+def cpu_flags() -> list[str]:
+    flags = set((_cpuinfo_field("flags") or "").split())
+    return [f for f in CPU_FLAGS if f in flags]
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def machine() -> dict[str, Any]:
+    """The CPU, core count, memory, GPU and library versions a result depends on."""
+    import cv2
+    import onnxruntime
+
+    info: dict[str, Any] = {
+        "cpu": cpu_model(),
+        "cpu_flags": cpu_flags(),
+        "nproc": len(os.sched_getaffinity(0)),
+        "cpu_count": os.cpu_count(),
+        "memory_gib": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "versions": {
+            "numpy": _version("numpy"),
+            "opencv": cv2.__version__,
+            "onnxruntime": onnxruntime.__version__,
+            "torch": _version("torch"),
+            "torchvision": _version("torchvision"),
+        },
+        "onnxruntime_providers": onnxruntime.get_available_providers(),
+        "opencv_threads": cv2.getNumThreads(),
+    }
+    if "torch" in sys.modules:
+        torch = sys.modules["torch"]
+        info["torch_threads"] = torch.get_num_threads()
+        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    return info
+
+
+def command_line() -> str:
+    return shlex.join(["python", *sys.argv])
+
+
+def machine_load() -> dict[str, Any]:
+    """Load averages (1, 5, 15 min) and the kernel's CPU pressure: other work on the machine skews timings.
+
+    ``cpu_pressure_pct`` is the share of the last 10 and 60 s in which some runnable task waited
+    for a CPU (``/proc/pressure/cpu``); near 100 the benches shared the cores with other work.
+    """
+    load: dict[str, Any] = {"loadavg": [round(x, 2) for x in os.getloadavg()]}
+    try:
+        some = Path("/proc/pressure/cpu").read_text().splitlines()[0].split()
+        fields = dict(item.split("=") for item in some[1:])
+        load["cpu_pressure_pct"] = {"avg10": float(fields["avg10"]), "avg60": float(fields["avg60"])}
+    except (OSError, IndexError, KeyError, ValueError):
+        pass
+    return load
+
+
+def median(values: list[float]) -> float:
+    return float(statistics.median(values)) if values else float("nan")
+
+
+def describe(values: list[float]) -> dict[str, Any]:
+    """Median, spread and the raw samples of a timing, so a reader can judge its noise."""
+    return {
+        "median": median(values),
+        "min": min(values) if values else None,
+        "max": max(values) if values else None,
+        "n": len(values),
+        "samples": [round(v, 6) for v in values],
+    }
+
+
+def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chunk_frames: int = 5):
+    """A seeded random DeepVO saved as a checkpoint in ``folder`` and exported to ``folder/export``.
+
+    Returns (the checkpoint as loaded back, the export folder): the PyTorch side and the runtime
+    side of a comparison then come from the same file. Timings do not depend on weight values, so
+    random RAFT weights ('none') stand in for the pretrained ones that cannot be downloaded here.
+    """
+    import torch
+
+    from deepvo.export.exporter import export_model
+    from deepvo.training.checkpoint import load_checkpoint, save_checkpoint
+    from deepvo.training.config import TrainConfig
+    from deepvo.training.model import DeepVO
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    model = DeepVO(config=config)
+    path = save_checkpoint(
+        folder / "model.pt", model=model, train_config=TrainConfig(chunk_frames=chunk_frames), epoch=0
+    )
+    checkpoint = load_checkpoint(path)
+    export_dir = folder / "export"
+    shutil.rmtree(export_dir, ignore_errors=True)
+    export_dir.mkdir()
+    export_model(
+        checkpoint.model,
+        export_dir,
+        camera=checkpoint.camera,
+        state_reset_period=checkpoint.state_reset_period,
+        source={"checkpoint": str(path), "bench": "random weights"},
+    )
+    return checkpoint, export_dir
+
+
+# The venv's console script beside this interpreter: the installed CLI, exactly as users run it.
+VO_RUN = Path(sys.executable).with_name("vo-run")
+_SUMMARY = re.compile(r"vo-run: (\d+) frames in ([\d.]+) s \(([\d.]+) fps\)")
+_STAGE = re.compile(r"(\w+) ([\d.]+) ms")
+
+
+@dataclass
+class VoRun:
+    """One ``vo-run`` process: its exit code, stderr, peak RSS and the speed it reported."""
+
+    argv: list[str]
+    returncode: int
+    stderr: str
+    wall_s: float
+    peak_rss_kib: int  # VmHWM, the high-water mark of the process's own memory since its exec
+    rss_samples_kib: list[tuple[float, int]] = field(default_factory=list)  # (seconds since start, VmRSS)
+    frames: int | None = None
+    fps: float | None = None
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _memory_kib(pid: int) -> dict[str, int]:
+    """VmRSS and VmHWM of a running process; empty once it has exited."""
+    values = {}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                values[key] = int(rest.split()[0])
+    except (OSError, ValueError, IndexError):
+        return {}
+    return values
+
+
+def run_vo(args: list[str], *, sample_s: float = 0.05) -> VoRun:
+    """Run the real ``vo-run`` CLI with ``args``, sampling its resident memory while it runs.
+
+    The peak is the last VmHWM read before the process exits (at most ``sample_s`` early), not the
+    kernel's ``ru_maxrss``: a child forked from this process counts the parent's memory (torch and a
+    model loaded) in ``ru_maxrss``, since exec keeps the high-water mark of the memory it replaces.
+    """
+    argv = [str(VO_RUN), *args]
+    samples: list[tuple[float, int]] = []
+    peak = 0
+    with tempfile.TemporaryFile(mode="w+") as err:
+        start = time.perf_counter()
+        process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        while process.poll() is None:
+            memory = _memory_kib(process.pid)
+            if memory:
+                samples.append((time.perf_counter() - start, memory["VmRSS"]))
+                peak = max(peak, memory["VmHWM"])
+            time.sleep(sample_s)
+        wall_s = time.perf_counter() - start
+        err.seek(0)
+        stderr = err.read()
+    run = VoRun(argv, process.returncode, stderr, wall_s, peak, samples)
+    summary = _SUMMARY.search(stderr)
+    if summary:
+        run.frames, run.fps = int(summary.group(1)), float(summary.group(3))
+    for line in stderr.splitlines():
+        if "latency per frame:" in line:
+            run.stage_ms = {m.group(1): float(m.group(2)) for m in _STAGE.finditer(line.split(":", 2)[2])}
+    if run.returncode != 0 or run.fps is None:
+        raise RuntimeError(f"{shlex.join(argv)} failed (exit {run.returncode}):\n{stderr}")
+    return run
+
+
+def write_report(out: Path, report: dict[str, Any]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out}")

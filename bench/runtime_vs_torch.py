@@ -1,0 +1,249 @@
+"""Runtime (onnxruntime) against PyTorch eager: step rate and per-stage latency at 640x192, side by side.
+
+For each front-end a seeded random model is built with its preset's head (raft_small: ``edge``,
+6 iterations, hidden 256; raft_large: ``seed``, 12 iterations, hidden 1000; DIS: ``dis``, medium,
+hidden 128), all at 640x192. It is saved with ``save_checkpoint``, loaded back and exported with
+``export_model`` (under ``--workdir``: the seed head's weights alone are ~570 MB), and both sides
+step the same preprocessed frames of a synthetic 1241x376 drive: the runtime's
+``VisualOdometer.step`` and the PyTorch model (flow, then one head step with the LSTM state carried
+and reset with the same period, ``torch.no_grad``, eval mode). The sides alternate pair by pair,
+the order flipping every pair, after a few warm-up pairs; medians are quoted. Both use the same
+number of threads (``torch.set_num_threads``, ``VisualOdometer(threads=)``, OpenCV's for DIS).
+The pretrained RAFT weights cannot be downloaded here; timing does not depend on weight values.
+CUDA is measured too when both torch and onnxruntime see a GPU.
+
+    python bench/runtime_vs_torch.py --out bench/results/runtime_vs_torch.json
+"""
+
+from __future__ import annotations
+
+import gc
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+import torch
+import typer
+from common import command_line, describe, export_random_model, machine, machine_load, median, write_report
+
+from deepvo.runtime.cli_common import make_app, reports_errors
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.kitti import open_sequence
+from deepvo.runtime.preprocess import preprocess_frame
+from deepvo.runtime.session import VisualOdometer
+from deepvo.runtime.sources import read_image
+from deepvo.runtime.synth import generate_dataset
+from deepvo.training.config import build_model_config, load_preset
+
+app = make_app(__doc__)
+DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-runtime"
+PRESETS = {"raft_small": "edge", "raft_large": "seed", "dis": "dis"}
+DEFAULT_PAIRS = "raft_small=10,raft_large=6,dis=40"
+STAGES = ("total", "flow", "head")
+
+
+def parse_pairs(text: str) -> dict[str, int]:
+    """'raft_small=10,dis=40' -> {'raft_small': 10, 'dis': 40}."""
+    pairs = {}
+    for item in text.split(","):
+        name, _, count = item.partition("=")
+        if name.strip() not in PRESETS or not count.strip().isdigit() or int(count) < 1:
+            raise InputError(
+                f"bad --pairs item {item!r}; expected BACKEND=N with BACKEND in {', '.join(PRESETS)}"
+            )
+        pairs[name.strip()] = int(count)
+    return pairs
+
+
+def devices() -> list[str]:
+    """CPU always; CUDA where both torch and this onnxruntime build have it."""
+    cuda = torch.cuda.is_available() and "CUDAExecutionProvider" in ort.get_available_providers()
+    return ["cpu", "cuda"] if cuda else ["cpu"]
+
+
+def bench_frames(workdir: Path, *, count: int, width: int, height: int) -> list[np.ndarray]:
+    """``count`` consecutive frames of a synthetic KITTI-size drive, preprocessed to (3, H, W)."""
+    data = workdir / "frames"
+    if not (data / "sequences" / "00").is_dir() or len(open_sequence(data, "00").image_paths) < count:
+        generate_dataset(data, sequences=["00"], frames=count, seed=0)
+    paths = open_sequence(data, "00").image_paths[:count]
+    return [preprocess_frame(read_image(p), width=width, height=height) for p in paths]
+
+
+class TorchStepper:
+    """The PyTorch model stepped like the runtime: flow of (previous, current), one head step, state reset."""
+
+    def __init__(self, *, model, device: str, reset_period: int) -> None:
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.reset_period = reset_period
+        self.state = None
+        self.steps_since_reset = 0
+        self.prev: torch.Tensor | None = None
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def prime(self, frame_chw: np.ndarray) -> None:
+        self.prev = torch.from_numpy(frame_chw)[None]
+
+    @torch.no_grad()
+    def step(self, frame_chw: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        """-> (6,) motion and the seconds of flow and head (host-to-device copies counted in flow)."""
+        start = time.perf_counter()
+        curr = torch.from_numpy(frame_chw)[None]  # (1, 3, H, W)
+        flow = self.model.flow(self.prev.to(self.device), curr.to(self.device))  # (1, 2, H, W)
+        self.prev = curr
+        self._sync()
+        flow_done = time.perf_counter()
+        if self.reset_period and self.steps_since_reset >= self.reset_period:
+            self.state, self.steps_since_reset = None, 0
+        angles, translations, self.state = self.model.head(flow[:, None], self.state)  # (1, 1, 3) each
+        motion = torch.cat([angles[0, 0], translations[0, 0]]).double().cpu().numpy()
+        self.steps_since_reset += 1
+        done = time.perf_counter()
+        return motion, {"flow": flow_done - start, "head": done - flow_done, "total": done - start}
+
+
+def compare(
+    *,
+    checkpoint,
+    export_dir: Path,
+    frames: list[np.ndarray],
+    device: str,
+    threads: int,
+    warmup: int,
+    pause_s: float,
+) -> dict:
+    """Step both sides over ``frames``, alternating pair by pair; the first ``warmup`` pairs are not kept."""
+    odometer = VisualOdometer(model_dir=export_dir, provider=device, threads=threads)
+    stepper = TorchStepper(model=checkpoint.model, device=device, reset_period=checkpoint.state_reset_period)
+    odometer.prime(frames[0])
+    stepper.prime(frames[0])
+    times = {side: {s: [] for s in STAGES} for side in ("onnxruntime", "torch")}
+    motion_diff = 0.0
+    for i, frame in enumerate(frames[1:]):
+
+        def run_ort(frame=frame) -> tuple[np.ndarray, dict[str, float]]:
+            start = time.perf_counter()
+            motion, _ = odometer.step(frame)
+            return motion, {**odometer.last_step_s, "total": time.perf_counter() - start}
+
+        sides = [("onnxruntime", run_ort), ("torch", lambda frame=frame: stepper.step(frame))]
+        results = {}
+        for side, run in sides if i % 2 == 0 else sides[::-1]:
+            # Idle worker threads spin for a while before they sleep; on two cores they would slow the other side.
+            time.sleep(pause_s)
+            results[side] = run()
+        motion_diff = max(motion_diff, float(np.abs(results["onnxruntime"][0] - results["torch"][0]).max()))
+        if i >= warmup:
+            for side, (_, seconds) in results.items():
+                for stage in STAGES:
+                    times[side][stage].append(seconds[stage])
+    entry = {
+        "providers": odometer.providers,
+        "pairs": len(frames) - 1 - warmup,
+        "warmup_pairs": warmup,
+        "max_abs_motion_difference": motion_diff,
+    }
+    for side, stages in times.items():
+        entry[side] = {f"{stage}_s": describe(values) for stage, values in stages.items()}
+        entry[side]["fps"] = 1.0 / median(stages["total"])
+    entry["ratio_ort_over_torch"] = {
+        "fps": entry["onnxruntime"]["fps"] / entry["torch"]["fps"],
+        # Speed-ups per stage: PyTorch's median time over the runtime's.
+        **{s: median(times["torch"][s]) / median(times["onnxruntime"][s]) for s in ("flow", "head")},
+    }
+    return entry
+
+
+@app.command()
+@reports_errors("bench/runtime_vs_torch.py")
+def command(
+    out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    workdir: Annotated[
+        Path, typer.Option(help="Checkpoints, exports (~600 MB for raft_large) and frames; never the repo.")
+    ] = DEFAULT_WORKDIR,
+    backends: Annotated[str, typer.Option(help="Front-ends to compare.")] = "raft_small,raft_large,dis",
+    pairs: Annotated[str, typer.Option(help="Timed frame pairs per front-end.")] = DEFAULT_PAIRS,
+    warmup: Annotated[int, typer.Option(help="Untimed pairs first, per side.")] = 2,
+    threads: Annotated[int, typer.Option(help="Threads for both sides.")] = 2,
+    pause_ms: Annotated[float, typer.Option(help="Untimed pause before each side's step.")] = 20.0,
+    width: Annotated[int, typer.Option(help="Model width.")] = 640,
+    height: Annotated[int, typer.Option(help="Model height.")] = 192,
+) -> None:
+    """Export each front-end's model and time the runtime against PyTorch on the same frames."""
+    load_start = machine_load()
+    started = time.perf_counter()
+    names = [b.strip() for b in backends.split(",") if b.strip()]
+    counts = parse_pairs(pairs)
+    unknown = [n for n in names if n not in PRESETS]
+    if unknown:
+        raise InputError(f"unknown backends {unknown}; expected some of {', '.join(PRESETS)}")
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    frames = bench_frames(
+        workdir, count=max(counts[n] for n in names) + warmup + 1, width=width, height=height
+    )
+
+    results = {}
+    for name in names:
+        base = load_preset(PRESETS[name])["model"]
+        config = build_model_config(base, {"width": width, "height": height, "weights": "none"})
+        export_start = time.perf_counter()
+        checkpoint, export_dir = export_random_model(config, workdir / name)
+        export_s = time.perf_counter() - export_start
+        for device in devices():
+            key = f"{name}/{device}"
+            print(f"{key}: {counts[name]} pairs ...", flush=True)
+            results[key] = {
+                "backend": name,
+                "device": device,
+                "preset_head": PRESETS[name],
+                "model": config.to_dict(),
+                "export_s": export_s,
+                **compare(
+                    checkpoint=checkpoint,
+                    export_dir=export_dir,
+                    frames=frames[: counts[name] + warmup + 1],
+                    device=device,
+                    threads=threads,
+                    warmup=warmup,
+                    pause_s=pause_ms / 1000.0,
+                ),
+            }
+        del checkpoint
+        gc.collect()
+
+    report = {
+        "bench": "runtime_vs_torch",
+        "command": command_line(),
+        "machine": machine(),
+        "load": {"start": load_start, "end": machine_load()},
+        "threads": threads,
+        "resolution": [width, height],
+        "frames": "synthetic drive (deepvo.runtime.synth, seed 0, sequence 00), 1241x376, preprocessed once",
+        "seconds": time.perf_counter() - started,
+        "results": results,
+    }
+    write_report(out, report)
+    print(
+        f"{'backend/device':18s} {'ORT fps':>8s} {'torch fps':>9s} {'ratio':>6s}  "
+        f"{'flow ms ORT/torch':>18s}  {'head ms ORT/torch':>18s}"
+    )
+    for key, r in results.items():
+        ort_s, torch_s = r["onnxruntime"], r["torch"]
+        print(
+            f"{key:18s} {ort_s['fps']:8.2f} {torch_s['fps']:9.2f} {r['ratio_ort_over_torch']['fps']:6.2f}  "
+            f"{1000 * ort_s['flow_s']['median']:8.1f}/{1000 * torch_s['flow_s']['median']:<9.1f}  "
+            f"{1000 * ort_s['head_s']['median']:8.1f}/{1000 * torch_s['head_s']['median']:<9.1f}"
+        )
+
+
+if __name__ == "__main__":
+    app()
