@@ -1,155 +1,321 @@
-"""Accuracy bench: a ``dis``-preset DeepVO trained on synthetic sequences against a constant-velocity baseline.
+"""Accuracy bench: trained DeepVO presets against constant velocity and zero motion on held-out sequences.
 
-Generates synthetic KITTI-format sequences (deepvo.runtime.synth), trains the ``dis`` preset on some
-of them with the ordinary training loop (validating on another), then predicts a held-out sequence
-the way the runtime does (deepvo.training.predict with the checkpoint's state reset period) and
-scores it against the ground truth. The baseline predicts the mean training motion at every step:
-a car cruising at its average speed and turn rate. The defaults (three training sequences of 160
-frames, Adam at 5e-4 instead of the preset's 1e-4 so that a short CPU run converges, at most 25
-epochs) take about 15 minutes on two CPU cores. Writes a JSON report::
+Generates synthetic KITTI-format sequences (deepvo.runtime.synth) at 384x128, trains each preset with
+the ordinary training loop (its own settings, on the bench's synthetic split: train 00-02, validate
+03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
+(../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
+checkpoint's state reset period, frames through the runtime's preprocessing. Each prediction and the
+two baselines of deepvo.runtime.baselines (constant velocity: the mean motion of the synthetic
+training sequences; zero motion) are scored with deepvo.runtime.evaluation, unaligned and sim3-aligned.
+
+The run keeps to a wall-clock budget: each preset trains one epoch, then as many more (up to its own
+max_epochs) as its measured epoch time leaves room for, resuming from its last.pt, which trains exactly
+what one uninterrupted run would. A preset that no longer fits is skipped, and the report says so.
+The first epoch's time is the whole estimate, so a machine that gets busier later overruns the budget.
+Writes a JSON report and prints one markdown table per test sequence::
 
     python bench/accuracy.py --out bench/results/accuracy.json
 """
 
 from __future__ import annotations
 
-import json
-import platform
+import math
+import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-import torch
 import typer
+from common import KITTI_CLIP, command_line, machine, machine_load, write_report
 
+from deepvo.runtime.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.evaluation import evaluate
-from deepvo.runtime.geometry import path_length, relative_to_absolute
+from deepvo.runtime.config import ModelConfig
+from deepvo.runtime.evaluation import evaluate, relative_to_first
+from deepvo.runtime.geometry import absolute_to_relative, path_length, relative_to_absolute
+from deepvo.runtime.kitti import KittiSequence, is_sequence_dir, open_sequence
 from deepvo.runtime.synth import generate_dataset
-from deepvo.training.checkpoint import load_checkpoint
-from deepvo.training.config import build_model_config, build_train_config, load_preset
-from deepvo.training.data import open_sequences, read_frame
+from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
+from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
+from deepvo.training.data import read_frame
 from deepvo.training.predict import endpoint_drift_pct, predict_motions
 from deepvo.training.train import train
 
 app = make_app(__doc__)
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-accuracy"
+KITTI_CLIP_SEQUENCE = "06"
+KITTI_CLIP_KEY = "kitti_06"
+ALIGNS = ("none", "sim3")
+# Seconds kept back from a preset's training for predicting and scoring its test sequences.
+EVAL_RESERVE_S = 60.0
+METHODS = ("deepvo", "constant_velocity", "zero_motion")
 
 
 def _names(value: str) -> list[str]:
     return [s.strip() for s in value.split(",") if s.strip()]
 
 
-def score(motions_6: np.ndarray, gt_motions_6: np.ndarray, gt_poses_world_cam: np.ndarray) -> dict:
-    """Per-step errors of (N-1, 6) motions and the errors of the trajectory they integrate to."""
-    poses = relative_to_absolute(motions_6, gt_poses_world_cam[0])  # (N, 4, 4)
-    result = evaluate(gt_poses_world_cam, poses, align="none")
-    error = motions_6 - gt_motions_6  # (N-1, 6)
-    return {
-        "loss": float(100 * np.mean(error[:, :3] ** 2) + np.mean(error[:, 3:] ** 2)),
+def score(gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray) -> dict[str, Any]:
+    """Per-frame motion errors and the trajectory metrics, unaligned and sim3, of two (N, 4, 4) trajectories."""
+    error = absolute_to_relative(pred_poses_world_cam) - absolute_to_relative(gt_poses_world_cam)  # (N-1, 6)
+    report: dict[str, Any] = {
+        "loss": float(
+            TrainConfig.angle_weight * np.mean(error[:, :3] ** 2)
+            + TrainConfig.translation_weight * np.mean(error[:, 3:] ** 2)
+        ),
         "rot_rmse_deg_per_frame": float(np.degrees(np.sqrt(np.mean(error[:, :3] ** 2)))),
         "trans_rmse_m_per_frame": float(np.sqrt(np.mean(error[:, 3:] ** 2))),
-        "endpoint_drift_pct": endpoint_drift_pct(gt_poses_world_cam, poses),
-        "ate_rmse_m": result.ate_rmse_m,
-        "t_rel_pct": result.t_rel_pct,
-        "r_rel_deg_per_100m": result.r_rel_deg_per_100m,
+        "endpoint_drift_pct": endpoint_drift_pct(
+            relative_to_first(gt_poses_world_cam), relative_to_first(pred_poses_world_cam)
+        ),
     }
+    for align in ALIGNS:
+        result = evaluate(gt_poses_world_cam, pred_poses_world_cam, align=align)
+        report[f"align_{align}"] = {**result.to_json_dict(), "null_reasons": result.reasons}
+    return report
+
+
+def baseline_trajectories(velocity_6: np.ndarray, frames: int) -> dict[str, np.ndarray]:
+    return {
+        "constant_velocity": constant_motion_trajectory(velocity_6, frames),
+        "zero_motion": zero_motion_trajectory(frames),
+    }
+
+
+def sequence_info(seq: KittiSequence, *, source: str) -> dict[str, Any]:
+    length_m = float(path_length(seq.poses_world_cam[:, :3, 3])[-1])
+    return {
+        "source": source,
+        "frames": len(seq),
+        "length_m": length_m,
+        "images": str(seq.image_paths[0].parent),
+    }
+
+
+def train_within_budget(
+    model_config: ModelConfig, train_config: TrainConfig, *, run_dir: Path, deadline: float
+) -> tuple[Checkpoint, dict[str, Any]]:
+    """Train one epoch, then as many of the preset's max_epochs as the measured epoch time fits in."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+    started = time.perf_counter()
+    first = train(
+        model_config, build_train_config(train_config.to_dict(), {"max_epochs": 1}), out_dir=run_dir
+    )
+    first_s = time.perf_counter() - started
+    epoch_s = float(first.history[0]["seconds"])
+    fits = 1 + max(0, math.floor((deadline - EVAL_RESERVE_S - time.perf_counter()) / epoch_s))
+    cap = min(train_config.max_epochs, fits)
+    result = first
+    if cap > 1:
+        resumed = build_train_config(train_config.to_dict(), {"max_epochs": cap})
+        result = train(
+            model_config, resumed, out_dir=run_dir, resume_from=load_checkpoint(run_dir / LAST_FILE)
+        )
+    best = load_checkpoint(run_dir / BEST_FILE)
+    return best, {
+        "preset_max_epochs": train_config.max_epochs,
+        "epoch_cap": cap,
+        "budget_limited": cap < train_config.max_epochs,
+        "epochs_run": result.epochs,
+        "stopped_early": result.stopped_early,
+        "best_epoch": best.epoch,
+        "best_val_loss": result.best_val_loss,
+        "first_epoch_s": epoch_s,
+        "first_call_s_with_flow_cache": first_s,
+        "history": result.history,
+    }
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "null" if value is None else format(value, spec)
+
+
+TABLE_COLUMNS = (
+    ("t_rel % (none)", lambda m: m["align_none"]["t_rel_pct"], ".2f"),
+    ("t_rel % (sim3)", lambda m: m["align_sim3"]["t_rel_pct"], ".2f"),
+    ("r_rel deg/100m", lambda m: m["align_none"]["r_rel_deg_per_100m"], ".2f"),
+    ("ATE m (none)", lambda m: m["align_none"]["ate_rmse_m"], ".2f"),
+    ("ATE m (sim3)", lambda m: m["align_sim3"]["ate_rmse_m"], ".2f"),
+    ("sim3 scale", lambda m: m["align_sim3"]["scale"], ".3f"),
+    ("RPE m/frame", lambda m: m["align_none"]["rpe_trans_m"], ".4f"),
+    ("RPE deg/frame", lambda m: m["align_none"]["rpe_rot_deg"], ".4f"),
+    ("drift %", lambda m: m["endpoint_drift_pct"], ".1f"),
+    ("loss", lambda m: m["loss"], ".4f"),
+    ("rot rmse deg/frame", lambda m: m["rot_rmse_deg_per_frame"], ".3f"),
+    ("trans rmse m/frame", lambda m: m["trans_rmse_m_per_frame"], ".4f"),
+)
+
+
+def markdown_table(name: str, info: dict[str, Any], rows: dict[str, dict[str, Any]]) -> str:
+    """Methods as rows, metrics as columns; below the table, each reason for a null and where it applies."""
+    lines = [
+        f"### {name} ({info['source']}, {info['frames']} frames, {info['length_m']:.1f} m)",
+        "",
+        "| method | " + " | ".join(c[0] for c in TABLE_COLUMNS) + " |",
+        "|---|" + "---:|" * len(TABLE_COLUMNS),
+    ]
+    where: dict[str, dict[str, list[str]]] = {}  # reason -> {"metrics": [...], "methods": [...]}
+    for method, metrics in rows.items():
+        cells = [_fmt(get(metrics), spec) for _, get, spec in TABLE_COLUMNS]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        for align in ALIGNS:
+            for key, reason in metrics[f"align_{align}"]["null_reasons"].items():
+                if key == "per_length":
+                    continue
+                entry = where.setdefault(reason, {"metrics": [], "methods": []})
+                for group, value in (("metrics", f"{key} ({align})"), ("methods", method)):
+                    if value not in entry[group]:
+                        entry[group].append(value)
+    lines.append("")
+    for reason, entry in where.items():
+        lines.append(f"- null {', '.join(entry['metrics'])} for {', '.join(entry['methods'])}: {reason}")
+    return "\n".join(lines)
 
 
 @app.command()
 @reports_errors("bench/accuracy.py")
 def command(
     out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    presets: Annotated[
+        str, typer.Option(help="Presets to train, in order; a later one runs only if the budget allows.")
+    ] = "quickstart,dis",
+    budget_min: Annotated[
+        float, typer.Option(help="Wall-clock budget of the whole run in minutes; caps the training epochs.")
+    ] = 20.0,
     workdir: Annotated[
-        Path, typer.Option(help="Synthetic data, flow cache and run folder.")
+        Path, typer.Option(help="Synthetic data, flow cache and run folders.")
     ] = DEFAULT_WORKDIR,
-    train_seqs: Annotated[str, typer.Option(help="Training sequences.")] = "00,01,02",
-    val_seqs: Annotated[str, typer.Option(help="Validation sequence(s).")] = "03",
-    test_seq: Annotated[str, typer.Option(help="Held-out test sequence.")] = "04",
-    frames: Annotated[int, typer.Option(help="Frames per synthetic sequence.")] = 160,
-    width: Annotated[int, typer.Option(help="Image and model width.")] = 384,
-    height: Annotated[int, typer.Option(help="Image and model height.")] = 128,
-    max_epochs: Annotated[int, typer.Option(help="Training epochs at most.")] = 25,
-    lr: Annotated[float, typer.Option(help="Adam learning rate (the preset has 1e-4).")] = 5e-4,
+    train_seqs: Annotated[str, typer.Option(help="Synthetic training sequences.")] = "00,01,02",
+    val_seqs: Annotated[str, typer.Option(help="Synthetic validation sequence(s).")] = "03",
+    test_seqs: Annotated[str, typer.Option(help="Held-out synthetic test sequences.")] = "04,05",
+    frames: Annotated[int, typer.Option(help="Frames per synthetic sequence.")] = 200,
+    width: Annotated[int, typer.Option(help="Synthetic image width (each model resizes).")] = 384,
+    height: Annotated[int, typer.Option(help="Synthetic image height.")] = 128,
+    lr: Annotated[
+        float | None, typer.Option(help="Adam learning rate for every preset (default: each preset's).")
+    ] = None,
+    kitti_clip: Annotated[
+        Path, typer.Option(help="KITTI layout folder with sequence 06; skipped when absent.")
+    ] = KITTI_CLIP,
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
 ) -> None:
-    """Train the dis preset on synthetic data; score it and the baseline on a held-out sequence."""
-    data = workdir / "data"
-    names = _names(train_seqs) + _names(val_seqs) + [test_seq]
+    """Train the presets on synthetic data; score them and the baselines on held-out sequences."""
     started = time.perf_counter()
+    deadline = started + 60.0 * budget_min
+    load_start = machine_load()
+    preset_names = _names(presets)
+    sections = {name: load_preset(name) for name in preset_names}  # a bad name fails before any work
+    seconds: dict[str, Any] = {}
+
+    # Data: one folder per size, length and seed, so an earlier run's data is reused only when identical.
+    data = workdir / f"data-{width}x{height}-{frames}f-seed{seed}"
+    split = {"train": _names(train_seqs), "val": _names(val_seqs), "test": _names(test_seqs)}
+    names = split["train"] + split["val"] + split["test"]
     missing = [n for n in names if not (data / "sequences" / n).is_dir()]
     if missing:
         generate_dataset(data, sequences=missing, frames=frames, seed=seed, width=width, height=height)
-    generate_s = time.perf_counter() - started
+    seconds["generate"] = time.perf_counter() - started
 
-    sections = load_preset("dis")
-    model_config = build_model_config(sections["model"], {"width": width, "height": height})
-    train_config = build_train_config(
-        sections["train"],
-        {
+    velocity = mean_motion(open_sequence(data, n).poses_world_cam for n in split["train"])
+    tests = {n: (open_sequence(data, n), "synthetic") for n in split["test"]}
+    clip_note: dict[str, Any] = {"path": str(kitti_clip)}
+    if is_sequence_dir(kitti_clip / "sequences" / KITTI_CLIP_SEQUENCE):
+        tests[KITTI_CLIP_KEY] = (open_sequence(kitti_clip, KITTI_CLIP_SEQUENCE), "real KITTI")
+        clip_note["present"] = True
+    else:
+        clip_note.update(present=False, reason=f"no KITTI sequence {KITTI_CLIP_SEQUENCE} at {kitti_clip}")
+    infos = {n: sequence_info(seq, source=source) for n, (seq, source) in tests.items()}
+    gt = {n: seq.poses_world_cam for n, (seq, _) in tests.items()}
+    baselines = {
+        n: {m: score(gt[n], poses) for m, poses in baseline_trajectories(velocity, len(gt[n])).items()}
+        for n in tests
+    }
+
+    results: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
+    for name in preset_names:
+        left_s = deadline - time.perf_counter()
+        # The first preset always runs, so every report holds at least one trained model.
+        if results and left_s < 2 * EVAL_RESERVE_S:
+            skipped[name] = f"{max(left_s, 0):.0f} s of the {budget_min:g} min budget left"
+            continue
+        model_config = build_model_config(sections[name]["model"], {})
+        overrides = {
             "data": str(data),
-            "train_seqs": tuple(_names(train_seqs)),
-            "val_seqs": tuple(_names(val_seqs)),
-            "max_epochs": max_epochs,
-            "lr": lr,
+            "train_seqs": tuple(split["train"]),
+            "val_seqs": tuple(split["val"]),
             "seed": seed,
+            # Cached flow is read in the main process: worker processes only compete for the two cores.
             "workers": 0,
             "cache_dir": str(workdir / "cache"),
-        },
-    )
-    run_dir = workdir / "run"
-    started = time.perf_counter()
-    result = train(model_config, train_config, out_dir=run_dir)
-    train_s = time.perf_counter() - started
-
-    checkpoint = load_checkpoint(run_dir / "best.pt")
-    (test,) = open_sequences(data, [test_seq], camera=0, chunk_frames=2)
-    frames_chw = (read_frame(p, width=width, height=height) for p in test.image_paths)
-    started = time.perf_counter()
-    predicted = predict_motions(
-        checkpoint.model, frames_chw, state_reset_period=checkpoint.state_reset_period
-    )
-    predict_s = time.perf_counter() - started
-    train_sequences = open_sequences(data, _names(train_seqs), camera=0, chunk_frames=2)
-    mean_motion = np.concatenate([s.motions_6 for s in train_sequences]).astype(np.float64).mean(axis=0)
-    constant = np.tile(mean_motion, (len(test.motions_6), 1))  # (N-1, 6)
-
-    gt_length_m = float(path_length(test.poses_world_cam[:, :3, 3])[-1])
-    report = {
-        "bench": "accuracy",
-        "setup": {
-            "preset": "dis",
+        }
+        if lr is not None:
+            overrides["lr"] = lr
+        train_config = build_train_config(sections[name]["train"], overrides)
+        stage = time.perf_counter()
+        checkpoint, training = train_within_budget(
+            model_config, train_config, run_dir=workdir / "runs" / name, deadline=deadline
+        )
+        seconds[f"{name}/train"] = time.perf_counter() - stage
+        per_seq = {}
+        for seq_name, (seq, _) in tests.items():
+            stage = time.perf_counter()
+            frames_chw = (
+                read_frame(p, width=model_config.width, height=model_config.height) for p in seq.image_paths
+            )
+            motions = predict_motions(
+                checkpoint.model, frames_chw, state_reset_period=checkpoint.state_reset_period
+            )  # (N-1, 6)
+            seconds[f"{name}/predict/{seq_name}"] = time.perf_counter() - stage
+            per_seq[seq_name] = {
+                "deepvo": score(gt[seq_name], relative_to_absolute(motions)),
+                **baselines[seq_name],
+            }
+        results[name] = {
             "model": model_config.to_dict(),
             "train": train_config.to_dict(),
-            "test_seq": test_seq,
-            "frames_per_sequence": frames,
-            "test_length_m": gt_length_m,
-            "epochs_run": result.epochs,
-            "best_epoch": checkpoint.epoch,
-            "best_val_loss": result.best_val_loss,
+            "training": training,
+            "sequences": per_seq,
+        }
+
+    tables = []
+    for seq_name, info in infos.items():
+        rows = {f"deepvo ({p})": results[p]["sequences"][seq_name]["deepvo"] for p in results}
+        rows.update({m.replace("_", " "): baselines[seq_name][m] for m in METHODS[1:]})
+        tables.append(markdown_table(seq_name, info, rows))
+    seconds["total"] = time.perf_counter() - started
+    report = {
+        "bench": "accuracy",
+        "command": command_line(),
+        "setup": {
+            "presets_requested": preset_names,
+            "presets_run": list(results),
+            "presets_skipped": skipped,
+            "budget_min": budget_min,
+            "lr_override": lr,
+            "data": {"path": str(data), "width": width, "height": height, "frames": frames, "seed": seed},
+            "split": split,
+            "test_sequences": infos,
+            "kitti_clip": clip_note,
+            "constant_velocity_6": velocity.tolist(),
+            "methods": {
+                "deepvo": "the preset's best.pt, predicted with its state reset period",
+                "constant_velocity": f"the mean per-frame motion of training sequences {', '.join(split['train'])}",
+                "zero_motion": "identity poses: a camera that never moves",
+            },
+            "metrics": "evaluate(align='none') and evaluate(align='sim3'); a null metric has its reason "
+            "in null_reasons; loss and rmse figures are per frame on the 6-vector motions",
         },
-        "deepvo": score(predicted, test.motions_6, test.poses_world_cam),
-        "constant_velocity": score(constant, test.motions_6, test.poses_world_cam),
-        "seconds": {"generate": generate_s, "train": train_s, "predict_test": predict_s},
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__,
-        },
+        "results": results,
+        "seconds": seconds,
+        "machine": machine(),
+        "load": {"start": load_start, "end": machine_load()},
+        "tables_markdown": tables,
     }
-    report["deepvo_beats_baseline"] = report["deepvo"]["loss"] < report["constant_velocity"]["loss"]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
-    for method in ("deepvo", "constant_velocity"):
-        s = report[method]
-        print(
-            f"{method:18s} loss {s['loss']:.4f}  rot {s['rot_rmse_deg_per_frame']:.3f} deg/frame  "
-            f"trans {s['trans_rmse_m_per_frame']:.3f} m/frame  drift {s['endpoint_drift_pct']:.1f}%  "
-            f"ATE {s['ate_rmse_m']:.2f} m"
-        )
-    print(f"wrote {out}")
+    write_report(out, report)
+    print("\n\n".join(tables))
 
 
 if __name__ == "__main__":
