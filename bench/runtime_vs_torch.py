@@ -2,15 +2,21 @@
 
 For each front-end a seeded random model is built with its preset's head (raft_small: ``edge``,
 6 iterations, hidden 256; raft_large: ``seed``, 12 iterations, hidden 1000; DIS: ``dis``, medium,
-hidden 128), all at 640x192. It is saved with ``save_checkpoint``, loaded back and exported with
-``export_model`` (under ``--workdir``: the seed head's weights alone are ~570 MB), and both sides
-step the same preprocessed frames of a synthetic 1241x376 drive: the runtime's
-``VisualOdometer.step`` and the PyTorch model (flow, then one head step with the LSTM state carried
-and reset with the same period, ``torch.no_grad``, eval mode). The sides alternate pair by pair,
-the order flipping every pair, after a few warm-up pairs; medians are quoted. Both use the same
-number of threads (``torch.set_num_threads``, ``VisualOdometer(threads=)``, OpenCV's for DIS).
-The pretrained RAFT weights cannot be downloaded here; timing does not depend on weight values.
-CUDA is measured too when both torch and onnxruntime see a GPU.
+hidden 128), all at 640x192. It is saved with ``save_checkpoint`` and exported with
+``export_model`` (under ``--workdir``: the seed head's weights alone are ~570 MB). Then the
+runtime's ``VisualOdometer.step`` and the PyTorch model loaded from that checkpoint (flow, then one
+head step with the LSTM state carried and reset with the same period, ``torch.no_grad``, eval
+mode) step the same preprocessed frames of a synthetic 1241x376 drive, taking turns pair by pair
+(the order rotating every pair) after a few warm-up pairs; medians are quoted.
+
+PyTorch runs in two worker processes, one with libgomp's default wait policy (its threads spin
+at every parallel region's end before they sleep) and one with ``OMP_WAIT_POLICY=PASSIVE`` (they
+sleep at once): on a machine whose cores other work also wants, spinning threads hold a core while
+the thread they wait for is descheduled, and PyTorch's many small parallel regions slow down
+several times over; the variable must be set before torch loads, hence the processes. All sides
+use the same number of threads (``torch.set_num_threads``, ``VisualOdometer(threads=)``, OpenCV's
+for DIS). The pretrained RAFT weights cannot be downloaded here; timing does not depend on weight
+values. CUDA is measured too when both torch and onnxruntime see a GPU.
 
     python bench/runtime_vs_torch.py --out bench/results/runtime_vs_torch.json
 """
@@ -18,6 +24,8 @@ CUDA is measured too when both torch and onnxruntime see a GPU.
 from __future__ import annotations
 
 import gc
+import multiprocessing
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -110,54 +118,127 @@ class TorchStepper:
         return motion, {"flow": flow_done - start, "head": done - flow_done, "total": done - start}
 
 
+# PyTorch sides: name -> OMP_WAIT_POLICY of its worker process (None: libgomp's default).
+TORCH_SIDES = {"torch": None, "torch_passive": "PASSIVE"}
+
+
+def torch_worker(conn, checkpoint_path: str, frames_path: str, device: str, threads: int) -> None:
+    """A PyTorch side in its own process: steps frame ``i`` on request, answers (motion, seconds)."""
+    from deepvo.training.checkpoint import load_checkpoint
+
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    checkpoint = load_checkpoint(checkpoint_path)
+    frames = np.load(frames_path)  # (N, 3, H, W)
+    stepper = TorchStepper(model=checkpoint.model, device=device, reset_period=checkpoint.state_reset_period)
+    stepper.prime(frames[0])
+    conn.send(torch.get_num_threads())
+    while (index := conn.recv()) is not None:
+        conn.send(stepper.step(frames[index]))
+
+
+class TorchSide:
+    """Handle on a torch worker process started with the given OpenMP wait policy."""
+
+    def __init__(
+        self, *, wait_policy: str | None, checkpoint_path: Path, frames_path: Path, device: str, threads: int
+    ) -> None:
+        context = multiprocessing.get_context(
+            "spawn"
+        )  # a fresh interpreter: libgomp reads the policy at load
+        self.conn, child = context.Pipe()
+        previous = os.environ.pop("OMP_WAIT_POLICY", None)
+        if wait_policy is not None:
+            os.environ["OMP_WAIT_POLICY"] = wait_policy
+        try:
+            self.process = context.Process(
+                target=torch_worker, args=(child, str(checkpoint_path), str(frames_path), device, threads)
+            )
+            self.process.start()
+        finally:
+            os.environ.pop("OMP_WAIT_POLICY", None)
+            if previous is not None:
+                os.environ["OMP_WAIT_POLICY"] = previous
+        self.threads = self.conn.recv()
+
+    def step(self, index: int) -> tuple[np.ndarray, dict[str, float]]:
+        self.conn.send(index)
+        return self.conn.recv()
+
+    def close(self) -> None:
+        self.conn.send(None)
+        self.process.join()
+
+
 def compare(
     *,
-    checkpoint,
+    checkpoint_path: Path,
     export_dir: Path,
-    frames: list[np.ndarray],
+    frames_path: Path,
+    pairs: int,
     device: str,
     threads: int,
     warmup: int,
     pause_s: float,
 ) -> dict:
-    """Step both sides over ``frames``, alternating pair by pair; the first ``warmup`` pairs are not kept."""
+    """Step every side over frames 0..pairs+warmup in turns; the first ``warmup`` pairs are not kept."""
+    frames = np.load(frames_path, mmap_mode="r")
     odometer = VisualOdometer(model_dir=export_dir, provider=device, threads=threads)
-    stepper = TorchStepper(model=checkpoint.model, device=device, reset_period=checkpoint.state_reset_period)
-    odometer.prime(frames[0])
-    stepper.prime(frames[0])
-    times = {side: {s: [] for s in STAGES} for side in ("onnxruntime", "torch")}
-    motion_diff = 0.0
-    for i, frame in enumerate(frames[1:]):
+    odometer.prime(np.array(frames[0]))
+    torch_sides = {
+        name: TorchSide(
+            wait_policy=policy,
+            checkpoint_path=checkpoint_path,
+            frames_path=frames_path,
+            device=device,
+            threads=threads,
+        )
+        for name, policy in TORCH_SIDES.items()
+    }
 
-        def run_ort(frame=frame) -> tuple[np.ndarray, dict[str, float]]:
-            start = time.perf_counter()
-            motion, _ = odometer.step(frame)
-            return motion, {**odometer.last_step_s, "total": time.perf_counter() - start}
+    def run_ort(index: int) -> tuple[np.ndarray, dict[str, float]]:
+        frame = np.array(frames[index])
+        start = time.perf_counter()
+        motion, _ = odometer.step(frame)
+        return motion, {**odometer.last_step_s, "total": time.perf_counter() - start}
 
-        sides = [("onnxruntime", run_ort), ("torch", lambda frame=frame: stepper.step(frame))]
-        results = {}
-        for side, run in sides if i % 2 == 0 else sides[::-1]:
-            # Idle worker threads spin for a while before they sleep; on two cores they would slow the other side.
-            time.sleep(pause_s)
-            results[side] = run()
-        motion_diff = max(motion_diff, float(np.abs(results["onnxruntime"][0] - results["torch"][0]).max()))
-        if i >= warmup:
-            for side, (_, seconds) in results.items():
-                for stage in STAGES:
-                    times[side][stage].append(seconds[stage])
+    sides = [("onnxruntime", run_ort)] + [(name, side.step) for name, side in torch_sides.items()]
+    times = {name: {s: [] for s in STAGES} for name, _ in sides}
+    motion_diff = {name: 0.0 for name in torch_sides}
+    try:
+        for i in range(pairs + warmup):
+            results = {}
+            for name, run in sides[i % len(sides) :] + sides[: i % len(sides)]:
+                # Idle threads of the side that just ran may still spin; let them settle before the next.
+                time.sleep(pause_s)
+                results[name] = run(i + 1)
+            for name in torch_sides:
+                diff = float(np.abs(results["onnxruntime"][0] - results[name][0]).max())
+                motion_diff[name] = max(motion_diff[name], diff)
+            if i >= warmup:
+                for name, (_, seconds) in results.items():
+                    for stage in STAGES:
+                        times[name][stage].append(seconds[stage])
+    finally:
+        for side in torch_sides.values():
+            side.close()
     entry = {
         "providers": odometer.providers,
-        "pairs": len(frames) - 1 - warmup,
+        "pairs": pairs,
         "warmup_pairs": warmup,
+        "torch_threads": {name: side.threads for name, side in torch_sides.items()},
         "max_abs_motion_difference": motion_diff,
     }
-    for side, stages in times.items():
-        entry[side] = {f"{stage}_s": describe(values) for stage, values in stages.items()}
-        entry[side]["fps"] = 1.0 / median(stages["total"])
+    for name, stages in times.items():
+        entry[name] = {f"{stage}_s": describe(values) for stage, values in stages.items()}
+        entry[name]["fps"] = 1.0 / median(stages["total"])
+    # fps: the runtime's over PyTorch's; per stage: PyTorch's median time over the runtime's.
     entry["ratio_ort_over_torch"] = {
-        "fps": entry["onnxruntime"]["fps"] / entry["torch"]["fps"],
-        # Speed-ups per stage: PyTorch's median time over the runtime's.
-        **{s: median(times["torch"][s]) / median(times["onnxruntime"][s]) for s in ("flow", "head")},
+        name: {
+            "fps": entry["onnxruntime"]["fps"] / entry[name]["fps"],
+            **{s: median(times[name][s]) / median(times["onnxruntime"][s]) for s in ("flow", "head")},
+        }
+        for name in torch_sides
     }
     return entry
 
@@ -186,10 +267,11 @@ def command(
     if unknown:
         raise InputError(f"unknown backends {unknown}; expected some of {', '.join(PRESETS)}")
     torch.set_num_threads(threads)
-    cv2.setNumThreads(threads)
     frames = bench_frames(
         workdir, count=max(counts[n] for n in names) + warmup + 1, width=width, height=height
     )
+    frames_path = workdir / "frames.npy"
+    np.save(frames_path, np.stack(frames))  # (N, 3, H, W): the very same arrays for every side
 
     results = {}
     for name in names:
@@ -198,6 +280,9 @@ def command(
         export_start = time.perf_counter()
         checkpoint, export_dir = export_random_model(config, workdir / name)
         export_s = time.perf_counter() - export_start
+        checkpoint_path = checkpoint.path
+        del checkpoint  # the workers load their own copy; this process only runs the runtime
+        gc.collect()
         for device in devices():
             key = f"{name}/{device}"
             print(f"{key}: {counts[name]} pairs ...", flush=True)
@@ -208,17 +293,16 @@ def command(
                 "model": config.to_dict(),
                 "export_s": export_s,
                 **compare(
-                    checkpoint=checkpoint,
+                    checkpoint_path=checkpoint_path,
                     export_dir=export_dir,
-                    frames=frames[: counts[name] + warmup + 1],
+                    frames_path=frames_path,
+                    pairs=counts[name],
                     device=device,
                     threads=threads,
                     warmup=warmup,
                     pause_s=pause_ms / 1000.0,
                 ),
             }
-        del checkpoint
-        gc.collect()
 
     report = {
         "bench": "runtime_vs_torch",
@@ -226,6 +310,9 @@ def command(
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
         "threads": threads,
+        "torch_sides": {
+            name: f"OMP_WAIT_POLICY={policy or '(unset)'}" for name, policy in TORCH_SIDES.items()
+        },
         "resolution": [width, height],
         "frames": "synthetic drive (deepvo.runtime.synth, seed 0, sequence 00), 1241x376, preprocessed once",
         "seconds": time.perf_counter() - started,
@@ -233,16 +320,19 @@ def command(
     }
     write_report(out, report)
     print(
-        f"{'backend/device':18s} {'ORT fps':>8s} {'torch fps':>9s} {'ratio':>6s}  "
-        f"{'flow ms ORT/torch':>18s}  {'head ms ORT/torch':>18s}"
+        f"{'backend/device':16s} {'ORT':>6s} {'torch':>6s} {'passive':>7s}  {'ratio':>12s}  "
+        f"{'flow ms ORT/torch/passive':>26s}  {'head ms ORT/torch/passive':>26s}"
     )
     for key, r in results.items():
-        ort_s, torch_s = r["onnxruntime"], r["torch"]
+        sides = ("onnxruntime", *TORCH_SIDES)
+        ratio = r["ratio_ort_over_torch"]
+        flow = "/".join(f"{1000 * r[s]['flow_s']['median']:.1f}" for s in sides)
+        head = "/".join(f"{1000 * r[s]['head_s']['median']:.1f}" for s in sides)
         print(
-            f"{key:18s} {ort_s['fps']:8.2f} {torch_s['fps']:9.2f} {r['ratio_ort_over_torch']['fps']:6.2f}  "
-            f"{1000 * ort_s['flow_s']['median']:8.1f}/{1000 * torch_s['flow_s']['median']:<9.1f}  "
-            f"{1000 * ort_s['head_s']['median']:8.1f}/{1000 * torch_s['head_s']['median']:<9.1f}"
+            f"{key:16s} {r['onnxruntime']['fps']:6.2f} {r['torch']['fps']:6.2f} {r['torch_passive']['fps']:7.2f}  "
+            f"{ratio['torch']['fps']:5.2f}/{ratio['torch_passive']['fps']:<5.2f}  {flow:>26s}  {head:>26s}"
         )
+    print("fps per side; ratio: ORT fps over torch fps (default OpenMP wait policy / PASSIVE)")
 
 
 if __name__ == "__main__":
