@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from deepvo.runtime.config import ModelConfig
+from deepvo.runtime.kitti import list_images
+from deepvo.runtime.synth import generate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -225,6 +227,17 @@ def run_vo(args: list[str], *, sample_s: float = 0.05) -> VoRun:
     if run.returncode != 0 or run.fps is None:
         raise RuntimeError(f"{shlex.join(argv)} failed (exit {run.returncode}):\n{stderr}")
     return run
+
+
+def synthetic_drive(data: Path, *, frames: int, width: int, height: int) -> tuple[Path, Path, float | None]:
+    """``(sequence folder, mp4, render seconds or None)`` of drive 00 in ``data``, rendered only if missing."""
+    seq_dir = data / "sequences" / "00"
+    video = data / "videos" / "00.mp4"
+    if video.is_file() and (seq_dir / "image_0").is_dir() and len(list_images(seq_dir / "image_0")) == frames:
+        return seq_dir, video, None
+    render_start = time.perf_counter()
+    generate_dataset(data, sequences=["00"], frames=frames, seed=0, width=width, height=height, video=True)
+    return seq_dir, video, time.perf_counter() - render_start
 
 
 def write_report(out: Path, report: dict[str, Any]) -> None:

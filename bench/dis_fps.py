@@ -29,14 +29,14 @@ from common import (
     machine_load,
     median,
     run_vo,
+    synthetic_drive,
     write_report,
 )
 
 from deepvo.runtime.cli_common import make_app, reports_errors
 from deepvo.runtime.errors import InputError
-from deepvo.runtime.kitti import list_images
 from deepvo.runtime.pipeline import STAGES
-from deepvo.runtime.synth import KITTI_INTRINSICS, generate_dataset
+from deepvo.runtime.synth import KITTI_INTRINSICS
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)
@@ -73,19 +73,7 @@ def command(
     if unknown:
         raise InputError(f"unknown models {unknown}; expected some of {', '.join(MODELS)}")
     data = workdir / "data"
-    seq_dir = data / "sequences" / "00"
-    video = data / "videos" / "00.mp4"
-    render_s = None
-    if (
-        not video.is_file()
-        or not (seq_dir / "image_0").is_dir()
-        or len(list_images(seq_dir / "image_0")) != frames
-    ):
-        render_start = time.perf_counter()
-        generate_dataset(
-            data, sequences=["00"], frames=frames, seed=0, width=WIDTH, height=HEIGHT, video=True
-        )
-        render_s = time.perf_counter() - render_start
+    seq_dir, video, render_s = synthetic_drive(data, frames=frames, width=WIDTH, height=HEIGHT)
     sources = {"synthetic_mp4": video, "synthetic_kitti": seq_dir}
     real = KITTI_CLIP / "sequences" / "06"
     if real.is_dir():

@@ -20,11 +20,18 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from common import command_line, export_random_model, machine, machine_load, median, run_vo, write_report
+from common import (
+    command_line,
+    export_random_model,
+    machine,
+    machine_load,
+    median,
+    run_vo,
+    synthetic_drive,
+    write_report,
+)
 
 from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.kitti import list_images
-from deepvo.runtime.synth import generate_dataset
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)
@@ -59,19 +66,7 @@ def command(
     load_start = machine_load()
     started = time.perf_counter()
     data = workdir / "data"
-    seq_dir = data / "sequences" / "00"
-    video = data / "videos" / "00.mp4"
-    render_s = None
-    if (
-        not video.is_file()
-        or not (seq_dir / "image_0").is_dir()
-        or len(list_images(seq_dir / "image_0")) != frames
-    ):
-        render_start = time.perf_counter()
-        generate_dataset(
-            data, sequences=["00"], frames=frames, seed=0, width=width, height=height, video=True
-        )
-        render_s = time.perf_counter() - render_start
+    seq_dir, video, render_s = synthetic_drive(data, frames=frames, width=width, height=height)
 
     config = build_model_config(load_preset("dis")["model"], {"width": width, "height": height})
     _, model_dir = export_random_model(config, workdir / "model")
