@@ -155,10 +155,10 @@ def test_torch_import_attempts_are_caught(tmp_path):
 
 
 def test_installed_console_script():
-    script = shutil.which("vo-run")
-    if script is None:
-        pytest.skip("vo-run is not installed in this environment")
-    result = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    # The console script sits beside the interpreter of the environment deepvo is installed in.
+    script = Path(sys.executable).with_name("vo-run")
+    assert script.is_file(), f"expected the vo-run console script at {script}"
+    result = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "SOURCE" in result.stdout
 
 
