@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
@@ -21,6 +20,7 @@ from deepvo.runtime.errors import InputError
 from deepvo.runtime.geometry import absolute_to_relative
 from deepvo.runtime.kitti import open_sequence
 from deepvo.runtime.preprocess import preprocess_frame
+from deepvo.runtime.sources import read_image
 
 if TYPE_CHECKING:
     from .cache import FlowCache
@@ -28,8 +28,7 @@ if TYPE_CHECKING:
 
 def read_frame(path: str | Path, *, width: int, height: int) -> np.ndarray:
     """An image file -> (3, height, width) float32 RGB in [-1, 1], the runtime's preprocessing."""
-    # UNCHANGED keeps gray as gray and 16-bit as 16-bit; preprocess_frame handles each of them.
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image = read_image(Path(path))
     if image is None:
         raise InputError(f"{path}: unreadable image")
     return preprocess_frame(image, width=width, height=height)
