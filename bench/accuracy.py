@@ -1,12 +1,12 @@
 """Accuracy bench: trained DeepVO presets against constant velocity and zero motion on held-out sequences.
 
-Generates synthetic KITTI-format sequences (deepvo.runtime.synth) at 384x128, trains each preset with
+Generates synthetic KITTI-format sequences (deepvo.runtime.synth.world) at 384x128, trains each preset with
 the ordinary training loop (its own settings, on the bench's synthetic split: train 00-02, validate
 03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
 (../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
 checkpoint's state reset period, frames through the runtime's preprocessing. Each prediction and the
-two baselines of deepvo.runtime.baselines (constant velocity: the mean motion of the synthetic
-training sequences; zero motion) are scored with deepvo.runtime.evaluation, unaligned and sim3-aligned.
+two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
+training sequences; zero motion) are scored with deepvo.runtime.evaluation.metrics, unaligned and sim3-aligned.
 
 The run keeps to a wall-clock budget: each preset trains one epoch, then as many more (up to its own
 max_epochs) as its measured epoch time leaves room for, resuming from its last.pt, which trains exactly
@@ -30,13 +30,17 @@ import numpy as np
 import typer
 from common import KITTI_CLIP, command_line, machine, machine_load, write_report
 
-from deepvo.runtime.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
-from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.evaluation import evaluate, relative_to_first
-from deepvo.runtime.geometry import absolute_to_relative, path_length, relative_to_absolute
-from deepvo.runtime.kitti import KittiSequence, is_sequence_dir, open_sequence
-from deepvo.runtime.synth import generate_dataset
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
+from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
+from deepvo.runtime.evaluation.baselines import (
+    constant_motion_trajectory,
+    mean_motion,
+    zero_motion_trajectory,
+)
+from deepvo.runtime.evaluation.metrics import evaluate, relative_to_first
+from deepvo.runtime.synth.world import generate_dataset
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
 from deepvo.training.data import read_frame

@@ -31,7 +31,7 @@ from common import (
     write_report,
 )
 
-from deepvo.runtime.cli_common import make_app, reports_errors
+from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)

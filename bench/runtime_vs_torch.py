@@ -38,13 +38,13 @@ import torch
 import typer
 from common import command_line, describe, export_random_model, machine, machine_load, median, write_report
 
-from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.kitti import open_sequence
-from deepvo.runtime.preprocess import preprocess_frame
-from deepvo.runtime.session import VisualOdometer
-from deepvo.runtime.sources import read_image
-from deepvo.runtime.synth import generate_dataset
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.stream.sources import read_image
+from deepvo.runtime.synth.world import generate_dataset
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)
@@ -314,7 +314,7 @@ def command(
             name: f"OMP_WAIT_POLICY={policy or '(unset)'}" for name, policy in TORCH_SIDES.items()
         },
         "resolution": [width, height],
-        "frames": "synthetic drive (deepvo.runtime.synth, seed 0, sequence 00), 1241x376, preprocessed once",
+        "frames": "synthetic drive (deepvo.runtime.synth.world, seed 0, sequence 00), 1241x376, preprocessed once",
         "seconds": time.perf_counter() - started,
         "results": results,
     }

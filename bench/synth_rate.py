@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from deepvo.runtime.synth import KITTI_INTRINSICS, measure_render_rate
+from deepvo.runtime.synth.world import KITTI_INTRINSICS, measure_render_rate
 
 
 def main() -> None:

@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.errors import InputError
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.errors import InputError
 
 app = make_app("Export a DeepVO checkpoint to ONNX and check its parity with PyTorch.")
 
@@ -97,7 +97,7 @@ def vo_export(
         frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
     else:
         frames = synthetic_frames(count=steps + 1, config=config, camera=checkpoint.camera)
-        frames_source = "synthetic drive (deepvo.runtime.synth)"
+        frames_source = "synthetic drive (deepvo.runtime.synth.world)"
 
     def parity(model_dir: Path):
         report = check_parity(

@@ -31,7 +31,7 @@ import onnxruntime
 import torch
 import torchvision
 
-from deepvo.runtime.contract import (
+from deepvo.runtime.core.contract import (
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
@@ -48,7 +48,7 @@ from deepvo.runtime.contract import (
     head_io_shapes,
     sha256_file,
 )
-from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.core.errors import ContractError, InputError
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules

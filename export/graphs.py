@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.contract import FLOW_INPUTS, FLOW_OUTPUTS, HEAD_INPUTS, HEAD_OUTPUTS
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.contract import FLOW_INPUTS, FLOW_OUTPUTS, HEAD_INPUTS, HEAD_OUTPUTS
 from deepvo.training.model import DeepVO, DeepVOHead, FlowFrontEnd
 
 

@@ -1,6 +1,6 @@
 """Parity of an exported model folder with the PyTorch model it came from.
 
-The ONNX side is the runtime's own :class:`~deepvo.runtime.session.VisualOdometer`, so the check
+The ONNX side is the runtime's own :class:`~deepvo.runtime.stream.session.VisualOdometer`, so the check
 covers what vo-run executes: the manifest's flow graph or DIS settings, the head graph with its
 state fed back, and the state reset period the manifest records. Three groups of figures:
 
@@ -24,15 +24,15 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.contract import load_manifest
-from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.geometry import path_length, relative_to_absolute
-from deepvo.runtime.kitti import open_sequence
-from deepvo.runtime.preprocess import preprocess_frame
-from deepvo.runtime.session import NonFiniteOutput, VisualOdometer
-from deepvo.runtime.sources import read_image
-from deepvo.runtime.synth import generate_dataset
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.contract import load_manifest
+from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.core.geometry import path_length, relative_to_absolute
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
+from deepvo.runtime.stream.sources import read_image
+from deepvo.runtime.synth.world import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
 

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.errors import InputError
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.errors import InputError
 
 from .data import SequenceData, read_frame
 from .model import FlowFrontEnd, build_flow

@@ -15,8 +15,8 @@ from typing import Any
 
 import torch
 
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.errors import ContractError, InputError
 
 from .cache import atomic_write_bytes
 from .config import TrainConfig

@@ -9,8 +9,8 @@ from typing import Annotated
 
 import typer
 
-from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.errors import InputError
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.errors import InputError
 
 from .checkpoint import LAST_FILE, load_checkpoint
 from .config import build_model_config, build_train_config, load_preset

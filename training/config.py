@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deepvo.runtime.config import FlowConfig, ModelConfig
-from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.core.errors import ContractError, InputError
 
 # The presets ship in the source tree beside the packages (models/presets/NAME.json).
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "models" / "presets"

@@ -16,11 +16,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.geometry import absolute_to_relative
-from deepvo.runtime.kitti import open_sequence
-from deepvo.runtime.preprocess import preprocess_frame
-from deepvo.runtime.sources import read_image
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import absolute_to_relative
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.stream.sources import read_image
 
 if TYPE_CHECKING:
     from .cache import FlowCache

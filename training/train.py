@@ -26,10 +26,10 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
-from deepvo.runtime.config import ModelConfig
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.evaluation import evaluate
-from deepvo.runtime.geometry import relative_to_absolute
+from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.evaluation.metrics import evaluate
 
 from .cache import FlowCache, atomic_write_bytes, quantize_flow
 from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint

@@ -20,8 +20,8 @@ from deepvo.export.exporter import (  # noqa: E402
     staged_folder,
 )
 from deepvo.export.graphs import graph_modules  # noqa: E402
-from deepvo.runtime.config import ModelConfig  # noqa: E402
-from deepvo.runtime.contract import (  # noqa: E402
+from deepvo.runtime.core.config import ModelConfig  # noqa: E402
+from deepvo.runtime.core.contract import (  # noqa: E402
     HEAD_INPUTS,
     MANIFEST_FILE,
     META_FORMAT,
@@ -32,7 +32,7 @@ from deepvo.runtime.contract import (  # noqa: E402
     load_manifest,
     sha256_file,
 )
-from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 
 

@@ -7,8 +7,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from deepvo.export.graphs import FlowGraph, HeadStepGraph, example_inputs, graph_modules  # noqa: E402
-from deepvo.runtime.config import ModelConfig  # noqa: E402
-from deepvo.runtime.contract import FLOW_INPUTS, HEAD_INPUTS, HEAD_OUTPUTS, head_io_shapes  # noqa: E402
+from deepvo.runtime.core.config import ModelConfig  # noqa: E402
+from deepvo.runtime.core.contract import FLOW_INPUTS, HEAD_INPUTS, HEAD_OUTPUTS, head_io_shapes  # noqa: E402
 from deepvo.training.model import DeepVO  # noqa: E402
 
 

@@ -21,12 +21,12 @@ torch = pytest.importorskip("torch")
 from typer.testing import CliRunner  # noqa: E402
 
 from deepvo.export.parity import FLOAT32, trajectory_limit  # noqa: E402
-from deepvo.runtime.geometry import absolute_to_relative, path_length, relative_to_absolute  # noqa: E402
-from deepvo.runtime.kitti import list_images  # noqa: E402
-from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
-from deepvo.runtime.preprocess import preprocess_frame  # noqa: E402
-from deepvo.runtime.run_cli import app  # noqa: E402
-from deepvo.runtime.sources import read_image  # noqa: E402
+from deepvo.runtime.cli.run import app  # noqa: E402
+from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute  # noqa: E402
+from deepvo.runtime.core.kitti import list_images  # noqa: E402
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
+from deepvo.runtime.core.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.stream.sources import read_image  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402
 
@@ -44,7 +44,7 @@ class NoTorch:
 
 
 sys.meta_path.insert(0, NoTorch())
-from deepvo.runtime.run_cli import main
+from deepvo.runtime.cli.run import main
 
 main()
 """
@@ -155,7 +155,7 @@ def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(backend, request, s
 
 def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_export, tmp_path):
     synth = pytest.importorskip(
-        "deepvo.runtime.synth", reason="the synthetic generator (vo-synth) is not built yet"
+        "deepvo.runtime.synth.world", reason="the synthetic generator (vo-synth) is not built yet"
     )
     checkpoint = load_checkpoint(dis_checkpoint)
     config = checkpoint.model_config

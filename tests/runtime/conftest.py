@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepvo.runtime.config import FlowConfig, ModelConfig
-from deepvo.runtime.contract import (
+from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.core.contract import (
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
     GraphEntry,

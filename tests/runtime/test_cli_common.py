@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.cli_common import make_app, reports_errors
-from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.errors import ContractError, InputError
 
 
 def build(exc: Exception):

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from deepvo.runtime.config import FlowConfig, ModelConfig
-from deepvo.runtime.contract import (
+from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.core.contract import (
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
@@ -20,7 +20,7 @@ from deepvo.runtime.contract import (
     load_manifest,
     sha256_file,
 )
-from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.core.errors import ContractError, InputError
 
 RAFT = ModelConfig(width=384, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=16)
 DIS = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16)

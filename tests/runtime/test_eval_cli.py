@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.eval_cli import app
-from deepvo.runtime.evaluation import evaluate
-from deepvo.runtime.geometry import relative_to_absolute
-from deepvo.runtime.poses_io import (
+from deepvo.runtime.cli.eval import app
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.core.poses_io import (
     format_kitti_row,
     read_kitti_poses,
     write_kitti_poses,
     write_tum_trajectory,
 )
+from deepvo.runtime.evaluation.metrics import evaluate
 
 JSON_KEYS = {
     "t_rel_pct",

@@ -7,8 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.evaluation import (
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import euler_to_matrix, relative_to_absolute
+from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.evaluation.metrics import (
     ALIGNMENTS,
     KITTI_SEGMENT_LENGTHS_M,
     associate_timestamps,
@@ -19,8 +21,6 @@ from deepvo.runtime.evaluation import (
     rpe,
     umeyama_alignment,
 )
-from deepvo.runtime.geometry import euler_to_matrix, relative_to_absolute
-from deepvo.runtime.poses_io import read_kitti_poses
 
 JSON_KEYS = {
     "t_rel_pct",

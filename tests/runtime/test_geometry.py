@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime import geometry as g
-from deepvo.runtime.poses_io import read_kitti_poses
+from deepvo.runtime.core import geometry as g
+from deepvo.runtime.core.poses_io import read_kitti_poses
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:

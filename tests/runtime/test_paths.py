@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import deepvo.runtime
-from deepvo.runtime.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from deepvo.runtime.core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
 
 REPO = Path(__file__).resolve().parents[2]
 

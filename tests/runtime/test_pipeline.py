@@ -9,14 +9,14 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.geodesy import CameraGeoreference, GeoOrigin
-from deepvo.runtime.geometry import absolute_to_relative, relative_to_absolute
-from deepvo.runtime.pipeline import STAGES, run_stream
-from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.session import VisualOdometer
-from deepvo.runtime.sources import Frame
-from deepvo.runtime.writers import OutputPaths, TrajectoryWriters
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
+from deepvo.runtime.core.geometry import absolute_to_relative, relative_to_absolute
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.stream.pipeline import STAGES, run_stream
+from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.stream.sources import Frame
+from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
 
 pytest.importorskip("onnx")
 

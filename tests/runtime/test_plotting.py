@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.evaluation import aligned_positions, evaluate
-from deepvo.runtime.geometry import relative_to_absolute
-from deepvo.runtime.plotting import GT_COLOUR, PRED_COLOUR, save_evaluation_plot
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.evaluation.metrics import aligned_positions, evaluate
+from deepvo.runtime.evaluation.plots import GT_COLOUR, PRED_COLOUR, save_evaluation_plot
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

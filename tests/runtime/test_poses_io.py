@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.geometry import relative_to_absolute
-from deepvo.runtime.poses_io import (
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.core.poses_io import (
     read_kitti_poses,
     read_tum_trajectory,
     write_kitti_poses,

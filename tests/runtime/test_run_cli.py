@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
-from deepvo.runtime.pipeline import RunStats
-from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.run_cli import ProgressLine, app
-from deepvo.runtime.sources import Frame
-from deepvo.runtime.writers import CSV_COLUMNS
+from deepvo.runtime.cli.run import ProgressLine, app
+from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.stream.pipeline import RunStats
+from deepvo.runtime.stream.sources import Frame
+from deepvo.runtime.stream.writers import CSV_COLUMNS
 
 pytest.importorskip("onnx")
 
@@ -54,11 +54,10 @@ def report():
 
 
 sys.meta_path.insert(0, NoTorch())
-from deepvo.runtime.run_cli import main
+from deepvo.runtime.cli.run import main
 
 main()
 """
-RUNTIME_MODULES = ("geodesy", "paths", "pipeline", "run_cli", "session", "sources", "writers")
 DASH = Path("video") / "solidWhiteRight.mp4"
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 ORIGIN = ["--origin", "49.049526,8.396598", "--heading", "350"]
@@ -139,9 +138,15 @@ def test_help_documents_units_and_the_default_model():
         assert phrase in text
 
 
-def test_vo_run_modules_import_with_torch_blocked():
-    code = "import sys; sys.modules['torch'] = None\n" + "".join(
-        f"import deepvo.runtime.{name}\n" for name in RUNTIME_MODULES
+def test_every_runtime_module_imports_with_torch_blocked():
+    code = (
+        "import importlib, pkgutil, sys\n"
+        "sys.modules['torch'] = None\n"
+        "import deepvo.runtime as r\n"
+        "names = [m.name for m in pkgutil.walk_packages(r.__path__, 'deepvo.runtime.')]\n"
+        "assert any(n.endswith('.cli.run') for n in names), names\n"
+        "for name in names:\n"
+        "    importlib.import_module(name)\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
@@ -149,7 +154,7 @@ def test_vo_run_modules_import_with_torch_blocked():
 
 def test_torch_import_attempts_are_caught(tmp_path):
     # Guards the hook itself: a run that imports torch must fail.
-    code = TORCH_FREE_MAIN.replace("from deepvo.runtime.run_cli import main", "import torch.nn")
+    code = TORCH_FREE_MAIN.replace("from deepvo.runtime.cli.run import main", "import torch.nn")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode != 0 and "torch is not installed here" in result.stderr
 

@@ -16,9 +16,8 @@ import pytest
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper  # noqa: E402
 
-from deepvo.runtime import session as session_module  # noqa: E402
-from deepvo.runtime.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.contract import (  # noqa: E402
+from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.core.contract import (  # noqa: E402
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
@@ -28,9 +27,10 @@ from deepvo.runtime.contract import (  # noqa: E402
     head_io_shapes,
     sha256_file,
 )
-from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
-from deepvo.runtime.flow_dis import DisFlow  # noqa: E402
-from deepvo.runtime.session import (  # noqa: E402
+from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.stream import session as session_module  # noqa: E402
+from deepvo.runtime.stream.flow_dis import DisFlow  # noqa: E402
+from deepvo.runtime.stream.session import (  # noqa: E402
     GraphSession,
     NonFiniteOutput,
     VisualOdometer,

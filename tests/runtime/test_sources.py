@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.sources import (
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.stream.sources import (
     CameraSource,
     ImageSequenceSource,
     VideoSource,

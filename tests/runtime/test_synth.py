@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime import synth
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.flow_dis import DisFlow
-from deepvo.runtime.geometry import invert, matrix_to_euler, relative_motions, rotation_angle
-from deepvo.runtime.kitti import camera_offset, open_sequence, read_calib, read_times
-from deepvo.runtime.poses_io import read_kitti_poses
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import invert, matrix_to_euler, relative_motions, rotation_angle
+from deepvo.runtime.core.kitti import camera_offset, open_sequence, read_calib, read_times
+from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.synth import world as synth
 
 SMALL = synth.KITTI_INTRINSICS.scaled(width=384, height=128)
 

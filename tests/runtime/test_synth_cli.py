@@ -9,8 +9,8 @@ import cv2
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.kitti import open_sequence
-from deepvo.runtime.synth_cli import app, parse_sequences
+from deepvo.runtime.cli.synth import app, parse_sequences
+from deepvo.runtime.core.kitti import open_sequence
 
 
 def test_writes_layout_and_readable_video(tmp_path):
@@ -83,7 +83,7 @@ def test_bad_input_is_one_line_error(tmp_path, args, message):
 def test_unwritable_out_is_one_line_error_from_the_entry_point(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    command = [sys.executable, "-m", "deepvo.runtime.synth_cli", str(blocker / "out"), "--frames", "2"]
+    command = [sys.executable, "-m", "deepvo.runtime.cli.synth", str(blocker / "out"), "--frames", "2"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1
     assert (

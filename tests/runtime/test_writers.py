@@ -9,11 +9,11 @@ import os
 import numpy as np
 import pytest
 
-from deepvo.runtime import writers as writers_module
-from deepvo.runtime.errors import InputError
-from deepvo.runtime.geometry import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
-from deepvo.runtime.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.writers import (
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.stream import writers as writers_module
+from deepvo.runtime.stream.writers import (
     CSV_COLUMNS,
     DecimatedPath,
     GeoJsonWriter,

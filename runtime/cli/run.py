@@ -12,13 +12,12 @@ from typing import Annotated, TextIO
 import cv2
 import typer
 
-from .cli_common import make_app, reports_errors
-from .errors import InputError
-from .geodesy import CameraGeoreference, GeoOrigin, parse_origin
-from .paths import MODEL_ENV, checkout_model_dir, default_model_dir
-from .pipeline import RunStats, run_stream
-from .session import PROVIDERS, VisualOdometer, resolve_providers
-from .sources import (
+from ..core.errors import InputError
+from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
+from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from ..stream.pipeline import RunStats, run_stream
+from ..stream.session import PROVIDERS, VisualOdometer, resolve_providers
+from ..stream.sources import (
     MAX_CAMERA_READ_FAILURES,
     SOURCE_HELP,
     CameraSource,
@@ -27,7 +26,8 @@ from .sources import (
     open_source,
     parse_source,
 )
-from .writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
+from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
+from .common import make_app, reports_errors
 
 PROG = "vo-run"
 EXIT_INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C

@@ -24,10 +24,10 @@ from itertools import islice
 
 import numpy as np
 
-from .errors import InputError
-from .geodesy import CameraGeoreference
-from .geometry import PoseIntegrator
-from .preprocess import preprocess_frame
+from ..core.errors import InputError
+from ..core.geodesy import CameraGeoreference
+from ..core.geometry import PoseIntegrator
+from ..core.preprocess import preprocess_frame
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
 from .writers import PoseRecord, TrajectoryWriters

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .evaluation import EvaluationResult
+from ..core.errors import InputError
+from .metrics import EvaluationResult
 
 GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"

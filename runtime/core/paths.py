@@ -10,7 +10,7 @@ MODEL_ENV = "DEEPVO_MODEL"
 
 def checkout_model_dir() -> Path:
     """``models/default`` in the checkout this package was installed from (editable install)."""
-    return Path(__file__).resolve().parents[1] / "models" / "default"
+    return Path(__file__).resolve().parents[2] / "models" / "default"
 
 
 def default_model_dir() -> Path:

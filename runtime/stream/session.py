@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from .contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest
-from .errors import ContractError, InputError
+from ..core.contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest
+from ..core.errors import ContractError, InputError
 from .flow_dis import DisFlow
 
 PROVIDERS = ("auto", "cpu", "cuda")

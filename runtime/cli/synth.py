@@ -7,9 +7,9 @@ from typing import Annotated
 
 import typer
 
-from .cli_common import make_app, reports_errors
-from .errors import InputError
-from .synth import KITTI_INTRINSICS, generate_dataset
+from ..core.errors import InputError
+from ..synth.world import KITTI_INTRINSICS, generate_dataset
+from .common import make_app, reports_errors
 
 app = make_app("Render synthetic KITTI-format driving sequences.")
 

@@ -38,7 +38,7 @@ META_MODEL_CONFIG = "deepvo_model_config"
 META_STATE_RESET = "deepvo_state_reset_period"
 
 PREPROCESSING = {
-    "function": "deepvo.runtime.preprocess.preprocess_frame",
+    "function": "deepvo.runtime.core.preprocess.preprocess_frame",
     "color": "RGB",
     "layout": "CHW",
     "range": [-1.0, 1.0],

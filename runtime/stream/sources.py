@@ -27,8 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
-from .kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, read_times
+from ..core.errors import InputError
+from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, read_times
 
 SOURCE_KINDS = ("camera", "video", "images", "kitti", "glob")
 SOURCE_HELP = (

@@ -30,9 +30,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import matrix_to_euler, matrix_to_quaternion_wxyz
-from .poses_io import format_kitti_row, format_tum_row
+from ..core.errors import InputError
+from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
+from ..core.poses_io import format_kitti_row, format_tum_row
 
 CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll")
 CSV_GEO_COLUMNS = ("lat", "lon")

@@ -9,7 +9,7 @@ from typing import TypeVar
 
 import typer
 
-from .errors import DeepVOError
+from ..core.errors import DeepVOError
 
 F = TypeVar("F", bound=Callable)
 

@@ -43,9 +43,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from .errors import DeepVOError, InputError
-from .geometry import euler_to_matrix, invert
-from .poses_io import write_kitti_poses
+from ..core.errors import DeepVOError, InputError
+from ..core.geometry import euler_to_matrix, invert
+from ..core.poses_io import write_kitti_poses
 
 FRAME_RATE_HZ = 10.0
 CAMERA_HEIGHT_M = 1.65

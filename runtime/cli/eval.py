@@ -10,12 +10,18 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from .baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
-from .cli_common import make_app, reports_errors
-from .errors import InputError
-from .evaluation import EvaluationResult, aligned_positions, associate_timestamps, evaluate, format_table
-from .plotting import require_matplotlib, save_evaluation_plot
-from .poses_io import read_kitti_poses, read_tum_trajectory
+from ..core.errors import InputError
+from ..core.poses_io import read_kitti_poses, read_tum_trajectory
+from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
+from ..evaluation.metrics import (
+    EvaluationResult,
+    aligned_positions,
+    associate_timestamps,
+    evaluate,
+    format_table,
+)
+from ..evaluation.plots import require_matplotlib, save_evaluation_plot
+from .common import make_app, reports_errors
 
 app = make_app("Score a predicted trajectory against its ground truth.")
 

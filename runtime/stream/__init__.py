@@ -1,0 +1,1 @@
+"""The path a frame takes in vo-run: source -> session (flow and head) -> pipeline -> writers."""
