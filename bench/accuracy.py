@@ -1,6 +1,6 @@
 """Accuracy bench: trained DeepVO presets against constant velocity and zero motion on held-out sequences.
 
-Generates synthetic KITTI-format sequences (deepvo.runtime.synth.world) at 384x128, trains each preset with
+Generates synthetic KITTI-format sequences (deepvo.runtime.synth) at 384x128, trains each preset with
 the ordinary training loop (its own settings, on the bench's synthetic split: train 00-02, validate
 03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
 (../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
@@ -40,7 +40,7 @@ from deepvo.runtime.evaluation.baselines import (
     zero_motion_trajectory,
 )
 from deepvo.runtime.evaluation.metrics import evaluate, relative_to_first
-from deepvo.runtime.synth.world import generate_dataset
+from deepvo.runtime.synth import generate_dataset
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
 from deepvo.training.data import read_frame

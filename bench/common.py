@@ -24,7 +24,7 @@ from typing import Any
 
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.kitti import list_images
-from deepvo.runtime.synth.world import generate_dataset
+from deepvo.runtime.synth import generate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -34,9 +34,9 @@ from common import (
 )
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.camera import KITTI_INTRINSICS
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.stream.pipeline import STAGES
-from deepvo.runtime.synth.world import KITTI_INTRINSICS
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)

@@ -44,7 +44,7 @@ from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.session import VisualOdometer
 from deepvo.runtime.stream.sources import read_image
-from deepvo.runtime.synth.world import generate_dataset
+from deepvo.runtime.synth import generate_dataset
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)
@@ -314,7 +314,7 @@ def command(
             name: f"OMP_WAIT_POLICY={policy or '(unset)'}" for name, policy in TORCH_SIDES.items()
         },
         "resolution": [width, height],
-        "frames": "synthetic drive (deepvo.runtime.synth.world, seed 0, sequence 00), 1241x376, preprocessed once",
+        "frames": "synthetic drive (deepvo.runtime.synth, seed 0, sequence 00), 1241x376, preprocessed once",
         "seconds": time.perf_counter() - started,
         "results": results,
     }

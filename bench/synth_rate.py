@@ -10,8 +10,33 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
-from deepvo.runtime.synth.world import KITTI_INTRINSICS, measure_render_rate
+import cv2
+
+from deepvo.runtime.core.camera import KITTI_INTRINSICS
+from deepvo.runtime.synth.world import Renderer, make_sequence
+
+
+def measure_render_rate(*, width: int = 1241, height: int = 376, frames: int = 40, seed: int = 0) -> dict:
+    """Frames per second of :meth:`Renderer.render` on one core over a short drive, setup excluded.
+
+    ``fps`` is by the wall clock; ``cpu_fps`` by this process's CPU time, which a machine busy
+    with other work inflates less (the renderer is single-threaded once OpenCV is held to one).
+    """
+    seq = make_sequence(seed=seed, sequence="bench", frames=frames)
+    renderer = Renderer(scene=seq.scene, intrinsics=KITTI_INTRINSICS.scaled(width=width, height=height))
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        renderer.render(seq.poses_world_cam[0])
+        wall, cpu = time.perf_counter(), time.process_time()
+        for T_world_cam in seq.poses_world_cam:
+            renderer.render(T_world_cam)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    finally:
+        cv2.setNumThreads(threads)
+    return {"fps": frames / wall, "cpu_fps": frames / cpu, "width": width, "height": height}
 
 
 def main() -> None:

@@ -97,7 +97,7 @@ def vo_export(
         frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
     else:
         frames = synthetic_frames(count=steps + 1, config=config, camera=checkpoint.camera)
-        frames_source = "synthetic drive (deepvo.runtime.synth.world)"
+        frames_source = "synthetic drive (deepvo.runtime.synth)"
 
     def parity(model_dir: Path):
         report = check_parity(

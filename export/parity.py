@@ -32,7 +32,7 @@ from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
 from deepvo.runtime.stream.sources import read_image
-from deepvo.runtime.synth.world import generate_dataset
+from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
 

@@ -7,8 +7,9 @@ from typing import Annotated
 
 import typer
 
+from ..core.camera import KITTI_INTRINSICS
 from ..core.errors import InputError
-from ..synth.world import KITTI_INTRINSICS, generate_dataset
+from ..synth import generate_dataset
 from .common import make_app, reports_errors
 
 app = make_app("Render synthetic KITTI-format driving sequences.")

@@ -43,6 +43,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
+from ..core.camera import KITTI_INTRINSICS, CameraIntrinsics
 from ..core.errors import DeepVOError, InputError
 from ..core.geometry import euler_to_matrix, invert
 from ..core.poses_io import write_kitti_poses
@@ -67,29 +68,6 @@ MIP_LEVELS = 7
 SHADE_SUFFIX = "_shade"
 SHADE_GAIN = 0.68  # facades turned away from the sun
 
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics of a rectified camera and its image size in pixels."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def scaled(self, *, width: int, height: int) -> CameraIntrinsics:
-        """The same camera at another image size (focal lengths and centre scale proportionally)."""
-        sx, sy = width / self.width, height / self.height
-        return CameraIntrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-
-KITTI_INTRINSICS = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22, width=1241, height=376)
 
 # The fourth columns of KITTI odometry sequence 00's rectified P1..P3 and the K they were made with:
 # they give each camera's centre in camera 0's frame (a 0.54 m stereo baseline, colour cameras
@@ -1235,24 +1213,3 @@ def generate_dataset(
             _check_video(video_path, frames, even)
         written.append(seq_dir)
     return written
-
-
-def measure_render_rate(*, width: int = 1241, height: int = 376, frames: int = 40, seed: int = 0) -> dict:
-    """Frames per second of :meth:`Renderer.render` on one core over a short drive, setup excluded.
-
-    ``fps`` is by the wall clock; ``cpu_fps`` by this process's CPU time, which a machine busy
-    with other work inflates less (the renderer is single-threaded once OpenCV is held to one).
-    """
-    seq = make_sequence(seed=seed, sequence="bench", frames=frames)
-    renderer = Renderer(scene=seq.scene, intrinsics=KITTI_INTRINSICS.scaled(width=width, height=height))
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        renderer.render(seq.poses_world_cam[0])
-        wall, cpu = time.perf_counter(), time.process_time()
-        for T_world_cam in seq.poses_world_cam:
-            renderer.render(T_world_cam)
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    finally:
-        cv2.setNumThreads(threads)
-    return {"fps": frames / wall, "cpu_fps": frames / cpu, "width": width, "height": height}

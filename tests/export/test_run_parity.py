@@ -155,7 +155,7 @@ def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(backend, request, s
 
 def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_export, tmp_path):
     synth = pytest.importorskip(
-        "deepvo.runtime.synth.world", reason="the synthetic generator (vo-synth) is not built yet"
+        "deepvo.runtime.synth", reason="the synthetic generator (vo-synth) is not built yet"
     )
     checkpoint = load_checkpoint(dis_checkpoint)
     config = checkpoint.model_config

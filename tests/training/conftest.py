@@ -28,7 +28,7 @@ def one_thread():
 @pytest.fixture(scope="session")
 def synth_data(tmp_path_factory) -> Path:
     """A synthetic KITTI-layout folder with sequences 00, 01 and 02 of 13 frames each."""
-    from deepvo.runtime.synth.world import generate_dataset
+    from deepvo.runtime.synth import generate_dataset
 
     root = tmp_path_factory.mktemp("synth")
     generate_dataset(root, sequences=["00", "01", "02"], frames=SYNTH_FRAMES, seed=0, width=384, height=128)
