@@ -7,18 +7,26 @@ from torch import nn
 
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import FLOW_INPUTS, FLOW_OUTPUTS, HEAD_INPUTS, HEAD_OUTPUTS
-from deepvo.training.model import DeepVO, DeepVOHead, FlowFrontEnd
+from deepvo.training.model import DeepVO, DeepVOHead, RaftFlow
+
+from .correlation import with_gather_lookup
 
 
 class FlowGraph(nn.Module):
-    """``image1``, ``image2`` (1, 3, H, W) in [-1, 1] -> ``flow`` (1, 2, H, W): the final RAFT estimate only."""
+    """``image1``, ``image2`` (1, 3, H, W) in [-1, 1] -> ``flow`` (1, 2, H, W): the final RAFT estimate only.
 
-    def __init__(self, *, flow: FlowFrontEnd) -> None:
+    The traced RAFT looks correlations up with gathers (``correlation.GatherCorrBlock``), the same
+    values as torchvision's ``grid_sample`` lookup in a graph onnxruntime runs several times faster.
+    """
+
+    def __init__(self, *, flow: RaftFlow) -> None:
         super().__init__()
-        self.flow = flow
+        self.raft = with_gather_lookup(flow.raft)
+        self.iters = flow.iters
 
+    @torch.no_grad()
     def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> torch.Tensor:
-        return self.flow(image1, image2)
+        return self.raft(image1, image2, num_flow_updates=self.iters)[-1]
 
 
 class HeadStepGraph(nn.Module):

@@ -27,14 +27,18 @@ def test_raft_models_get_both_graphs_and_dis_models_only_the_head(tiny_raft_conf
     assert dis["head"][1:] == (HEAD_INPUTS, HEAD_OUTPUTS)
 
 
-def test_flow_graph_is_the_front_end(tiny_raft_config):
+def test_flow_graph_is_the_front_end_with_the_gather_lookup(tiny_raft_config):
     deepvo = model(tiny_raft_config)
     image1, image2 = example_inputs("flow", tiny_raft_config)
     assert image1.shape == (1, 3, 128, 384) and image1.min() >= -1 and image1.max() <= 1
     assert not torch.equal(image1, image2)
     flow = FlowGraph(flow=deepvo.flow)(image1, image2)
     assert flow.shape == (1, 2, 128, 384)
-    torch.testing.assert_close(flow, deepvo.flow(image1, image2), rtol=0, atol=0)
+    # Not bit-identical: the gather lookup skips torchvision's coordinate normalisation round trip
+    # (tests/export/test_correlation.py); the difference stays at float32 roundoff.
+    torch.testing.assert_close(flow, deepvo.flow(image1, image2), rtol=1e-4, atol=1e-4)
+    # The wrapper traces its own RAFT: the front-end the head trains on keeps torchvision's lookup.
+    assert type(deepvo.flow.raft.corr_block).__name__ == "CorrBlock"
 
 
 def test_head_step_matches_the_head_over_a_sequence(tiny_dis_config):

@@ -1,0 +1,90 @@
+"""RAFT's correlation lookup as gathers, for the exported flow graph only (training keeps torchvision's).
+
+torchvision's ``CorrBlock.index_pyramid`` samples each pyramid level with ``grid_sample`` on an
+(h*w, 1, H, W) volume. In ONNX that becomes a ``GridSample`` that onnxruntime's CPU kernel runs on
+one thread (it parallelises over channels, here one) plus about eight small arithmetic nodes per
+level and iteration from torchvision's coordinate normalisation; together about 60 % of the
+exported raft_small graph's kernel time (issue 12).
+
+The lookup needs no general sampler: the (2r+1)^2 points around a centroid are integer offsets of
+it, so they share one fractional part per level. Every point then interpolates between the same
+(2r+2)^2 integers around ``floor(centroid)``. The levels are zero-padded and laid end to end once
+per frame pair, so one ``GatherElements`` per iteration fetches every level's window and one
+bilinear blend weights them all. Zero padding and the clamped window start reproduce
+``grid_sample(padding_mode="zeros", align_corners=True)`` for centroids inside, on or beyond the
+border. (A NaN centroid, which torchvision turns into NaN features, has no index to gather.)
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+from torchvision.models.optical_flow.raft import RAFT, CorrBlock
+
+
+class GatherCorrBlock(CorrBlock):
+    """``CorrBlock`` whose ``index_pyramid`` gathers windows instead of calling ``grid_sample``; same outputs."""
+
+    def build_pyramid(self, fmap1: Tensor, fmap2: Tensor) -> None:
+        """torchvision's pyramid, then every level zero-padded, transposed and laid end to end in one row per pixel."""
+        super().build_pyramid(fmap1, fmap2)
+        r = self.radius
+        # The window runs from floor(x) - r to floor(x) + r + 1 and its start is clamped to
+        # [-(r + 2), size + r] (a window wholly outside holds only zeros either way), so a pad of
+        # 2r + 2 on each side keeps every gathered index inside its padded level.
+        pad = 2 * r + 2
+        side = 2 * r + 2  # the window: one more than the 2r + 1 offsets, for the bilinear neighbours
+        levels, low, high, stride, base, window = [], [], [], [], [], []
+        offset = 0
+        for level in self.corr_pyramid:  # (N, 1, H_l, W_l)
+            level_h, level_w = level.shape[-2:]
+            padded_h = level_h + 2 * pad
+            # Columns outer, so a window comes out x-major, the order of torchvision's offsets.
+            levels.append(F.pad(level[:, 0], (pad,) * 4).transpose(1, 2).flatten(1))  # (N, W_p * H_p)
+            low.append([-(r + 2), -(r + 2)])
+            high.append([level_w + r, level_h + r])
+            stride.append([padded_h, 1])
+            # Flat index of the clamped window start (x0, y0): offset + (x0 - r + pad) * H_p + (y0 - r + pad).
+            base.append(offset + (pad - r) * padded_h + (pad - r))
+            window.append([i * padded_h + j for i in range(side) for j in range(side)])
+            offset += levels[-1].shape[1]
+        self.flat_pyramid = torch.cat(levels, 1)  # (N, sum of W_p * H_p)
+        device = fmap1.device
+        self.level_scale = torch.tensor([0.5**k for k in range(self.num_levels)], device=device)[:, None]
+        self.start_low = torch.tensor(low, dtype=torch.float32, device=device)  # (L, 2)
+        self.start_high = torch.tensor(high, dtype=torch.float32, device=device)  # (L, 2)
+        self.start_stride = torch.tensor(stride, device=device)  # (L, 2)
+        self.start_base = torch.tensor(base, device=device)  # (L,)
+        self.window_offsets = torch.tensor(window, device=device)  # (L, side^2)
+
+    def index_pyramid(self, centroids_coords: Tensor) -> Tensor:
+        """(B, 2, h, w) centroids (x, y) in level-0 pixels -> (B, levels * (2r+1)^2, h, w) correlation features."""
+        levels, side = self.num_levels, 2 * self.radius + 2
+        batch_size, _, h, w = centroids_coords.shape
+        coords = centroids_coords.permute(0, 2, 3, 1).reshape(batch_size * h * w, 1, 2)  # (N, 1, 2) as (x, y)
+        xy = coords * self.level_scale  # (N, L, 2): the centroid in each level's pixels
+        start = torch.floor(xy)
+        fraction = xy - start  # (N, L, 2): shared by every point of a level's window
+        start = torch.minimum(torch.maximum(start, self.start_low), self.start_high).long()
+        first = (start * self.start_stride).sum(-1) + self.start_base  # (N, L)
+        index = (first[:, :, None] + self.window_offsets).flatten(1)  # (N, L * side^2)
+        window = torch.gather(self.flat_pyramid, 1, index).view(-1, levels, side, side)  # (N, L, x, y)
+        fx = fraction[:, :, 0, None, None]  # (N, L, 1, 1)
+        fy = fraction[:, :, 1, None, None]
+        blend_x = window[:, :, :-1] + fx * (window[:, :, 1:] - window[:, :, :-1])  # (N, L, 2r+1, side)
+        blended = blend_x[..., :-1] + fy * (blend_x[..., 1:] - blend_x[..., :-1])  # (N, L, 2r+1, 2r+1)
+        corr_features = blended.reshape(batch_size, h, w, self.out_channels)
+        return corr_features.permute(0, 3, 1, 2).contiguous()  # (B, levels * (2r+1)^2, h, w)
+
+
+def with_gather_lookup(raft: RAFT) -> RAFT:
+    """A RAFT sharing ``raft``'s modules and weights whose correlation block gathers; ``raft`` is untouched."""
+    corr = raft.corr_block
+    return RAFT(
+        feature_encoder=raft.feature_encoder,
+        context_encoder=raft.context_encoder,
+        corr_block=GatherCorrBlock(num_levels=corr.num_levels, radius=corr.radius),
+        update_block=raft.update_block,
+        mask_predictor=raft.mask_predictor,
+    ).eval()
