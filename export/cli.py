@@ -17,6 +17,7 @@ app = make_app("Export a DeepVO checkpoint to ONNX and check its parity with PyT
 # defaults must be known before the heavy modules that define them are imported.
 DEFAULT_OPSET = 17
 MIN_STEPS = 20
+DEFAULT_CALIBRATION_PAIRS = 24
 INSTALL_HINT = "pip install 'deepvo[export]'"
 
 COMMAND_HELP = (
@@ -25,7 +26,11 @@ COMMAND_HELP = (
     "explicit LSTM state) with their external weights, and manifest.json. The folder is written beside "
     "--out and renamed into place at the end, replacing an earlier export. --check-parity runs PyTorch "
     "and onnxruntime (through the runtime's own VisualOdometer) on the same frames, prints a table and "
-    "exits 1 unless every figure is within its tolerance; a failed export is not written."
+    "exits 1 unless every figure is within its tolerance; a failed export is not written. --int8 also "
+    "quantises the head (static QDQ convolutions calibrated on flow fields of --data frames after the parity "
+    "frames, or of a second synthetic drive, and dynamic int8 LSTM) and refuses it, exit 1, unless its "
+    "trajectory stays within the int8 gate of the float32 model's: positions within 2 % of the path length "
+    "and angles within 5e-3 rad per step."
 )
 
 
@@ -68,17 +73,31 @@ def vo_export(
         MIN_STEPS
     ),
     opset: Annotated[int, typer.Option("--opset", help="ONNX opset, 17 to 20.")] = DEFAULT_OPSET,
+    int8: Annotated[
+        bool,
+        typer.Option(
+            "--int8", help="Quantise the head to int8 behind its accuracy gate (implies --check-parity)."
+        ),
+    ] = False,
+    calibration_pairs: Annotated[
+        int, typer.Option("--calibration-pairs", help="Flow fields to calibrate the int8 head on.")
+    ] = DEFAULT_CALIBRATION_PAIRS,
 ) -> None:
     if (data is None) != (sequence is None):
         raise InputError("--data and --sequence go together: a KITTI folder and one of its sequences")
     if steps < MIN_STEPS:
         raise InputError(f"--steps must be at least {MIN_STEPS}, got {steps}")
-    parity_wanted = parity_flag or check_only
+    if calibration_pairs < 1:
+        raise InputError(f"--calibration-pairs must be at least 1, got {calibration_pairs}")
+    if int8 and check_only:
+        raise InputError("--check-only checks the export in --out as it is (int8 or not); drop --int8")
+    parity_wanted = parity_flag or check_only or int8
     _require_export_stack()
+    from deepvo.runtime.core.contract import load_manifest
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
     from .exporter import check_opset, export_model, staged_folder, write_manifest
-    from .parity import ParityError, check_parity, read_frames, reset_text, synthetic_frames
+    from .parity import ParityError, check_int8_gate, check_parity, read_frames, reset_text, synthetic_frames
 
     check_opset(opset)
     checkpoint = load_checkpoint(resolve_checkpoint(source))
@@ -89,15 +108,27 @@ def vo_export(
         f"{reset_text(checkpoint.state_reset_period)}"
     )
 
-    # Frames first: bad --data should fail before minutes of export, not after.
+    # Frames first: bad --data should fail before minutes of export, not after. The int8 head is
+    # calibrated on frames the gate does not see: the ones after the parity frames, or another drive.
+    calibration_frames, calibration_source = [], ""
     if not parity_wanted:
         frames, frames_source = [], ""
     elif data is not None:
-        frames = read_frames(data, sequence, camera=checkpoint.camera, count=steps + 1, config=config)
+        count = steps + 1 + (calibration_pairs + 1 if int8 else 0)
+        frames = read_frames(data, sequence, camera=checkpoint.camera, count=count, config=config)
+        frames, calibration_frames = frames[: steps + 1], frames[steps + 1 :]
         frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
+        calibration_source = f"{frames_source}, frames {steps + 1} to {count - 1}"
     else:
         frames = synthetic_frames(count=steps + 1, config=config, camera=checkpoint.camera)
         frames_source = "synthetic drive (deepvo.runtime.synth)"
+        if int8:
+            calibration_frames = synthetic_frames(
+                count=calibration_pairs + 1, config=config, camera=checkpoint.camera, seed=1
+            )
+            calibration_source = (
+                f"synthetic drive (deepvo.runtime.synth, seed 1), {calibration_pairs + 1} frames"
+            )
 
     def parity(model_dir: Path):
         report = check_parity(
@@ -111,12 +142,50 @@ def vo_export(
         typer.echo(report.table())
         return report
 
+    def quantised_head(folder: Path, manifest):
+        """The head graph in int8, calibrated on the calibration frames' flows; -> the manifest that says so."""
+        from .parity import torch_flows
+        from .quantize import quantize_head
+
+        flows = torch_flows(checkpoint.model, calibration_frames)
+        entry, sizes, info = quantize_head(
+            folder, config=config, flows=flows, calibration_source=calibration_source
+        )
+        typer.echo(
+            f"quantised the head to int8 on {len(flows)} flow fields: "
+            + ", ".join(f"{name} {_format_bytes(size)}" for name, size in sizes.items())
+        )
+        # The gate runs the folder through the runtime's own session, so the manifest must describe
+        # the int8 graph first; the gate's report is added to it after.
+        manifest = replace(
+            manifest,
+            graphs={**manifest.graphs, "head": entry},
+            precision={"head": "int8"},
+            quantization={"head": info},
+            export={**manifest.export, "bytes": {**manifest.export["bytes"], **sizes}},
+        )
+        write_manifest(folder, manifest)
+        return manifest
+
     def failed(report, what: str) -> ParityError:
         figures = "; ".join(f.describe() for f in report.failures)
         return ParityError(f"parity failed: {figures}; {what}")
 
+    def int8_gate(model_dir: Path):
+        report = check_int8_gate(
+            checkpoint.model,
+            model_dir,
+            frames=frames,
+            frames_source=frames_source,
+            state_reset_period=checkpoint.state_reset_period,
+            camera=checkpoint.camera,
+        )
+        typer.echo(report.table().replace("parity:", "int8 gate:"))
+        return report
+
     if check_only:
-        report = parity(out)
+        quantised = "int8" in load_manifest(out, verify_hashes=False).precision.values()
+        report = int8_gate(out) if quantised else parity(out)
         if not report.passed:
             raise failed(report, f"the export in {out} does not match {checkpoint.path}")
         return
@@ -136,9 +205,17 @@ def vo_export(
             typer.echo(f"exported {role} graph in {manifest.export['seconds'][role]:.2f} s: {files}")
         if parity_wanted:
             report = parity(staging)
-            write_manifest(staging, replace(manifest, parity=report.to_dict()))
+            manifest = replace(manifest, parity=report.to_dict())
+            write_manifest(staging, manifest)
             if not report.passed:
                 raise failed(report, f"nothing was written to {out}")
+        if int8:
+            manifest = quantised_head(staging, manifest)
+            report = int8_gate(staging)
+            manifest.quantization["head"]["gate"] = report.to_dict()
+            write_manifest(staging, manifest)
+            if not report.passed:
+                raise failed(report, f"the int8 head misses its accuracy gate; nothing was written to {out}")
     typer.echo(f"wrote {out}")
 
 

@@ -39,6 +39,7 @@ from deepvo.runtime.core.contract import (
     MANIFEST_VERSION,
     META_FORMAT,
     META_MODEL_CONFIG,
+    META_PRECISION,
     META_ROLE,
     META_STATE_RESET,
     META_VERSION,
@@ -104,6 +105,7 @@ def graph_metadata(role: str, model: DeepVO, state_reset_period: int) -> dict[st
         META_ROLE: role,
         META_MODEL_CONFIG: json.dumps(model.config.to_dict(), sort_keys=True),
         META_STATE_RESET: str(state_reset_period),
+        META_PRECISION: "fp32",
     }
 
 
@@ -141,7 +143,18 @@ def export_graph(
     finally:
         shutil.rmtree(raw_dir, ignore_errors=True)
     onnx.helper.set_model_props(graph, graph_metadata(role, model, state_reset_period))
+    return save_graph(graph, folder, role=role, config=model.config)
+
+
+def save_graph(
+    graph: onnx.ModelProto, folder: Path, *, role: str, config
+) -> tuple[GraphEntry, dict[str, int]]:
+    """Write ``graph`` as ``role``'s file and external data in ``folder``, checked; -> its entry and {file: bytes}."""
+    file = GRAPH_FILES[role]
     data_file = f"{file}.data"
+    for stale in (folder / file, folder / data_file):
+        # onnx appends external data to an existing file; a re-save (the int8 head) starts afresh.
+        stale.unlink(missing_ok=True)
     onnx.save_model(
         graph,
         str(folder / file),
@@ -153,7 +166,7 @@ def export_graph(
     # The path form: the checker then reads the external data and checks it too.
     onnx.checker.check_model(str(folder / file), full_check=True)
     inputs, outputs = graph_io(graph)
-    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(model.config)
+    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
     if (inputs, outputs) != expected:
         raise ContractError(f"exported {file} has I/O {inputs} -> {outputs}, the contract expects {expected}")
     files = [file] + ([data_file] if (folder / data_file).is_file() else [])

@@ -237,7 +237,7 @@ def _max_abs(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def _torch_flows(model: DeepVO, frames: list[np.ndarray]) -> list[np.ndarray]:
+def torch_flows(model: DeepVO, frames: list[np.ndarray]) -> list[np.ndarray]:
     """(2, H, W) float32 flow of each consecutive pair, one pair at a time as the runtime runs it."""
     out = []
     for prev, curr in zip(frames, frames[1:]):
@@ -312,7 +312,7 @@ class _Reference:
 
 def _reference(model: DeepVO, frames: list[np.ndarray], *, period: int) -> _Reference:
     steps = len(frames) - 1
-    flows = _torch_flows(model, frames)
+    flows = torch_flows(model, frames)
     head_steps = max(steps, period + STEPS_AFTER_RESET) if period else steps
     # The head roll recycles the pairs' flows when it must run past a reset longer than the clip.
     head_flows = [flows[i % steps] for i in range(head_steps)]
@@ -393,6 +393,65 @@ def check_parity(
         frames=frames_source,
         steps=len(frames) - 1,
         head_steps=len(ref.head_flows),
+        state_reset_period=state_reset_period,
+        notes=tuple(notes),
+    )
+
+
+def check_int8_gate(
+    model: DeepVO,
+    model_dir: str | Path,
+    *,
+    frames: list[np.ndarray],
+    frames_source: str,
+    state_reset_period: int,
+    camera: int,
+    gate=None,
+) -> ParityReport:
+    """The int8 export in ``model_dir`` against ``model`` (PyTorch, float32) on ``frames``, end to end.
+
+    The runtime's own session runs the int8 graphs on CPU, flow and state fed back and reset as in
+    vo-run; its trajectory is compared with the float32 model's under ``quantize.INT8_GATE``.
+    """
+    from .quantize import INT8_GATE
+
+    gate = gate or INT8_GATE
+    if len(frames) - 1 < MIN_STEPS:
+        raise InputError(f"the int8 gate needs at least {MIN_STEPS + 1} frames, got {len(frames)}")
+    manifest = load_manifest(model_dir)
+    check_model_matches(model, manifest, state_reset_period=state_reset_period, camera=camera)
+    flows = torch_flows(model.eval(), frames)
+    motions = predict_motions_from_flow(
+        model.head, (torch.from_numpy(f) for f in flows), state_reset_period=state_reset_period
+    )
+    positions = relative_to_absolute(motions)[:, :3, 3]  # (steps + 1, 3)
+    path_m = float(path_length(positions)[-1])
+    odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
+    notes: list[str] = []
+    try:
+        _, int8_motions = _onnx_end_to_end(odometer, frames)
+    except NonFiniteOutput as exc:
+        notes.append(f"cpu: {exc}")
+        figures = [Figure("head output finite", "cpu", math.inf, 0.0, "")]
+    else:
+        int8_positions = relative_to_absolute(int8_motions)[:, :3, 3]
+        position_difference = float(np.max(np.linalg.norm(int8_positions - positions, axis=1)))
+        angle_difference = _max_abs(int8_motions[:, :3], motions[:, :3])
+        figures = [
+            Figure(
+                f"int8 position max |diff| (<= {100 * gate.position_fraction:g} % of the {path_m:.3g} m path)",
+                "cpu",
+                position_difference,
+                gate.position_fraction * path_m,
+                "m",
+            ),
+            Figure("int8 angles max |diff| per step", "cpu", angle_difference, gate.angle_rad, "rad"),
+        ]
+    return ParityReport(
+        figures=tuple(figures),
+        frames=frames_source,
+        steps=len(frames) - 1,
+        head_steps=len(frames) - 1,
         state_reset_period=state_reset_period,
         notes=tuple(notes),
     )

@@ -16,7 +16,13 @@ from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
 from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
 from ..stream.pipeline import RunStats, run_stream
-from ..stream.session import PROVIDERS, VisualOdometer, resolve_providers
+from ..stream.session import (
+    MAX_DEFAULT_THREADS,
+    PROVIDERS,
+    VisualOdometer,
+    default_threads,
+    resolve_providers,
+)
 from ..stream.sources import (
     MAX_CAMERA_READ_FAILURES,
     SOURCE_HELP,
@@ -134,6 +140,15 @@ def _check_positive(option: str, value: float | None) -> None:
         raise InputError(f"{option} must be a positive number, got {value}")
 
 
+def precision_text(odometer: VisualOdometer) -> str:
+    """'fp32' when every graph is, else each graph's, e.g. 'flow fp32, head int8'."""
+    manifest = odometer.manifest
+    precisions = {role: manifest.precision_of(role) for role in manifest.graphs}
+    if set(precisions.values()) == {"fp32"}:
+        return "fp32"
+    return ", ".join(f"{role} {value}" for role, value in precisions.items())
+
+
 def _model_dir(model: Path | None) -> Path:
     if model is not None:
         return model
@@ -173,7 +188,15 @@ def vo_run(
             "--provider", help=f"onnxruntime provider: {'|'.join(PROVIDERS)} (auto: CUDA if present)."
         ),
     ] = "auto",
-    threads: Annotated[int | None, typer.Option("--threads", help="onnxruntime intra-op threads.")] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            help=f"onnxruntime intra-op threads. Default: the physical cores this process may use, at most "
+            f"{MAX_DEFAULT_THREADS}. On a machine busy with other work, 1 can be faster (README, Speed).",
+            show_default=False,
+        ),
+    ] = None,
     max_frames: Annotated[
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
@@ -189,7 +212,7 @@ def vo_run(
     spec = parse_source(source)
     model_dir = _model_dir(model)
 
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
+    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
     config = odometer.manifest.model
     with open_source(spec, camera=odometer.manifest.camera, fps=fps) as frames:
         paths = OutputPaths.from_prefix(
@@ -206,7 +229,7 @@ def vo_run(
                 "heading": geo_origin.heading_deg,
             }
         _say(
-            f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+            f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, {precision_text(odometer)}, "
             f"{', '.join(odometer.providers)}); {frames.description}"
         )
         if geo_origin is None:

@@ -36,6 +36,12 @@ META_VERSION = "deepvo_format_version"
 META_ROLE = "deepvo_role"
 META_MODEL_CONFIG = "deepvo_model_config"
 META_STATE_RESET = "deepvo_state_reset_period"
+META_PRECISION = "deepvo_precision"
+
+# Arithmetic of a graph's weights and activations. An int8 graph (vo-export --int8) has passed its
+# own accuracy gate instead of the float32 parity tolerances; its manifest says so under
+# "quantization", with the data it was calibrated on.
+PRECISIONS = ("fp32", "int8")
 
 PREPROCESSING = {
     "function": "deepvo.runtime.core.preprocess.preprocess_frame",
@@ -57,6 +63,8 @@ MANIFEST_FIELDS = (
     "parity",
     "created",
 )
+# Fields that older manifests lack: every graph fp32 and nothing quantised.
+OPTIONAL_MANIFEST_FIELDS = ("precision", "quantization")
 
 
 def flow_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
@@ -106,10 +114,17 @@ class Manifest:
     preprocessing: dict[str, Any] = field(default_factory=lambda: dict(PREPROCESSING))
     # How the graphs were made (exporter, seconds, bytes per file): informative, never checked.
     export: dict[str, Any] = field(default_factory=dict)
+    # {role: "int8"} for the graphs that are not float32 (manifest.json lists every graph).
+    precision: dict[str, str] = field(default_factory=dict)
+    # {role: {"method", "calibration": {"source", "flow_fields"}, "gate": report}} for each int8 graph.
+    quantization: dict[str, Any] | None = None
 
     @property
     def has_flow_graph(self) -> bool:
         return "flow" in self.graphs
+
+    def precision_of(self, role: str) -> str:
+        return self.precision.get(role, "fp32")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -125,6 +140,8 @@ class Manifest:
             "parity": self.parity,
             "created": self.created,
             "export": self.export,
+            "precision": {role: self.precision_of(role) for role in self.graphs},
+            "quantization": self.quantization,
         }
 
     @classmethod
@@ -152,6 +169,7 @@ class Manifest:
                 f"{source}: backend {model.flow.backend} expects {'a' if model.flow.is_raft else 'no'} flow graph, "
                 f"got graphs {sorted(graphs)}"
             )
+        precision, quantization = _check_precision(data, graphs, source=source)
         return cls(
             model=model,
             camera=int(data["camera"]),
@@ -163,10 +181,48 @@ class Manifest:
             created=str(data["created"]),
             preprocessing=dict(data["preprocessing"]),
             export=dict(data.get("export") or {}),
+            precision=precision,
+            quantization=quantization,
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
         return flow_io_shapes(self.model) if role == "flow" else head_io_shapes(self.model)
+
+
+def _check_precision(
+    data: dict[str, Any], graphs: dict[str, GraphEntry], *, source: str
+) -> tuple[dict[str, str], dict[str, Any] | None]:
+    """The manifest's precision per graph, and for every int8 graph the data it was calibrated on."""
+    precision = data.get("precision") or {}
+    if not isinstance(precision, dict) or set(precision) - set(graphs):
+        raise ContractError(
+            f"{source}: expected precision {{role: precision}} for graphs {sorted(graphs)}, got {precision!r}"
+        )
+    for role, value in precision.items():
+        if value not in PRECISIONS:
+            raise ContractError(
+                f"{source}: {role} graph precision must be one of {', '.join(PRECISIONS)}, got {value!r}"
+            )
+    quantization = data.get("quantization")
+    if quantization is not None and not isinstance(quantization, dict):
+        raise ContractError(
+            f"{source}: expected quantization to be an object or null, got {type(quantization).__name__}"
+        )
+    for role in (r for r, value in precision.items() if value == "int8"):
+        entry = (quantization or {}).get(role)
+        calibration = entry.get("calibration") if isinstance(entry, dict) else None
+        if not (
+            isinstance(calibration, dict)
+            and isinstance(calibration.get("source"), str)
+            and calibration["source"]
+            and type(calibration.get("flow_fields")) is int
+            and calibration["flow_fields"] > 0
+        ):
+            raise ContractError(
+                f"{source}: int8 {role} graph needs quantization.{role}.calibration with a source and a positive "
+                f"flow_fields count, got {calibration!r}"
+            )
+    return {role: value for role, value in precision.items() if value != "fp32"}, quantization
 
 
 def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manifest:

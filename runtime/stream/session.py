@@ -8,6 +8,7 @@ parity check rolls a sequence through it, so the check covers exactly what users
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -36,6 +37,32 @@ def resolve_providers(provider: str) -> list[str]:
         )
     # CPU stays as the fallback for any node the CUDA provider does not implement.
     return [_ORT_PROVIDERS[provider]] + ([] if provider == "cpu" else [_ORT_PROVIDERS["cpu"]])
+
+
+# One frame pair is too little work to spread over many cores: onnxruntime's per-node
+# synchronisation outgrows the gain past a handful of threads, and the rest of the machine (decode,
+# writers, other programs) needs cores too.
+MAX_DEFAULT_THREADS = 8
+
+
+def physical_cores(cpus: set[int] | None = None, *, sysfs: Path = Path("/sys/devices/system/cpu")) -> int:
+    """Physical cores among the CPUs this process may run on (SMT siblings counted once)."""
+    cpus = os.sched_getaffinity(0) if cpus is None else cpus
+    cores = set()
+    for cpu in cpus:
+        topology = sysfs / f"cpu{cpu}" / "topology"
+        try:
+            package = (topology / "physical_package_id").read_text().strip()
+            core = (topology / "core_id").read_text().strip()
+        except OSError:
+            return len(cpus)  # no topology (containers, other kernels): every CPU its own core
+        cores.add((package, core))
+    return max(1, len(cores))
+
+
+def default_threads() -> int:
+    """vo-run's onnxruntime intra-op threads: the physical cores it may use, at most MAX_DEFAULT_THREADS."""
+    return min(physical_cores(), MAX_DEFAULT_THREADS)
 
 
 class NonFiniteOutput(ContractError):

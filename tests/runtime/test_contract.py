@@ -164,3 +164,47 @@ def test_modified_graph_file_fails_its_hash_unless_unchecked(tmp_path):
     with pytest.raises(ContractError, match="flow.onnx does not match its sha256"):
         load_manifest(tmp_path)
     assert load_manifest(tmp_path, verify_hashes=False) == written
+
+
+INT8_HEAD = {
+    "head": {"method": "test", "calibration": {"source": "synthetic drive", "flow_fields": 24}, "gate": {}}
+}
+
+
+def test_older_manifests_without_precision_are_float32(tmp_path):
+    write_folder(tmp_path, RAFT)
+    edit_manifest(tmp_path, lambda d: [d.pop("precision"), d.pop("quantization")])
+    manifest = load_manifest(tmp_path)
+    assert manifest.precision_of("flow") == manifest.precision_of("head") == "fp32"
+    assert manifest.to_dict()["precision"] == {"flow": "fp32", "head": "fp32"}
+
+
+def test_an_int8_head_with_its_calibration_loads(tmp_path):
+    write_folder(tmp_path, DIS)
+    edit_manifest(tmp_path, lambda d: d.update(precision={"head": "int8"}, quantization=INT8_HEAD))
+    manifest = load_manifest(tmp_path)
+    assert manifest.precision_of("head") == "int8"
+    assert manifest.quantization["head"]["calibration"]["flow_fields"] == 24
+
+
+@pytest.mark.parametrize(
+    ("precision", "quantization", "message"),
+    [
+        ({"head": "int4"}, None, "head graph precision must be one of fp32, int8, got 'int4'"),
+        ({"flow": "fp32"}, None, "expected precision {role: precision} for graphs \\['head'\\]"),
+        ({"head": "int8"}, None, "int8 head graph needs quantization.head.calibration"),
+        (
+            {"head": "int8"},
+            {"head": {"calibration": {"source": "x", "flow_fields": 0}}},
+            "positive flow_fields",
+        ),
+        ({"head": "int8"}, {"head": {"calibration": {"source": "", "flow_fields": 3}}}, "with a source"),
+        ({"head": "int8"}, [], "expected quantization to be an object or null, got list"),
+    ],
+    ids=["unknown-precision", "foreign-role", "no-calibration", "no-fields", "no-source", "not-an-object"],
+)
+def test_malformed_precision(tmp_path, precision, quantization, message):
+    write_folder(tmp_path, DIS)
+    edit_manifest(tmp_path, lambda d: d.update(precision=precision, quantization=quantization))
+    with pytest.raises(ContractError, match=message):
+        load_manifest(tmp_path)

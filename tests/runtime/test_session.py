@@ -261,3 +261,32 @@ def test_non_finite_output_resets_the_state_and_is_reported(tmp_path):
     assert np.all(odometer.h == 0) and np.all(odometer.c == 0)
     motion = odometer.head_step(flow)
     np.testing.assert_allclose(motion, [1, 1, 1, 1, 1, 1])
+
+
+def fake_topology(root: Path, cores: dict[int, tuple[int, int]]) -> Path:
+    """A sysfs cpu folder: {cpu: (package, core)}."""
+    for cpu, (package, core) in cores.items():
+        topology = root / f"cpu{cpu}" / "topology"
+        topology.mkdir(parents=True)
+        (topology / "physical_package_id").write_text(f"{package}\n")
+        (topology / "core_id").write_text(f"{core}\n")
+    return root
+
+
+def test_physical_cores_count_smt_siblings_once(tmp_path):
+    # Two packages of two cores, each core with two hardware threads.
+    sysfs = fake_topology(tmp_path, {cpu: (cpu // 4, (cpu // 2) % 2) for cpu in range(8)})
+    assert session_module.physical_cores(set(range(8)), sysfs=sysfs) == 4
+    assert session_module.physical_cores({0, 1}, sysfs=sysfs) == 1  # siblings of one core
+    assert session_module.physical_cores({0, 2, 4}, sysfs=sysfs) == 3
+
+
+def test_physical_cores_without_topology_counts_cpus(tmp_path):
+    assert session_module.physical_cores({0, 1, 2}, sysfs=tmp_path) == 3
+
+
+def test_default_threads_are_the_physical_cores_capped(monkeypatch):
+    monkeypatch.setattr(session_module, "physical_cores", lambda: 2)
+    assert session_module.default_threads() == 2
+    monkeypatch.setattr(session_module, "physical_cores", lambda: 64)
+    assert session_module.default_threads() == session_module.MAX_DEFAULT_THREADS
