@@ -161,6 +161,39 @@ def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chu
     return checkpoint, export_dir
 
 
+def int8_copy(export_dir: Path, dest: Path, *, flows: list, source: str) -> Path:
+    """A copy of ``export_dir`` with the head quantised as ``vo-export --int8`` does (no gate: random weights)."""
+    from deepvo.export.quantize import quantize_export
+    from deepvo.runtime.core.contract import load_manifest
+
+    shutil.rmtree(dest, ignore_errors=True)
+    shutil.copytree(export_dir, dest)
+    quantize_export(dest, load_manifest(dest), flows=flows, calibration_source=source)
+    return dest
+
+
+def graph_gflop(path: Path) -> float:
+    """Float multiply-adds (x2) of the Conv, MatMul and Gemm nodes of an ONNX graph with fixed shapes, in GFLOP."""
+    import numpy as np
+    import onnx
+
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(path)))
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in model.graph.value_info}
+    for v in list(model.graph.input) + list(model.graph.output):
+        shapes[v.name] = [d.dim_value for d in v.type.tensor_type.shape.dim]
+    for t in model.graph.initializer:
+        shapes[t.name] = list(t.dims)
+    flop = 0
+    for node in model.graph.node:
+        if node.op_type == "Conv":
+            weight, output = shapes[node.input[1]], shapes[node.output[0]]
+            flop += 2 * int(np.prod(output)) * int(np.prod(weight[1:]))
+        elif node.op_type in ("MatMul", "Gemm"):
+            a, output = shapes[node.input[0]], shapes[node.output[0]]
+            flop += 2 * int(np.prod(output)) * a[-1]
+    return flop / 1e9
+
+
 # The venv's console script beside this interpreter: the installed CLI, exactly as users run it.
 VO_RUN = Path(sys.executable).with_name("vo-run")
 _SUMMARY = re.compile(r"vo-run: (\d+) frames in ([\d.]+) s \(([\d.]+) fps\)")

@@ -7,7 +7,11 @@ hidden 128), all at 640x192. It is saved with ``save_checkpoint`` and exported w
 runtime's ``VisualOdometer.step`` and the PyTorch model loaded from that checkpoint (flow, then one
 head step with the LSTM state carried and reset with the same period, ``torch.no_grad``, eval
 mode) step the same preprocessed frames of a synthetic 1241x376 drive, taking turns pair by pair
-(the order rotating every pair) after a few warm-up pairs; medians are quoted.
+(the order rotating every pair) after a few warm-up pairs; medians are quoted. The runtime runs
+twice: the export as written and a copy with ``vo-export --int8``'s head (``quantize_export``,
+calibrated on the runtime's flows of the last frames; random weights, so no gate). For RAFT the
+flow graph's Conv/MatMul GFLOP are counted and its time is set against the float32 bound at
+``FP32_PEAK_GFLOPS``.
 
 PyTorch runs in two worker processes, one with libgomp's default wait policy (its threads spin
 at every parallel region's end before they sleep) and one with ``OMP_WAIT_POLICY=PASSIVE`` (they
@@ -36,7 +40,17 @@ import numpy as np
 import onnxruntime as ort
 import torch
 import typer
-from common import command_line, describe, export_random_model, machine, machine_load, median, write_report
+from common import (
+    command_line,
+    describe,
+    export_random_model,
+    graph_gflop,
+    int8_copy,
+    machine,
+    machine_load,
+    median,
+    write_report,
+)
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.errors import InputError
@@ -52,6 +66,12 @@ DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-runtime"
 PRESETS = {"raft_small": "edge", "raft_large": "seed", "dis": "dis"}
 DEFAULT_PAIRS = "raft_small=10,raft_large=6,dis=40"
 STAGES = ("total", "flow", "head")
+# The runtime's sides: the export as vo-export writes it, and the same with ``--int8``'s head.
+ORT_SIDES = ("onnxruntime", "onnxruntime_int8")
+# This CPU's float32 peak on 2 cores (AVX-512, 2 FMA units, at the all-core clock), for the
+# time over FLOP-bound ratio of the flow graphs.
+FP32_PEAK_GFLOPS = 333.0
+CALIBRATION_PAIRS = 4
 
 
 def parse_pairs(text: str) -> dict[str, int]:
@@ -174,6 +194,7 @@ def compare(
     *,
     checkpoint_path: Path,
     export_dir: Path,
+    int8_dir: Path,
     frames_path: Path,
     pairs: int,
     device: str,
@@ -183,8 +204,12 @@ def compare(
 ) -> dict:
     """Step every side over frames 0..pairs+warmup in turns; the first ``warmup`` pairs are not kept."""
     frames = np.load(frames_path, mmap_mode="r")
-    odometer = VisualOdometer(model_dir=export_dir, provider=device, threads=threads)
-    odometer.prime(np.array(frames[0]))
+    odometers = {
+        name: VisualOdometer(model_dir=folder, provider=device, threads=threads)
+        for name, folder in zip(ORT_SIDES, (export_dir, int8_dir))
+    }
+    for odometer in odometers.values():
+        odometer.prime(np.array(frames[0]))
     torch_sides = {
         name: TorchSide(
             wait_policy=policy,
@@ -196,15 +221,20 @@ def compare(
         for name, policy in TORCH_SIDES.items()
     }
 
-    def run_ort(index: int) -> tuple[np.ndarray, dict[str, float]]:
-        frame = np.array(frames[index])
-        start = time.perf_counter()
-        motion, _ = odometer.step(frame)
-        return motion, {**odometer.last_step_s, "total": time.perf_counter() - start}
+    def runner(odometer: VisualOdometer):
+        def run_ort(index: int) -> tuple[np.ndarray, dict[str, float]]:
+            frame = np.array(frames[index])
+            start = time.perf_counter()
+            motion, _ = odometer.step(frame)
+            return motion, {**odometer.last_step_s, "total": time.perf_counter() - start}
 
-    sides = [("onnxruntime", run_ort)] + [(name, side.step) for name, side in torch_sides.items()]
+        return run_ort
+
+    sides = [(name, runner(odometer)) for name, odometer in odometers.items()]
+    sides += [(name, side.step) for name, side in torch_sides.items()]
     times = {name: {s: [] for s in STAGES} for name, _ in sides}
-    motion_diff = {name: 0.0 for name in torch_sides}
+    # The int8 side's difference says what quantisation moves a (random) head's output by.
+    motion_diff = {name: 0.0 for name in (*torch_sides, "onnxruntime_int8")}
     try:
         for i in range(pairs + warmup):
             results = {}
@@ -212,7 +242,7 @@ def compare(
                 # Idle threads of the side that just ran may still spin; let them settle before the next.
                 time.sleep(pause_s)
                 results[name] = run(i + 1)
-            for name in torch_sides:
+            for name in motion_diff:
                 diff = float(np.abs(results["onnxruntime"][0] - results[name][0]).max())
                 motion_diff[name] = max(motion_diff[name], diff)
             if i >= warmup:
@@ -223,7 +253,7 @@ def compare(
         for side in torch_sides.values():
             side.close()
     entry = {
-        "providers": odometer.providers,
+        "providers": odometers["onnxruntime"].providers,
         "pairs": pairs,
         "warmup_pairs": warmup,
         "torch_threads": {name: side.threads for name, side in torch_sides.items()},
@@ -233,13 +263,14 @@ def compare(
         entry[name] = {f"{stage}_s": describe(values) for stage, values in stages.items()}
         entry[name]["fps"] = 1.0 / median(stages["total"])
     # fps: the runtime's over PyTorch's; per stage: PyTorch's median time over the runtime's.
-    entry["ratio_ort_over_torch"] = {
-        name: {
-            "fps": entry["onnxruntime"]["fps"] / entry[name]["fps"],
-            **{s: median(times[name][s]) / median(times["onnxruntime"][s]) for s in ("flow", "head")},
+    for ort_side, key in zip(ORT_SIDES, ("ratio_ort_over_torch", "ratio_ort_int8_over_torch")):
+        entry[key] = {
+            name: {
+                "fps": entry[ort_side]["fps"] / entry[name]["fps"],
+                **{s: median(times[name][s]) / median(times[ort_side][s]) for s in ("flow", "head")},
+            }
+            for name in torch_sides
         }
-        for name in torch_sides
-    }
     return entry
 
 
@@ -280,6 +311,15 @@ def command(
         export_start = time.perf_counter()
         checkpoint, export_dir = export_random_model(config, workdir / name)
         export_s = time.perf_counter() - export_start
+        # The int8 head is calibrated on the runtime's own flows of the last few bench frames.
+        calibration = VisualOdometer(model_dir=export_dir, provider="cpu", threads=threads)
+        calibration.prime(frames[-1 - CALIBRATION_PAIRS])
+        calibration_flows = [calibration.step(frame)[1][0] for frame in frames[-CALIBRATION_PAIRS:]]
+        del calibration
+        int8_dir = int8_copy(
+            export_dir, workdir / name / "export_int8", flows=calibration_flows, source="bench frames"
+        )
+        flow_gflop = graph_gflop(export_dir / "flow.onnx") if config.flow.is_raft else None
         checkpoint_path = checkpoint.path
         del checkpoint  # the workers load their own copy; this process only runs the runtime
         gc.collect()
@@ -295,6 +335,7 @@ def command(
                 **compare(
                     checkpoint_path=checkpoint_path,
                     export_dir=export_dir,
+                    int8_dir=int8_dir,
                     frames_path=frames_path,
                     pairs=counts[name],
                     device=device,
@@ -303,6 +344,13 @@ def command(
                     pause_s=pause_ms / 1000.0,
                 ),
             }
+            if flow_gflop is not None and device == "cpu":
+                bound_s = flow_gflop / FP32_PEAK_GFLOPS
+                results[key]["flow_graph_gflop"] = flow_gflop
+                results[key]["flow_fp32_bound_s"] = bound_s
+                results[key]["flow_time_over_bound"] = (
+                    results[key]["onnxruntime"]["flow_s"]["median"] / bound_s
+                )
 
     report = {
         "bench": "runtime_vs_torch",
@@ -310,6 +358,7 @@ def command(
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
         "threads": threads,
+        "fp32_peak_gflops": FP32_PEAK_GFLOPS,
         "torch_sides": {
             name: f"OMP_WAIT_POLICY={policy or '(unset)'}" for name, policy in TORCH_SIDES.items()
         },
@@ -320,17 +369,18 @@ def command(
     }
     write_report(out, report)
     print(
-        f"{'backend/device':16s} {'ORT':>6s} {'torch':>6s} {'passive':>7s}  {'ratio':>12s}  "
-        f"{'flow ms ORT/torch/passive':>26s}  {'head ms ORT/torch/passive':>26s}"
+        f"{'backend/device':16s} {'ORT':>6s} {'int8':>6s} {'torch':>6s} {'passive':>7s}  {'ratio':>12s}  "
+        f"{'int8 ratio':>12s}  {'flow ms ORT/torch/passive':>26s}  {'head ms ORT/int8/torch/passive':>31s}"
     )
     for key, r in results.items():
         sides = ("onnxruntime", *TORCH_SIDES)
-        ratio = r["ratio_ort_over_torch"]
+        ratio, ratio8 = r["ratio_ort_over_torch"], r["ratio_ort_int8_over_torch"]
         flow = "/".join(f"{1000 * r[s]['flow_s']['median']:.1f}" for s in sides)
-        head = "/".join(f"{1000 * r[s]['head_s']['median']:.1f}" for s in sides)
+        head = "/".join(f"{1000 * r[s]['head_s']['median']:.1f}" for s in (*ORT_SIDES, *TORCH_SIDES))
         print(
-            f"{key:16s} {r['onnxruntime']['fps']:6.2f} {r['torch']['fps']:6.2f} {r['torch_passive']['fps']:7.2f}  "
-            f"{ratio['torch']['fps']:5.2f}/{ratio['torch_passive']['fps']:<5.2f}  {flow:>26s}  {head:>26s}"
+            f"{key:16s} {r['onnxruntime']['fps']:6.2f} {r['onnxruntime_int8']['fps']:6.2f} {r['torch']['fps']:6.2f} "
+            f"{r['torch_passive']['fps']:7.2f}  {ratio['torch']['fps']:5.2f}/{ratio['torch_passive']['fps']:<5.2f}  "
+            f"{ratio8['torch']['fps']:5.2f}/{ratio8['torch_passive']['fps']:<5.2f}  {flow:>26s}  {head:>31s}"
         )
     print("fps per side; ratio: ORT fps over torch fps (default OpenMP wait policy / PASSIVE)")
 

@@ -145,26 +145,18 @@ def vo_export(
     def quantised_head(folder: Path, manifest):
         """The head graph in int8, calibrated on the calibration frames' flows; -> the manifest that says so."""
         from .parity import torch_flows
-        from .quantize import quantize_head
+        from .quantize import quantize_export
 
+        # The gate runs the folder through the runtime's own session, so the manifest describes the
+        # int8 graph before the gate runs; the gate's report is added to it after.
         flows = torch_flows(checkpoint.model, calibration_frames)
-        entry, sizes, info = quantize_head(
-            folder, config=config, flows=flows, calibration_source=calibration_source
+        manifest, sizes = quantize_export(
+            folder, manifest, flows=flows, calibration_source=calibration_source
         )
         typer.echo(
             f"quantised the head to int8 on {len(flows)} flow fields: "
             + ", ".join(f"{name} {_format_bytes(size)}" for name, size in sizes.items())
         )
-        # The gate runs the folder through the runtime's own session, so the manifest must describe
-        # the int8 graph first; the gate's report is added to it after.
-        manifest = replace(
-            manifest,
-            graphs={**manifest.graphs, "head": entry},
-            precision={"head": "int8"},
-            quantization={"head": info},
-            export={**manifest.export, "bytes": {**manifest.export["bytes"], **sizes}},
-        )
-        write_manifest(folder, manifest)
         return manifest
 
     def failed(report, what: str) -> ParityError:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +36,10 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 
-from deepvo.runtime.core.contract import HEAD_INPUTS, META_PRECISION, GraphEntry
+from deepvo.runtime.core.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest
 from deepvo.runtime.core.errors import ContractError
 
-from .exporter import GRAPH_FILES, save_graph
+from .exporter import GRAPH_FILES, save_graph, write_manifest
 
 METHOD = (
     "static QDQ on conv 2-5 (per-channel s8 weights, u8 activations, MinMax calibration; conv 1 fp32) "
@@ -142,3 +142,24 @@ def quantize_head(
         "calibration": {"source": calibration_source, "flow_fields": len(flows)},
     }
     return entry, sizes, info
+
+
+def quantize_export(
+    folder: Path, manifest: Manifest, *, flows: list[np.ndarray], calibration_source: str
+) -> tuple[Manifest, dict[str, int]]:
+    """Quantise the head of the export in ``folder`` and rewrite its manifest; -> it and {file: bytes}.
+
+    The manifest describes the int8 graph and its calibration; the gate's report is added by the caller.
+    """
+    entry, sizes, info = quantize_head(
+        folder, config=manifest.model, flows=flows, calibration_source=calibration_source
+    )
+    manifest = replace(
+        manifest,
+        graphs={**manifest.graphs, "head": entry},
+        precision={"head": "int8"},
+        quantization={"head": info},
+        export={**manifest.export, "bytes": {**manifest.export.get("bytes", {}), **sizes}},
+    )
+    write_manifest(folder, manifest)
+    return manifest, sizes
