@@ -18,9 +18,11 @@ magnitude), so the int8 graph has its own gate, on the trajectory it produces (`
 
 from __future__ import annotations
 
+import logging
 import shutil
 import tempfile
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -88,6 +90,19 @@ class FlowCalibration(CalibrationDataReader):
         self._feeds = None
 
 
+@contextmanager
+def _quiet_quantizer() -> Iterator[None]:
+    """onnxruntime.quantization logs advice to the root logger on every call (pre-processing, "already
+    quantized?" for the second pass); the export prints its own summary instead."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+
+
 def conv_nodes(graph: onnx.ModelProto) -> list[str]:
     """Names of the graph's Conv nodes in order; the first reads the flow input."""
     return [node.name for node in graph.graph.node if node.op_type == "Conv"]
@@ -102,33 +117,34 @@ def quantize_head(
     source = folder / GRAPH_FILES["head"]
     work = Path(tempfile.mkdtemp(prefix=".head-int8-", dir=folder))
     try:
-        fp32 = onnx.load(str(source))
-        convs = conv_nodes(fp32)
-        if len(convs) < 2:
-            raise ContractError(f"{source}: expected the head's conv encoder, found Conv nodes {convs}")
-        static = work / "static.onnx"
-        quantize_static(
-            fp32,
-            static,
-            FlowCalibration(flows, state_shape=(config.num_layers, 1, config.hidden_size)),
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=["Conv", "Relu"],
-            nodes_to_exclude=[convs[0]],
-            per_channel=True,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax,
-            use_external_data_format=True,
-        )
-        dynamic = work / "int8.onnx"
-        quantize_dynamic(
-            static,
-            dynamic,
-            op_types_to_quantize=["LSTM", "MatMul", "Gemm"],
-            weight_type=QuantType.QInt8,
-            use_external_data_format=True,
-        )
-        graph = onnx.load(str(dynamic))
+        with _quiet_quantizer():
+            fp32 = onnx.load(str(source))
+            convs = conv_nodes(fp32)
+            if len(convs) < 2:
+                raise ContractError(f"{source}: expected the head's conv encoder, found Conv nodes {convs}")
+            static = work / "static.onnx"
+            quantize_static(
+                fp32,
+                static,
+                FlowCalibration(flows, state_shape=(config.num_layers, 1, config.hidden_size)),
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=["Conv", "Relu"],
+                nodes_to_exclude=[convs[0]],
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.MinMax,
+                use_external_data_format=True,
+            )
+            dynamic = work / "int8.onnx"
+            quantize_dynamic(
+                static,
+                dynamic,
+                op_types_to_quantize=["LSTM", "MatMul", "Gemm"],
+                weight_type=QuantType.QInt8,
+                use_external_data_format=True,
+            )
+            graph = onnx.load(str(dynamic))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     props = {p.key: p.value for p in fp32.metadata_props}

@@ -129,3 +129,10 @@ def test_bad_calibration_options(dis_checkpoint, tmp_path):
     assert code == 1 and "--calibration-pairs must be at least 1, got 0" in output
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "o", "--int8", "--check-only")
     assert code == 1 and "drop --int8" in output
+
+
+def test_vo_run_names_each_graphs_precision(int8_export, dis_export):
+    from deepvo.runtime.cli.run import precision_text
+
+    assert precision_text(VisualOdometer(model_dir=int8_export[0], provider="cpu")) == "head int8"
+    assert precision_text(VisualOdometer(model_dir=dis_export, provider="cpu")) == "fp32"
