@@ -15,7 +15,8 @@ import time
 import cv2
 
 from deepvo.runtime.core.camera import KITTI_INTRINSICS
-from deepvo.runtime.synth.world import Renderer, make_sequence
+from deepvo.runtime.synth.city import make_sequence
+from deepvo.runtime.synth.render import Renderer
 
 
 def measure_render_rate(*, width: int = 1241, height: int = 376, frames: int = 40, seed: int = 0) -> dict:

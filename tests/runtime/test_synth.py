@@ -6,33 +6,45 @@ import cv2
 import numpy as np
 import pytest
 
+from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geometry import invert, matrix_to_euler, relative_motions, rotation_angle
 from deepvo.runtime.core.kitti import camera_offset, open_sequence, read_calib, read_times
 from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.stream.flow_dis import DisFlow
-from deepvo.runtime.synth import world as synth
+from deepvo.runtime.synth import (
+    CAMERA_HEIGHT_M,
+    FRAME_RATE_HZ,
+    camera_offset_cam0,
+    flow_from_depth,
+    format_calib,
+    generate_dataset,
+    make_sequence,
+    make_trajectory,
+)
+from deepvo.runtime.synth.city import Scene, SyntheticSequence, Walls
+from deepvo.runtime.synth.render import Renderer
+from deepvo.runtime.synth.route import make_drive
+from deepvo.runtime.synth.textures import FACADE_TEXEL_M
 
-SMALL = synth.KITTI_INTRINSICS.scaled(width=384, height=128)
+SMALL = KITTI_INTRINSICS.scaled(width=384, height=128)
 
 
 @pytest.fixture(scope="module")
-def sequence() -> synth.SyntheticSequence:
-    return synth.make_sequence(seed=3, sequence="00", frames=80)
+def sequence() -> SyntheticSequence:
+    return make_sequence(seed=3, sequence="00", frames=80)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    written = synth.generate_dataset(
-        out, sequences=["00", "01"], frames=6, seed=5, width=192, height=64, flow=True
-    )
+    written = generate_dataset(out, sequences=["00", "01"], frames=6, seed=5, width=192, height=64, flow=True)
     return out, written
 
 
 def test_calib_has_kitti_intrinsics_and_stereo_offsets(tmp_path):
     path = tmp_path / "calib.txt"
-    path.write_text(synth.format_calib(synth.KITTI_INTRINSICS))
+    path.write_text(format_calib(KITTI_INTRINSICS))
     assert [line.split(":")[0] for line in path.read_text().splitlines()] == ["P0", "P1", "P2", "P3"]
     calib = read_calib(path)
     np.testing.assert_allclose(calib["P0"][:, :3], [[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1]])
@@ -41,11 +53,11 @@ def test_calib_has_kitti_intrinsics_and_stereo_offsets(tmp_path):
     offset2 = camera_offset(calib, 2)[:3, 3]
     assert -0.07 < offset2[0] < -0.05 and np.abs(offset2[1:]).max() < 0.01  # colour camera 6 cm left
     for camera in range(4):
-        np.testing.assert_allclose(camera_offset(calib, camera), synth.camera_offset_cam0(camera), atol=1e-9)
-    small = read_calib_text(tmp_path, synth.format_calib(SMALL))
+        np.testing.assert_allclose(camera_offset(calib, camera), camera_offset_cam0(camera), atol=1e-9)
+    small = read_calib_text(tmp_path, format_calib(SMALL))
     np.testing.assert_allclose(small["P0"][0, 0], 718.856 * 384 / 1241)
     np.testing.assert_allclose(small["P0"][1, 2], 185.22 * 128 / 376)
-    np.testing.assert_allclose(camera_offset(small, 3), synth.camera_offset_cam0(3), atol=1e-9)
+    np.testing.assert_allclose(camera_offset(small, 3), camera_offset_cam0(3), atol=1e-9)
 
 
 def read_calib_text(folder, text):
@@ -57,12 +69,12 @@ def read_calib_text(folder, text):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_trajectory_drives_like_a_car(seed):
     frames = 600
-    drive = synth.make_drive(seed=seed, sequence="00", frames=frames)
+    drive = make_drive(seed=seed, sequence="00", frames=frames)
     poses = drive.poses_world_cam
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(synth.make_trajectory(seed=seed, sequence="00", frames=frames), poses)
+    np.testing.assert_allclose(make_trajectory(seed=seed, sequence="00", frames=frames), poses)
 
-    speeds = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) * synth.FRAME_RATE_HZ
+    speeds = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) * FRAME_RATE_HZ
     assert speeds.max() <= 15.0 and speeds.max() > 7.0
     stopped = speeds < 0.05
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], stopped.astype(int), [0]]))))[::2]
@@ -71,7 +83,7 @@ def test_trajectory_drives_like_a_car(seed):
     forward = drive.T_scene_cam[:, :3, 2]
     yaw = np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
     assert np.degrees(yaw.max() - yaw.min()) > 80.0, "expected at least one turn"
-    yaw_rate = np.diff(yaw) * synth.FRAME_RATE_HZ
+    yaw_rate = np.diff(yaw) * FRAME_RATE_HZ
     assert np.abs(yaw_rate).max() < np.radians(60)
     assert np.abs(np.diff(yaw_rate)).max() < np.radians(15), "yaw rate should change smoothly"
     steps = np.degrees(rotation_angle(relative_motions(poses)[:, :3, :3]))
@@ -81,7 +93,7 @@ def test_trajectory_drives_like_a_car(seed):
     _, pitch, roll = np.degrees(matrix_to_euler(drive.T_scene_cam[:, :3, :3])).T
     assert np.abs(pitch).max() < 3.0 and np.abs(roll).max() < 3.0
     x, y, z = drive.T_scene_cam[:, :3, 3].T
-    np.testing.assert_allclose(drive.grid.ground_y(x, z) - y, synth.CAMERA_HEIGHT_M, atol=0.02)
+    np.testing.assert_allclose(drive.grid.ground_y(x, z) - y, CAMERA_HEIGHT_M, atol=0.02)
 
 
 def test_city_keeps_clear_of_the_drive(sequence):
@@ -104,17 +116,17 @@ def test_depth_is_exact_for_a_known_wall(sequence):
     forward = T[[0, 2], 2] / np.linalg.norm(T[[0, 2], 2])
     right = np.array([forward[1], -forward[0]])
     centre = T[[0, 2], 3] + 12.0 * forward
-    walls = synth.Walls(
+    walls = Walls(
         p0=(centre - 20 * right)[None],
         p1=(centre + 20 * right)[None],
         y_top=np.array([T[1, 3] - 30.0]),
         u0=np.array([scene.atlas.tiles["facade0"].x]),
         v0=np.array([float(scene.atlas.tiles["facade0"].y)]),
-        texel_m=np.array([synth.FACADE_TEXEL_M]),
+        texel_m=np.array([FACADE_TEXEL_M]),
         two_sided=np.array([False]),
     )
-    lone = synth.Scene(grid=scene.grid, walls=walls, atlas=scene.atlas, T_scene_world=scene.T_scene_world)
-    _, depth = synth.Renderer(scene=lone, intrinsics=SMALL).render(np.eye(4))
+    lone = Scene(grid=scene.grid, walls=walls, atlas=scene.atlas, T_scene_world=scene.T_scene_world)
+    _, depth = Renderer(scene=lone, intrinsics=SMALL).render(np.eye(4))
     # Camera-frame points of the wall pixels lie on the wall's plane, 12 m along the heading.
     v, u = np.mgrid[0 : SMALL.height, 0 : SMALL.width]
     rays = np.stack([(u - SMALL.cx) / SMALL.fx, (v - SMALL.cy) / SMALL.fy, np.ones_like(u, float)])
@@ -134,7 +146,7 @@ def test_flow_is_exact_for_a_plane():
     depth[:10] = np.inf
     T_next_cur = np.eye(4)
     T_next_cur[0, 3] = -0.4  # the camera moves 0.4 m right, points move left in its frame
-    flow = synth.flow_from_depth(depth, T_next_cur, SMALL)
+    flow = flow_from_depth(depth, T_next_cur, SMALL)
     assert flow.shape == (2, SMALL.height, SMALL.width) and flow.dtype == np.float32
     assert np.isnan(flow[:, :10]).all()  # sky
     expected = -SMALL.fx * 0.4 / 8.0
@@ -144,7 +156,7 @@ def test_flow_is_exact_for_a_plane():
     assert np.isnan(flow[0, 20, :3]).all()  # these pixels leave the image
     nearer = depth.copy()
     nearer[:, 100:200] = 2.0  # something close covers the middle of the next frame
-    occluded = synth.flow_from_depth(depth, T_next_cur, SMALL, depth_next=nearer)
+    occluded = flow_from_depth(depth, T_next_cur, SMALL, depth_next=nearer)
     assert np.isnan(occluded[0, 50, 140]) and np.isfinite(occluded[0, 50, 300])
 
 
@@ -165,14 +177,12 @@ def warp_error(image_k, image_next, flow):
 
 @pytest.mark.parametrize("frame", [40, 70])
 def test_ground_truth_flow_warps_next_frame_onto_this_one(sequence, frame):
-    renderer = synth.Renderer(scene=sequence.scene, intrinsics=SMALL)
+    renderer = Renderer(scene=sequence.scene, intrinsics=SMALL)
     poses = sequence.poses_world_cam
     image_k, depth_k = renderer.render(poses[frame])
     image_next, depth_next = renderer.render(poses[frame + 1])
     assert sequence.speeds_mps[frame] > 3.0  # a moving pair, with parallax
-    flow = synth.flow_from_depth(
-        depth_k, invert(poses[frame + 1]) @ poses[frame], SMALL, depth_next=depth_next
-    )
+    flow = flow_from_depth(depth_k, invert(poses[frame + 1]) @ poses[frame], SMALL, depth_next=depth_next)
     valid, median, mean, still = warp_error(image_k, image_next, flow)
     assert valid > 0.6
     assert np.nanmax(np.abs(flow)) > 5.0
@@ -180,16 +190,16 @@ def test_ground_truth_flow_warps_next_frame_onto_this_one(sequence, frame):
     # A flow from the wrong motion (half the true one) does clearly worse.
     half = np.eye(4)
     half[:3, 3] = 0.5 * (invert(poses[frame + 1]) @ poses[frame])[:3, 3]
-    wrong = synth.flow_from_depth(depth_k, half, SMALL, depth_next=depth_next)
+    wrong = flow_from_depth(depth_k, half, SMALL, depth_next=depth_next)
     assert warp_error(image_k, image_next, wrong)[2] > 1.5 * mean
 
 
 def test_dis_flow_can_track_the_textures(sequence):
-    renderer = synth.Renderer(scene=sequence.scene, intrinsics=SMALL)
+    renderer = Renderer(scene=sequence.scene, intrinsics=SMALL)
     poses = sequence.poses_world_cam
     image_k, depth_k = renderer.render(poses[70])
     image_next, depth_next = renderer.render(poses[71])
-    truth = synth.flow_from_depth(depth_k, invert(poses[71]) @ poses[70], SMALL, depth_next=depth_next)
+    truth = flow_from_depth(depth_k, invert(poses[71]) @ poses[70], SMALL, depth_next=depth_next)
     gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (image_k, image_next)]
     estimate = DisFlow(preset="medium").flow_gray(*gray)
     valid = np.isfinite(truth[0])
@@ -199,15 +209,15 @@ def test_dis_flow_can_track_the_textures(sequence):
 
 
 def test_rendering_is_deterministic_and_sequences_differ(sequence):
-    again = synth.make_sequence(seed=3, sequence="00", frames=80)
-    other = synth.make_sequence(seed=3, sequence="01", frames=80)
+    again = make_sequence(seed=3, sequence="00", frames=80)
+    other = make_sequence(seed=3, sequence="01", frames=80)
     np.testing.assert_array_equal(again.poses_world_cam, sequence.poses_world_cam)
-    image, depth = synth.Renderer(scene=sequence.scene, intrinsics=SMALL).render(sequence.poses_world_cam[20])
-    image2, depth2 = synth.Renderer(scene=again.scene, intrinsics=SMALL).render(again.poses_world_cam[20])
+    image, depth = Renderer(scene=sequence.scene, intrinsics=SMALL).render(sequence.poses_world_cam[20])
+    image2, depth2 = Renderer(scene=again.scene, intrinsics=SMALL).render(again.poses_world_cam[20])
     np.testing.assert_array_equal(image, image2)
     np.testing.assert_array_equal(depth, depth2)
     assert np.abs(other.poses_world_cam[-1, :3, 3] - sequence.poses_world_cam[-1, :3, 3]).max() > 1.0
-    image3, _ = synth.Renderer(scene=other.scene, intrinsics=SMALL).render(sequence.poses_world_cam[20])
+    image3, _ = Renderer(scene=other.scene, intrinsics=SMALL).render(sequence.poses_world_cam[20])
     assert np.abs(image3.astype(int) - image).mean() > 10
 
 
@@ -228,7 +238,7 @@ def test_dataset_layout_opens_as_kitti_for_both_cameras(dataset):
         np.testing.assert_allclose(
             colour.poses_world_cam[:, :3, :3], gray.poses_world_cam[:, :3, :3], atol=1e-9
         )
-        np.testing.assert_allclose(colour.T_cam0_cam, synth.camera_offset_cam0(2), atol=1e-9)
+        np.testing.assert_allclose(colour.T_cam0_cam, camera_offset_cam0(2), atol=1e-9)
     assert not np.allclose(
         read_kitti_poses(out / "poses" / "00.txt"), read_kitti_poses(out / "poses" / "01.txt")
     )
@@ -236,11 +246,11 @@ def test_dataset_layout_opens_as_kitti_for_both_cameras(dataset):
 
 def test_saved_images_are_the_renders_of_the_saved_poses(dataset):
     out, _ = dataset
-    seq = synth.make_sequence(seed=5, sequence="01", frames=6)
+    seq = make_sequence(seed=5, sequence="01", frames=6)
     calib = read_calib(out / "sequences" / "01" / "calib.txt")
     K = calib["P0"][:, :3]
-    intrinsics = synth.CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 192, 64)
-    renderer = synth.Renderer(scene=seq.scene, intrinsics=intrinsics)
+    intrinsics = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 192, 64)
+    renderer = Renderer(scene=seq.scene, intrinsics=intrinsics)
     gray, colour = open_sequence(out, "01", camera=0), open_sequence(out, "01", camera=2)
     for k in (0, 5):
         bgr, _ = renderer.render(gray.poses_world_cam[k])
@@ -281,7 +291,7 @@ def test_saved_flow_files(dataset):
 def test_bad_requests_are_input_errors(tmp_path, options, message):
     request = {"sequences": ["00"], "frames": 3, "seed": 0, **options}
     with pytest.raises(InputError, match=message):
-        synth.generate_dataset(tmp_path / "out", **request)
+        generate_dataset(tmp_path / "out", **request)
     assert not (tmp_path / "out").exists()
 
 
@@ -289,4 +299,4 @@ def test_unwritable_output_is_an_input_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     with pytest.raises(InputError, match="cannot create output folder"):
-        synth.generate_dataset(blocker / "out", sequences=["00"], frames=2, seed=0, width=64, height=32)
+        generate_dataset(blocker / "out", sequences=["00"], frames=2, seed=0, width=64, height=32)
