@@ -84,6 +84,10 @@ class GraphSession:
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
+        # Worker threads sleep as soon as a node's work is done instead of spinning for the next:
+        # on a shared machine a spinning thread holds the core the thread it waits for needs
+        # (bench/threads.py: the raft_small flow graph 1.3x faster on a busy 2-core machine).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
             self.session = ort.InferenceSession(str(path), options, providers=resolve_providers(provider))
