@@ -40,10 +40,10 @@ from common import command_line, describe, export_random_model, machine, machine
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.session import VisualOdometer
-from deepvo.runtime.stream.sources import read_image
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.config import build_model_config, load_preset
 

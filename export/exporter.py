@@ -11,7 +11,6 @@ one ONNX ``LSTM`` node.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import shutil
 import tempfile
@@ -49,6 +48,7 @@ from deepvo.runtime.core.contract import (
     sha256_file,
 )
 from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.core.io import atomic_write_text, default_file_mode, umask
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
@@ -159,7 +159,7 @@ def export_graph(
     files = [file] + ([data_file] if (folder / data_file).is_file() else [])
     for f in files:
         # onnx writes external data owner-only; the graph and its weights should be equally readable.
-        (folder / f).chmod(0o666 & ~_umask())
+        (folder / f).chmod(default_file_mode())
     entry = GraphEntry(
         file=file, sha256={f: sha256_file(folder / f) for f in files}, inputs=inputs, outputs=outputs
     )
@@ -208,21 +208,52 @@ def export_model(
 
 def write_manifest(folder: str | Path, manifest: Manifest) -> None:
     """Write ``manifest.json`` whole (a rename), so a reader never sees half of it."""
-    path = Path(folder) / MANIFEST_FILE
-    partial = path.with_name(f".{MANIFEST_FILE}.partial")
-    partial.write_text(json.dumps(manifest.to_dict(), indent=2) + "\n")
-    partial.replace(path)
+    atomic_write_text(Path(folder) / MANIFEST_FILE, json.dumps(manifest.to_dict(), indent=2) + "\n")
 
 
-def _is_replaceable(out: Path) -> bool:
-    """Only an earlier export or an empty folder may be replaced: never a folder of other files."""
-    return not out.exists() or (out.is_dir() and ((out / MANIFEST_FILE).is_file() or not any(out.iterdir())))
+def foreign_entries(out: Path) -> list[str] | None:
+    """What in folder ``out`` an export did not write: None if it is ours (or empty) to replace.
+
+    Ours means a manifest whose ``format`` is deepvo's, beside nothing but the files it lists: a
+    folder of someone else's files that happens to hold a ``manifest.json`` is never ours.
+    """
+    names = sorted(p.name for p in out.iterdir())
+    if not names:
+        return None
+    try:
+        data = json.loads((out / MANIFEST_FILE).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return names
+    graphs = data.get("graphs") if isinstance(data, dict) else None
+    if not isinstance(graphs, dict) or data.get("format") != MANIFEST_FORMAT:
+        return names
+    listed = {MANIFEST_FILE}
+    for entry in graphs.values():
+        if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), dict):
+            return names
+        listed.update(str(name) for name in entry["sha256"])
+        listed.add(str(entry.get("file")))
+    foreign = [
+        name
+        for name in names
+        if name not in listed or (out / name).is_symlink() or not (out / name).is_file()
+    ]
+    return foreign or None
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def check_replaceable(out: Path) -> None:
+    """Refuse an ``out`` that exists and is not an earlier export or an empty folder, touching nothing."""
+    if not out.exists() and not out.is_symlink():
+        return
+    if out.is_symlink() or not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder; refusing to replace it")
+    foreign = foreign_entries(out)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise InputError(
+            f"--out {out} exists and is not a deepvo export (it holds {shown}, which no deepvo manifest "
+            "there lists); refusing to replace it"
+        )
 
 
 @contextmanager
@@ -234,17 +265,17 @@ def staged_folder(out: str | Path) -> Iterator[Path]:
     earlier export is moved aside first and removed after the swap.
     """
     out = Path(out)
-    if not _is_replaceable(out):
-        raise InputError(f"--out {out} exists and is not an exported model; refusing to replace it")
+    check_replaceable(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     except OSError as exc:
         raise InputError(f"cannot write an export at {out} ({exc.strerror or exc})") from None
     # mkdtemp makes a private folder; the export should get the permissions any new folder gets.
-    staging.chmod(0o777 & ~_umask())
+    staging.chmod(0o777 & ~umask())
     try:
         yield staging
+        check_replaceable(out)  # again: the export took minutes, and someone may have written there since
         old = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.old") if out.exists() else None
         if old is not None:
             out.rename(old)

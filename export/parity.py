@@ -28,10 +28,10 @@ from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import load_manifest
 from deepvo.runtime.core.errors import ContractError, InputError
 from deepvo.runtime.core.geometry import path_length, relative_to_absolute
+from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
-from deepvo.runtime.stream.sources import read_image
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow

@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import struct
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,7 +20,8 @@ import numpy as np
 import torch
 
 from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.errors import InputError, OutputError
+from deepvo.runtime.core.io import atomic_write_bytes
 
 from .data import SequenceData, read_frame
 from .model import FlowFrontEnd, build_flow
@@ -72,18 +72,6 @@ def pair_key(path1: Path, path2: Path) -> str:
     return _digest(b"\n".join(parts))
 
 
-def atomic_write_bytes(path: Path, payload: bytes) -> None:
-    """Write to a temporary file beside ``path`` and rename it over: readers never see half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 class FlowCache:
     """Float16 flow per frame pair on disk, for one front-end configuration."""
 
@@ -99,10 +87,12 @@ class FlowCache:
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             probe = self.dir / ".write-probe"
-            atomic_write_bytes(probe, b"")
+            atomic_write_bytes(probe, b"", sync=False)
             probe.unlink()
-        except OSError as exc:
-            raise InputError(f"cache dir {root} is not writable ({exc.strerror or exc})") from None
+        except (OSError, OutputError) as exc:
+            raise InputError(
+                f"cache dir {root} is not writable ({getattr(exc, 'strerror', None) or exc})"
+            ) from None
         settings = {"model": config.to_dict(), "fingerprint": self.fingerprint, "format": CACHE_FORMAT}
         atomic_write_bytes(self.dir / "settings.json", json.dumps(settings, indent=2).encode())
 
@@ -167,7 +157,8 @@ class FlowCache:
         ).encode()
         path = self.entry_path(key)
         path.parent.mkdir(exist_ok=True)
-        atomic_write_bytes(path, MAGIC + _HEADER_LEN.pack(len(header)) + header + payload)
+        # No fsync per entry: an entry lost to a power cut fails its checksum and is recomputed.
+        atomic_write_bytes(path, MAGIC + _HEADER_LEN.pack(len(header)) + header + payload, sync=False)
 
     def load(self, path1: Path, path2: Path) -> np.ndarray:
         """Cached flow, recomputed on the CPU (and rewritten) when the entry is bad: never trained on."""

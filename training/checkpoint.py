@@ -17,8 +17,8 @@ import torch
 
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.core.io import atomic_write_bytes
 
-from .cache import atomic_write_bytes
 from .config import TrainConfig
 from .model import DeepVO
 

@@ -18,9 +18,9 @@ from torch.utils.data import Dataset, Sampler
 
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geometry import absolute_to_relative
+from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.sources import read_image
 
 if TYPE_CHECKING:
     from .cache import FlowCache

@@ -29,9 +29,10 @@ from torch.utils.data import DataLoader, DistributedSampler
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.core.io import atomic_write_bytes
 from deepvo.runtime.evaluation.metrics import evaluate
 
-from .cache import FlowCache, atomic_write_bytes, quantize_flow
+from .cache import FlowCache, quantize_flow
 from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint
 from .config import TrainConfig, run_config_dict
 from .data import ChunkDataset, SequenceData, StreamSampler, open_sequences, read_frame

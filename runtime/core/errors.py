@@ -13,3 +13,7 @@ class InputError(DeepVOError):
 
 class ContractError(DeepVOError):
     """A model, checkpoint or graph that does not match the contract its reader expects."""
+
+
+class OutputError(DeepVOError):
+    """Writing an output failed part way: a full disk, an I/O error, a closed pipe, a busy output."""

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.io import read_image
 from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, read_times
 
 SOURCE_KINDS = ("camera", "video", "images", "kitti", "glob")
@@ -115,11 +116,6 @@ class FrameSource:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def read_image(path: Path) -> np.ndarray | None:
-    """Decode an image file as stored (gray and 16-bit survive); None if it cannot be decoded."""
-    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
 
 
 def _skipped_frames(position: int, failures: int, problem: str) -> Iterator[Frame]:

@@ -144,7 +144,7 @@ def test_staged_folder_gets_ordinary_permissions(tmp_path):
 
 def test_refuses_to_replace_a_folder_that_is_not_an_export(tmp_path):
     (tmp_path / "notes.txt").write_text("keep me")
-    with pytest.raises(InputError, match="exists and is not an exported model"), staged_folder(tmp_path):
+    with pytest.raises(InputError, match="exists and is not a deepvo export"), staged_folder(tmp_path):
         pass
     assert (tmp_path / "notes.txt").read_text() == "keep me"
 

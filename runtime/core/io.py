@@ -1,0 +1,116 @@
+"""File I/O every deepvo package shares: atomic whole-file writes, and image decoding.
+
+The rules of every file deepvo writes:
+
+* a whole file is written to a temporary file in the target's own folder (a name unique to this
+  call, so concurrent writers never share one) and renamed over the target: a reader sees the old
+  file or the new one, never half of one;
+* only regular files are ``fsync``-ed: pipes, ``/dev/null`` and terminals cannot be, and need not be;
+* a target that is not a regular file is never replaced: a directory is refused, and a pipe or
+  device (``/dev/stdout``, ``/dev/null``) is written into, not renamed over;
+* new files get the usual ``0666 & ~umask`` mode, not ``mkstemp``'s private 0600.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError, OutputError
+
+
+def umask() -> int:
+    """The process's umask (reading it means setting it, so it is set straight back)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def default_file_mode() -> int:
+    return 0o666 & ~umask()
+
+
+def is_regular_fd(fd: int) -> bool:
+    return stat.S_ISREG(os.fstat(fd).st_mode)
+
+
+def sync_fd(fd: int) -> None:
+    """``fsync`` a regular file; pipes, terminals and devices are left alone (fsync fails on them)."""
+    if is_regular_fd(fd):
+        os.fsync(fd)
+
+
+def check_file_target(path: str | Path, *, what: str = "output") -> None:
+    """Refuse a target that exists as a directory (before any work, not at the first write)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} {path}: expected a file name, got an existing directory")
+
+
+def _describe(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def write_all(fd: int, payload: bytes) -> None:
+    """``os.write`` until every byte is out (a pipe or a signal may take a part at a time)."""
+    view = memoryview(payload)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def atomic_write_bytes(path: str | Path, payload: bytes, *, sync: bool = True) -> Path:
+    """Write ``payload`` as the whole of ``path``: a unique temporary file beside it, synced, then renamed.
+
+    A pipe or device at ``path`` is written into directly; a directory is refused. Any failure
+    removes the temporary file and leaves ``path`` as it was; disk errors are an :class:`OutputError`.
+    ``sync=False`` skips the fsync, for files that are checked when read and rebuilt when lost
+    (flow-cache entries): the rename still makes them whole or absent.
+    """
+    path = Path(path)
+    check_file_target(path)
+    if path.exists() and not path.is_file():
+        # /dev/stdout, a FIFO, /dev/null: not ours to replace, only to write into.
+        try:
+            fd = os.open(path, os.O_WRONLY)
+            try:
+                write_all(fd, payload)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            raise OutputError(f"cannot write {path} ({_describe(exc)})") from None
+        return path
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(f"cannot write {path} ({_describe(exc)})") from None
+    try:
+        try:
+            os.fchmod(fd, default_file_mode())
+            write_all(fd, payload)
+            if sync:
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path} ({_describe(exc)})") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str, *, sync: bool = True) -> Path:
+    """:func:`atomic_write_bytes` of UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"), sync=sync)
+
+
+def read_image(path: str | Path) -> np.ndarray | None:
+    """Decode an image file as stored (gray and 16-bit survive); None if it cannot be decoded."""
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
