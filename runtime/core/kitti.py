@@ -4,7 +4,7 @@ Layout::
 
     DATA/sequences/XX/image_{0,1,2,3}/NNNNNN.png
     DATA/sequences/XX/calib.txt      # P0..P3 (3x4 projection matrices, rectified)
-    DATA/sequences/XX/times.txt      # one timestamp in seconds per frame
+    DATA/sequences/XX/times.txt      # one timestamp in seconds per frame (optional: 10 Hz without it)
     DATA/poses/XX.txt                # camera-0 poses, KITTI pose format (optional: test sequences)
 """
 
@@ -67,13 +67,43 @@ def list_images(folder: str | Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
+KITTI_RATE_HZ = 10.0  # the rate KITTI records at, and what a sequence without times.txt is taken to have
+
+
 def read_times(path: str | Path) -> np.ndarray:
-    """Read ``times.txt`` (one timestamp in seconds per line)."""
+    """Read ``times.txt`` (one timestamp in seconds per line), refusing non-finite or decreasing ones.
+
+    A recorded clock that is NaN or runs backwards is corrupt data, not jitter: it is refused with
+    the line to fix rather than silently repaired (a video's decoder clock, by contrast, is repaired).
+    """
     path = Path(path)
     try:
-        return np.loadtxt(path, dtype=np.float64, ndmin=1)
+        times = np.loadtxt(path, dtype=np.float64, ndmin=1)
     except (OSError, ValueError) as exc:
         raise InputError(f"{path}: unreadable timestamps ({exc})") from None
+    if times.ndim != 1:
+        raise InputError(f"{path}: expected one timestamp per line, got {times.shape[1]} columns")
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise InputError(f"{path}:{bad[0] + 1}: timestamp {times[bad[0]]} is not finite")
+    back = np.flatnonzero(np.diff(times) < 0)
+    if back.size:
+        k = back[0] + 1
+        raise InputError(
+            f"{path}:{k + 1}: timestamp {times[k]:g} s goes back from {times[k - 1]:g} s; expected non-decreasing times"
+        )
+    return times
+
+
+def sequence_times(seq_dir: Path, frames: int) -> np.ndarray:
+    """``times.txt`` of a sequence, one per image; without the file, frames at :data:`KITTI_RATE_HZ`."""
+    times_path = seq_dir / "times.txt"
+    if not times_path.is_file():
+        return np.arange(frames) / KITTI_RATE_HZ
+    times = read_times(times_path)
+    if len(times) != frames:
+        raise InputError(f"{times_path}: {len(times)} timestamps for {frames} images")
+    return times
 
 
 @dataclass(frozen=True)
@@ -97,9 +127,9 @@ def sequence_dir(root: str | Path, sequence: str) -> Path:
 
 
 def is_sequence_dir(path: str | Path) -> bool:
-    """Whether ``path`` looks like ``DATA/sequences/XX`` (has times.txt and an image_N folder)."""
+    """Whether ``path`` looks like ``DATA/sequences/XX``: an ``image_N`` folder and ``calib.txt`` (times.txt is optional)."""
     path = Path(path)
-    return (path / "times.txt").is_file() and any((path / f"image_{k}").is_dir() for k in range(4))
+    return (path / "calib.txt").is_file() and any((path / f"image_{k}").is_dir() for k in range(4))
 
 
 def open_sequence(
@@ -116,13 +146,7 @@ def open_sequence(
     if not image_paths:
         raise InputError(f"{seq_dir / f'image_{camera}'}: no images")
     T_cam0_cam = camera_offset(read_calib(seq_dir / "calib.txt"), camera)
-    times_path = seq_dir / "times.txt"
-    if times_path.is_file():
-        times = read_times(times_path)
-        if len(times) != len(image_paths):
-            raise InputError(f"{times_path}: {len(times)} timestamps for {len(image_paths)} images")
-    else:
-        times = np.arange(len(image_paths)) * 0.1  # KITTI records at 10 Hz
+    times = sequence_times(seq_dir, len(image_paths))
     poses_path = root / "poses" / f"{sequence}.txt"
     poses = None
     if poses_path.is_file():

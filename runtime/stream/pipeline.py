@@ -6,17 +6,24 @@ reset period), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegra
 decoded frame is the identity pose. Only running totals are kept (distance, counts, stage
 seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
 
-Failures never end the trajectory silently:
+Every source frame gets one row, so the outputs line up with the source's frame numbering; the
+CSV's ``motion`` column says how each pose came about (writers.MOTIONS). Failures never end the
+trajectory silently:
 
-* an undecodable frame is skipped and counted; the next good frame pairs with the last good one.
-  That pair spans a longer interval, and its flow shows the longer motion, so the step still
-  covers the gap; starting over from the new frame instead would drop the gap's motion;
+* an undecodable frame is skipped and counted; its row holds the previous pose (``skipped``), and
+  the next good frame pairs with the last good one. That pair spans a longer interval, and its flow
+  shows the longer motion, so the step still covers the gap; starting over from the new frame
+  instead would drop the gap's motion;
 * a non-finite head output is never written: the odometer has already reset its state, the pose
-  is held (that frame's row repeats the previous pose) and a warning names the frame.
+  is held (``held``: that frame's row repeats the previous pose) and a warning names the frame;
+* a timestamp that is not finite or goes backwards (a source's clock, not ``times.txt``, which the
+  source refuses) is repaired to the previous row's time, counted and reported, so the TUM file's
+  stamps never decrease.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -41,10 +48,13 @@ WARNINGS_PER_KIND = 10
 class RunStats:
     """Running totals of one stream; nothing per frame is kept."""
 
-    frames: int = 0  # poses written: one per decoded frame
-    steps: int = 0  # head steps taken (frames after the first)
+    frames: int = 0  # rows written: one per source frame
+    decoded: int = 0  # frames that were usable
+    steps: int = 0  # head steps taken (usable frames after the first)
     skipped: int = 0  # frames the source or the preprocessor could not use
     held: int = 0  # frames whose head output was non-finite: pose held
+    repaired_times: int = 0  # timestamps that were not finite or went backwards
+    motions: dict[str, int] = field(default_factory=dict)  # rows per CSV motion value
     distance_m: float = 0.0
     elapsed_s: float = 0.0
     interrupted: bool = False
@@ -66,9 +76,16 @@ class RunStats:
             f"{self.frames} frames in {self.elapsed_s:.1f} s ({self.fps:.1f} fps), distance {self.distance_m:.2f} m"
             + (", interrupted" if self.interrupted else "")
         ]
+        if self.motions:
+            lines.append("rows by motion: " + ", ".join(f"{k} {n}" for k, n in self.motions.items()))
         if self.skipped or self.held:
             lines.append(
-                f"{self.skipped} frames skipped (undecodable), {self.held} held (non-finite head output)"
+                f"{self.skipped} frames skipped (undecodable; pose held, row kept), "
+                f"{self.held} held (non-finite head output)"
+            )
+        if self.repaired_times:
+            lines.append(
+                f"{self.repaired_times} timestamps were not finite or went backwards: set to the previous row's"
             )
         lines.append(
             "latency per frame: " + ", ".join(f"{s} {ms:.2f} ms" for s, ms in self.stage_ms().items())
@@ -114,8 +131,38 @@ def run_stream(
     integrator = PoseIntegrator()
     odometer.reset()
     position = np.zeros(3)
+    last_time_s = -math.inf
     width, height = odometer.width, odometer.height
     stage = stats.stage_s
+
+    def write_row(frame: Frame, motion: str) -> None:
+        nonlocal position, last_time_s
+        time_s = frame.time_s
+        if not time_s >= last_time_s:  # NaN, infinity or a step back
+            stats.repaired_times += 1
+            warnings(
+                "time",
+                f"frame {frame.index}: timestamp {time_s} is not finite or goes back; using the previous",
+            )
+            time_s = last_time_s if math.isfinite(last_time_s) else 0.0
+        last_time_s = time_s
+        T_world_cam = integrator.T_world_cam
+        stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
+        position = T_world_cam[:3, 3].copy()
+        lat_lon = georef.lat_lon(position) if georef is not None else None
+        writers.write(
+            PoseRecord(
+                frame=frame.index,
+                time_s=time_s,
+                T_world_cam=T_world_cam,
+                distance_m=stats.distance_m,
+                motion=motion,
+                lat_lon=lat_lon,
+            )
+        )
+        stats.frames += 1
+        stats.motions[motion] = stats.motions.get(motion, 0) + 1
+
     start = tick = time.perf_counter()
     try:
         for frame in islice(frames, max_frames):
@@ -136,28 +183,30 @@ def run_stream(
                 warnings("skip", f"skipped {frame.problem}")
                 tick = time.perf_counter()
                 stage["preprocess"] += tick - now
+                write_row(frame, "skipped")
+                now, tick = tick, time.perf_counter()
+                stage["write"] += tick - now
                 continue
             tick = time.perf_counter()
             stage["preprocess"] += tick - now
-            if stats.frames == 0:
+            if stats.decoded == 0:
                 odometer.prime(chw)
+                motion = "start"
             else:
                 stats.steps += 1
+                motion = "head"
                 try:
-                    motion, _ = odometer.step(chw)
-                    integrator.step(motion)
+                    step, _ = odometer.step(chw)
+                    integrator.step(step)
                 except NonFiniteOutput as exc:
                     stats.held += 1
+                    motion = "held"
                     warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
                 stage["flow"] += odometer.last_step_s["flow"]
                 stage["head"] += odometer.last_step_s["head"]
+            stats.decoded += 1
             now = time.perf_counter()
-            T_world_cam = integrator.T_world_cam
-            stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
-            position = T_world_cam[:3, 3].copy()
-            lat_lon = georef.lat_lon(position) if georef is not None else None
-            writers.write(PoseRecord(frame.index, frame.time_s, T_world_cam, stats.distance_m, lat_lon))
-            stats.frames += 1
+            write_row(frame, motion)
             tick = time.perf_counter()
             stage["write"] += tick - now
             stats.elapsed_s = tick - start
@@ -167,7 +216,7 @@ def run_stream(
     except KeyboardInterrupt:
         stats.interrupted = True
     stats.elapsed_s = time.perf_counter() - start
-    if stats.frames == 0 and not stats.interrupted:
+    if stats.decoded == 0 and not stats.interrupted:
         detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
         raise InputError(f"no usable frame in the source{detail}")
     return stats

@@ -1,4 +1,4 @@
-"""Frame sources: a video file, a camera, an image folder, a glob or a KITTI sequence, as one stream.
+"""Frame sources: a video file, a camera, a network stream, an image folder, a glob or a KITTI sequence.
 
 Every source yields :class:`Frame` objects in order. A frame that cannot be decoded still comes
 out, with ``image=None`` and the reason, so the consumer counts and reports it instead of the
@@ -7,11 +7,22 @@ stream silently ending or shrinking. Images come out exactly as decoded (gray, B
 
 Timestamps (``time_s``, seconds):
 
-* video files: the decoder's clock (``CAP_PROP_POS_MSEC``), forced strictly increasing;
-* KITTI sequences: ``times.txt``;
-* cameras: seconds since the first frame arrived (monotonic clock);
+* video files: the decoder's clock (``CAP_PROP_POS_MSEC``); a stamp that is missing, not finite
+  or not after the previous one is REPAIRED to the previous one plus a frame period, and counted
+  (``repaired_times``) so vo-run warns about it: decoders do this with broken containers, and the
+  frames are still good;
+* KITTI sequences: ``times.txt``, which must be finite and non-decreasing: a corrupt recorded clock
+  is REFUSED with the line to fix. Without ``times.txt``, frames are 0.1 s apart (KITTI's 10 Hz);
+* cameras and network streams (``rtsp://``, ``http://`` ...): seconds since the first frame arrived
+  (monotonic clock);
 * image folders and globs: the frame index, i.e. ``index / fps`` with ``fps = 1``;
 * with ``fps`` given: ``index / fps`` for every source, overriding its own clock.
+
+Live sources (cameras, streams) are read as fast as they deliver. By default every frame is
+processed, so a model slower than the camera falls behind (DeepVO's steps are learned at the
+training frame rate, and skipping frames changes what a step sees). With ``realtime``, a reader
+thread keeps only the newest frame and the frames the pipeline had no time for are dropped and
+counted (``dropped``); the rows keep the source's frame numbers, with gaps where frames were dropped.
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ from __future__ import annotations
 import glob
 import math
 import re
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,13 +41,20 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..core.io import read_image
-from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, read_times
+from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
 
-SOURCE_KINDS = ("camera", "video", "images", "kitti", "glob")
+SOURCE_KINDS = ("camera", "stream", "video", "images", "kitti", "glob")
 SOURCE_HELP = (
-    "a video file (anything OpenCV decodes), a camera index (0) or device (/dev/video0), a folder of images, "
-    "a glob ('frames/*.png') or a KITTI sequence folder (DATA/sequences/XX)"
+    "a video file (anything OpenCV decodes), a camera index (0) or device (/dev/video0), a network stream URL "
+    "(rtsp://, http://, ... read with FFmpeg), a folder of images, a glob ('frames/*.png') or a KITTI sequence "
+    "folder (DATA/sequences/XX: image_N/ and calib.txt; times.txt optional, else 10 Hz)"
 )
+STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
+# OpenCV takes a camera index as a C int.
+MAX_CAMERA_INDEX = 2**31 - 1
+# FFmpeg waits this long to connect, and for each read, before a stream counts as gone.
+STREAM_OPEN_TIMEOUT_MS = 10000
+STREAM_READ_TIMEOUT_MS = 5000
 # A container's frame count is an estimate; reads may fail for a while before it and still recover.
 MAX_VIDEO_READ_FAILURES = 100
 # A camera that fails this many reads in a row is taken as unplugged.
@@ -62,8 +81,21 @@ class SourceSpec:
     path: Path | None = None
     camera_index: int | None = None
 
+    def inputs(self) -> tuple[list[Path], list[Path]]:
+        """(files, folders) that this source reads, which no output may overwrite or be written into."""
+        if self.kind in ("video", "camera") and self.path is not None:
+            return [self.path], []
+        if self.kind in ("images", "kitti"):
+            return [], [self.path]
+        if self.kind == "glob":
+            return [Path(p) for p in glob.glob(self.text)], []
+        return [], []
+
     def default_prefix(self) -> Path:
         """Where outputs go when no --out is given: beside the source, named after it."""
+        if self.kind == "stream":
+            host = re.sub(r"[^A-Za-z0-9.-]+", "-", self.text.split("://", 1)[1].split("/", 1)[0]).strip("-")
+            return Path(f"stream-{host or 'url'}")
         if self.kind == "camera":
             if self.camera_index is not None:
                 return Path(f"camera{self.camera_index}")
@@ -78,7 +110,17 @@ class SourceSpec:
 def parse_source(text: str) -> SourceSpec:
     """Classify SOURCE (camera, video, images, kitti or glob); a missing one is an :class:`InputError`."""
     if text.isdigit():
-        return SourceSpec("camera", text, camera_index=int(text))
+        index = int(text)
+        if index > MAX_CAMERA_INDEX:
+            raise InputError(f"camera index {text} is out of range; expected 0 to {MAX_CAMERA_INDEX}")
+        return SourceSpec("camera", text, camera_index=index)
+    scheme = text.split("://", 1)[0].lower() if "://" in text else ""
+    if scheme:
+        if scheme not in STREAM_SCHEMES:
+            raise InputError(
+                f"unsupported stream URL {text!r}; expected one of {', '.join(STREAM_SCHEMES)}://"
+            )
+        return SourceSpec("stream", text)
     path = Path(text)
     if text.startswith("/dev/"):
         if not path.exists():
@@ -118,10 +160,16 @@ class FrameSource:
         self.close()
 
 
-def _skipped_frames(position: int, failures: int, problem: str) -> Iterator[Frame]:
-    """The frames that failed just before ``position``, reported once a later frame proves the stream goes on."""
-    for index in range(position - failures, position):
-        yield Frame(index, math.nan, None, problem.format(index))
+def _skipped_frames(
+    position: int, failures: int, problem: str, last_time_s: float, time_s: float
+) -> Iterator[Frame]:
+    """The frames that failed just before ``position``, reported once a later frame proves the stream goes on.
+
+    Their times are spread evenly between the last good frame's (``last_time_s``) and this one's.
+    """
+    first = last_time_s if math.isfinite(last_time_s) else time_s
+    for k, index in enumerate(range(position - failures, position), start=1):
+        yield Frame(index, first + (time_s - first) * k / (failures + 1), None, problem.format(index))
 
 
 class ImageSequenceSource(FrameSource):
@@ -184,6 +232,7 @@ class VideoSource(FrameSource):
         self.video_fps = self.capture.get(cv2.CAP_PROP_FPS) or 0.0
         self.fps = fps
         self.missing_at_end = 0
+        self.repaired_times = 0
         h, w = self._first.shape[:2]
         rate = f", {self.video_fps:g} fps" if self.video_fps > 0 else ""
         count_text = f"{self.frame_count} frames" if self.frame_count else "unknown length"
@@ -193,9 +242,14 @@ class VideoSource(FrameSource):
         if self.fps:
             return index / self.fps
         time_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-        # Some streams report no clock (0) or repeat stamps; keep time strictly increasing.
-        step = 1.0 / self.video_fps if self.video_fps > 0 else 1.0
-        return time_s if time_s > last_time_s else last_time_s + step
+        if math.isfinite(time_s) and time_s > last_time_s:
+            return time_s
+        # No clock (0 after the first frame), a repeated or a broken stamp: one frame period on.
+        if math.isfinite(last_time_s):
+            self.repaired_times += 1
+            step = 1.0 / self.video_fps if math.isfinite(self.video_fps) and self.video_fps > 0 else 1.0
+            return last_time_s + step
+        return 0.0 if not math.isfinite(time_s) else time_s
 
     def __iter__(self) -> Iterator[Frame]:
         # position: the frame the last read returned; the frames before the first good one failed.
@@ -204,10 +258,13 @@ class VideoSource(FrameSource):
         image, ok = self._first, True
         while True:
             if ok:
-                yield from _skipped_frames(position, failures, "video frame {} cannot be decoded")
+                time_s = self._time_s(position, last_time_s)
+                yield from _skipped_frames(
+                    position, failures, "video frame {} cannot be decoded", last_time_s, time_s
+                )
                 failures = 0
-                last_time_s = self._time_s(position, last_time_s)
-                yield Frame(position, last_time_s, image)
+                last_time_s = time_s
+                yield Frame(position, time_s, image)
             else:
                 # Past the announced length a failed read is the end; before it, a corrupt frame
                 # fails its read and the decoder carries on with the next one.
@@ -226,47 +283,164 @@ class VideoSource(FrameSource):
         self.capture.release()
 
 
-class CameraSource(FrameSource):
+class LiveSource(FrameSource):
+    """A camera or network stream: unknown length, arrival-time clock, optionally dropping frames to keep up."""
+
+    def __init__(
+        self,
+        *,
+        capture: cv2.VideoCapture,
+        description: str,
+        fps: float | None,
+        realtime: bool,
+        max_failures: int,
+    ) -> None:
+        self.capture = capture
+        self.description = description + (", realtime (drops frames to keep up)" if realtime else "")
+        self.fps = fps
+        self.realtime = realtime
+        self.max_failures = max_failures
+        self.stopped = False  # ended by failed reads rather than by the consumer
+        self.dropped = 0
+        self.frames_read = 0
+        self._start: float | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _time_s(self, position: int, now: float) -> float:
+        self._start = now if self._start is None else self._start
+        return position / self.fps if self.fps else now - self._start
+
+    def _reads(self) -> Iterator[Frame]:
+        """Every frame slot as read: good frames, and the failed ones once a later read succeeds."""
+        position, failures, last_time_s = 0, 0, -math.inf
+        while not self._stop.is_set():
+            ok, image = self.capture.read()
+            if not ok:
+                failures += 1
+                if failures >= self.max_failures:
+                    self.stopped = True
+                    return
+            else:
+                time_s = self._time_s(position, time.monotonic())
+                yield from _skipped_frames(
+                    position, failures, f"{self.kind} frame {{}} could not be read", last_time_s, time_s
+                )
+                failures, last_time_s = 0, time_s
+                self.frames_read += 1
+                yield Frame(position, time_s, image)
+            position += 1
+
+    def __iter__(self) -> Iterator[Frame]:
+        if not self.realtime:
+            yield from self._reads()
+            return
+        # A reader thread keeps the newest frame; whatever it overwrites unseen is dropped.
+        latest: list[Frame] = []
+        ready = threading.Condition()
+        finished = False
+
+        def reader() -> None:
+            nonlocal finished
+            try:
+                for frame in self._reads():
+                    with ready:
+                        if latest and latest[0].image is not None:
+                            self.dropped += 1
+                        latest[:] = [frame]
+                        ready.notify()
+            finally:
+                with ready:
+                    finished = True
+                    ready.notify()
+
+        self._thread = threading.Thread(target=reader, name="deepvo-live-reader", daemon=True)
+        self._thread.start()
+        while True:
+            with ready:
+                while not latest and not finished:
+                    ready.wait()
+                if not latest:
+                    return
+                frame = latest.pop()
+            yield frame
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=STREAM_READ_TIMEOUT_MS / 1000 + 1)
+        self.capture.release()
+
+
+class CameraSource(LiveSource):
     """A live camera (index or device path); timestamps are seconds since its first frame."""
 
     kind = "camera"
 
-    def __init__(self, *, device: int | Path, fps: float | None = None) -> None:
+    def __init__(self, *, device: int | Path, fps: float | None = None, realtime: bool = False) -> None:
         self.device = device
-        self.capture = cv2.VideoCapture(device if isinstance(device, int) else str(device))
-        if not self.capture.isOpened():
+        # With an explicit API the index is taken as is (the one-argument form reads index // 100 as
+        # a backend choice, so camera 200 would silently open camera 0 through V4L).
+        if isinstance(device, int):
+            capture = cv2.VideoCapture(device, cv2.CAP_ANY)
+        else:
+            capture = cv2.VideoCapture(str(device))
+        if not capture.isOpened():
             raise InputError(f"camera {device} cannot be opened (no such camera, busy, or no permission)")
-        self.fps = fps
-        self.stopped = False
-        self.description = f"camera {device}"
-
-    def __iter__(self) -> Iterator[Frame]:
-        position, failures, start = 0, 0, None
-        while True:
-            ok, image = self.capture.read()
-            if not ok:
-                failures += 1
-                if failures >= MAX_CAMERA_READ_FAILURES:
-                    self.stopped = True
-                    return
-            else:
-                yield from _skipped_frames(position, failures, "camera frame {} could not be read")
-                failures = 0
-                now = time.monotonic()
-                start = now if start is None else start
-                yield Frame(position, position / self.fps if self.fps else now - start, image)
-            position += 1
-
-    def close(self) -> None:
-        self.capture.release()
+        super().__init__(
+            capture=capture,
+            description=f"camera {device}",
+            fps=fps,
+            realtime=realtime,
+            max_failures=MAX_CAMERA_READ_FAILURES,
+        )
 
 
-def open_source(spec: SourceSpec, *, camera: int = 0, fps: float | None = None) -> FrameSource:
-    """Open what ``spec`` names; ``camera`` picks KITTI's ``image_{camera}`` (the model's camera)."""
+class StreamSource(LiveSource):
+    """A network stream (``rtsp://``, ``http://`` ...) read through OpenCV's FFmpeg backend.
+
+    A failed read means the stream ended or the connection dropped (FFmpeg has already waited
+    ``STREAM_READ_TIMEOUT_MS`` for data): the source ends there and the run finishes normally.
+    """
+
+    kind = "stream"
+
+    def __init__(self, *, url: str, fps: float | None = None, realtime: bool = False) -> None:
+        self.url = url
+        params = [
+            cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+            STREAM_OPEN_TIMEOUT_MS,
+            cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+            STREAM_READ_TIMEOUT_MS,
+        ]
+        capture = cv2.VideoCapture(url, cv2.CAP_FFMPEG, params)
+        if not capture.isOpened():
+            raise InputError(
+                f"stream {url} cannot be opened (unreachable, refused, not a video stream, or no FFmpeg in OpenCV)"
+            )
+        super().__init__(
+            capture=capture, description=f"stream {url}", fps=fps, realtime=realtime, max_failures=1
+        )
+
+
+def open_source(
+    spec: SourceSpec, *, camera: int = 0, fps: float | None = None, realtime: bool = False
+) -> FrameSource:
+    """Open what ``spec`` names; ``camera`` picks KITTI's ``image_{camera}`` (the model's camera).
+
+    ``realtime`` (live sources only) drops the frames the consumer has no time for.
+    """
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise InputError(f"--fps must be a positive number of frames per second, got {fps}")
+    if realtime and spec.kind not in ("camera", "stream"):
+        raise InputError(
+            f"--realtime applies to live sources (a camera or a stream URL), not to a {spec.kind}"
+        )
     if spec.kind == "camera":
-        return CameraSource(device=spec.camera_index if spec.camera_index is not None else spec.path, fps=fps)
+        device = spec.camera_index if spec.camera_index is not None else spec.path
+        return CameraSource(device=device, fps=fps, realtime=realtime)
+    if spec.kind == "stream":
+        return StreamSource(url=spec.text, fps=fps, realtime=realtime)
     if spec.kind == "video":
         return VideoSource(path=spec.path, fps=fps)
     if spec.kind == "kitti":
@@ -284,7 +458,7 @@ def open_source(spec: SourceSpec, *, camera: int = 0, fps: float | None = None) 
             paths=paths,
             kind="kitti",
             description=f"KITTI sequence {spec.path.name} camera {camera}",
-            times_s=read_times(spec.path / "times.txt"),
+            times_s=sequence_times(spec.path, len(paths)),
             fps=fps,
         )
     if spec.kind == "images":

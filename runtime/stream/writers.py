@@ -1,53 +1,76 @@
 """Trajectory files written while the stream runs: CSV, KITTI, TUM and GeoJSON.
 
-Crash safety: the CSV, KITTI and TUM files get one whole line per frame, flushed at once (one
+Crash safety: the CSV, KITTI and TUM files get one whole line per frame, written at once (one
 ``write`` system call, so a ``kill -9`` leaves whole lines only) and ``fsync``-ed every
-``fsync_every`` frames against power loss. The GeoJSON file cannot be appended to, so it is
-rewritten to a temporary file and renamed over the old one (``os.replace``, atomic) every
-``geojson_every`` frames and at the end: at any moment it is the last complete version.
+``fsync_every`` frames against power loss (regular files only: pipes, ``/dev/null`` and
+``/dev/stdout`` are written and never synced). The GeoJSON file cannot be appended to, so it is
+rewritten to a temporary file with a name unique to this run, in the target's folder, and renamed
+over the old one (atomic) every ``geojson_every`` frames and at the end: at any moment it is the
+last complete version. Its ``properties.complete`` is true only once the stream really ended.
 
-CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll`` and, with an origin, ``lat,lon``.
-``frame`` is the source's frame index (undecodable frames leave gaps), ``time_s`` seconds, ``x y z``
-the camera position in metres in the frame-0 camera frame (x right, y down, z forward),
-``qw..qz`` the rotation of T_world_cam as a unit quaternion, ``yaw pitch roll`` the same rotation
-as intrinsic YXZ Euler angles in **degrees** (the project's convention, radians inside), and
-``lat lon`` WGS84 degrees.
+One frame is all or nothing across the files: if a write fails part way (a full disk, an I/O
+error) or a second Ctrl-C lands between two files, every line file is truncated back to the end of
+the previous frame, the GeoJSON keeps its last complete version, no temporary file is left, and
+the failure is one :class:`OutputError`. Each regular output is locked (``flock``) while it is
+written, so a second run writing the same file is refused instead of interleaving with the first.
+
+CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with an origin,
+``lat,lon``. ``frame`` is the source's frame index: there is one row per source frame, so the CSV,
+KITTI and TUM files line up with the source's numbering (and a KITTI ground truth) even where a
+frame could not be used. ``time_s`` is seconds, ``x y z`` the camera position in metres in the
+frame-0 camera frame (x right, y down, z forward), ``qw..qz`` the rotation of T_world_cam as a
+unit quaternion, ``yaw pitch roll`` the same rotation as intrinsic YXZ Euler angles in
+**degrees** (the project's convention, radians inside), ``motion`` how the row's pose was
+obtained (:data:`MOTIONS`) and ``lat lon`` WGS84 degrees.
 
 GeoJSON (RFC 7946): a FeatureCollection with one Feature, the trajectory as a LineString of
 ``[longitude, latitude]`` positions (altitude is left out: it enters the geodetic conversion but a
-monocular camera's height is too uncertain to map). Memory stays bounded on any stream: the
-vertices are kept at full rate up to ``max_vertices``, then every 2nd, 4th, ... frame (the
-latest position is always the last vertex); ``properties.decimation`` says which.
+monocular camera's height is too uncertain to map), split into a MultiLineString where it crosses
+the antimeridian (RFC 7946 section 3.1.9). Memory stays bounded on any stream: the vertices are
+kept at full rate up to ``max_vertices``, then every 2nd, 4th, ... frame (the latest position is
+always the last vertex); ``properties.decimation`` says which.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, OutputError
 from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
+from ..core.io import check_file_target, default_file_mode, is_regular_fd, sync_fd, write_all
 from ..core.poses_io import format_kitti_row, format_tum_row
 
-CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll")
+CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion")
 CSV_GEO_COLUMNS = ("lat", "lon")
 OUTPUT_SUFFIXES = {"csv": ".csv", "geojson": ".geojson", "kitti": ".kitti.txt", "tum": ".tum.txt"}
 MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
 
+# The CSV ``motion`` values: how each row's pose came about.
+MOTIONS = {
+    "start": "the first usable frame: the identity pose",
+    "head": "the DeepVO head's motion composed onto the previous pose",
+    "held": "the head's output was not finite: the previous pose is held",
+    "skipped": "the frame could not be decoded or used: the previous pose is held (identity before the start)",
+}
+
 
 @dataclass(frozen=True)
 class PoseRecord:
-    """One frame's row: where the camera is (T_world_cam), when, how far it went, and where on the map."""
+    """One frame's row: where the camera is (T_world_cam), when, how far it went, how, and where on the map."""
 
     frame: int
     time_s: float
     T_world_cam: np.ndarray
     distance_m: float
+    motion: str
     lat_lon: tuple[float, float] | None = None
 
 
@@ -71,50 +94,139 @@ class OutputPaths:
         return [(k, p) for k in OUTPUT_SUFFIXES if (p := getattr(self, k)) is not None]
 
 
-def _open_for_writing(path: Path) -> TextIO:
+def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:
+    """What a path really names: its resolved spelling, and (device, inode) when it exists."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return open(path, "w", encoding="utf-8", newline="\n")
-    except OSError as exc:
-        raise InputError(f"cannot write {path} ({exc.strerror or exc})") from None
+        st = path.stat()
+        inode = (st.st_dev, st.st_ino)
+    except OSError:
+        inode = None
+    return os.path.realpath(path), inode
+
+
+def check_outputs(
+    paths: OutputPaths, *, protected_files: list[Path] = (), protected_dirs: list[Path] = ()
+) -> None:
+    """Refuse, before any work, outputs that are directories, name one file twice, or name an input.
+
+    ``protected_files`` are files that must not be written (the source video, the model's files);
+    nothing may be written inside ``protected_dirs`` (an image folder, a KITTI sequence, the model).
+    ``/dev/null`` may be named more than once.
+    """
+    seen: dict[Any, str] = {}
+    protected = [(p, _identity(Path(p))) for p in protected_files]
+    dirs = [os.path.realpath(d) for d in protected_dirs]
+    for key, path in paths.items():
+        option = f"--{key}"
+        check_file_target(path, what=option)
+        real, inode = _identity(path)
+        if real != os.devnull:
+            for ident in (real, inode):
+                if ident is not None and ident in seen:
+                    raise InputError(
+                        f"{option} {path} is the same file as {seen[ident]}; expected distinct outputs"
+                    )
+            seen[real] = f"{option} {path}"
+            if inode is not None:
+                seen[inode] = f"{option} {path}"
+        for source, (source_real, source_inode) in protected:
+            if real == source_real or (inode is not None and inode == source_inode):
+                raise InputError(f"{option} {path} would overwrite the input {source}; choose another output")
+        for folder in dirs:
+            if os.path.commonpath([real, folder]) == folder:
+                raise InputError(
+                    f"{option} {path} is inside the input folder {folder}; choose another output"
+                )
+
+
+def _fail(path: Path, exc: OSError, doing: str) -> OutputError:
+    return OutputError(f"{doing} {path} failed ({exc.strerror or exc})")
 
 
 class LineWriter:
-    """A text file written one flushed line per frame."""
+    """A text file written one whole line per frame, locked against a second writer, truncatable to a row."""
 
     def __init__(self, *, path: Path, fsync_every: int = 0) -> None:
         self.path = Path(path)
         self.fsync_every = fsync_every
         self.rows = 0
-        self._file = _open_for_writing(self.path)
+        self.size = 0  # bytes of complete rows on disk
+        self._fd: int | None = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # No O_TRUNC: the lock must be ours before an earlier run's rows are cleared.
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, default_file_mode())
+        except OSError as exc:
+            raise InputError(f"cannot write {self.path} ({exc.strerror or exc})") from None
+        self.regular = is_regular_fd(fd)
+        if self.regular:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise OutputError(
+                    f"{self.path} is being written by another run; refusing to write it at the same time"
+                ) from None
+            try:
+                os.ftruncate(fd, 0)
+            except OSError as exc:
+                os.close(fd)
+                raise _fail(self.path, exc, "truncating") from None
+        self._fd = fd
 
     def _write_line(self, line: str) -> None:
-        self._file.write(line + "\n")
-        self._file.flush()
+        data = (line + "\n").encode("utf-8")
+        try:
+            write_all(self._fd, data)
+        except OSError as exc:
+            self.truncate(self.size)
+            raise _fail(self.path, exc, "writing") from None
+        self.size += len(data)
+
+    def truncate(self, size: int) -> None:
+        """Cut the file back to ``size`` bytes (the end of a complete row); pipes cannot be, and are not."""
+        if self.regular and self._fd is not None:
+            os.ftruncate(self._fd, size)
+            self.size = size
 
     def write(self, record: PoseRecord) -> None:
         self._write_line(self.format(record))
         self.rows += 1
         if self.fsync_every and self.rows % self.fsync_every == 0:
-            os.fsync(self._file.fileno())
+            self.sync()
+
+    def sync(self) -> None:
+        try:
+            sync_fd(self._fd)
+        except OSError as exc:
+            raise _fail(self.path, exc, "syncing") from None
 
     def format(self, record: PoseRecord) -> str:
         raise TypeError(f"{type(self).__name__} does not format rows")
 
-    def close(self) -> None:
-        if not self._file.closed:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
+    def close(self, *, complete: bool = True) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            sync_fd(fd)
+        except OSError as exc:
+            raise _fail(self.path, exc, "syncing") from None
+        finally:
+            os.close(fd)
 
 
 class CsvWriter(LineWriter):
-    """The human-readable trajectory: position, quaternion, YXZ angles in degrees, and lat/lon."""
+    """The human-readable trajectory: position, quaternion, YXZ angles in degrees, motion and lat/lon."""
 
     def __init__(self, *, path: Path, with_geo: bool, fsync_every: int = 0) -> None:
         super().__init__(path=path, fsync_every=fsync_every)
         self.with_geo = with_geo
-        self._write_line(",".join(CSV_COLUMNS + (CSV_GEO_COLUMNS if with_geo else ())))
+        try:
+            self._write_line(",".join(CSV_COLUMNS + (CSV_GEO_COLUMNS if with_geo else ())))
+        except OutputError:
+            self.close()
+            raise
 
     def format(self, record: PoseRecord) -> str:
         T = record.T_world_cam
@@ -123,7 +235,7 @@ class CsvWriter(LineWriter):
         yaw, pitch, roll = np.degrees(matrix_to_euler(T[:3, :3]))
         fields = [str(record.frame), f"{record.time_s:.6f}"]
         fields += [f"{v:.6f}" for v in (x, y, z)] + [f"{v:.9f}" for v in (qw, qx, qy, qz)]
-        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)]
+        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)] + [record.motion]
         if self.with_geo:
             if record.lat_lon is None:
                 raise ValueError("a CSV with lat,lon columns needs lat_lon in every record")
@@ -180,19 +292,49 @@ class DecimatedPath:
         return np.vstack([kept, self._latest])
 
 
+def split_at_antimeridian(vertices_lon_lat: np.ndarray) -> list[np.ndarray]:
+    """(N, 2) lon/lat -> pieces that never cross 180 degrees, each ending (starting) on it at the crossing.
+
+    A step whose longitude jumps by more than 180 degrees is taken as the short way round, across
+    the antimeridian; its crossing latitude is interpolated on the unwrapped longitude.
+    """
+    pieces, current = [], [vertices_lon_lat[0]]
+    for prev, curr in zip(vertices_lon_lat[:-1], vertices_lon_lat[1:]):
+        step = curr[0] - prev[0]
+        if abs(step) > 180.0:
+            east = step < 0  # e.g. 179.9 -> -179.9 goes east across +180
+            edge = 180.0 if east else -180.0
+            unwrapped = curr[0] + (360.0 if east else -360.0)
+            fraction = (edge - prev[0]) / (unwrapped - prev[0])
+            lat = prev[1] + fraction * (curr[1] - prev[1])
+            current.append(np.array([edge, lat]))
+            pieces.append(np.array(current))
+            current = [np.array([-edge, lat])]
+        current.append(curr)
+    pieces.append(np.array(current))
+    return pieces
+
+
 def geojson_document(
     vertices_lon_lat: np.ndarray, *, properties: dict[str, Any], complete: bool
 ) -> dict[str, Any]:
-    """The RFC 7946 FeatureCollection holding the trajectory LineString."""
-    coordinates = [[round(lon, 9), round(lat, 9)] for lon, lat in vertices_lon_lat.tolist()]
-    if len(coordinates) == 1:
-        coordinates *= 2  # a LineString needs two positions; a single frame is a zero-length line
+    """The RFC 7946 FeatureCollection holding the trajectory (a MultiLineString if it crosses 180 degrees)."""
+    lines = []
+    for piece in split_at_antimeridian(np.asarray(vertices_lon_lat, dtype=np.float64)):
+        coordinates = [[round(lon, 9), round(lat, 9)] for lon, lat in piece.tolist()]
+        if len(coordinates) == 1:
+            coordinates *= 2  # a LineString needs two positions; a single frame is a zero-length line
+        lines.append(coordinates)
+    if len(lines) == 1:
+        geometry = {"type": "LineString", "coordinates": lines[0]}
+    else:
+        geometry = {"type": "MultiLineString", "coordinates": lines}
     return {
         "type": "FeatureCollection",
         "features": [
             {
                 "type": "Feature",
-                "geometry": {"type": "LineString", "coordinates": coordinates},
+                "geometry": geometry,
                 "properties": {**properties, "complete": complete},
             }
         ],
@@ -200,7 +342,14 @@ def geojson_document(
 
 
 class GeoJsonWriter:
-    """The trajectory on the map, rewritten atomically every ``every`` frames and at the end."""
+    """The trajectory on the map, rewritten atomically every ``every`` frames and at the end.
+
+    The file on disk is always a whole document: each version goes to a temporary file unique to
+    this writer (``mkstemp`` in the target's folder) and is renamed over the last. The writer keeps
+    an ``flock`` on the current version, so a second run writing the same path is refused. A target
+    that is not a regular file (a pipe, ``/dev/null``) cannot be renamed over: it gets the final
+    document once, at the end.
+    """
 
     def __init__(
         self,
@@ -216,11 +365,29 @@ class GeoJsonWriter:
         self.path_lon_lat = DecimatedPath(max_vertices=max_vertices)
         self.frames = 0
         self.distance_m = 0.0
-        self._tmp = self.path.with_name(f".{self.path.name}.tmp")
         self._closed = False
-        # Fail on an unwritable folder now, not at the first frame.
-        _open_for_writing(self._tmp).close()
-        self._tmp.unlink()
+        self._lock_fd: int | None = None
+        self.regular = not (self.path.exists() and not self.path.is_file())
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if self.path.is_file():
+                self._lock_fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
+            else:
+                # Fail on an unwritable folder now, not at the first frame.
+                fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+                os.close(fd)
+                os.unlink(tmp)
+        except OSError as exc:
+            raise InputError(f"cannot write {self.path} ({exc.strerror or exc})") from None
+        if self._lock_fd is not None:
+            try:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(self._lock_fd)
+                self._lock_fd = None
+                raise OutputError(
+                    f"{self.path} is being written by another run; refusing to write it at the same time"
+                ) from None
 
     def write(self, record: PoseRecord) -> None:
         if record.lat_lon is None:
@@ -230,10 +397,10 @@ class GeoJsonWriter:
         self.frames += 1
         self.distance_m = record.distance_m
         # The first frame writes at once, so the file exists from the start of the run.
-        if (self.frames - 1) % self.every == 0:
+        if self.regular and (self.frames - 1) % self.every == 0:
             self.rewrite(complete=False)
 
-    def rewrite(self, *, complete: bool) -> None:
+    def document(self, *, complete: bool) -> str:
         vertices = self.path_lon_lat.vertices()
         properties = {
             **self.properties,
@@ -242,23 +409,61 @@ class GeoJsonWriter:
             "vertices": len(vertices),
             "decimation": self.path_lon_lat.stride,
         }
-        text = json.dumps(geojson_document(vertices, properties=properties, complete=complete))
-        with open(self._tmp, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(self._tmp, self.path)
+        return json.dumps(geojson_document(vertices, properties=properties, complete=complete)) + "\n"
 
-    def close(self) -> None:
+    def rewrite(self, *, complete: bool) -> None:
+        payload = self.document(complete=complete).encode("utf-8")
+        if not self.regular:
+            try:
+                fd = os.open(self.path, os.O_WRONLY | os.O_CLOEXEC)
+                try:
+                    write_all(fd, payload)
+                finally:
+                    os.close(fd)
+            except OSError as exc:
+                raise _fail(self.path, exc, "writing") from None
+            return
+        tmp = None
+        try:
+            fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+            try:
+                os.fchmod(fd, default_file_mode())
+                write_all(fd, payload)
+                os.fsync(fd)
+                # Lock the new version before it replaces the old, so the path is never unlocked.
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                os.replace(tmp, self.path)
+            except BaseException:
+                os.close(fd)
+                raise
+        except OSError as exc:
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
+            raise _fail(self.path, exc, "writing") from None
+        except BaseException:
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
+            raise
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+        self._lock_fd = fd
+
+    def close(self, *, complete: bool = True) -> None:
+        """Write the final version; ``complete`` says whether the stream really reached its end."""
         if self._closed:
             return
         self._closed = True
-        if self.frames:
-            self.rewrite(complete=True)
+        try:
+            if self.frames:
+                self.rewrite(complete=complete)
+        finally:
+            if self._lock_fd is not None:
+                os.close(self._lock_fd)
+                self._lock_fd = None
 
 
 class TrajectoryWriters:
-    """All requested outputs, written together per frame and closed together."""
+    """All requested outputs, written together per frame (all or nothing) and closed together."""
 
     def __init__(
         self,
@@ -270,6 +475,8 @@ class TrajectoryWriters:
         max_vertices: int = MAX_GEOJSON_VERTICES,
     ) -> None:
         self.writers: list[LineWriter | GeoJsonWriter] = []
+        self.rows = 0
+        self._closed = False
         try:
             if paths.csv is not None:
                 self.writers.append(
@@ -289,20 +496,53 @@ class TrajectoryWriters:
                     )
                 )
         except BaseException:
-            self.close()
+            self.close(complete=False)
             raise
         self.paths = [w.path for w in self.writers]
 
     def write(self, record: PoseRecord) -> None:
-        for writer in self.writers:
-            writer.write(record)
+        """One row in every file, or (on a failed write or an interrupt part way) in none of them."""
+        sizes = [w.size if isinstance(w, LineWriter) else 0 for w in self.writers]
+        try:
+            for writer in self.writers:
+                writer.write(record)
+        except BaseException as exc:
+            for writer, size in zip(self.writers, sizes):
+                if isinstance(writer, LineWriter):
+                    try:
+                        writer.truncate(size)
+                    except OSError:
+                        pass  # the error being raised already says this file is unusable
+            if isinstance(exc, OutputError):
+                raise OutputError(
+                    f"{exc}; the outputs hold the first {self.rows} rows, all complete"
+                ) from None
+            raise
+        self.rows += 1
 
-    def close(self) -> None:
+    def close(self, *, complete: bool = True) -> None:
+        """Close every file (even if one fails); the first failure is raised after."""
+        if self._closed:
+            return
+        self._closed = True
+        error: OutputError | None = None
         for writer in self.writers:
-            writer.close()
+            try:
+                writer.close(complete=complete)
+            except OutputError as exc:
+                error = error or exc
+        if error is not None:
+            raise error
 
     def __enter__(self) -> TrajectoryWriters:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close(complete=True)
+            return
+        # Leaving by an exception: the stream did not reach its end, and that exception is the news.
+        try:
+            self.close(complete=False)
+        except OutputError:
+            pass

@@ -80,13 +80,21 @@ def test_a_skipped_frame_pairs_the_next_with_the_last_good_one(tmp_path, make_mo
     # tx = mean flow: a pair across a missing frame sees about twice the flow of a normal pair.
     model = make_model(motion=(0, 0, 0, 0, 0, 0), flow_gain=1.0)
     stats, paths, warnings = run(tmp_path, model, as_stream(make_frames(7, shift_px=3), missing={3}))
-    assert stats.frames == 6 and stats.skipped == 1
+    # The skipped frame keeps its row (the held pose), so the files still have one row per source frame.
+    assert stats.frames == 7 and stats.decoded == 6 and stats.skipped == 1
     with open(paths.csv) as f:
-        assert [int(row["frame"]) for row in csv.DictReader(f)] == [0, 1, 2, 4, 5, 6]
-    tx = absolute_to_relative(read_kitti_poses(paths.kitti))[:, 3]
+        rows = list(csv.DictReader(f))
+    assert [int(row["frame"]) for row in rows] == [0, 1, 2, 3, 4, 5, 6]
+    assert [row["motion"] for row in rows] == ["start", "head", "head", "skipped", "head", "head", "head"]
+    assert stats.motions == {"start": 1, "head": 5, "skipped": 1}
+    poses = read_kitti_poses(paths.kitti)
+    np.testing.assert_array_equal(poses[3], poses[2])
+    tx = absolute_to_relative(np.delete(poses, 3, axis=0))[:, 3]
     normal = np.delete(tx, 2)
     assert np.all(np.abs(normal) > 0.5)  # DIS sees the pan
     assert tx[2] / normal.mean() == pytest.approx(2.0, rel=0.2)
+    stamps, _ = read_tum_trajectory(paths.tum)
+    np.testing.assert_allclose(stamps, np.arange(7) / 10.0)
     assert warnings == ["skipped frame 3 is broken"]
 
 
@@ -94,7 +102,7 @@ def test_frames_the_preprocessor_rejects_are_skipped(tmp_path, tiny_model, make_
     frames = as_stream(make_frames(4))
     frames[2] = Frame(2, 0.2, np.zeros((5, 5, 2), np.uint8))
     stats, _, warnings = run(tmp_path, tiny_model, frames)
-    assert stats.frames == 3 and stats.skipped == 1 and "frame 2" in warnings[0]
+    assert stats.frames == 4 and stats.decoded == 3 and stats.skipped == 1 and "frame 2" in warnings[0]
 
 
 def test_max_frames_and_mixed_frame_formats(tmp_path, tiny_model, make_frames):

@@ -235,7 +235,10 @@ def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
     assert result.exit_code == 0, result.output
     assert "skipped 0002.png: cannot decode" in result.output
     assert "1 frames skipped" in result.output
-    assert [int(r["frame"]) for r in read_csv(tmp_path / "frames.csv")] == [0, 1, 3, 4]
+    rows = read_csv(tmp_path / "frames.csv")
+    assert [int(r["frame"]) for r in rows] == [0, 1, 2, 3, 4]
+    assert [r["motion"] for r in rows] == ["start", "head", "skipped", "head", "head"]
+    assert len(read_kitti_poses(tmp_path / "frames.kitti.txt")) == 5
 
 
 @pytest.fixture(scope="module")
@@ -269,7 +272,8 @@ def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
     assert process.returncode == -signal.SIGKILL  # killed mid-run, not finished
     rows = read_csv(Path(f"{prefix}.csv"))
     assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
-    assert all(np.isfinite([float(v) for v in row.values()]).all() for row in rows)
+    assert all(np.isfinite([float(v) for k, v in row.items() if k != "motion"]).all() for row in rows)
+    assert {row["motion"] for row in rows} <= {"start", "head"}
     kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
     _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
     doc = json.loads(Path(f"{prefix}.geojson").read_text())

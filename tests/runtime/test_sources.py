@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import cv2
@@ -44,7 +43,7 @@ def corrupt_jpeg_frames(path: Path, indices: list[int]) -> None:
 
 def test_parse_source_kinds(tmp_path, make_frames):
     (tmp_path / "seq" / "image_0").mkdir(parents=True)
-    (tmp_path / "seq" / "times.txt").write_text("0.0\n")
+    (tmp_path / "seq" / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\n")
     (tmp_path / "imgs").mkdir()
     cv2.imwrite(str(tmp_path / "imgs" / "a.png"), make_frames(1)[0])
     video = write_mjpg(tmp_path / "v.avi", make_frames(3))
@@ -159,8 +158,9 @@ def test_corrupt_video_frames_are_skipped_and_counted(tmp_path, make_frames):
     frames = list(source)
     assert [f.index for f in frames] == list(range(11))
     assert [k for k, f in enumerate(frames) if f.image is None] == [0, 4, 5]
-    assert all(math.isnan(frames[k].time_s) for k in (0, 4, 5))
-    assert frames[6].time_s == pytest.approx(6 / 5.0)
+    # Skipped frames get times between their good neighbours' (a leading one, the first good time).
+    assert [frames[k].time_s for k in (0, 4, 5, 6)] == pytest.approx([1 / 5.0, 4 / 5.0, 5 / 5.0, 6 / 5.0])
+    assert np.all(np.diff([f.time_s for f in frames]) >= 0)
     # The last frame failed too: that is the stream ending early, not a skip followed by more video.
     assert source.missing_at_end == 1
 

@@ -40,7 +40,14 @@ def records(poses: np.ndarray, *, geo: bool) -> list[PoseRecord]:
         # Latitude and longitude differ by far more than a frame's motion, so their order is checkable.
         lat_lon = (ORIGIN[0] + 1e-5 * k, ORIGIN[1] - 2e-5 * k) if geo else None
         out.append(
-            PoseRecord(frame=2 * k, time_s=0.1 * k, T_world_cam=T, distance_m=distance, lat_lon=lat_lon)
+            PoseRecord(
+                frame=2 * k,
+                time_s=0.1 * k,
+                T_world_cam=T,
+                distance_m=distance,
+                motion="start" if k == 0 else "head",
+                lat_lon=lat_lon,
+            )
         )
     return out
 
@@ -188,7 +195,7 @@ def test_geojson_memory_is_bounded(tmp_path):
     writer = GeoJsonWriter(path=tmp_path / "t.geojson", properties={}, every=1000, max_vertices=16)
     T = np.eye(4)
     for k in range(500):
-        writer.write(PoseRecord(k, 0.1 * k, T, 0.0, (ORIGIN[0] + 1e-6 * k, ORIGIN[1])))
+        writer.write(PoseRecord(k, 0.1 * k, T, 0.0, "head", (ORIGIN[0] + 1e-6 * k, ORIGIN[1])))
     writer.close()
     props = json.loads((tmp_path / "t.geojson").read_text())["features"][0]["properties"]
     assert props["frames"] == 500 and props["vertices"] <= 17 and props["decimation"] > 1
