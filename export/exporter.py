@@ -35,15 +35,12 @@ from deepvo.runtime.core.contract import (
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
     MANIFEST_FORMAT,
-    MANIFEST_VERSION,
-    META_FORMAT,
-    META_MODEL_CONFIG,
-    META_ROLE,
-    META_STATE_RESET,
-    META_VERSION,
+    MAX_OPSET,
+    MIN_OPSET,
     GraphEntry,
     Manifest,
     flow_io_shapes,
+    graph_metadata,
     head_io_shapes,
     sha256_file,
 )
@@ -53,10 +50,9 @@ from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
 
-# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises,
-# 20 the newest the TorchScript exporter writes.
+# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises
+# (contract.MIN_OPSET), 20 the newest the TorchScript exporter writes (MAX_OPSET).
 DEFAULT_OPSET = 17
-MIN_OPSET, MAX_OPSET = 17, 20
 EXPORTER = "torch.onnx.export(dynamo=False)"
 GRAPH_FILES = {"flow": FLOW_GRAPH_FILE, "head": HEAD_GRAPH_FILE}
 # Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
@@ -96,17 +92,6 @@ def graph_io(model: onnx.ModelProto) -> tuple[dict[str, list[int]], dict[str, li
     return shapes(model.graph.input), shapes(model.graph.output)
 
 
-def graph_metadata(role: str, model: DeepVO, state_reset_period: int) -> dict[str, str]:
-    """The metadata_props that let a graph file describe itself without its manifest."""
-    return {
-        META_FORMAT: MANIFEST_FORMAT,
-        META_VERSION: str(MANIFEST_VERSION),
-        META_ROLE: role,
-        META_MODEL_CONFIG: json.dumps(model.config.to_dict(), sort_keys=True),
-        META_STATE_RESET: str(state_reset_period),
-    }
-
-
 def export_graph(
     role: str, model: DeepVO, folder: Path, *, opset: int, state_reset_period: int
 ) -> tuple[GraphEntry, dict[str, int]]:
@@ -140,7 +125,7 @@ def export_graph(
         graph = onnx.load(str(raw_dir / file))
     finally:
         shutil.rmtree(raw_dir, ignore_errors=True)
-    onnx.helper.set_model_props(graph, graph_metadata(role, model, state_reset_period))
+    onnx.helper.set_model_props(graph, graph_metadata(role, model.config, state_reset_period))
     data_file = f"{file}.data"
     onnx.save_model(
         graph,

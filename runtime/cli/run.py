@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -22,11 +23,14 @@ from ..stream.sources import (
     SOURCE_HELP,
     CameraSource,
     Frame,
+    LiveSource,
+    SourceSpec,
+    StreamSource,
     VideoSource,
     open_source,
     parse_source,
 )
-from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
+from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters, check_outputs
 from .common import make_app, reports_errors
 
 PROG = "vo-run"
@@ -35,12 +39,21 @@ EXIT_INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C
 COMMAND_HELP = (
     "Estimate the camera trajectory of SOURCE with an exported DeepVO model and write it as CSV, GeoJSON, KITTI "
     "and TUM files while it runs. Poses are T_world_cam in the frame-0 camera frame (x right, y down, z forward, "
-    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll (+ lat,lon with "
-    "--origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Rows are flushed "
-    "every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files. Undecodable "
-    "frames are skipped and counted; a non-finite model output holds the pose. Ctrl-C or SIGTERM stops after the "
-    "current frame, files closed (exit 130); a second one stops at once."
+    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion (+ "
+    "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Every "
+    "source frame gets a row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model "
+    "output ('held'). Rows are written whole every frame and the GeoJSON is replaced atomically, so a killed run "
+    "leaves readable files; a full disk stops the run with every file cut back to its last complete row. A second "
+    "run writing the same files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, "
+    "files closed (exit 130); a second one stops at once."
 )
+REALTIME_HELP = (
+    "Live sources (camera, stream URL): drop the frames that arrive while the model is busy, counted, so the "
+    "trajectory keeps up with the present. Off by default: every frame is processed (the model's steps are "
+    "learned at the training frame rate, so dropping frames costs accuracy), and a slow model falls behind."
+)
+# onnxruntime spends its time in thread start-up and contention far below this.
+MAX_THREADS_PER_CPU = 4
 MODEL_HELP = (
     f"Exported model folder (manifest.json + graphs; checked before the first frame). Default: ${MODEL_ENV} if "
     f"set, else models/default in the checkout ({checkout_model_dir()})."
@@ -130,8 +143,50 @@ def _say(message: str) -> None:
 
 
 def _check_positive(option: str, value: float | None) -> None:
-    if value is not None and not value > 0:
-        raise InputError(f"{option} must be a positive number, got {value}")
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise InputError(f"{option} must be a positive finite number, got {value}")
+
+
+def _check_threads(threads: int | None) -> None:
+    limit = (os.cpu_count() or 1) * MAX_THREADS_PER_CPU
+    if threads is not None and not 1 <= threads <= limit:
+        raise InputError(
+            f"--threads must be between 1 and {limit} ({MAX_THREADS_PER_CPU} per CPU), got {threads}"
+        )
+
+
+def _check_heading(heading: float) -> None:
+    if not math.isfinite(heading):
+        raise InputError(f"--heading must be a finite number of degrees, got {heading}")
+
+
+def _check_outputs(paths: OutputPaths, spec: SourceSpec, model_dir: Path) -> None:
+    """Outputs must be files, distinct, and clear of the source and the model (before any work)."""
+    files, folders = spec.inputs()
+    check_outputs(paths, protected_files=files, protected_dirs=[*folders, model_dir])
+
+
+def _source_warnings(frames) -> list[str]:
+    """What the source repaired, dropped or lost, for the end-of-run report."""
+    notes = []
+    if isinstance(frames, VideoSource) and frames.missing_at_end:
+        notes.append(
+            f"the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
+        )
+    if isinstance(frames, VideoSource) and frames.repaired_times:
+        notes.append(
+            f"{frames.repaired_times} video timestamps were missing or not increasing; each was set one frame "
+            "period after the previous"
+        )
+    if isinstance(frames, CameraSource) and frames.stopped:
+        notes.append(
+            f"{frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
+        )
+    if isinstance(frames, StreamSource) and frames.stopped:
+        notes.append(f"stream {frames.url} ended or dropped the connection after {frames.frames_read} frames")
+    if isinstance(frames, LiveSource) and frames.dropped:
+        notes.append(f"--realtime dropped {frames.dropped} frames to keep up")
+    return notes
 
 
 def _model_dir(model: Path | None) -> Path:
@@ -178,27 +233,30 @@ def vo_run(
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
+    realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help=REALTIME_HELP)] = False,
 ) -> None:
     """Stream SOURCE through the model into the trajectory files and report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
     geo_origin = GeoOrigin(*parse_origin(origin), heading_deg=heading) if origin is not None else None
+    _check_heading(heading)
     resolve_providers(provider)
-    _check_positive("--threads", threads)
+    _check_threads(threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
     spec = parse_source(source)
     model_dir = _model_dir(model)
+    paths = OutputPaths.from_prefix(
+        out or spec.default_prefix(), csv=csv, geojson=geojson, kitti=kitti, tum=tum
+    )
+    if geo_origin is None:
+        paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
+    _check_outputs(paths, spec, model_dir)
 
     odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
     config = odometer.manifest.model
-    with open_source(spec, camera=odometer.manifest.camera, fps=fps) as frames:
-        paths = OutputPaths.from_prefix(
-            out or spec.default_prefix(), csv=csv, geojson=geojson, kitti=kitti, tum=tum
-        )
+    with open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime) as frames:
         geo_properties = None
-        if geo_origin is None:
-            paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
-        else:
+        if geo_origin is not None:
             geo_properties = {
                 "source": source,
                 "model": str(model_dir),
@@ -231,15 +289,11 @@ def vo_run(
                 warn=warn,
                 stop_requested=lambda: stop.requested,
             )
-        progress.clear()
-    if isinstance(frames, VideoSource) and frames.missing_at_end:
-        _say(
-            f"warning: the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
-        )
-    if isinstance(frames, CameraSource) and frames.stopped:
-        _say(
-            f"warning: {frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
-        )
+            progress.clear()
+            # The GeoJSON says complete only for a stream that reached its end (or --max-frames).
+            writers.close(complete=not stats.interrupted)
+    for note in _source_warnings(frames):
+        _say(f"warning: {note}")
     for line in stats.summary():
         _say(line)
     _say("wrote " + ", ".join(str(p) for p in writers.paths))

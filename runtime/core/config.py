@@ -94,9 +94,30 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Rebuild from :meth:`to_dict` output; unknown or missing keys are a contract error."""
+        """Rebuild from :meth:`to_dict` output; unknown or missing keys, or a wrong type, are a contract error."""
         try:
+            _check_types(FlowConfig, data["flow"])
+            _check_types(cls, {k: v for k, v in data.items() if k != "flow"})
             flow = FlowConfig(**data["flow"])
             return cls(**{**data, "flow": flow})
         except (KeyError, TypeError) as exc:
-            raise ContractError(f"model config does not match ModelConfig ({exc}): {data!r}") from None
+            raise ContractError(f"model config does not match ModelConfig ({exc}): {data!r:.300}") from None
+
+
+# What a saved config's JSON values may be: exactly an int for int fields (not 128.0, not true).
+_JSON_TYPES = {"int": (int,), "float": (int, float), "str": (str,)}
+
+
+def _check_types(cls: type, data: Any) -> None:
+    """Raise TypeError unless ``data`` is a dict whose scalar values have ``cls``'s field types."""
+    if not isinstance(data, dict):
+        raise TypeError(f"expected an object for {cls.__name__}, got {type(data).__name__}")
+    for f in dataclasses.fields(cls):
+        allowed = _JSON_TYPES.get(str(f.type))
+        if allowed is None or f.name not in data:
+            continue  # nested configs are checked on their own; a missing key fails in the constructor
+        value = data[f.name]
+        if isinstance(value, bool) or not isinstance(value, allowed):
+            raise TypeError(
+                f"{cls.__name__}.{f.name} must be {f.type}, got {type(value).__name__} {value!r:.40}"
+            )

@@ -3,18 +3,25 @@
 An exported model is a folder holding ``manifest.json``, ``head.onnx`` (with its external-data
 file) and, for RAFT backends, ``flow.onnx``. DIS-backed models have no flow graph: the runtime
 computes DIS with OpenCV using the settings recorded in the manifest.
+
+The runtime trusts nothing in the folder: every manifest field is checked by type and range, every
+file a graph references (its external data included, read from the graph itself) must carry a
+sha256 in the manifest and lie inside the folder, and each graph's own metadata (format, role,
+model config, state reset period) must agree with the manifest. Any breach is a ContractError.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from .config import ModelConfig
 from .errors import ContractError, InputError
+from .onnx_scan import GraphScan, scan_graph
 
 MANIFEST_FILE = "manifest.json"
 MANIFEST_FORMAT = "deepvo-onnx"
@@ -36,6 +43,13 @@ META_VERSION = "deepvo_format_version"
 META_ROLE = "deepvo_role"
 META_MODEL_CONFIG = "deepvo_model_config"
 META_STATE_RESET = "deepvo_state_reset_period"
+
+# The opsets the exporter writes and the runtime promises to run.
+MIN_OPSET, MAX_OPSET = 17, 20
+MAX_CAMERA = 3  # KITTI's image_0 .. image_3
+GRAPH_ROLES = ("flow", "head")
+GRAPH_ENTRY_FIELDS = ("file", "sha256", "inputs", "outputs")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 PREPROCESSING = {
     "function": "deepvo.runtime.core.preprocess.preprocess_frame",
@@ -71,6 +85,17 @@ def head_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str,
     inputs = {"flow": [1, 2, config.height, config.width], "h": state, "c": state}
     outputs = {"angles": [1, 3], "translations": [1, 3], "h_out": state, "c_out": state}
     return inputs, outputs
+
+
+def graph_metadata(role: str, config: ModelConfig, state_reset_period: int) -> dict[str, str]:
+    """The metadata_props that let a graph file describe itself without its manifest (checked against it)."""
+    return {
+        META_FORMAT: MANIFEST_FORMAT,
+        META_VERSION: str(MANIFEST_VERSION),
+        META_ROLE: role,
+        META_MODEL_CONFIG: json.dumps(config.to_dict(), sort_keys=True),
+        META_STATE_RESET: str(state_reset_period),
+    }
 
 
 def sha256_file(path: str | Path) -> str:
@@ -129,6 +154,7 @@ class Manifest:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "manifest") -> Manifest:
+        """Parse a manifest, checking every field's type and range; any breach is a ContractError."""
         if not isinstance(data, dict):
             raise ContractError(f"{source}: expected a JSON object, got {type(data).__name__}")
         if data.get("format") != MANIFEST_FORMAT:
@@ -140,11 +166,27 @@ class Manifest:
         missing = [k for k in MANIFEST_FIELDS if k not in data]
         if missing:
             raise ContractError(f"{source}: missing manifest fields {', '.join(missing)}")
-        try:
-            graphs = {k: GraphEntry(**v) for k, v in data["graphs"].items()}
-        except TypeError as exc:
-            raise ContractError(f"{source}: malformed graph entry ({exc})") from None
+        camera = _integer(source, "camera", data["camera"], low=0, high=MAX_CAMERA)
+        period = _integer(source, "state_reset_period", data["state_reset_period"], low=0)
+        opset = _integer(source, "opset", data["opset"], low=MIN_OPSET, high=MAX_OPSET)
+        _require(source, "model", data["model"], dict, "an object")
         model = ModelConfig.from_dict(data["model"])
+        graphs = _graph_entries(source, data["graphs"])
+        versions = _require(source, "versions", data["versions"], dict, "an object of strings")
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in versions.items()):
+            raise ContractError(
+                f"{source}: versions must map names to version strings, got {versions!r:.100}"
+            )
+        if data["parity"] is not None:
+            _require(source, "parity", data["parity"], dict, "an object or null")
+        created = _require(source, "created", data["created"], str, "a string")
+        preprocessing = _require(source, "preprocessing", data["preprocessing"], dict, "an object")
+        if preprocessing != PREPROCESSING:
+            raise ContractError(
+                f"{source}: preprocessing {preprocessing!r} is not the one this runtime implements, {PREPROCESSING!r}"
+            )
+        export = data.get("export") or {}
+        _require(source, "export", export, dict, "an object")
         if "head" not in graphs:
             raise ContractError(f"{source}: expected a 'head' graph, got {sorted(graphs)}")
         if model.flow.is_raft != ("flow" in graphs):
@@ -154,19 +196,117 @@ class Manifest:
             )
         return cls(
             model=model,
-            camera=int(data["camera"]),
-            state_reset_period=int(data["state_reset_period"]),
+            camera=camera,
+            state_reset_period=period,
             graphs=graphs,
-            opset=int(data["opset"]),
-            versions=dict(data["versions"]),
+            opset=opset,
+            versions=dict(versions),
             parity=data["parity"],
-            created=str(data["created"]),
-            preprocessing=dict(data["preprocessing"]),
-            export=dict(data.get("export") or {}),
+            created=created,
+            preprocessing=dict(preprocessing),
+            export=dict(export),
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
         return flow_io_shapes(self.model) if role == "flow" else head_io_shapes(self.model)
+
+
+def _require(source: str, name: str, value: Any, kind: type, expected: str) -> Any:
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise ContractError(f"{source}: {name} must be {expected}, got {type(value).__name__} {value!r:.60}")
+    return value
+
+
+def _integer(source: str, name: str, value: Any, *, low: int, high: int | None = None) -> int:
+    """A JSON integer (not a bool, not 4.0) within [low, high]."""
+    span = f"from {low} to {high}" if high is not None else f">= {low}"
+    _require(source, name, value, int, f"an integer {span}")
+    if value < low or (high is not None and value > high):
+        raise ContractError(f"{source}: {name} must be an integer {span}, got {value}")
+    return value
+
+
+def check_member_name(source: str, name: Any) -> str:
+    """A file name a manifest may list: relative, inside the model folder (no absolute path, no ``..``)."""
+    _require(source, "a graph file name", name, str, "a string")
+    path = PurePosixPath(name)
+    if not name or path.is_absolute() or "\\" in name or any(part in ("", "..") for part in path.parts):
+        raise ContractError(f"{source}: file name {name!r} must be a relative path inside the model folder")
+    return name
+
+
+def _shapes(source: str, what: str, value: Any) -> dict[str, list[int]]:
+    _require(source, what, value, dict, "an object of shapes")
+    for name, shape in value.items():
+        if not (
+            isinstance(shape, list) and all(isinstance(d, int) and not isinstance(d, bool) for d in shape)
+        ):
+            raise ContractError(f"{source}: {what} {name!r} must be a list of integers, got {shape!r:.60}")
+    return value
+
+
+def _graph_entries(source: str, value: Any) -> dict[str, GraphEntry]:
+    _require(source, "graphs", value, dict, f"an object with graphs {' and '.join(GRAPH_ROLES)}")
+    graphs = {}
+    for role, entry in value.items():
+        where = f"{source}: graph {role!r}"
+        if role not in GRAPH_ROLES:
+            raise ContractError(f"{where} is not one of {', '.join(GRAPH_ROLES)}")
+        if not isinstance(entry, dict) or sorted(entry) != sorted(GRAPH_ENTRY_FIELDS):
+            got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
+            raise ContractError(
+                f"{where}: malformed graph entry, expected fields {GRAPH_ENTRY_FIELDS}, got {got}"
+            )
+        file = check_member_name(where, entry["file"])
+        hashes = _require(where, "sha256", entry["sha256"], dict, "an object of file name -> sha256")
+        for name, digest in hashes.items():
+            check_member_name(where, name)
+            if not (isinstance(digest, str) and _SHA256.fullmatch(digest)):
+                raise ContractError(
+                    f"{where}: sha256 of {name} must be 64 lowercase hex digits, got {digest!r:.80}"
+                )
+        graphs[role] = GraphEntry(
+            file=file,
+            sha256=dict(hashes),
+            inputs=_shapes(where, "inputs", entry["inputs"]),
+            outputs=_shapes(where, "outputs", entry["outputs"]),
+        )
+    return graphs
+
+
+def _check_graph_scan(manifest: Manifest, role: str, entry: GraphEntry, scan: GraphScan, where: str) -> None:
+    """The graph's external files are hashed, and its metadata says what the manifest says."""
+    for location in scan.external_files:
+        check_member_name(where, location)
+        if location not in entry.sha256:
+            raise ContractError(
+                f"{where}: the graph reads external data from {location}, which has no sha256 in the manifest"
+            )
+    meta = scan.metadata
+    if META_FORMAT not in meta:
+        raise ContractError(f"{where}: the graph carries no deepvo metadata; not a graph vo-export wrote")
+    expected = {
+        META_FORMAT: MANIFEST_FORMAT,
+        META_VERSION: str(MANIFEST_VERSION),
+        META_ROLE: role,
+        META_STATE_RESET: str(manifest.state_reset_period),
+    }
+    for key, value in expected.items():
+        if meta.get(key) != value:
+            raise ContractError(
+                f"{where}: graph metadata {key} is {meta.get(key)!r}, the manifest says {value!r}"
+            )
+    try:
+        graph_config = ModelConfig.from_dict(json.loads(meta.get(META_MODEL_CONFIG, "")))
+    except (ValueError, ContractError, InputError):
+        raise ContractError(f"{where}: graph metadata {META_MODEL_CONFIG} is not a model config") from None
+    if graph_config != manifest.model:
+        raise ContractError(
+            f"{where}: the graph was exported for {graph_config.flow.backend} {graph_config.width}x"
+            f"{graph_config.height} hidden {graph_config.hidden_size}, the manifest says "
+            f"{manifest.model.flow.backend} {manifest.model.width}x{manifest.model.height} hidden "
+            f"{manifest.model.hidden_size}"
+        )
 
 
 def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manifest:
@@ -193,12 +333,17 @@ def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manif
             )
         if entry.file not in entry.sha256:
             raise ContractError(f"{path}: {role} graph file {entry.file} has no sha256 in the manifest")
+        root = model_dir.resolve()
         for name, digest in entry.sha256.items():
             file = model_dir / name
             if not file.is_file():
                 raise ContractError(f"{model_dir}: {role} graph file {name} is missing")
+            if not file.resolve().is_relative_to(root):
+                raise ContractError(f"{model_dir}: {role} graph file {name} leads outside the model folder")
             if verify_hashes and sha256_file(file) != digest:
                 raise ContractError(
                     f"{model_dir}: {name} does not match its sha256 in the manifest (modified?)"
                 )
+        where = f"{model_dir / entry.file}"
+        _check_graph_scan(manifest, role, entry, scan_graph(model_dir / entry.file), where)
     return manifest

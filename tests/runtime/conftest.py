@@ -24,6 +24,7 @@ from deepvo.runtime.core.contract import (
     MANIFEST_FILE,
     GraphEntry,
     Manifest,
+    graph_metadata,
     head_io_shapes,
     sha256_file,
 )
@@ -97,6 +98,7 @@ def write_model(
 
     folder.mkdir(parents=True, exist_ok=True)
     model = head_model(config, motion=motion, state_gain=state_gain, nan_at=nan_at, flow_gain=flow_gain)
+    onnx.helper.set_model_props(model, graph_metadata("head", config, state_reset_period))
     onnx.checker.check_model(model)
     onnx.save_model(model, str(folder / HEAD_GRAPH_FILE))
     inputs, outputs = head_io_shapes(config)

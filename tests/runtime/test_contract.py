@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
@@ -16,6 +16,7 @@ from deepvo.runtime.core.contract import (
     GraphEntry,
     Manifest,
     flow_io_shapes,
+    graph_metadata,
     head_io_shapes,
     load_manifest,
     sha256_file,
@@ -26,22 +27,47 @@ RAFT = ModelConfig(width=384, height=128, flow=FlowConfig(backend="raft_small", 
 DIS = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16)
 
 
+PERIOD = 10
+
+
+def stand_in_graph(path: Path, role: str, config: ModelConfig, *, metadata: dict | None = None) -> None:
+    """A small ONNX file like an export's: one weight in ``NAME.data`` and the deepvo metadata.
+
+    load_manifest reads a graph's external-data locations and metadata, not its computation, so
+    the graph need not compute the real thing (onnxruntime's own checks are the session's job).
+    """
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.arange(64, dtype=np.float32).reshape(8, 8), "weight")
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "weight"], ["y"])],
+        role,
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [8, 8])],
+        [weight],
+    )
+    model = helper.make_model(graph)
+    helper.set_model_props(model, graph_metadata(role, config, PERIOD) if metadata is None else metadata)
+    onnx.save_model(
+        model, str(path), save_as_external_data=True, location=f"{path.name}.data", size_threshold=0
+    )
+
+
 def write_folder(folder: Path, config: ModelConfig) -> Manifest:
-    """A model folder whose graph files are stand-in bytes: load_manifest checks hashes, not graphs."""
+    """A model folder with stand-in graphs (see :func:`stand_in_graph`) and its manifest."""
     folder.mkdir(parents=True, exist_ok=True)
     roles = {"head": HEAD_GRAPH_FILE} | ({"flow": FLOW_GRAPH_FILE} if config.flow.is_raft else {})
     graphs = {}
     for role, file in roles.items():
-        files = {file: f"{role} graph".encode(), f"{file}.data": f"{role} weights".encode()}
-        for name, content in files.items():
-            (folder / name).write_bytes(content)
+        stand_in_graph(folder / file, role, config)
         inputs, outputs = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
-        digests = {name: hashlib.sha256(content).hexdigest() for name, content in files.items()}
+        digests = {name: sha256_file(folder / name) for name in (file, f"{file}.data")}
         graphs[role] = GraphEntry(file=file, sha256=digests, inputs=inputs, outputs=outputs)
     manifest = Manifest(
         model=config,
         camera=0,
-        state_reset_period=10,
+        state_reset_period=PERIOD,
         graphs=graphs,
         opset=17,
         versions={"onnx": "1.16"},
@@ -160,7 +186,8 @@ def test_graph_file_without_a_hash(tmp_path):
 
 def test_modified_graph_file_fails_its_hash_unless_unchecked(tmp_path):
     written = write_folder(tmp_path, RAFT)
-    (tmp_path / FLOW_GRAPH_FILE).write_bytes(b"flow graph, edited")
-    with pytest.raises(ContractError, match="flow.onnx does not match its sha256"):
+    data = tmp_path / f"{FLOW_GRAPH_FILE}.data"
+    data.write_bytes(bytes(len(data.read_bytes())))  # the weights zeroed
+    with pytest.raises(ContractError, match="flow.onnx.data does not match its sha256"):
         load_manifest(tmp_path)
     assert load_manifest(tmp_path, verify_hashes=False) == written

@@ -98,7 +98,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def check_outputs(prefix: Path, n_frames: int, *, geo: bool) -> None:
+def check_outputs(prefix: Path, n_frames: int, *, geo: bool, complete: bool = True) -> None:
     """All files hold ``n_frames`` poses, parse with the project's readers, and agree with each other."""
     rows = read_csv(Path(f"{prefix}.csv"))
     assert len(rows) == n_frames
@@ -119,7 +119,7 @@ def check_outputs(prefix: Path, n_frames: int, *, geo: bool) -> None:
     coords = feature["geometry"]["coordinates"]
     assert feature["geometry"]["type"] == "LineString" and len(coords) == n_frames
     np.testing.assert_allclose(coords, [[float(r["lon"]), float(r["lat"])] for r in rows], atol=1e-8)
-    assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is True
+    assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is complete
 
 
 def test_help_documents_units_and_the_default_model():
@@ -296,7 +296,7 @@ def test_interrupt_closes_everything_cleanly(tiny_model, tmp_path, long_folder, 
     assert "interrupted" in stderr and "Traceback" not in stderr
     n = len(read_csv(Path(f"{prefix}.csv")))
     assert 20 <= n < 2000
-    check_outputs(prefix, n, geo=True)
+    check_outputs(prefix, n, geo=True, complete=False)  # the GeoJSON says the run was cut short
 
 
 def make_broken_model(source: Path, tmp_path: Path, how: str) -> Path:

@@ -24,6 +24,7 @@ from deepvo.runtime.core.contract import (  # noqa: E402
     GraphEntry,
     Manifest,
     flow_io_shapes,
+    graph_metadata,
     head_io_shapes,
     sha256_file,
 )
@@ -47,8 +48,9 @@ def value_info(name: str, shape: list[int]):
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
 
-def save(graph, path: Path) -> None:
+def save(graph, path: Path, metadata: dict[str, str] | None = None) -> None:
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    helper.set_model_props(model, metadata or {})
     onnx.checker.check_model(model)
     onnx.save_model(model, str(path))
 
@@ -111,7 +113,7 @@ def write_model(folder: Path, config: ModelConfig, *, state_reset_period: int = 
     if config.flow.is_raft:
         roles.append(("flow", FLOW_GRAPH_FILE, flow_graph, flow_io_shapes))
     for role, file, build, shapes in roles:
-        save(build(config), folder / file)
+        save(build(config), folder / file, graph_metadata(role, config, state_reset_period))
         inputs, outputs = shapes(config)
         graphs[role] = GraphEntry(
             file=file, sha256={file: sha256_file(folder / file)}, inputs=inputs, outputs=outputs
