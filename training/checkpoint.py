@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from deepvo.runtime.core.config import ModelConfig
+from deepvo.runtime.core.contract import MAX_CAMERA
 from deepvo.runtime.core.errors import ContractError, InputError
 from deepvo.runtime.core.io import atomic_write_bytes
 
@@ -97,6 +98,19 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     missing = [k for k in ("model_config", "train_config", "model_state") if data.get(k) is None]
     if missing:
         raise ContractError(f"{path}: checkpoint lacks {', '.join(missing)}; cannot rebuild its model")
+    for key, high in (("camera", MAX_CAMERA), ("state_reset_period", None), ("epoch", None)):
+        value = data.get(key)
+        if (
+            not isinstance(value, int)
+            or isinstance(value, bool)
+            or value < 0
+            or (high is not None and value > high)
+        ):
+            span = f"from 0 to {high}" if high is not None else ">= 0"
+            raise ContractError(f"{path}: {key} must be an integer {span}, got {value!r:.60}")
+    for key in ("model_config", "train_config", "model_state"):
+        if not isinstance(data[key], dict):
+            raise ContractError(f"{path}: {key} must be a dict, got {type(data[key]).__name__}")
     model_config = ModelConfig.from_dict(data["model_config"])
     train_config = TrainConfig.from_dict(data["train_config"])
     model = DeepVO(config=model_config, load_flow_weights=False)
@@ -109,9 +123,9 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
         model=model,
         model_config=model_config,
         train_config=train_config,
-        state_reset_period=int(data["state_reset_period"]),
-        camera=int(data["camera"]),
-        epoch=int(data["epoch"]),
+        state_reset_period=data["state_reset_period"],
+        camera=data["camera"],
+        epoch=data["epoch"],
         path=path,
         optimizer_state=data.get("optimizer"),
         scheduler_state=data.get("scheduler"),

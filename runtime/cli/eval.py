@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -11,6 +12,7 @@ import numpy as np
 import typer
 
 from ..core.errors import InputError
+from ..core.io import atomic_write_text, check_output_paths
 from ..core.poses_io import read_kitti_poses, read_tum_trajectory
 from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from ..evaluation.metrics import (
@@ -20,7 +22,7 @@ from ..evaluation.metrics import (
     evaluate,
     format_table,
 )
-from ..evaluation.plots import require_matplotlib, save_evaluation_plot
+from ..evaluation.plots import PLOT_FORMATS, plot_format, require_matplotlib, save_evaluation_plot
 from .common import make_app, reports_errors
 
 app = make_app("Score a predicted trajectory against its ground truth.")
@@ -64,8 +66,6 @@ def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> t
                 f"{pred} and {len(gt_poses)} in {gt} (use --format tum to associate by timestamp)"
             )
         return gt_poses, pred_poses
-    if t_tol < 0:
-        raise InputError(f"expected --t-tol >= 0 seconds, got {t_tol}")
     gt_stamps, gt_poses = read_tum_trajectory(gt)
     pred_stamps, pred_poses = read_tum_trajectory(pred)
     gt_idx, pred_idx = associate_timestamps(gt_stamps, pred_stamps, tol_s=t_tol)
@@ -76,6 +76,11 @@ def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> t
         )
     typer.echo(f"associated {len(gt_idx)} of {len(pred_stamps)} predicted poses within {t_tol} s")
     return gt_poses[gt_idx], pred_poses[pred_idx]
+
+
+def _check_tolerance(t_tol: float) -> None:
+    if not (math.isfinite(t_tol) and t_tol >= 0):
+        raise InputError(f"expected --t-tol to be a finite number of seconds >= 0, got {t_tol}")
 
 
 def _fmt(value: float | None, spec: str) -> str:
@@ -111,7 +116,12 @@ def vo_eval(
         float, typer.Option("--t-tol", help="TUM only: largest timestamp difference (s) to associate.")
     ] = 0.02,
     plot: Annotated[
-        Path | None, typer.Option("--plot", help="Write a PNG: top-down x-z view and errors per length.")
+        Path | None,
+        typer.Option(
+            "--plot",
+            help=f"Write the plot (top-down x-z view and errors per length) as {', '.join(PLOT_FORMATS)}, "
+            "chosen by the file's extension.",
+        ),
     ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
     baselines_from: Annotated[
@@ -125,13 +135,19 @@ def vo_eval(
     ] = None,
 ) -> None:
     """Print the metrics table; optionally write the JSON report and the plot."""
-    # Refuse unusable outputs before any work, so a bad path is the only line printed.
-    for option, path in (("--json", json_out), ("--plot", plot)):
-        if path is not None and not path.parent.is_dir():
+    # Refuse unusable options and outputs before any work, so a bad one is the only line printed.
+    _check_tolerance(t_tol)
+    outputs = [
+        (option, path) for option, path in (("--json", json_out), ("--plot", plot)) if path is not None
+    ]
+    for option, path in outputs:
+        if not path.parent.is_dir():
             raise InputError(f"{option} {path}: expected an existing folder to write into, got {path.parent}")
-        if path is not None and path.is_dir():
+        if path.is_dir():
             raise InputError(f"{option} {path}: expected a file name, got an existing folder")
+    check_output_paths(outputs, protected_files=[gt, pred, *(baselines_from or [])])
     if plot is not None:
+        plot_format(plot)
         require_matplotlib()
     gt_poses, pred_poses = _read_pair(gt, pred, pose_format, t_tol)
     result = evaluate(gt_poses, pred_poses, align=align.value)
@@ -147,10 +163,8 @@ def vo_eval(
         }
         typer.echo(f"\nagainst baselines (align {align.value}):\n{baseline_table(rows)}")
     if json_out is not None:
-        try:
-            json_out.write_text(json.dumps(result.to_json_dict(), indent=2) + "\n")
-        except OSError as exc:
-            raise InputError(f"{json_out}: cannot write the JSON report ({exc.strerror or exc})") from None
+        # allow_nan=False: to_json_dict has already turned every non-finite value into null with a reason.
+        atomic_write_text(json_out, json.dumps(result.to_json_dict(), indent=2, allow_nan=False) + "\n")
         typer.echo(f"wrote {json_out}")
     if plot is not None:
         # An alignment that failed (a static prediction) leaves nothing better than the raw positions to show.

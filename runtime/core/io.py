@@ -52,6 +52,55 @@ def check_file_target(path: str | Path, *, what: str = "output") -> None:
         raise InputError(f"{what} {path}: expected a file name, got an existing directory")
 
 
+def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:
+    """What a path really names: its resolved spelling, and (device, inode) when it exists."""
+    try:
+        st = path.stat()
+        inode = (st.st_dev, st.st_ino)
+    except OSError:
+        inode = None
+    return os.path.realpath(path), inode
+
+
+def check_output_paths(
+    outputs: list[tuple[str, Path]],
+    *,
+    protected_files: list[Path] = (),
+    protected_dirs: list[Path] = (),
+) -> None:
+    """Refuse, before any work, outputs that are directories, name one file twice, or name an input.
+
+    ``outputs`` are (option, path) pairs. ``protected_files`` must not be written (a source video,
+    a pose file being scored); nothing may be written inside ``protected_dirs`` (an image folder,
+    a KITTI sequence, the model). Links and hard links count as the file they name. ``/dev/null``
+    may be named more than once.
+    """
+    seen: dict[object, str] = {}
+    protected = [(p, _identity(Path(p))) for p in protected_files]
+    dirs = [os.path.realpath(d) for d in protected_dirs]
+    for option, path in outputs:
+        path = Path(path)
+        check_file_target(path, what=option)
+        real, inode = _identity(path)
+        if real != os.devnull:
+            for ident in (real, inode):
+                if ident is not None and ident in seen:
+                    raise InputError(
+                        f"{option} {path} is the same file as {seen[ident]}; expected distinct outputs"
+                    )
+            seen[real] = f"{option} {path}"
+            if inode is not None:
+                seen[inode] = f"{option} {path}"
+        for source, (source_real, source_inode) in protected:
+            if real == source_real or (inode is not None and inode == source_inode):
+                raise InputError(f"{option} {path} would overwrite the input {source}; choose another output")
+        for folder in dirs:
+            if os.path.commonpath([real, folder]) == folder:
+                raise InputError(
+                    f"{option} {path} is inside the input folder {folder}; choose another output"
+                )
+
+
 def _describe(exc: OSError) -> str:
     return exc.strerror or str(exc)
 

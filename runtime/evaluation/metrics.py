@@ -17,6 +17,7 @@ and RPE: it multiplies the predicted translations. ATE uses the full alignment.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -59,10 +60,27 @@ class EvaluationResult:
     reasons: dict[str, str] = field(default_factory=dict)
 
     def to_json_dict(self) -> dict:
-        """The JSON report: every field but ``reasons``, with None for metrics that cannot be computed."""
+        """The JSON report: every field, None for a metric that cannot be computed, and ``reasons`` saying why.
+
+        A value that overflowed to infinity or NaN (a wildly wrong trajectory) is not valid JSON: it
+        becomes None too, with its reason, so the report always parses.
+        """
         out = asdict(self)
-        del out["reasons"]
-        out["per_length"] = [asdict(entry) for entry in self.per_length]
+        reasons = dict(out.pop("reasons"))
+        for key, value in out.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                out[key] = None
+                reasons.setdefault(key, f"not finite ({value})")
+        per_length = []
+        for entry in self.per_length:
+            row = asdict(entry)
+            for key, value in row.items():
+                if isinstance(value, float) and not math.isfinite(value):
+                    row[key] = None
+                    reasons.setdefault(f"per_length.{entry.length_m:.0f}.{key}", f"not finite ({value})")
+            per_length.append(row)
+        out["per_length"] = per_length
+        out["reasons"] = reasons
         return out
 
 
@@ -171,9 +189,21 @@ def umeyama_alignment(
 
 
 def align_positions(gt_positions_xyz: np.ndarray, pred_positions_xyz: np.ndarray, *, align: str) -> Alignment:
-    """The alignment ``align`` (one of ALIGNMENTS) of (N, 3) predicted onto ground-truth positions."""
+    """The alignment ``align`` (one of ALIGNMENTS) of (N, 3) predicted onto ground-truth positions.
+
+    A scale cannot be estimated against a ground truth that does not move (every scale fits it, and
+    least squares would pick 0, scoring any prediction as perfect): that is an InputError, which
+    :func:`evaluate` reports as a degenerate alignment.
+    """
     if align == "none":
         return IDENTITY_ALIGNMENT
+    if align in ("scale", "sim3"):
+        gt_spread = float(np.mean(np.sum((gt_positions_xyz - gt_positions_xyz.mean(axis=0)) ** 2, axis=1)))
+        if gt_spread <= DEGENERATE_SPREAD_M2:
+            raise InputError(
+                f"degenerate: the ground truth does not move (mean squared spread {gt_spread:.3g} m^2), so no "
+                "scale can be estimated; use --align none or se3"
+            )
     if align == "scale":
         # Least squares about the origin, which is the shared first pose: min_s sum |g - s p|^2.
         pred_energy = float(np.sum(pred_positions_xyz**2))

@@ -1,4 +1,4 @@
-"""Evaluation plots: a top-down trajectory view and the KITTI errors per segment length (PNG).
+"""Evaluation plots: a top-down trajectory view and the KITTI errors per segment length (PNG, PDF or SVG).
 
 matplotlib is an optional extra (``deepvo[plot]``), imported only when a plot is drawn. The figure
 renders through the Agg canvas directly, so drawing never switches the caller's pyplot backend.
@@ -6,16 +6,30 @@ renders through the Agg canvas directly, so drawing never switches the caller's 
 
 from __future__ import annotations
 
+import io
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, OutputError
+from ..core.io import atomic_write_bytes
 from .metrics import EvaluationResult
 
+PLOT_FORMATS = ("png", "pdf", "svg")
 GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"
+
+
+def plot_format(path: str | Path) -> str:
+    """The format a plot file's extension asks for; an extension other than PLOT_FORMATS is an InputError."""
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in PLOT_FORMATS:
+        raise InputError(
+            f"--plot {path}: expected a file ending in {', '.join('.' + f for f in PLOT_FORMATS)}, got "
+            f"{'.' + suffix if suffix else 'no extension'}"
+        )
+    return suffix
 
 
 def require_matplotlib():
@@ -80,7 +94,8 @@ def save_evaluation_plot(
     pred_positions_xyz: np.ndarray,
     result: EvaluationResult,
 ) -> Path:
-    """Write a PNG: the x-z trajectories on the left, t_rel and r_rel per segment length on the right."""
+    """Write the plot in the format its extension names: the x-z trajectories left, errors per length right."""
+    file_format = plot_format(path)
     Figure, FigureCanvasAgg = require_matplotlib()
     fig = Figure(figsize=(13, 6.5), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
@@ -91,8 +106,14 @@ def save_evaluation_plot(
         fig.add_subplot(grid[1, 1]), result, "r_rel_deg_per_100m", "rotational error", "deg/100m"
     )
     path = Path(path)
+    buffer = io.BytesIO()
+    # metadata without dates, so one plot of one result is the same bytes every time
+    fig.savefig(buffer, format=file_format, metadata=_STABLE_METADATA.get(file_format))
     try:
-        fig.savefig(path, format="png")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
+        atomic_write_bytes(path, buffer.getvalue())
+    except OutputError as exc:
+        raise InputError(f"{path}: cannot write the plot ({exc})") from None
     return path
+
+
+_STABLE_METADATA = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}

@@ -45,7 +45,7 @@ import numpy as np
 
 from ..core.errors import InputError, OutputError
 from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
-from ..core.io import check_file_target, default_file_mode, is_regular_fd, sync_fd, write_all
+from ..core.io import check_output_paths, default_file_mode, is_regular_fd, sync_fd, write_all
 from ..core.poses_io import format_kitti_row, format_tum_row
 
 CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion")
@@ -94,49 +94,15 @@ class OutputPaths:
         return [(k, p) for k in OUTPUT_SUFFIXES if (p := getattr(self, k)) is not None]
 
 
-def _identity(path: Path) -> tuple[str, tuple[int, int] | None]:
-    """What a path really names: its resolved spelling, and (device, inode) when it exists."""
-    try:
-        st = path.stat()
-        inode = (st.st_dev, st.st_ino)
-    except OSError:
-        inode = None
-    return os.path.realpath(path), inode
-
-
 def check_outputs(
     paths: OutputPaths, *, protected_files: list[Path] = (), protected_dirs: list[Path] = ()
 ) -> None:
-    """Refuse, before any work, outputs that are directories, name one file twice, or name an input.
-
-    ``protected_files`` are files that must not be written (the source video, the model's files);
-    nothing may be written inside ``protected_dirs`` (an image folder, a KITTI sequence, the model).
-    ``/dev/null`` may be named more than once.
-    """
-    seen: dict[Any, str] = {}
-    protected = [(p, _identity(Path(p))) for p in protected_files]
-    dirs = [os.path.realpath(d) for d in protected_dirs]
-    for key, path in paths.items():
-        option = f"--{key}"
-        check_file_target(path, what=option)
-        real, inode = _identity(path)
-        if real != os.devnull:
-            for ident in (real, inode):
-                if ident is not None and ident in seen:
-                    raise InputError(
-                        f"{option} {path} is the same file as {seen[ident]}; expected distinct outputs"
-                    )
-            seen[real] = f"{option} {path}"
-            if inode is not None:
-                seen[inode] = f"{option} {path}"
-        for source, (source_real, source_inode) in protected:
-            if real == source_real or (inode is not None and inode == source_inode):
-                raise InputError(f"{option} {path} would overwrite the input {source}; choose another output")
-        for folder in dirs:
-            if os.path.commonpath([real, folder]) == folder:
-                raise InputError(
-                    f"{option} {path} is inside the input folder {folder}; choose another output"
-                )
+    """Refuse, before any work, outputs that are directories, name one file twice, or name an input."""
+    check_output_paths(
+        [(f"--{key}", path) for key, path in paths.items()],
+        protected_files=protected_files,
+        protected_dirs=protected_dirs,
+    )
 
 
 def _fail(path: Path, exc: OSError, doing: str) -> OutputError:

@@ -23,6 +23,7 @@ from deepvo.runtime.core.poses_io import (
 from deepvo.runtime.evaluation.metrics import evaluate
 
 JSON_KEYS = {
+    "reasons",
     "t_rel_pct",
     "r_rel_deg_per_100m",
     "segments",

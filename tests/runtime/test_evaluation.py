@@ -23,6 +23,7 @@ from deepvo.runtime.evaluation.metrics import (
 )
 
 JSON_KEYS = {
+    "reasons",
     "t_rel_pct",
     "r_rel_deg_per_100m",
     "segments",
