@@ -77,10 +77,12 @@ def vo_export(
     _require_export_stack()
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
-    from .exporter import check_opset, export_model, staged_folder, write_manifest
+    from .exporter import check_opset, check_replaceable, export_model, staged_folder, write_manifest
     from .parity import ParityError, check_parity, read_frames, reset_text, synthetic_frames
 
     check_opset(opset)
+    if not check_only:
+        check_replaceable(out)  # before anything is loaded or printed: a refusal is the only line
     checkpoint = load_checkpoint(resolve_checkpoint(source))
     config = checkpoint.model_config
     typer.echo(

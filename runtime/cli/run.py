@@ -263,12 +263,6 @@ def vo_run(
                 "origin": {"lat": geo_origin.lat_deg, "lon": geo_origin.lon_deg},
                 "heading": geo_origin.heading_deg,
             }
-        _say(
-            f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
-            f"{', '.join(odometer.providers)}); {frames.description}"
-        )
-        if geo_origin is None:
-            _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
@@ -278,7 +272,14 @@ def vo_run(
             progress.clear()
             _say(f"warning: {message}")
 
+        # The outputs are opened (and locked) before anything is printed: a refused run is one line.
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
+            _say(
+                f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+                f"{', '.join(odometer.providers)}); {frames.description}"
+            )
+            if geo_origin is None:
+                _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
             stats = run_stream(
                 frames=frames,
                 odometer=odometer,

@@ -307,7 +307,18 @@ def aligned_positions(
 def evaluate(
     gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray, *, align: str = "none"
 ) -> EvaluationResult:
-    """All metrics of a predicted against a ground-truth trajectory, both (N, 4, 4) ``T_world_cam``."""
+    """All metrics of a predicted against a ground-truth trajectory, both (N, 4, 4) ``T_world_cam``.
+
+    A wildly wrong prediction may overflow a metric to infinity: that is a result (reported as
+    null with its reason in the JSON), not a warning to print.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _evaluate(gt_poses_world_cam, pred_poses_world_cam, align=align)
+
+
+def _evaluate(
+    gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray, *, align: str
+) -> EvaluationResult:
     gt_poses = np.asarray(gt_poses_world_cam, dtype=np.float64)
     pred_poses = np.asarray(pred_poses_world_cam, dtype=np.float64)
     if align not in ALIGNMENTS:

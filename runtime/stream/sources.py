@@ -13,8 +13,9 @@ Timestamps (``time_s``, seconds):
   frames are still good;
 * KITTI sequences: ``times.txt``, which must be finite and non-decreasing: a corrupt recorded clock
   is REFUSED with the line to fix. Without ``times.txt``, frames are 0.1 s apart (KITTI's 10 Hz);
-* cameras and network streams (``rtsp://``, ``http://`` ...): seconds since the first frame arrived
-  (monotonic clock);
+* cameras: seconds since the first frame arrived (monotonic clock);
+* network streams (``rtsp://``, ``http://`` ...): the stream's own clock (presentation times) from
+  its first frame, or arrival times where the stream has none;
 * image folders and globs: the frame index, i.e. ``index / fps`` with ``fps = 1``;
 * with ``fps`` given: ``index / fps`` for every source, overriding its own clock.
 
@@ -407,6 +408,7 @@ class StreamSource(LiveSource):
 
     def __init__(self, *, url: str, fps: float | None = None, realtime: bool = False) -> None:
         self.url = url
+        self._first_pts_s: float | None = None
         params = [
             cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
             STREAM_OPEN_TIMEOUT_MS,
@@ -421,6 +423,14 @@ class StreamSource(LiveSource):
         super().__init__(
             capture=capture, description=f"stream {url}", fps=fps, realtime=realtime, max_failures=1
         )
+
+    def _time_s(self, position: int, now: float) -> float:
+        # Frames arrive in bursts (network buffering), so the stream's presentation time is the better clock.
+        pts_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if self.fps or not (math.isfinite(pts_s) and pts_s >= 0):
+            return super()._time_s(position, now)
+        self._first_pts_s = pts_s if self._first_pts_s is None else self._first_pts_s
+        return pts_s - self._first_pts_s
 
 
 def open_source(

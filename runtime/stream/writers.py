@@ -113,13 +113,16 @@ class LineWriter:
     """A text file written one whole line per frame, locked against a second writer, truncatable to a row."""
 
     def __init__(self, *, path: Path, fsync_every: int = 0) -> None:
+        """Open and lock ``path``; nothing in it changes until :meth:`start` (or the first row)."""
         self.path = Path(path)
         self.fsync_every = fsync_every
         self.rows = 0
         self.size = 0  # bytes of complete rows on disk
+        self.started = False
         self._fd: int | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.created = not self.path.exists()
             # No O_TRUNC: the lock must be ours before an earlier run's rows are cleared.
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, default_file_mode())
         except OSError as exc:
@@ -133,12 +136,23 @@ class LineWriter:
                 raise OutputError(
                     f"{self.path} is being written by another run; refusing to write it at the same time"
                 ) from None
-            try:
-                os.ftruncate(fd, 0)
-            except OSError as exc:
-                os.close(fd)
-                raise _fail(self.path, exc, "truncating") from None
         self._fd = fd
+
+    def header(self) -> str | None:
+        """The file's first line, if it has one."""
+        return None
+
+    def start(self) -> None:
+        """Clear an earlier run's rows (the lock is ours now) and write the header."""
+        self.started = True
+        if self.regular:
+            try:
+                os.ftruncate(self._fd, 0)
+            except OSError as exc:
+                raise _fail(self.path, exc, "truncating") from None
+        header = self.header()
+        if header is not None:
+            self._write_line(header)
 
     def _write_line(self, line: str) -> None:
         data = (line + "\n").encode("utf-8")
@@ -156,6 +170,8 @@ class LineWriter:
             self.size = size
 
     def write(self, record: PoseRecord) -> None:
+        if not self.started:
+            self.start()
         self._write_line(self.format(record))
         self.rows += 1
         if self.fsync_every and self.rows % self.fsync_every == 0:
@@ -174,6 +190,12 @@ class LineWriter:
         if self._fd is None:
             return
         fd, self._fd = self._fd, None
+        if not self.started:
+            # Opened (and locked) but never begun: a file this run created goes again, untouched ones stay.
+            if self.created:
+                self.path.unlink(missing_ok=True)
+            os.close(fd)
+            return
         try:
             sync_fd(fd)
         except OSError as exc:
@@ -188,11 +210,9 @@ class CsvWriter(LineWriter):
     def __init__(self, *, path: Path, with_geo: bool, fsync_every: int = 0) -> None:
         super().__init__(path=path, fsync_every=fsync_every)
         self.with_geo = with_geo
-        try:
-            self._write_line(",".join(CSV_COLUMNS + (CSV_GEO_COLUMNS if with_geo else ())))
-        except OutputError:
-            self.close()
-            raise
+
+    def header(self) -> str:
+        return ",".join(CSV_COLUMNS + (CSV_GEO_COLUMNS if self.with_geo else ()))
 
     def format(self, record: PoseRecord) -> str:
         T = record.T_world_cam
@@ -461,6 +481,10 @@ class TrajectoryWriters:
                         max_vertices=max_vertices,
                     )
                 )
+            # Every lock is held: only now are earlier runs' files cleared, so a refused run changes nothing.
+            for writer in self.writers:
+                if isinstance(writer, LineWriter):
+                    writer.start()
         except BaseException:
             self.close(complete=False)
             raise

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 
 import numpy as np
 import pytest
@@ -210,11 +209,12 @@ def test_unwritable_output_is_an_input_error(tmp_path):
         TrajectoryWriters(paths=OutputPaths(geojson=blocker / "run.geojson"), geo_properties={})
 
 
-def test_a_failed_open_closes_the_writers_already_open(tmp_path):
+def test_a_failed_open_closes_the_writers_already_open_and_changes_nothing(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    good = tmp_path / "good.csv"
+    new, old = tmp_path / "new.csv", tmp_path / "old.kitti.txt"
+    old.write_text("an earlier run's rows\n")
     with pytest.raises(InputError):
-        TrajectoryWriters(paths=OutputPaths(csv=good, kitti=blocker / "k.txt"), geo_properties=None)
-    assert good.read_text() == ",".join(CSV_COLUMNS) + "\n"
-    assert os.path.getsize(good) > 0
+        TrajectoryWriters(paths=OutputPaths(csv=new, kitti=old, tum=blocker / "t.txt"), geo_properties=None)
+    # Nothing is cleared or created until every output is open and locked.
+    assert not new.exists() and old.read_text() == "an earlier run's rows\n"
