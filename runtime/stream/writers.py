@@ -438,14 +438,18 @@ class GeoJsonWriter:
         """Write the final version; ``complete`` says whether the stream really reached its end."""
         if self._closed:
             return
-        self._closed = True
         try:
             if self.frames:
                 self.rewrite(complete=complete)
         finally:
-            if self._lock_fd is not None:
-                os.close(self._lock_fd)
-                self._lock_fd = None
+            self.abandon()
+
+    def abandon(self) -> None:
+        """Close without another version: the one on disk (written before a failure) stays as it is."""
+        self._closed = True
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
 
 class TrajectoryWriters:
@@ -503,6 +507,9 @@ class TrajectoryWriters:
                         writer.truncate(size)
                     except OSError:
                         pass  # the error being raised already says this file is unusable
+                else:
+                    # Its last version on disk matches the rows kept (or is older, saying complete: false).
+                    writer.abandon()
             if isinstance(exc, OutputError):
                 raise OutputError(
                     f"{exc}; the outputs hold the first {self.rows} rows, all complete"
