@@ -158,7 +158,7 @@ def test_unwritable_out(dis_checkpoint, tmp_path):
 def test_out_that_is_not_an_export(dis_checkpoint, tmp_path):
     (tmp_path / "notes.txt").write_text("keep")
     code, output = vo_export(dis_checkpoint, "--out", tmp_path)
-    assert_one_line_error(code, output, "is not an exported model; refusing to replace it")
+    assert_one_line_error(code, output, "is not a deepvo export (it holds notes.txt")
     assert (tmp_path / "notes.txt").read_text() == "keep"
 
 
