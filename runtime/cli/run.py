@@ -237,8 +237,8 @@ def vo_run(
 ) -> None:
     """Stream SOURCE through the model into the trajectory files and report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
-    geo_origin = GeoOrigin(*parse_origin(origin), heading_deg=heading) if origin is not None else None
     _check_heading(heading)
+    geo_origin = GeoOrigin(*parse_origin(origin), heading_deg=heading) if origin is not None else None
     resolve_providers(provider)
     _check_threads(threads)
     _check_positive("--max-frames", max_frames)

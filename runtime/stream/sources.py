@@ -109,13 +109,13 @@ class SourceSpec:
 
 
 def parse_source(text: str) -> SourceSpec:
-    """Classify SOURCE (camera, video, images, kitti or glob); a missing one is an :class:`InputError`."""
+    """Classify SOURCE (camera, stream, video, images, kitti or glob); a missing one is an :class:`InputError`."""
     if text.isdigit():
         index = int(text)
         if index > MAX_CAMERA_INDEX:
             raise InputError(f"camera index {text} is out of range; expected 0 to {MAX_CAMERA_INDEX}")
         return SourceSpec("camera", text, camera_index=index)
-    scheme = text.split("://", 1)[0].lower() if "://" in text else ""
+    scheme = text.split("://", 1)[0].lower() if "://" in text and not Path(text).exists() else ""
     if scheme:
         if scheme not in STREAM_SCHEMES:
             raise InputError(
