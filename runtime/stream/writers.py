@@ -346,6 +346,10 @@ class GeoJsonWriter:
         max_vertices: int = MAX_GEOJSON_VERTICES,
     ) -> None:
         self.path = Path(path)
+        # A pipe or device (/dev/stdout) is written into; a link to a file is written through, like the
+        # line files: its target is replaced, never the link itself.
+        self.regular = not (self.path.exists() and not self.path.is_file())
+        self._target = Path(os.path.realpath(self.path)) if self.regular else self.path
         self.properties = dict(properties)
         self.every = max(1, every)
         self.path_lon_lat = DecimatedPath(max_vertices=max_vertices)
@@ -353,14 +357,15 @@ class GeoJsonWriter:
         self.distance_m = 0.0
         self._closed = False
         self._lock_fd: int | None = None
-        self.regular = not (self.path.exists() and not self.path.is_file())
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            if self.path.is_file():
-                self._lock_fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
+            self._target.parent.mkdir(parents=True, exist_ok=True)
+            if self._target.is_file():
+                self._lock_fd = os.open(self._target, os.O_RDONLY | os.O_CLOEXEC)
             else:
                 # Fail on an unwritable folder now, not at the first frame.
-                fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+                fd, tmp = tempfile.mkstemp(
+                    dir=self._target.parent, prefix=f".{self._target.name}.", suffix=".tmp"
+                )
                 os.close(fd)
                 os.unlink(tmp)
         except OSError as exc:
@@ -411,14 +416,16 @@ class GeoJsonWriter:
             return
         tmp = None
         try:
-            fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+            fd, tmp = tempfile.mkstemp(
+                dir=self._target.parent, prefix=f".{self._target.name}.", suffix=".tmp"
+            )
             try:
                 os.fchmod(fd, default_file_mode())
                 write_all(fd, payload)
                 os.fsync(fd)
                 # Lock the new version before it replaces the old, so the path is never unlocked.
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                os.replace(tmp, self.path)
+                os.replace(tmp, self._target)
             except BaseException:
                 os.close(fd)
                 raise

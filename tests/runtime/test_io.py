@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import threading
@@ -81,3 +82,17 @@ def test_the_antimeridian_splits_a_line_into_pieces_that_meet_at_180():
     assert geometry["type"] == "MultiLineString" and len(geometry["coordinates"]) == 3
     plain = geojson_document(lon_lat[:2], properties={}, complete=True)["features"][0]["geometry"]
     assert plain["type"] == "LineString"
+
+
+def test_a_geojson_link_is_written_through(tmp_path):
+    from deepvo.runtime.stream.writers import GeoJsonWriter, PoseRecord
+
+    target = tmp_path / "real.geojson"
+    target.write_text("{}")
+    (tmp_path / "link.geojson").symlink_to(target)
+    writer = GeoJsonWriter(path=tmp_path / "link.geojson", properties={}, every=1)
+    writer.write(PoseRecord(0, 0.0, np.eye(4), 0.0, "start", (49.0, 8.0)))
+    writer.close()
+    assert (tmp_path / "link.geojson").is_symlink()  # the link stays a link
+    assert json.loads(target.read_text())["features"][0]["properties"]["complete"] is True
+    assert sorted(os.listdir(tmp_path)) == ["link.geojson", "real.geojson"]
