@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -184,31 +185,50 @@ def test_non_finite_head_output_fails(dis_checkpoint, dis_export, dis_frames, tm
     assert any("non-finite" in note for note in report.notes)
 
 
-@pytest.mark.parametrize(
-    ("field", "edit"),
-    [
-        ("model config", lambda m: m["model"].update(hidden_size=8)),
-        ("state reset period", lambda m: m.update(state_reset_period=7)),
-        ("camera", lambda m: m.update(camera=2)),
-    ],
-)
+def other_export(kind: str, dis_checkpoint: Path, dis_export: Path, tmp_path: Path, factory) -> Path:
+    """An export that is whole and consistent, but of a different setup than ``dis_checkpoint``."""
+    folder = tmp_path / "onnx"
+    if kind == "camera":
+        # The camera is recorded in the manifest only, so an edit there is a different, consistent setup.
+        shutil.copytree(dis_export, folder)
+        manifest = json.loads((folder / MANIFEST_FILE).read_text())
+        manifest["camera"] = 2
+        (folder / MANIFEST_FILE).write_text(json.dumps(manifest))
+        return folder
+    checkpoint = load_checkpoint(dis_checkpoint)
+    model, period = checkpoint.model, checkpoint.state_reset_period
+    if kind == "model config":
+        model = load_checkpoint(
+            factory(tmp_path / "other.pt", replace(checkpoint.model_config, hidden_size=8), seed=1)
+        ).model
+    else:
+        period += 3
+    folder.mkdir()
+    export_model(model, folder, camera=checkpoint.camera, state_reset_period=period)
+    return folder
+
+
+@pytest.mark.parametrize("field", ["model config", "state reset period", "camera"])
 def test_export_from_a_different_setup_is_a_contract_error(
-    dis_checkpoint, dis_export, dis_frames, tmp_path, field, edit
+    dis_checkpoint, dis_export, dis_frames, tmp_path, checkpoint_factory, field
+):
+    folder = other_export(field, dis_checkpoint, dis_export, tmp_path, checkpoint_factory)
+    with pytest.raises(
+        ContractError, match=f"the export's {field} is .* exported from a different checkpoint"
+    ):
+        run(dis_checkpoint, folder, dis_frames)
+
+
+def test_a_manifest_edited_away_from_its_graphs_is_a_contract_error(
+    dis_checkpoint, dis_export, dis_frames, tmp_path
 ):
     folder = tmp_path / "onnx"
     shutil.copytree(dis_export, folder)
     manifest = json.loads((folder / MANIFEST_FILE).read_text())
-    edit(manifest)
-    if field == "model config":
-        manifest["graphs"]["head"]["inputs"]["h"] = manifest["graphs"]["head"]["inputs"]["c"] = [2, 1, 8]
-        manifest["graphs"]["head"]["outputs"]["h_out"] = manifest["graphs"]["head"]["outputs"]["c_out"] = [
-            2,
-            1,
-            8,
-        ]
+    manifest["state_reset_period"] = 7
     (folder / MANIFEST_FILE).write_text(json.dumps(manifest))
     with pytest.raises(
-        ContractError, match=f"the export's {field} is .* exported from a different checkpoint"
+        ContractError, match="graph metadata deepvo_state_reset_period is '4', the manifest says '7'"
     ):
         run(dis_checkpoint, folder, dis_frames)
 
