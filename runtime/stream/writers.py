@@ -167,6 +167,7 @@ class LineWriter:
         """Cut the file back to ``size`` bytes (the end of a complete row); pipes cannot be, and are not."""
         if self.regular and self._fd is not None:
             os.ftruncate(self._fd, size)
+            os.lseek(self._fd, size, os.SEEK_SET)  # a later row goes right after, not past a hole
             self.size = size
 
     def write(self, record: PoseRecord) -> None:

@@ -218,3 +218,16 @@ def test_a_failed_open_closes_the_writers_already_open_and_changes_nothing(tmp_p
         TrajectoryWriters(paths=OutputPaths(csv=new, kitti=old, tum=blocker / "t.txt"), geo_properties=None)
     # Nothing is cleared or created until every output is open and locked.
     assert not new.exists() and old.read_text() == "an earlier run's rows\n"
+
+
+def test_rows_after_a_truncation_follow_the_kept_rows(tmp_path):
+    writer = KittiWriter(path=tmp_path / "k.txt")
+    rows = records(trajectory(4), geo=False)
+    writer.write(rows[0])
+    kept = writer.size
+    writer.write(rows[1])
+    writer.truncate(kept)  # as after a frame that failed part way
+    writer.write(rows[2])
+    writer.close()
+    poses = read_kitti_poses(tmp_path / "k.txt")  # no hole of NUL bytes before the new row
+    np.testing.assert_allclose(poses, [rows[0].T_world_cam, rows[2].T_world_cam], atol=1e-8)
