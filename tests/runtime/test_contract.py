@@ -206,12 +206,37 @@ def test_older_manifests_without_precision_are_float32(tmp_path):
     assert manifest.to_dict()["precision"] == {"flow": "fp32", "head": "fp32"}
 
 
+def int8_head_folder(folder: Path, *, graph_precision: str = "int8") -> None:
+    """A DIS folder whose manifest says int8 head, its head graph's metadata ``graph_precision``."""
+    write_folder(folder, DIS)
+    stand_in_graph(
+        folder / HEAD_GRAPH_FILE,
+        "head",
+        DIS,
+        metadata=graph_metadata("head", DIS, PERIOD, precision=graph_precision),
+    )
+
+    def edit(data):
+        data.update(precision={"head": "int8"}, quantization=INT8_HEAD)
+        entry = data["graphs"]["head"]
+        entry["sha256"] = {name: sha256_file(folder / name) for name in entry["sha256"]}
+
+    edit_manifest(folder, edit)
+
+
 def test_an_int8_head_with_its_calibration_loads(tmp_path):
-    write_folder(tmp_path, DIS)
-    edit_manifest(tmp_path, lambda d: d.update(precision={"head": "int8"}, quantization=INT8_HEAD))
+    int8_head_folder(tmp_path)
     manifest = load_manifest(tmp_path)
     assert manifest.precision_of("head") == "int8"
     assert manifest.quantization["head"]["calibration"]["flow_fields"] == 24
+
+
+def test_graph_precision_must_match_the_manifest(tmp_path):
+    int8_head_folder(tmp_path, graph_precision="fp32")
+    with pytest.raises(
+        ContractError, match="graph metadata deepvo_precision is 'fp32', the manifest says 'int8'"
+    ):
+        load_manifest(tmp_path)
 
 
 @pytest.mark.parametrize(
