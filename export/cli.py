@@ -77,7 +77,7 @@ def vo_export(
     _require_export_stack()
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
-    from .exporter import check_opset, export_model, staged_folder, write_manifest
+    from .exporter import check_opset, export_model, staged_folder, training_intrinsics, write_manifest
     from .parity import ParityError, check_parity, read_frames, reset_text, synthetic_frames
 
     check_opset(opset)
@@ -129,6 +129,12 @@ def vo_export(
             state_reset_period=checkpoint.state_reset_period,
             opset=opset,
             source={"checkpoint": str(checkpoint.path.resolve()), "epoch": checkpoint.epoch},
+            intrinsics=training_intrinsics(
+                data=checkpoint.train_config.data,
+                sequences=checkpoint.train_config.train_seqs,
+                camera=checkpoint.camera,
+                config=config,
+            ),
         )
         for role, entry in manifest.graphs.items():
             sizes = manifest.export["bytes"]

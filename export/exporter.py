@@ -31,6 +31,8 @@ import onnxruntime
 import torch
 import torchvision
 
+from deepvo.runtime.core.camera import CameraIntrinsics, read_calibration
+from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import (
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
@@ -44,11 +46,13 @@ from deepvo.runtime.core.contract import (
     META_VERSION,
     GraphEntry,
     Manifest,
+    fallback_intrinsics,
     flow_io_shapes,
     head_io_shapes,
     sha256_file,
 )
 from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.stream.sources import read_image
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
@@ -174,10 +178,12 @@ def export_model(
     state_reset_period: int,
     opset: int = DEFAULT_OPSET,
     source: dict[str, Any] | None = None,
+    intrinsics: CameraIntrinsics | None = None,
 ) -> Manifest:
     """Write the graphs and ``manifest.json`` of ``model`` into the existing folder ``folder``.
 
-    ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info.
+    ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info;
+    ``intrinsics`` is the training camera at the model's resolution (default: the contract's fallback).
     """
     folder = Path(folder)
     check_opset(opset)
@@ -201,9 +207,35 @@ def export_model(
         versions=versions(),
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         export={"exporter": EXPORTER, "seconds": seconds, "bytes": sizes, "source": source or {}},
+        intrinsics=intrinsics,
     )
     write_manifest(folder, manifest)
     return manifest
+
+
+def training_intrinsics(
+    *, data: str | Path, sequences: tuple[str, ...], camera: int, config: ModelConfig
+) -> CameraIntrinsics:
+    """The training camera at model resolution, from the first training sequence's ``calib.txt``.
+
+    Training resizes each frame whole to the model's size, so K scales per axis. Without the data
+    (moved, or a run trained elsewhere) the contract's fallback (KITTI's camera) is used.
+    """
+    for sequence in sequences[:1]:
+        seq_dir = Path(data) / "sequences" / sequence
+        images = sorted((seq_dir / f"image_{camera}").glob("*.png"))
+        if not ((seq_dir / "calib.txt").is_file() and images):
+            break
+        first = read_image(images[0])
+        if first is None:
+            break
+        try:
+            spec = read_calibration(seq_dir / "calib.txt", camera=camera)
+            source = spec.resolve(width=first.shape[1], height=first.shape[0])
+        except InputError:
+            break
+        return source.scaled(width=config.width, height=config.height)
+    return fallback_intrinsics(config)
 
 
 def write_manifest(folder: str | Path, manifest: Manifest) -> None:

@@ -12,9 +12,12 @@ from typing import Annotated, TextIO
 import cv2
 import typer
 
+from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
 from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
 from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from ..stream.motion import MOTION_MODES, SCALE_SOURCES, MotionEstimator
 from ..stream.pipeline import RunStats, run_stream
 from ..stream.session import PROVIDERS, VisualOdometer, resolve_providers
 from ..stream.sources import (
@@ -22,6 +25,7 @@ from ..stream.sources import (
     SOURCE_HELP,
     CameraSource,
     Frame,
+    SourceSpec,
     VideoSource,
     open_source,
     parse_source,
@@ -35,8 +39,9 @@ EXIT_INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C
 COMMAND_HELP = (
     "Estimate the camera trajectory of SOURCE with an exported DeepVO model and write it as CSV, GeoJSON, KITTI "
     "and TUM files while it runs. Poses are T_world_cam in the frame-0 camera frame (x right, y down, z forward, "
-    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll (+ lat,lon with "
-    "--origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Rows are flushed "
+    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion (+ lat,lon "
+    "with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES; motion says how "
+    "each step was obtained (start, head, essential, static, held). Rows are flushed "
     "every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files. Undecodable "
     "frames are skipped and counted; a non-finite model output holds the pose. Ctrl-C or SIGTERM stops after the "
     "current frame, files closed (exit 130); a second one stops at once."
@@ -63,6 +68,53 @@ FPS_HELP = (
     "Timestamps become frame_index / FPS, overriding the source's clock (video timestamps, KITTI times.txt, "
     "camera arrival times). Image folders and globs without it use the frame index."
 )
+
+MOTION_HELP = (
+    "deepvo: the DeepVO head's motion, composed (the model alone). hybrid: rotation and translation direction "
+    "from the essential matrix of the same optical flow (RANSAC), with a metric scale from --scale; a standstill "
+    "is zero motion, and a pair without usable geometry takes the head's motion."
+)
+SCALE_HELP = (
+    "hybrid's translation length: ground (camera height / distance to the road plane triangulated below the "
+    "horizon, filtered over frames) or head (the DeepVO head's translation norm)."
+)
+CALIB_HELP = (
+    "Camera intrinsics file, in source pixels: a KITTI calib.txt (the P line of the model's camera) or a plain "
+    "3x3 K. Default: a KITTI sequence's own calib.txt; other sources get the training camera's field of view, "
+    "centred, with a warning. Used by --motion hybrid."
+)
+INTRINSICS_HELP = "FX,FY,CX,CY in source pixels (instead of --calib)."
+HFOV_HELP = "Horizontal field of view in degrees, principal point centred (when nothing better is known)."
+HEIGHT_HELP = f"Camera height over the road in metres, for --scale ground (KITTI: {KITTI_CAMERA_HEIGHT_M})."
+
+
+def resolve_intrinsics(
+    spec: SourceSpec,
+    *,
+    calib: Path | None,
+    intrinsics: str | None,
+    hfov: float | None,
+    camera: int,
+    training_camera,
+    warn,
+) -> IntrinsicsSpec:
+    """The source camera's K as the options, the source or the default give it (see CALIB_HELP)."""
+    given = [
+        name for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov)) if value
+    ]
+    if len(given) > 1:
+        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
+    if calib is not None:
+        return read_calibration(calib, camera=camera)
+    if intrinsics is not None:
+        return parse_intrinsics(intrinsics)
+    if hfov is not None:
+        return IntrinsicsSpec("--hfov", hfov_deg=hfov)
+    if spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
+        return read_calibration(spec.path / "calib.txt", camera=camera)
+    fallback = default_intrinsics(training_camera)
+    warn(f"no camera intrinsics given (--calib, --intrinsics or --hfov): using the {fallback.origin}")
+    return fallback
 
 
 class ProgressLine:
@@ -178,6 +230,16 @@ def vo_run(
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
+    motion: Annotated[str, typer.Option("--motion", help=MOTION_HELP)] = "hybrid",
+    scale: Annotated[str, typer.Option("--scale", help=SCALE_HELP)] = "ground",
+    camera_height: Annotated[
+        float, typer.Option("--camera-height", help=HEIGHT_HELP)
+    ] = KITTI_CAMERA_HEIGHT_M,
+    calib: Annotated[Path | None, typer.Option("--calib", help=CALIB_HELP, show_default=False)] = None,
+    intrinsics: Annotated[
+        str | None, typer.Option("--intrinsics", help=INTRINSICS_HELP, show_default=False)
+    ] = None,
+    hfov: Annotated[float | None, typer.Option("--hfov", help=HFOV_HELP, show_default=False)] = None,
 ) -> None:
     """Stream SOURCE through the model into the trajectory files and report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
@@ -186,11 +248,37 @@ def vo_run(
     _check_positive("--threads", threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
+    _check_positive("--camera-height", camera_height)
+    if motion not in MOTION_MODES:
+        raise InputError(f"--motion must be one of {', '.join(MOTION_MODES)}, got {motion!r}")
+    if scale not in SCALE_SOURCES:
+        raise InputError(f"--scale must be one of {', '.join(SCALE_SOURCES)}, got {scale!r}")
+    if intrinsics is not None:
+        parse_intrinsics(intrinsics)
+    if hfov is not None:
+        IntrinsicsSpec("--hfov", hfov_deg=hfov)
     spec = parse_source(source)
     model_dir = _model_dir(model)
 
     odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
     config = odometer.manifest.model
+    camera_spec = resolve_intrinsics(
+        spec,
+        calib=calib,
+        intrinsics=intrinsics,
+        hfov=hfov,
+        camera=odometer.manifest.camera,
+        training_camera=odometer.manifest.training_camera,
+        warn=lambda message: _say(f"warning: {message}") if motion == "hybrid" else None,
+    )
+    estimator = MotionEstimator(
+        mode=motion,
+        intrinsics=camera_spec,
+        width=config.width,
+        height=config.height,
+        scale=scale,
+        camera_height_m=camera_height,
+    )
     with open_source(spec, camera=odometer.manifest.camera, fps=fps) as frames:
         paths = OutputPaths.from_prefix(
             out or spec.default_prefix(), csv=csv, geojson=geojson, kitti=kitti, tum=tum
@@ -207,7 +295,8 @@ def vo_run(
             }
         _say(
             f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
-            f"{', '.join(odometer.providers)}); {frames.description}"
+            f"{', '.join(odometer.providers)}); {frames.description}; motion {motion}"
+            + (f" ({scale} scale, camera {camera_spec.origin})" if motion == "hybrid" else "")
         )
         if geo_origin is None:
             _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
@@ -225,6 +314,7 @@ def vo_run(
                 frames=frames,
                 odometer=odometer,
                 writers=writers,
+                motion=estimator,
                 georef=CameraGeoreference(origin=geo_origin) if geo_origin is not None else None,
                 max_frames=max_frames,
                 on_frame=progress.update,

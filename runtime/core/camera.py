@@ -1,10 +1,28 @@
-"""Pinhole camera intrinsics, always paired with the image size they belong to."""
+"""Pinhole camera intrinsics, always paired with the image size they belong to.
+
+Where a K comes from (vo-run): ``--calib FILE`` (a KITTI ``calib.txt``, the line of the model's
+camera, or a plain 3x3 K), ``--intrinsics FX,FY,CX,CY`` or ``--hfov DEG``, all in source pixels;
+a KITTI sequence folder reads its own ``calib.txt``. With none of these, the source gets the
+model's training camera's horizontal field of view, centred (:func:`default_intrinsics`).
+
+K follows the frame through preprocessing: ``preprocess_frame`` resizes the whole frame to the
+model's size without cropping, so K is scaled per axis (:meth:`CameraIntrinsics.scaled`). A 16:9
+video in a 3.3:1 model is squashed vertically and its pixels are no longer square (fy < fx):
+two-view geometry uses that anisotropic K exactly, so the hybrid motion is unaffected, while the
+DeepVO head sees another pixel aspect than it was trained on (the reason the hybrid mode is the
+default for such videos). Cropping instead would throw away the bottom of the frame, the near
+road that carries the ground-plane scale.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from .errors import InputError
 
 
 @dataclass(frozen=True)
@@ -18,6 +36,18 @@ class CameraIntrinsics:
     width: int
     height: int
 
+    def __post_init__(self) -> None:
+        if not (self.width >= 1 and self.height >= 1):
+            raise InputError(f"camera image size must be positive, got {self.width}x{self.height}")
+        for name in ("fx", "fy"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"focal length {name} must be a positive number of pixels, got {value}")
+        if not (math.isfinite(self.cx) and 0 <= self.cx <= self.width):
+            raise InputError(f"principal point cx={self.cx} is outside the image (width {self.width})")
+        if not (math.isfinite(self.cy) and 0 <= self.cy <= self.height):
+            raise InputError(f"principal point cy={self.cy} is outside the image (height {self.height})")
+
     def scaled(self, *, width: int, height: int) -> CameraIntrinsics:
         """The same camera at another image size (focal lengths and centre scale proportionally)."""
         sx, sy = width / self.width, height / self.height
@@ -27,5 +57,129 @@ class CameraIntrinsics:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def hfov_deg(self) -> float:
+        """Horizontal field of view in degrees."""
+        return math.degrees(2.0 * math.atan(self.width / (2.0 * self.fx)))
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> CameraIntrinsics:
+        try:
+            return cls(
+                float(data["fx"]),
+                float(data["fy"]),
+                float(data["cx"]),
+                float(data["cy"]),
+                int(data["width"]),
+                int(data["height"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(
+                f"intrinsics must hold numbers fx, fy, cx, cy, width, height; got {data!r} ({exc})"
+            ) from None
+
 
 KITTI_INTRINSICS = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22, width=1241, height=376)
+
+
+@dataclass(frozen=True)
+class IntrinsicsSpec:
+    """What the user said about the source camera, turned into a K once the frame size is known.
+
+    Exactly one of ``fx_fy_cx_cy`` (source pixels) and ``hfov_deg`` is set; ``origin`` says
+    where it came from, for messages.
+    """
+
+    origin: str
+    fx_fy_cx_cy: tuple[float, float, float, float] | None = None
+    hfov_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.fx_fy_cx_cy is None) == (self.hfov_deg is None):
+            raise ValueError("IntrinsicsSpec needs exactly one of fx_fy_cx_cy and hfov_deg")
+        if self.hfov_deg is not None and not (math.isfinite(self.hfov_deg) and 0 < self.hfov_deg < 180):
+            raise InputError(
+                f"{self.origin}: field of view must be between 0 and 180 degrees, got {self.hfov_deg}"
+            )
+
+    def resolve(self, *, width: int, height: int) -> CameraIntrinsics:
+        """K of a source frame of ``width`` x ``height`` pixels; a bad K is an :class:`InputError`."""
+        if self.hfov_deg is not None:
+            f = width / (2.0 * math.tan(math.radians(self.hfov_deg) / 2.0))
+            return CameraIntrinsics(f, f, width / 2.0, height / 2.0, width, height)
+        try:
+            return CameraIntrinsics(*self.fx_fy_cx_cy, width, height)
+        except InputError as exc:
+            raise InputError(f"{self.origin}: {exc} (source frames are {width}x{height})") from None
+
+
+def parse_intrinsics(text: str) -> IntrinsicsSpec:
+    """``--intrinsics FX,FY,CX,CY`` (source pixels) -> a spec; checked against the frame size later."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise InputError(f"--intrinsics expects four numbers FX,FY,CX,CY in source pixels, got {text!r}")
+    fx, fy, _, _ = values
+    for name, value in (("FX", fx), ("FY", fy)):
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(
+                f"--intrinsics: focal length {name} must be a positive number of pixels, got {value}"
+            )
+    return IntrinsicsSpec("--intrinsics", fx_fy_cx_cy=values)
+
+
+def read_calibration(path: str | Path, *, camera: int) -> IntrinsicsSpec:
+    """K from a KITTI ``calib.txt`` (its ``P<camera>`` line) or a text file of a plain 3x3 K."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read the calibration file ({exc})") from None
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    if lines and all(":" in line for line in lines):
+        key = f"P{camera}"
+        rows = {name.strip(): values for name, _, values in (line.partition(":") for line in lines)}
+        if key not in rows:
+            raise InputError(
+                f"{path}: no {key} line for camera {camera} (the model's camera); it has {', '.join(sorted(rows))}"
+            )
+        numbers = _numbers(rows[key], path, 12)
+        K = np.array(numbers).reshape(3, 4)[:, :3]
+    else:
+        K = np.array(_numbers(" ".join(lines), path, 9)).reshape(3, 3)
+    if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise InputError(f"{path}: expected a pinhole K [[fx 0 cx] [0 fy cy] [0 0 1]], got {K.tolist()}")
+    return IntrinsicsSpec(str(path), fx_fy_cx_cy=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+
+def _numbers(text: str, path: Path, count: int) -> list[float]:
+    try:
+        numbers = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise InputError(f"{path}: unparsable calibration (expected {count} numbers)") from None
+    if len(numbers) != count or not all(math.isfinite(v) for v in numbers):
+        raise InputError(
+            f"{path}: unparsable calibration: expected a KITTI calib.txt or {count} finite numbers, got {len(numbers)}"
+        )
+    return numbers
+
+
+def default_intrinsics(training_camera: CameraIntrinsics) -> IntrinsicsSpec:
+    """The fallback for an uncalibrated source: the training camera's horizontal field of view, centred."""
+    return IntrinsicsSpec(
+        f"default (the model's training camera, {training_camera.hfov_deg:.0f} deg horizontal field of view)",
+        hfov_deg=training_camera.hfov_deg,
+    )

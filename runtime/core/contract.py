@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .camera import KITTI_INTRINSICS, CameraIntrinsics
 from .config import ModelConfig
 from .errors import ContractError, InputError
 
@@ -57,6 +58,18 @@ MANIFEST_FIELDS = (
     "parity",
     "created",
 )
+# Optional fields: a manifest written before they existed still loads (with the documented fallback).
+# ``intrinsics``: the training camera's K at the model's resolution (width x height of ModelConfig).
+OPTIONAL_MANIFEST_FIELDS = ("intrinsics", "export")
+
+
+def fallback_intrinsics(config: ModelConfig) -> CameraIntrinsics:
+    """The training camera of a manifest that does not record one: KITTI's camera 0 resized to the model.
+
+    Every model exported before the field existed was trained on KITTI-format data (real KITTI or
+    vo-synth, which renders with KITTI's camera), so this is the camera it saw.
+    """
+    return KITTI_INTRINSICS.scaled(width=config.width, height=config.height)
 
 
 def flow_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
@@ -106,6 +119,13 @@ class Manifest:
     preprocessing: dict[str, Any] = field(default_factory=lambda: dict(PREPROCESSING))
     # How the graphs were made (exporter, seconds, bytes per file): informative, never checked.
     export: dict[str, Any] = field(default_factory=dict)
+    # The training camera at the model's resolution; None (older manifests) reads as the fallback.
+    intrinsics: CameraIntrinsics | None = None
+
+    @property
+    def training_camera(self) -> CameraIntrinsics:
+        """K of the camera the model was trained on, at the model's width x height."""
+        return self.intrinsics if self.intrinsics is not None else fallback_intrinsics(self.model)
 
     @property
     def has_flow_graph(self) -> bool:
@@ -125,6 +145,7 @@ class Manifest:
             "parity": self.parity,
             "created": self.created,
             "export": self.export,
+            "intrinsics": self.training_camera.to_dict(),
         }
 
     @classmethod
@@ -152,6 +173,17 @@ class Manifest:
                 f"{source}: backend {model.flow.backend} expects {'a' if model.flow.is_raft else 'no'} flow graph, "
                 f"got graphs {sorted(graphs)}"
             )
+        intrinsics = None
+        if data.get("intrinsics") is not None:
+            try:
+                intrinsics = CameraIntrinsics.from_dict(data["intrinsics"])
+            except InputError as exc:
+                raise ContractError(f"{source}: bad intrinsics ({exc})") from None
+            if (intrinsics.width, intrinsics.height) != (model.width, model.height):
+                raise ContractError(
+                    f"{source}: intrinsics are for {intrinsics.width}x{intrinsics.height}, expected the model's "
+                    f"{model.width}x{model.height}"
+                )
         return cls(
             model=model,
             camera=int(data["camera"]),
@@ -163,6 +195,7 @@ class Manifest:
             created=str(data["created"]),
             preprocessing=dict(data["preprocessing"]),
             export=dict(data.get("export") or {}),
+            intrinsics=intrinsics,
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:

@@ -2,8 +2,10 @@
 
 Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
 head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
-reset period), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
-decoded frame is the identity pose. Only running totals are kept (distance, counts, stage
+reset period), the pair's motion (``MotionEstimator``: the head's, or two-view geometry with a
+metric scale), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
+decoded frame is the identity pose. Each row says how its motion was obtained (``motion``:
+``start``, ``head``, ``essential``, ``static`` or ``held``), and the summary counts them. Only running totals are kept (distance, counts, stage
 seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
 
 Failures never end the trajectory silently:
@@ -28,11 +30,12 @@ from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference
 from ..core.geometry import PoseIntegrator
 from ..core.preprocess import preprocess_frame
+from .motion import MotionEstimator
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
 from .writers import PoseRecord, TrajectoryWriters
 
-STAGES = ("decode", "preprocess", "flow", "head", "write")
+STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.
 WARNINGS_PER_KIND = 10
 
@@ -50,6 +53,7 @@ class RunStats:
     interrupted: bool = False
     first_problem: str = ""
     stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    motion: dict[str, int] = field(default_factory=dict)  # rows per ``motion`` label
 
     @property
     def fps(self) -> float:
@@ -57,7 +61,7 @@ class RunStats:
 
     def stage_ms(self) -> dict[str, float]:
         """Mean milliseconds per frame of each stage (flow and head per step)."""
-        counts = {"flow": self.steps, "head": self.steps}
+        counts = {"flow": self.steps, "head": self.steps, "geometry": self.steps}
         return {s: 1000.0 * t / max(1, counts.get(s, self.frames)) for s, t in self.stage_s.items()}
 
     def summary(self) -> list[str]:
@@ -70,6 +74,8 @@ class RunStats:
             lines.append(
                 f"{self.skipped} frames skipped (undecodable), {self.held} held (non-finite head output)"
             )
+        if self.motion:
+            lines.append("motion: " + ", ".join(f"{label} {n}" for label, n in sorted(self.motion.items())))
         lines.append(
             "latency per frame: " + ", ".join(f"{s} {ms:.2f} ms" for s, ms in self.stage_ms().items())
         )
@@ -96,6 +102,7 @@ def run_stream(
     frames: Iterable[Frame],
     odometer: VisualOdometer,
     writers: TrajectoryWriters,
+    motion: MotionEstimator | None = None,
     georef: CameraGeoreference | None = None,
     max_frames: int | None = None,
     on_frame: Callable[[RunStats, Frame], None] | None = None,
@@ -105,7 +112,8 @@ def run_stream(
     """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
 
     ``stop_requested`` is polled between frames, so a stop never splits a frame across the
-    files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
+    files; a KeyboardInterrupt ends the loop at once. ``motion`` picks each pair's motion from the
+    head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")``). Either way the stream ends like its end:
     the returned stats say ``interrupted`` and the caller closes the writers. A stream without
     one usable frame is an :class:`InputError`.
     """
@@ -113,6 +121,8 @@ def run_stream(
     warnings = _Warnings(warn)
     integrator = PoseIntegrator()
     odometer.reset()
+    if motion is not None:
+        motion.reset()
     position = np.zeros(3)
     width, height = odometer.width, odometer.height
     stage = stats.stage_s
@@ -139,24 +149,41 @@ def run_stream(
                 continue
             tick = time.perf_counter()
             stage["preprocess"] += tick - now
+            if motion is not None:
+                motion.set_source_size(width=frame.image.shape[1], height=frame.image.shape[0])
             if stats.frames == 0:
                 odometer.prime(chw)
+                if motion is not None:
+                    motion.prime(chw)
+                label = "start"
             else:
                 stats.steps += 1
                 try:
-                    motion, _ = odometer.step(chw)
-                    integrator.step(motion)
+                    head_motion, flow = odometer.step(chw)
+                    geometry_start = time.perf_counter()
+                    label = "head"
+                    step_motion = head_motion
+                    if motion is not None:
+                        step_motion, label = motion.estimate(chw, flow, head_motion)
+                    stage["geometry"] += time.perf_counter() - geometry_start
+                    integrator.step(step_motion)
                 except NonFiniteOutput as exc:
                     stats.held += 1
+                    label = "held"
+                    if motion is not None:
+                        motion.prime(chw)  # the odometer moved on to this frame too
                     warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
                 stage["flow"] += odometer.last_step_s["flow"]
                 stage["head"] += odometer.last_step_s["head"]
+            stats.motion[label] = stats.motion.get(label, 0) + 1
             now = time.perf_counter()
             T_world_cam = integrator.T_world_cam
             stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
             position = T_world_cam[:3, 3].copy()
             lat_lon = georef.lat_lon(position) if georef is not None else None
-            writers.write(PoseRecord(frame.index, frame.time_s, T_world_cam, stats.distance_m, lat_lon))
+            writers.write(
+                PoseRecord(frame.index, frame.time_s, T_world_cam, stats.distance_m, lat_lon, label)
+            )
             stats.frames += 1
             tick = time.perf_counter()
             stage["write"] += tick - now

@@ -6,12 +6,14 @@ Crash safety: the CSV, KITTI and TUM files get one whole line per frame, flushed
 rewritten to a temporary file and renamed over the old one (``os.replace``, atomic) every
 ``geojson_every`` frames and at the end: at any moment it is the last complete version.
 
-CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll`` and, with an origin, ``lat,lon``.
+CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with an origin, ``lat,lon``.
 ``frame`` is the source's frame index (undecodable frames leave gaps), ``time_s`` seconds, ``x y z``
 the camera position in metres in the frame-0 camera frame (x right, y down, z forward),
 ``qw..qz`` the rotation of T_world_cam as a unit quaternion, ``yaw pitch roll`` the same rotation
-as intrinsic YXZ Euler angles in **degrees** (the project's convention, radians inside), and
-``lat lon`` WGS84 degrees.
+as intrinsic YXZ Euler angles in **degrees** (the project's convention, radians inside), ``motion``
+how the step into this frame was obtained (``start``: frame 0; ``head``: the DeepVO head's motion;
+``essential``: rotation and direction from the essential matrix with the metric scale; ``static``:
+standstill, zero motion; ``held``: non-finite head output, pose held), and ``lat lon`` WGS84 degrees.
 
 GeoJSON (RFC 7946): a FeatureCollection with one Feature, the trajectory as a LineString of
 ``[longitude, latitude]`` positions (altitude is left out: it enters the geodetic conversion but a
@@ -34,7 +36,8 @@ from ..core.errors import InputError
 from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
 from ..core.poses_io import format_kitti_row, format_tum_row
 
-CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll")
+CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion")
+MOTION_LABELS = ("start", "head", "essential", "static", "held", "skipped")
 CSV_GEO_COLUMNS = ("lat", "lon")
 OUTPUT_SUFFIXES = {"csv": ".csv", "geojson": ".geojson", "kitti": ".kitti.txt", "tum": ".tum.txt"}
 MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
@@ -49,6 +52,7 @@ class PoseRecord:
     T_world_cam: np.ndarray
     distance_m: float
     lat_lon: tuple[float, float] | None = None
+    motion: str = "head"  # how the step into this frame was obtained: one of MOTION_LABELS
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,7 @@ class CsvWriter(LineWriter):
         yaw, pitch, roll = np.degrees(matrix_to_euler(T[:3, :3]))
         fields = [str(record.frame), f"{record.time_s:.6f}"]
         fields += [f"{v:.6f}" for v in (x, y, z)] + [f"{v:.9f}" for v in (qw, qx, qy, qz)]
-        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)]
+        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)] + [record.motion]
         if self.with_geo:
             if record.lat_lon is None:
                 raise ValueError("a CSV with lat,lon columns needs lat_lon in every record")

@@ -1,0 +1,150 @@
+"""Two-view motion from dense optical flow: the essential matrix of a sampled flow grid.
+
+A pixel ``p1`` of the previous frame moves to ``p2 = p1 + flow(p1)`` in the current one. With
+normalised coordinates ``x = K^-1 p`` (so a non-square pixel, e.g. a squashed frame, costs
+nothing), ``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
+``cv2.recoverPose`` keeps the decomposition that puts the points in front of both cameras:
+``X_curr = R X_prev + t`` with ``|t| = 1``. In deepvo's convention that is
+``T_prev_curr = inv([R | t])``: rotation ``R^T`` and unit translation ``-R^T t``.
+
+Two motions have no essential matrix and are detected first:
+
+* standstill: the flow is tiny everywhere, so the motion is zero (RANSAC would fit noise);
+* too little parallax: once the rotation is taken out, the points barely move, so the
+  translation direction is noise (pure rotation, or a very slow car far from everything).
+
+The degenerate cases and too few RANSAC inliers are reported in ``status``; the caller picks
+another motion for them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import CameraIntrinsics
+
+STATUSES = ("essential", "static", "few_inliers", "low_parallax")
+
+
+@dataclass(frozen=True)
+class EpipolarConfig:
+    """Sampling, RANSAC and degeneracy thresholds, in pixels of the flow's resolution."""
+
+    grid_step_px: int = 8
+    border_px: int = 4
+    ransac_threshold_px: float = 0.5
+    ransac_confidence: float = 0.999
+    ransac_max_iters: int = 200
+    # recoverPose triangulates every point it is given four times; a few hundred settle cheirality.
+    cheirality_points: int = 200
+    # 95th percentile of the flow magnitude below this: the camera stands still.
+    static_flow_px: float = 0.25
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.25
+    # Median rotation-compensated flow of the inliers below this: translation direction is noise.
+    min_parallax_px: float = 0.3
+    # A rotation this large between two frames is no car's: the essential matrix of an almost
+    # static pair decomposes into the twisted (180 degree) solution, which cheirality cannot tell.
+    max_rotation_deg: float = 20.0
+
+
+@dataclass(frozen=True)
+class TwoViewMotion:
+    """One frame pair's geometry; R and t are meaningful for ``status == 'essential'`` only."""
+
+    status: str
+    R_prev_curr: np.ndarray  # (3, 3) rotation of the current camera in the previous camera's frame
+    t_prev_curr_unit: np.ndarray  # (3,) unit direction of the current camera's centre, previous frame
+    x1: np.ndarray  # (N, 2) normalised inlier coordinates in the previous frame
+    x2: np.ndarray  # (N, 2) the same points in the current frame
+    inliers: int
+    points: int
+    parallax_px: float
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "essential"
+
+
+def grid_correspondences(
+    flow_2hw: np.ndarray, *, step_px: int, border_px: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(2, H, W) flow -> pixel pairs (N, 2) ``p1``, ``p2 = p1 + flow`` on a regular grid (finite flow only)."""
+    _, height, width = flow_2hw.shape
+    v, u = np.mgrid[border_px : height - border_px : step_px, border_px : width - border_px : step_px]
+    d = flow_2hw[:, v, u].reshape(2, -1).T  # (N, 2) [dx, dy]
+    p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    keep = np.all(np.isfinite(d), axis=1)
+    return p1[keep], p1[keep] + d[keep]
+
+
+def normalise(points_px: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
+    """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 p`` (z = 1)."""
+    return np.stack(
+        [(points_px[:, 0] - camera.cx) / camera.fx, (points_px[:, 1] - camera.cy) / camera.fy], axis=1
+    )
+
+
+def _rotated(x: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Normalised points ``x`` rotated by ``R`` and projected back to z = 1."""
+    h = np.column_stack([x, np.ones(len(x))]) @ R.T
+    return h[:, :2] / h[:, 2:3]
+
+
+def _degenerate(status: str, points: int, inliers: int = 0, parallax_px: float = 0.0) -> TwoViewMotion:
+    empty = np.zeros((0, 2))
+    return TwoViewMotion(status, np.eye(3), np.zeros(3), empty, empty, inliers, points, parallax_px)
+
+
+def estimate_two_view(
+    flow_2hw: np.ndarray, camera: CameraIntrinsics, config: EpipolarConfig = EpipolarConfig()
+) -> TwoViewMotion:
+    """Relative motion of the frame pair whose (2, H, W) flow at ``camera``'s resolution is given."""
+    if flow_2hw.shape[1:] != (camera.height, camera.width):
+        raise ValueError(
+            f"flow of shape {flow_2hw.shape} does not match the camera's {camera.width}x{camera.height}"
+        )
+    p1, p2 = grid_correspondences(flow_2hw, step_px=config.grid_step_px, border_px=config.border_px)
+    n = len(p1)
+    if n < config.min_inliers:
+        return _degenerate("few_inliers", n)
+    magnitude = np.linalg.norm(p2 - p1, axis=1)
+    if np.percentile(magnitude, 95) < config.static_flow_px:
+        return _degenerate("static", n)
+    x1, x2 = normalise(p1, camera), normalise(p2, camera)
+    # RANSAC measures in normalised units; one pixel is 1/f of them (geometric mean for non-square pixels).
+    focal = float(np.sqrt(camera.fx * camera.fy))
+    E, mask = cv2.findEssentialMat(
+        x1,
+        x2,
+        np.eye(3),
+        # OpenCV's USAC RANSAC (PROSAC sampling, local optimisation): as accurate as cv2.RANSAC's
+        # plain loop on flow grids and several times faster, which the 5 ms budget needs.
+        method=cv2.USAC_DEFAULT,
+        prob=config.ransac_confidence,
+        threshold=config.ransac_threshold_px / focal,
+        maxIters=config.ransac_max_iters,
+    )
+    if E is None or mask is None:
+        return _degenerate("few_inliers", n)
+    keep = mask.ravel() > 0
+    inliers = int(keep.sum())
+    if inliers < max(config.min_inliers, config.min_inlier_ratio * n):
+        return _degenerate("few_inliers", n, inliers)
+    # Several solutions come stacked (3k, 3) when the five-point problem is ambiguous; USAC returns one.
+    subset = np.flatnonzero(keep)[:: max(1, inliers // config.cheirality_points)]
+    _, R, t, _ = cv2.recoverPose(E[:3], x1[subset], x2[subset], np.eye(3))
+    if np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))) > config.max_rotation_deg:
+        return _degenerate("low_parallax", n, inliers)
+    x1_in, x2_in = x1[keep], x2[keep]
+    # Parallax: what is left of the flow once the rotation is removed (x1 rotated into frame 2).
+    parallax_px = float(np.median(np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1)))
+    if parallax_px < config.min_parallax_px:
+        return _degenerate("low_parallax", n, inliers, parallax_px)
+    t = t.ravel()
+    R_prev_curr = R.T
+    t_prev_curr = -R.T @ (t / np.linalg.norm(t))
+    return TwoViewMotion("essential", R_prev_curr, t_prev_curr, x1_in, x2_in, inliers, n, parallax_px)

@@ -1,0 +1,193 @@
+"""Metric scale for two-view motion: the road plane under a camera of known height, filtered in time.
+
+Two-view geometry gives the translation's direction only. Triangulated with a unit baseline,
+the road below the horizon is a plane ``n . X = d`` (``n`` the unit normal pointing down, away
+from the camera, ``d`` the camera's height over the road in baselines), so the baseline is
+``camera_height_m / d`` metres. The plane is found by RANSAC over triangulated inliers and refit
+by least squares; it is accepted only if its normal is near the camera's down (y) axis and the
+points sit below the camera, so a wall or a van is not taken for the road.
+
+Scale changes slowly (it is the distance driven per frame), so :class:`ScaleFilter` gives the
+median of the last accepted measurements and rejects a new one far from it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+KITTI_CAMERA_HEIGHT_M = 1.65
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Which triangulated points may be road, and how the plane is fit."""
+
+    # Normalised image y (tan of the angle below the optical axis) a road point must exceed.
+    min_y_norm: float = 0.06
+    # Road pixels are sampled on this grid and re-tracked by Lucas-Kanade from the dense flow.
+    step_px: int = 6
+    border_px: int = 6
+    lk_window_px: int = 11
+    lk_levels: int = 1
+    # Forward-backward disagreement (pixels) above which a track is dropped.
+    max_fb_error_px: float = 0.3
+    # Rotation-compensated flow a point needs (pixels): less than this and its depth is noise.
+    min_parallax_px: float = 1.0
+    min_points: int = 20
+    ransac_hypotheses: int = 150
+    # Inlier band around a plane, as a fraction of the plane's distance (0.05 of 1.65 m: 8 cm).
+    inlier_band: float = 0.05
+    max_normal_angle_deg: float = 15.0
+    min_inlier_ratio: float = 0.3
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    """A fitted road plane ``normal . X = distance`` in the previous camera's frame (unit baseline)."""
+
+    normal: np.ndarray  # (3,) unit, pointing from the camera towards the road (+y: down)
+    distance: float  # camera height over the road, in baselines
+    inliers: int
+    candidates: int
+
+
+def refine_tracks(
+    gray1: np.ndarray, gray2: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, config: GroundConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re-track (N, 2) pixel pairs with pyramidal Lucas-Kanade started from ``p2``; keep the consistent ones.
+
+    Dense DIS flow is smoothed over weakly textured road and comes out short there, which makes
+    the road look farther and the scale small. Lucas-Kanade on a small window, started from the
+    dense flow, follows the road's own texture; tracking back from the result and requiring it to
+    land on the start (forward-backward check) drops the pixels whose texture cannot say.
+    """
+    if len(p1) == 0:
+        return p1, p2
+    start = p1.astype(np.float32)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01)
+    lk = {
+        "winSize": (config.lk_window_px, config.lk_window_px),
+        "maxLevel": config.lk_levels,
+        "criteria": criteria,
+        "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
+    }
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(gray1, gray2, start, p2.astype(np.float32), **lk)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray2, gray1, forward, start.copy(), **lk)
+    keep = (ok_f.ravel() > 0) & (ok_b.ravel() > 0)
+    keep &= np.linalg.norm(back - start, axis=1) < config.max_fb_error_px
+    return p1[keep], forward[keep].astype(np.float64)
+
+
+def triangulate_depths(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Depth ``z1`` of each normalised pair with ``X2 = R X1 + t``, least squares in frame 2's rays."""
+    h1 = np.column_stack([x1, np.ones(len(x1))])
+    h2 = np.column_stack([x2, np.ones(len(x2))])
+    a = np.cross(h2, h1 @ R.T)  # z1 * a + b = 0 where b = x2 x t
+    b = np.cross(h2, t)
+    return -np.einsum("ij,ij->i", a, b) / np.maximum(np.einsum("ij,ij->i", a, a), 1e-18)
+
+
+def _plane_through(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 3, 3) point triples -> (k, 3) unit normals oriented down (+y) and (k,) distances."""
+    normal = np.cross(points[:, 1] - points[:, 0], points[:, 2] - points[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = normal / np.maximum(length, 1e-12)
+    normal *= np.where(normal[:, 1:2] < 0, -1.0, 1.0)
+    return normal, np.einsum("ij,ij->i", normal, points[:, 0])
+
+
+def fit_ground_plane(
+    X: np.ndarray, config: GroundConfig = GroundConfig(), rng: np.random.Generator | None = None
+) -> GroundPlane | None:
+    """Robust road plane through (N, 3) points in the camera frame, or None if none is credible."""
+    n = len(X)
+    if n < config.min_points:
+        return None
+    rng = rng if rng is not None else np.random.default_rng(config.seed)
+    triples = X[rng.integers(0, n, (config.ransac_hypotheses, 3))]  # (k, 3, 3)
+    normals, distances = _plane_through(triples)
+    cos_max = np.cos(np.radians(config.max_normal_angle_deg))
+    credible = (normals[:, 1] > cos_max) & (distances > 0)
+    if not credible.any():
+        return None
+    normals, distances = normals[credible], distances[credible]
+    residual = np.abs(X @ normals.T - distances)  # (N, k)
+    votes = (residual < config.inlier_band * distances).sum(axis=0)
+    best = int(np.argmax(votes))
+    normal, distance = normals[best], distances[best]
+    for _ in range(2):  # least-squares refit on the inliers of the current plane
+        inlier = np.abs(X @ normal - distance) < config.inlier_band * distance
+        if inlier.sum() < 3:
+            return None
+        centre = X[inlier].mean(axis=0)
+        normal = np.linalg.svd(X[inlier] - centre, full_matrices=False)[2][2]
+        normal = normal if normal[1] > 0 else -normal
+        distance = float(normal @ centre)
+    inliers = int((np.abs(X @ normal - distance) < config.inlier_band * distance).sum())
+    if normal[1] < cos_max or distance <= 0 or inliers < max(config.min_points, config.min_inlier_ratio * n):
+        return None
+    return GroundPlane(normal, distance, inliers, n)
+
+
+def ground_candidates(
+    x1: np.ndarray,
+    x2: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    *,
+    focal_px: float,
+    config: GroundConfig = GroundConfig(),
+) -> np.ndarray:
+    """(M, 3) triangulated points of frame 1 (unit baseline) that may be road: low in the image, with parallax."""
+    below = x1[:, 1] > config.min_y_norm
+    x1, x2 = x1[below], x2[below]
+    h1 = np.column_stack([x1, np.ones(len(x1))]) @ R.T
+    parallax_px = np.linalg.norm(x2 - h1[:, :2] / h1[:, 2:3], axis=1) * focal_px
+    keep = parallax_px > config.min_parallax_px
+    x1, x2 = x1[keep], x2[keep]
+    z = triangulate_depths(x1, x2, R, t)
+    front = z > 0
+    return np.column_stack([x1[front], np.ones(front.sum())]) * z[front, None]
+
+
+class ScaleFilter:
+    """Causal robust filter of metres per frame: the median of the last ``window`` accepted values.
+
+    A new measurement more than ``max_jump`` (a fraction) away from the current median is held
+    back once ``window // 2`` values are known. Held-back values that keep coming, ``window // 2``
+    in a row, are a real change of speed rather than outliers: they replace the window.
+    """
+
+    def __init__(self, *, window: int = 7, max_jump: float = 0.3) -> None:
+        self.window, self.max_jump = window, max_jump
+        self._values: deque[float] = deque(maxlen=window)
+        self._held: list[float] = []
+
+    @property
+    def value(self) -> float | None:
+        return float(np.median(self._values)) if self._values else None
+
+    def update(self, measurement: float | None) -> float | None:
+        """Take one measurement (None: none this frame) and return the filtered scale."""
+        if measurement is not None and np.isfinite(measurement) and measurement > 0:
+            current = self.value
+            settled = len(self._values) >= self.window // 2
+            if not settled or current is None or abs(measurement - current) <= self.max_jump * current:
+                self._values.append(float(measurement))
+                self._held.clear()
+            else:
+                self._held.append(float(measurement))
+                if len(self._held) >= max(1, self.window // 2):
+                    self._values.clear()
+                    self._values.extend(self._held)
+                    self._held.clear()
+        return self.value
+
+    def reset(self) -> None:
+        self._values.clear()
+        self._held.clear()

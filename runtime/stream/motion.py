@@ -1,0 +1,137 @@
+"""Per-pair motion for the stream: the DeepVO head's, or two-view geometry with a metric scale.
+
+Modes (``vo-run --motion``):
+
+* ``deepvo``: the head's motion, composed as it comes (the seed's model, exactly);
+* ``hybrid``: rotation and translation direction from the essential matrix of the flow the head
+  already got (:mod:`deepvo.runtime.core.epipolar`), the translation's length from the scale
+  source (``--scale``): ``ground`` (camera height over the road plane, :mod:`deepvo.runtime.core.scale`)
+  or ``head`` (the head's translation norm), both through the same temporal filter. Until the
+  ground has given a scale the head's norm stands in. A standstill is zero motion; a pair
+  without usable geometry (too few inliers, too little parallax) takes the head's motion.
+
+Each motion comes with its label, the CSV's ``motion`` column: ``essential``, ``static`` or ``head``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.camera import CameraIntrinsics, IntrinsicsSpec
+from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_correspondences, normalise
+from ..core.errors import InputError
+from ..core.geometry import matrix_to_euler
+from ..core.scale import (
+    KITTI_CAMERA_HEIGHT_M,
+    GroundConfig,
+    ScaleFilter,
+    fit_ground_plane,
+    ground_candidates,
+    refine_tracks,
+)
+from .flow_dis import gray_u8
+
+MOTION_MODES = ("deepvo", "hybrid")
+SCALE_SOURCES = ("ground", "head")
+
+
+class MotionEstimator:
+    """Flow, head motion and frames of one pair -> ``(motion [yaw, pitch, roll, tx, ty, tz], label)``."""
+
+    def __init__(
+        self,
+        *,
+        mode: str = "hybrid",
+        intrinsics: IntrinsicsSpec,
+        width: int,
+        height: int,
+        scale: str = "ground",
+        camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+        epipolar: EpipolarConfig | None = None,
+        ground: GroundConfig | None = None,
+    ) -> None:
+        if mode not in MOTION_MODES:
+            raise InputError(f"unknown motion mode {mode!r}; expected one of {', '.join(MOTION_MODES)}")
+        if scale not in SCALE_SOURCES:
+            raise InputError(f"unknown scale source {scale!r}; expected one of {', '.join(SCALE_SOURCES)}")
+        if not (np.isfinite(camera_height_m) and camera_height_m > 0):
+            raise InputError(f"camera height must be a positive number of metres, got {camera_height_m}")
+        self.mode, self.intrinsics, self.scale_source = mode, intrinsics, scale
+        self.width, self.height = width, height
+        self.camera_height_m = camera_height_m
+        self.epipolar, self.ground = epipolar or EpipolarConfig(), ground or GroundConfig()
+        self.filter = ScaleFilter()
+        self.source_camera: CameraIntrinsics | None = None
+        self.camera: CameraIntrinsics | None = None  # K at the model's resolution
+        self._prev_gray: np.ndarray | None = None
+
+    def set_source_size(self, *, width: int, height: int) -> None:
+        """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
+        if self.mode == "deepvo":
+            return
+        if self.source_camera is not None and (self.source_camera.width, self.source_camera.height) == (
+            width,
+            height,
+        ):
+            return
+        self.source_camera = self.intrinsics.resolve(width=width, height=height)
+        # preprocess_frame resizes the whole frame (no crop), so K scales per axis.
+        self.camera = self.source_camera.scaled(width=self.width, height=self.height)
+
+    def reset(self) -> None:
+        """A new stream: forget the previous frame and the scale history."""
+        self.filter.reset()
+        self._prev_gray = None
+
+    def prime(self, frame_chw: np.ndarray) -> None:
+        """Take the first (or, after a gap, the new previous) preprocessed frame."""
+        if self.mode == "hybrid":
+            if self.camera is None:
+                raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
+            self._prev_gray = gray_u8(frame_chw)
+
+    def estimate(
+        self, frame_chw: np.ndarray, flow: np.ndarray, head_motion: np.ndarray
+    ) -> tuple[np.ndarray, str]:
+        """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow and the head's motion."""
+        if self.mode == "deepvo":
+            return head_motion, "head"
+        if self.camera is None:
+            raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
+        gray = gray_u8(frame_chw)
+        prev_gray, self._prev_gray = self._prev_gray, gray
+        flow_2hw = flow[0]
+        pair = estimate_two_view(flow_2hw, self.camera, self.epipolar)
+        head_norm = float(np.linalg.norm(head_motion[3:]))
+        if pair.status == "static":
+            return np.zeros(6), "static"
+        if not pair.ok:
+            self.filter.update(head_norm if self.scale_source == "head" else None)
+            return head_motion, "head"
+        if self.scale_source == "ground" and prev_gray is not None:
+            scale = self.filter.update(self._ground_scale(prev_gray, gray, flow_2hw, pair))
+        else:
+            scale = self.filter.update(head_norm)
+        if scale is None:
+            scale = head_norm
+        motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
+        return motion, "essential"
+
+    def _ground_scale(self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray, pair) -> float | None:
+        """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
+        config = self.ground
+        p1, p2 = grid_correspondences(flow_2hw, step_px=config.step_px, border_px=config.border_px)
+        low = normalise(p1, self.camera)[:, 1] > config.min_y_norm
+        p1, p2 = refine_tracks(gray1, gray2, p1[low], p2[low], config=config)
+        R = pair.R_prev_curr.T  # X_curr = R X_prev + t
+        t = -R @ pair.t_prev_curr_unit
+        X = ground_candidates(
+            normalise(p1, self.camera),
+            normalise(p2, self.camera),
+            R,
+            t,
+            focal_px=float(np.sqrt(self.camera.fx * self.camera.fy)),
+            config=config,
+        )
+        plane = fit_ground_plane(X, config)
+        return None if plane is None else self.camera_height_m / plane.distance
