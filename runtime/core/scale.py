@@ -27,21 +27,25 @@ class GroundConfig:
     """Which triangulated points may be road, and how the plane is fit."""
 
     # Normalised image y (tan of the angle below the optical axis) a road point must exceed.
-    min_y_norm: float = 0.06
-    # Road pixels are sampled on this grid and re-tracked by Lucas-Kanade from the dense flow.
+    min_y_norm: float = 0.12
+    # Road pixels are sampled on this grid of the flow (model pixels) and re-tracked by
+    # Lucas-Kanade from the dense flow, on the tracking image (the source frame, see MotionEstimator).
     step_px: int = 6
     border_px: int = 6
-    lk_window_px: int = 11
-    lk_levels: int = 1
-    # Forward-backward disagreement (pixels) above which a track is dropped.
-    max_fb_error_px: float = 0.3
-    # Rotation-compensated flow a point needs (pixels): less than this and its depth is noise.
+    lk_window_px: int = 13
+    lk_levels: int = 0
+    # Lucas-Kanade's minimum eigenvalue of the window's gradient matrix (per pixel, OpenCV's
+    # normalisation): windows of flatter texture than this are not tracked.
+    lk_min_eig: float = 1e-4
+    # Forward-backward disagreement (tracking pixels) above which a track is dropped.
+    max_fb_error_px: float = 1.0
+    # Rotation-compensated flow a point needs (tracking pixels): less than this and its depth is noise.
     min_parallax_px: float = 1.0
     min_points: int = 20
     ransac_hypotheses: int = 150
     # Inlier band around a plane, as a fraction of the plane's distance (0.05 of 1.65 m: 8 cm).
     inlier_band: float = 0.05
-    max_normal_angle_deg: float = 15.0
+    max_normal_angle_deg: float = 10.0
     min_inlier_ratio: float = 0.3
     seed: int = 0
 
@@ -75,6 +79,7 @@ def refine_tracks(
         "maxLevel": config.lk_levels,
         "criteria": criteria,
         "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
+        "minEigThreshold": config.lk_min_eig,
     }
     forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(gray1, gray2, start, p2.astype(np.float32), **lk)
     back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray2, gray1, forward, start.copy(), **lk)
@@ -163,7 +168,7 @@ class ScaleFilter:
     in a row, are a real change of speed rather than outliers: they replace the window.
     """
 
-    def __init__(self, *, window: int = 7, max_jump: float = 0.3) -> None:
+    def __init__(self, *, window: int = 9, max_jump: float = 0.5) -> None:
         self.window, self.max_jump = window, max_jump
         self._values: deque[float] = deque(maxlen=window)
         self._held: list[float] = []

@@ -10,11 +10,17 @@ Modes (``vo-run --motion``):
   ground has given a scale the head's norm stands in. A standstill is zero motion; a pair
   without usable geometry (too few inliers, too little parallax) takes the head's motion.
 
+The road is re-tracked on the source frame, not the model's: at 384x128 the asphalt's texture is
+averaged away and both DIS and Lucas-Kanade under-estimate its motion (the road then looks
+farther and the scale comes out short), while the source frame, capped at ``TRACKING_MAX_WIDTH``,
+still has it. The essential matrix itself needs no more than the model-resolution flow.
+
 Each motion comes with its label, the CSV's ``motion`` column: ``essential``, ``static`` or ``head``.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..core.camera import CameraIntrinsics, IntrinsicsSpec
@@ -32,6 +38,8 @@ from ..core.scale import (
 from .flow_dis import gray_u8
 
 MOTION_MODES = ("deepvo", "hybrid")
+# Wider source frames are shrunk to this width for tracking the road: more costs time, not accuracy.
+TRACKING_MAX_WIDTH = 1280
 SCALE_SOURCES = ("ground", "head")
 
 
@@ -63,6 +71,7 @@ class MotionEstimator:
         self.filter = ScaleFilter()
         self.source_camera: CameraIntrinsics | None = None
         self.camera: CameraIntrinsics | None = None  # K at the model's resolution
+        self.tracking_camera: CameraIntrinsics | None = None  # K of the image the road is tracked on
         self._prev_gray: np.ndarray | None = None
 
     def set_source_size(self, *, width: int, height: int) -> None:
@@ -77,28 +86,57 @@ class MotionEstimator:
         self.source_camera = self.intrinsics.resolve(width=width, height=height)
         # preprocess_frame resizes the whole frame (no crop), so K scales per axis.
         self.camera = self.source_camera.scaled(width=self.width, height=self.height)
+        shrink = min(1.0, TRACKING_MAX_WIDTH / width)
+        self.tracking_camera = self.source_camera.scaled(
+            width=max(1, round(width * shrink)), height=max(1, round(height * shrink))
+        )
+
+    def _tracking_gray(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
+        """The uint8 gray image the road is tracked on: the source frame (capped), else the model's."""
+        if source_image is None:
+            return gray_u8(frame_chw)
+        image = source_image
+        if image.ndim == 3:
+            code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+            image = image[:, :, 0] if image.shape[2] == 1 else cv2.cvtColor(image, code)
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)
+        elif image.dtype != np.uint8:
+            image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        size = (self.tracking_camera.width, self.tracking_camera.height)
+        if image.shape[::-1] != size:
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        return image
 
     def reset(self) -> None:
         """A new stream: forget the previous frame and the scale history."""
         self.filter.reset()
         self._prev_gray = None
 
-    def prime(self, frame_chw: np.ndarray) -> None:
-        """Take the first (or, after a gap, the new previous) preprocessed frame."""
+    def prime(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
+        """Take the first (or, after a gap, the new previous) preprocessed frame and its source image."""
         if self.mode == "hybrid":
             if self.camera is None:
                 raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-            self._prev_gray = gray_u8(frame_chw)
+            self._prev_gray = self._tracking_gray(frame_chw, source_image)
 
     def estimate(
-        self, frame_chw: np.ndarray, flow: np.ndarray, head_motion: np.ndarray
+        self,
+        frame_chw: np.ndarray,
+        flow: np.ndarray,
+        head_motion: np.ndarray,
+        source_image: np.ndarray | None = None,
     ) -> tuple[np.ndarray, str]:
-        """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow and the head's motion."""
+        """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow and the head's motion.
+
+        ``source_image`` is the decoded frame that ``frame_chw`` was made from (None: track the road
+        on the model-resolution frame); pass the same kind to :meth:`prime`.
+        """
         if self.mode == "deepvo":
             return head_motion, "head"
         if self.camera is None:
             raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-        gray = gray_u8(frame_chw)
+        gray = self._tracking_gray(frame_chw, source_image)
         prev_gray, self._prev_gray = self._prev_gray, gray
         flow_2hw = flow[0]
         pair = estimate_two_view(flow_2hw, self.camera, self.epipolar)
@@ -108,7 +146,7 @@ class MotionEstimator:
         if not pair.ok:
             self.filter.update(head_norm if self.scale_source == "head" else None)
             return head_motion, "head"
-        if self.scale_source == "ground" and prev_gray is not None:
+        if self.scale_source == "ground" and prev_gray is not None and prev_gray.shape == gray.shape:
             scale = self.filter.update(self._ground_scale(prev_gray, gray, flow_2hw, pair))
         else:
             scale = self.filter.update(head_norm)
@@ -122,15 +160,26 @@ class MotionEstimator:
         config = self.ground
         p1, p2 = grid_correspondences(flow_2hw, step_px=config.step_px, border_px=config.border_px)
         low = normalise(p1, self.camera)[:, 1] > config.min_y_norm
-        p1, p2 = refine_tracks(gray1, gray2, p1[low], p2[low], config=config)
+        tracking = (
+            self.tracking_camera
+            if gray1.shape == (self.tracking_camera.height, self.tracking_camera.width)
+            else self.camera
+        )
+        # Model pixel centres -> tracking pixel centres (the resize maps pixel areas, not corners).
+        sx, sy = tracking.width / self.width, tracking.height / self.height
+        to_tracking = np.array([sx, sy])
+        offset = 0.5 * (to_tracking - 1.0)
+        p1, p2 = refine_tracks(
+            gray1, gray2, p1[low] * to_tracking + offset, p2[low] * to_tracking + offset, config=config
+        )
         R = pair.R_prev_curr.T  # X_curr = R X_prev + t
         t = -R @ pair.t_prev_curr_unit
         X = ground_candidates(
-            normalise(p1, self.camera),
-            normalise(p2, self.camera),
+            normalise(p1, tracking),
+            normalise(p2, tracking),
             R,
             t,
-            focal_px=float(np.sqrt(self.camera.fx * self.camera.fy)),
+            focal_px=float(np.sqrt(tracking.fx * tracking.fy)),
             config=config,
         )
         plane = fit_ground_plane(X, config)

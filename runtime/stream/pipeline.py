@@ -154,7 +154,7 @@ def run_stream(
             if stats.frames == 0:
                 odometer.prime(chw)
                 if motion is not None:
-                    motion.prime(chw)
+                    motion.prime(chw, frame.image)
                 label = "start"
             else:
                 stats.steps += 1
@@ -164,14 +164,14 @@ def run_stream(
                     label = "head"
                     step_motion = head_motion
                     if motion is not None:
-                        step_motion, label = motion.estimate(chw, flow, head_motion)
+                        step_motion, label = motion.estimate(chw, flow, head_motion, frame.image)
                     stage["geometry"] += time.perf_counter() - geometry_start
                     integrator.step(step_motion)
                 except NonFiniteOutput as exc:
                     stats.held += 1
                     label = "held"
                     if motion is not None:
-                        motion.prime(chw)  # the odometer moved on to this frame too
+                        motion.prime(chw, frame.image)  # the odometer moved on to this frame too
                     warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
                 stage["flow"] += odometer.last_step_s["flow"]
                 stage["head"] += odometer.last_step_s["head"]
