@@ -95,10 +95,8 @@ def resolve_intrinsics(
     intrinsics: str | None,
     hfov: float | None,
     camera: int,
-    training_camera,
-    warn,
-) -> IntrinsicsSpec:
-    """The source camera's K as the options, the source or the default give it (see CALIB_HELP)."""
+) -> IntrinsicsSpec | None:
+    """The source camera's K as the options or the source give it (see CALIB_HELP); None: use the default."""
     given = [
         name for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov)) if value
     ]
@@ -112,9 +110,7 @@ def resolve_intrinsics(
         return IntrinsicsSpec("--hfov", hfov_deg=hfov)
     if spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
         return read_calibration(spec.path / "calib.txt", camera=camera)
-    fallback = default_intrinsics(training_camera)
-    warn(f"no camera intrinsics given (--calib, --intrinsics or --hfov): using the {fallback.origin}")
-    return fallback
+    return None
 
 
 class ProgressLine:
@@ -268,9 +264,10 @@ def vo_run(
         intrinsics=intrinsics,
         hfov=hfov,
         camera=odometer.manifest.camera,
-        training_camera=odometer.manifest.training_camera,
-        warn=lambda message: _say(f"warning: {message}") if motion == "hybrid" else None,
     )
+    defaulted_camera = camera_spec is None
+    if camera_spec is None:
+        camera_spec = default_intrinsics(odometer.manifest.training_camera)
     estimator = MotionEstimator(
         mode=motion,
         intrinsics=camera_spec,
@@ -298,6 +295,10 @@ def vo_run(
             f"{', '.join(odometer.providers)}); {frames.description}; motion {motion}"
             + (f" ({scale} scale, camera {camera_spec.origin})" if motion == "hybrid" else "")
         )
+        if motion == "hybrid" and defaulted_camera:
+            _say(
+                f"warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the {camera_spec.origin}"
+            )
         if geo_origin is None:
             _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
         total = frames.frame_count

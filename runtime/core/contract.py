@@ -145,7 +145,7 @@ class Manifest:
             "parity": self.parity,
             "created": self.created,
             "export": self.export,
-            "intrinsics": self.training_camera.to_dict(),
+            "intrinsics": None if self.intrinsics is None else self.intrinsics.to_dict(),
         }
 
     @classmethod

@@ -161,38 +161,66 @@ def ground_candidates(
 
 
 class ScaleFilter:
-    """Causal robust filter of metres per frame: the median of the last ``window`` accepted values.
+    """Causal robust filter of metres per frame: a Theil-Sen line through the last ``window`` frames.
 
-    A new measurement more than ``max_jump`` (a fraction) away from the current median is held
-    back once ``window // 2`` values are known. Held-back values that keep coming, ``window // 2``
-    in a row, are a real change of speed rather than outliers: they replace the window.
+    Speed changes slowly but steadily (braking, pulling away), so a plain median of recent values
+    lags a whole half window behind it. The Theil-Sen line (median of the pairwise slopes, then the
+    median intercept) follows a steady change without lag and still ignores almost a third of its
+    points being wild. A measurement more than ``max_jump`` (a fraction) away from the line's
+    value is held back; held-back values that keep coming and agree with each other,
+    ``window // 2`` of them within the window, are a real change rather than outliers and
+    replace the window.
+    Frames without a measurement advance time but add nothing.
     """
 
     def __init__(self, *, window: int = 9, max_jump: float = 0.5) -> None:
         self.window, self.max_jump = window, max_jump
-        self._values: deque[float] = deque(maxlen=window)
-        self._held: list[float] = []
+        self._frame = 0
+        self._points: deque[tuple[int, float]] = deque()  # (frame, value), frames within the window
+        self._held: list[tuple[int, float]] = []
+
+    def _predict(self) -> float | None:
+        if not self._points:
+            return None
+        frames = np.array([f for f, _ in self._points], dtype=np.float64)
+        values = np.array([v for _, v in self._points])
+        if len(values) < 3:
+            return float(np.median(values))
+        i, j = np.triu_indices(len(values), k=1)
+        slope = float(np.median((values[j] - values[i]) / (frames[j] - frames[i])))
+        value = float(np.median(values + slope * (self._frame - frames)))
+        # Never extrapolate below a fraction of what was measured (a line may run through zero).
+        return max(value, 0.5 * float(np.min(values)))
 
     @property
     def value(self) -> float | None:
-        return float(np.median(self._values)) if self._values else None
+        return self._predict()
 
     def update(self, measurement: float | None) -> float | None:
-        """Take one measurement (None: none this frame) and return the filtered scale."""
+        """Take this frame's measurement (None: none) and return the filtered scale for this frame."""
+        self._frame += 1
+        oldest = self._frame - self.window
+        while self._points and self._points[0][0] <= oldest:
+            self._points.popleft()
+        self._held = [(f, v) for f, v in self._held if f > oldest]
         if measurement is not None and np.isfinite(measurement) and measurement > 0:
-            current = self.value
-            settled = len(self._values) >= self.window // 2
-            if not settled or current is None or abs(measurement - current) <= self.max_jump * current:
-                self._values.append(float(measurement))
+            current = self._predict()
+            if current is None or abs(measurement - current) <= self.max_jump * current:
+                self._points.append((self._frame, float(measurement)))
                 self._held.clear()
             else:
-                self._held.append(float(measurement))
-                if len(self._held) >= max(1, self.window // 2):
-                    self._values.clear()
-                    self._values.extend(self._held)
-                    self._held.clear()
-        return self.value
+                self._held.append((self._frame, float(measurement)))
+        needed = max(1, self.window // 2)
+        if len(self._held) >= needed:
+            # The new level is what most held-back values agree on; a stray among them stays out.
+            level = float(np.median([v for _, v in self._held]))
+            agree = [(f, v) for f, v in self._held if abs(v - level) <= self.max_jump * level]
+            if len(agree) >= needed:
+                self._points = deque(agree)
+                self._held = []
+        return self._predict()
 
     def reset(self) -> None:
-        self._values.clear()
+        self._frame = 0
+        self._points.clear()
         self._held.clear()

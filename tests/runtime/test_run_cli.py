@@ -29,7 +29,7 @@ from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
 from deepvo.runtime.stream.sources import Frame
-from deepvo.runtime.stream.writers import CSV_COLUMNS
+from deepvo.runtime.stream.writers import CSV_COLUMNS, MOTION_LABELS
 
 pytest.importorskip("onnx")
 
@@ -269,7 +269,8 @@ def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
     assert process.returncode == -signal.SIGKILL  # killed mid-run, not finished
     rows = read_csv(Path(f"{prefix}.csv"))
     assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
-    assert all(np.isfinite([float(v) for v in row.values()]).all() for row in rows)
+    assert all(np.isfinite([float(v) for k, v in row.items() if k != "motion"]).all() for row in rows)
+    assert {row["motion"] for row in rows} <= set(MOTION_LABELS)
     kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
     _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
     doc = json.loads(Path(f"{prefix}.geojson").read_text())

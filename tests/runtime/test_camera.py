@@ -1,0 +1,93 @@
+"""Camera intrinsics: validation, calib files, options and the default for uncalibrated sources."""
+
+from __future__ import annotations
+
+import pytest
+
+from deepvo.runtime.core.camera import (
+    KITTI_INTRINSICS,
+    CameraIntrinsics,
+    IntrinsicsSpec,
+    default_intrinsics,
+    parse_intrinsics,
+    read_calibration,
+)
+from deepvo.runtime.core.errors import InputError
+
+KITTI_LINE = "P0: 707.09 0 601.89 0 0 707.09 183.11 0 0 0 1 0\nP1: 707.09 0 601.89 -379.8 0 707.09 183.11 0 0 0 1 0\n"
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ((0.0, 700.0, 600.0, 180.0), "focal length fx"),
+        ((700.0, -1.0, 600.0, 180.0), "focal length fy"),
+        ((700.0, 700.0, 1300.0, 180.0), "principal point cx"),
+        ((700.0, 700.0, 600.0, -5.0), "principal point cy"),
+        ((float("nan"), 700.0, 600.0, 180.0), "focal length fx"),
+    ],
+)
+def test_bad_intrinsics_are_refused(values, message):
+    with pytest.raises(InputError, match=message):
+        CameraIntrinsics(*values, 1241, 376)
+
+
+def test_kitti_calib_gives_the_models_camera_line(tmp_path):
+    path = tmp_path / "calib.txt"
+    path.write_text(KITTI_LINE)
+    camera = read_calibration(path, camera=0).resolve(width=1241, height=376)
+    assert (camera.fx, camera.fy, camera.cx, camera.cy) == (707.09, 707.09, 601.89, 183.11)
+    with pytest.raises(InputError, match="no P2 line for camera 2"):
+        read_calibration(path, camera=2)
+
+
+def test_plain_3x3_k_file(tmp_path):
+    path = tmp_path / "K.txt"
+    path.write_text("# my dashcam\n900 0 480\n0 900 270\n0 0 1\n")
+    camera = read_calibration(path, camera=0).resolve(width=960, height=540)
+    assert camera.K.tolist() == [[900, 0, 480], [0, 900, 270], [0, 0, 1]]
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("P0: 1 2 three\n", "unparsable"),
+        ("hello world\n", "unparsable"),
+        ("900 0 480 0 900 270 0 0\n", "unparsable"),
+        ("900 5 480 0 900 270 0 0 1\n", "pinhole K"),
+    ],
+)
+def test_unparsable_calib_files_are_refused(tmp_path, text, message):
+    path = tmp_path / "calib.txt"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message):
+        read_calibration(path, camera=0)
+
+
+def test_principal_point_is_checked_against_the_frame_size():
+    spec = parse_intrinsics("700,700,600,180")
+    assert spec.resolve(width=1241, height=376).cx == 600
+    with pytest.raises(InputError, match="outside the image.*500x376"):
+        spec.resolve(width=500, height=376)
+
+
+@pytest.mark.parametrize("text", ["700,700,600", "a,b,c,d", "-700,700,600,180"])
+def test_bad_intrinsics_option(text):
+    with pytest.raises(InputError, match="--intrinsics"):
+        parse_intrinsics(text)
+
+
+def test_hfov_and_the_default():
+    camera = IntrinsicsSpec("--hfov", hfov_deg=90.0).resolve(width=960, height=540)
+    assert camera.fx == pytest.approx(480.0) and (camera.cx, camera.cy) == (480.0, 270.0)
+    training = KITTI_INTRINSICS.scaled(width=384, height=128)
+    default = default_intrinsics(training).resolve(width=960, height=540)
+    assert default.hfov_deg == pytest.approx(KITTI_INTRINSICS.hfov_deg)
+    with pytest.raises(InputError, match="field of view"):
+        IntrinsicsSpec("--hfov", hfov_deg=180.0)
+
+
+def test_k_follows_the_resize_per_axis():
+    camera = CameraIntrinsics(1000.0, 1000.0, 640.0, 360.0, 1280, 720).scaled(width=384, height=128)
+    assert (camera.fx, camera.cx) == pytest.approx((300.0, 192.0))
+    assert (camera.fy, camera.cy) == pytest.approx((1000.0 * 128 / 720, 64.0))

@@ -1,0 +1,91 @@
+"""Two-view geometry from flow: exact synthetic flow, standstill, pure rotation, squashed frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
+from deepvo.runtime.core.epipolar import estimate_two_view
+from deepvo.runtime.core.geometry import euler_to_matrix, invert
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.synth import generate_dataset
+
+WIDTH, HEIGHT = 384, 128
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+@pytest.fixture(scope="module")
+def exact_flow_drive(tmp_path_factory):
+    """A vo-synth drive at 384x128 with its exact camera-0 flow: (sequence, flows, camera)."""
+    out = tmp_path_factory.mktemp("synth-flow")
+    generate_dataset(out, sequences=["00"], frames=12, seed=3, width=WIDTH, height=HEIGHT, flow=True)
+    sequence = open_sequence(out, "00")
+    flows = [np.load(out / "sequences" / "00" / "flow_0" / f"{k:06d}.npy") for k in range(len(sequence) - 1)]
+    return sequence, flows, KITTI_INTRINSICS.scaled(width=WIDTH, height=HEIGHT)
+
+
+def test_exact_flow_gives_the_true_rotation_and_direction(exact_flow_drive):
+    sequence, flows, camera = exact_flow_drive
+    checked = 0
+    for k, flow in enumerate(flows):
+        T_prev_curr = invert(sequence.poses_world_cam[k]) @ sequence.poses_world_cam[k + 1]
+        distance = np.linalg.norm(T_prev_curr[:3, 3])
+        pair = estimate_two_view(flow, camera)
+        if distance < 0.2:  # the drive may start slowly: too little parallax is reported, not guessed
+            assert pair.status in ("essential", "low_parallax", "static")
+            continue
+        assert pair.status == "essential", (k, pair.status)
+        assert rotation_angle(pair.R_prev_curr.T @ T_prev_curr[:3, :3]) < 1e-3
+        direction = T_prev_curr[:3, 3] / distance
+        assert np.linalg.norm(pair.t_prev_curr_unit) == pytest.approx(1.0)
+        assert float(np.arccos(np.clip(pair.t_prev_curr_unit @ direction, -1, 1))) < 5e-3
+        checked += 1
+    assert checked >= len(flows) // 2
+
+
+def scene_flow(camera: CameraIntrinsics, R_prev_curr: np.ndarray, t_prev_curr: np.ndarray) -> np.ndarray:
+    """Exact (2, H, W) flow of a road plane 1.65 m below and a wall 30 m ahead, for the motion T_prev_curr."""
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
+    x, y = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    depth = np.where(y > 0.055, np.minimum(1.65 / np.maximum(y, 1e-9), 30.0), 30.0)
+    X = np.stack([x * depth, y * depth, depth], axis=-1)  # (H, W, 3) in the previous camera
+    X_curr = (X - t_prev_curr) @ R_prev_curr  # R^T (X - t), row vectors
+    u2 = camera.fx * X_curr[..., 0] / X_curr[..., 2] + camera.cx
+    v2 = camera.fy * X_curr[..., 1] / X_curr[..., 2] + camera.cy
+    return np.stack([u2 - u, v2 - v]).astype(np.float32)
+
+
+def test_standstill_is_static():
+    camera = KITTI_INTRINSICS.scaled(width=WIDTH, height=HEIGHT)
+    noise = np.random.default_rng(0).normal(0.0, 0.03, (2, HEIGHT, WIDTH)).astype(np.float32)
+    pair = estimate_two_view(noise, camera)
+    assert pair.status == "static"
+
+
+def test_pure_rotation_is_low_parallax_not_a_direction():
+    camera = KITTI_INTRINSICS.scaled(width=WIDTH, height=HEIGHT)
+    R = euler_to_matrix(np.array([0.03, 0.005, 0.0]))
+    pair = estimate_two_view(scene_flow(camera, R, np.zeros(3)), camera)
+    assert pair.status == "low_parallax"
+
+
+def test_squashed_16_9_frame_keeps_its_geometry():
+    # A 1280x720 camera squashed whole into 384x128 (what preprocess_frame does): fy != fx at the
+    # model's size, and the anisotropic K still gives the true motion.
+    source = CameraIntrinsics(fx=1000.0, fy=1000.0, cx=640.0, cy=360.0, width=1280, height=720)
+    camera = source.scaled(width=WIDTH, height=HEIGHT)
+    assert camera.fy / camera.fx == pytest.approx((128 / 720) / (384 / 1280))
+    R = euler_to_matrix(np.array([0.02, -0.004, 0.002]))
+    t = np.array([0.05, -0.01, 1.0])
+    pair = estimate_two_view(scene_flow(camera, R, t), camera)
+    assert pair.status == "essential"
+    assert rotation_angle(pair.R_prev_curr.T @ R) < 1e-3
+    assert float(np.arccos(pair.t_prev_curr_unit @ (t / np.linalg.norm(t)))) < 5e-3
+    # Treating the squashed frame as square-pixelled (the wrong K) bends the motion.
+    square = CameraIntrinsics(camera.fx, camera.fx, camera.cx, camera.cy, WIDTH, HEIGHT)
+    wrong = estimate_two_view(scene_flow(camera, R, t), square)
+    assert not wrong.ok or float(np.arccos(np.clip(wrong.t_prev_curr_unit @ (t / np.linalg.norm(t)), -1, 1))) > 5e-3

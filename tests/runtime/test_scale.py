@@ -1,0 +1,84 @@
+"""Ground-plane scale: the plane fit, the temporal filter, and metric scale on a synthetic drive."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from deepvo.runtime.core.camera import read_calibration
+from deepvo.runtime.core.geometry import invert
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.core.scale import ScaleFilter, fit_ground_plane
+from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.synth import generate_dataset
+
+
+def test_plane_fit_finds_the_road_among_a_wall():
+    rng = np.random.default_rng(0)
+    road = np.column_stack([rng.uniform(-4, 4, 150), np.full(150, 1.3), rng.uniform(3, 15, 150)])
+    road[:, 1] += rng.normal(0, 0.01, 150)
+    wall = np.column_stack([np.full(80, 3.0), rng.uniform(-2, 1.2, 80), rng.uniform(3, 15, 80)])
+    plane = fit_ground_plane(np.vstack([road, wall]))
+    assert plane is not None
+    assert plane.distance == pytest.approx(1.3, rel=0.01)
+    assert plane.normal[1] > 0.999
+    assert fit_ground_plane(wall) is None  # a vertical plane is never the road
+
+
+def test_scale_filter_rejects_outliers_and_follows_a_real_change():
+    scale = ScaleFilter(window=9, max_jump=0.5)
+    for value in [1.0, 1.02, 0.98, 1.01, 0.99]:
+        scale.update(value)
+    assert scale.update(3.0) == pytest.approx(1.0, abs=0.02)  # one wild measurement does nothing
+    assert scale.update(None) == pytest.approx(1.0, abs=0.02)  # no measurement: keep the value
+    for _ in range(4):
+        value = scale.update(0.4)  # the car really slowed down: after a few frames, follow it
+    assert value == pytest.approx(0.4)
+
+
+def test_scale_filter_follows_steady_braking_without_lag():
+    scale = ScaleFilter(window=9)
+    speeds = np.linspace(1.4, 0.4, 30)  # metres per frame, braking steadily
+    filtered = [scale.update(v) for v in speeds]
+    np.testing.assert_allclose(filtered[10:], speeds[10:], rtol=1e-6)  # a median would trail by 4 frames
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth-drive")
+    generate_dataset(out, sequences=["14"], frames=40, seed=8, width=1241, height=376)
+    return out
+
+
+def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
+    # A drive that cruises and then brakes (1.0 -> 0.3 m per frame), frames at KITTI's size, a
+    # 384x128 model: the distance that geometry alone gives matches the true one.
+    sequence = open_sequence(drive, "14")
+    spec = read_calibration(drive / "sequences" / "14" / "calib.txt", camera=0)
+    estimator = MotionEstimator(intrinsics=spec, width=384, height=128)
+    dis = DisFlow(preset="medium")
+    measured, true = [], []
+    prev = None
+    for k, path in enumerate(sequence.image_paths):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        chw = preprocess_frame(image, width=384, height=128)
+        estimator.set_source_size(width=image.shape[1], height=image.shape[0])
+        gray = dis.gray(chw)
+        if prev is None:
+            estimator.prime(chw, image)
+        else:
+            flow = dis.flow_gray(prev, gray)[None]
+            # The head's motion is zero: any length below comes from the ground plane.
+            motion, label = estimator.estimate(chw, flow, np.zeros(6), image)
+            T = invert(sequence.poses_world_cam[k - 1]) @ sequence.poses_world_cam[k]
+            if label == "essential":
+                measured.append(np.linalg.norm(motion[3:]))
+                true.append(np.linalg.norm(T[:3, 3]))
+        prev = gray
+    assert len(measured) >= 20
+    ratio = np.sum(measured) / np.sum(true)
+    print(f"ground-plane distance ratio {ratio:.4f} over {len(measured)} pairs")
+    assert ratio == pytest.approx(1.0, abs=0.05)
