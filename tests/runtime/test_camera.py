@@ -14,7 +14,9 @@ from deepvo.runtime.core.camera import (
 )
 from deepvo.runtime.core.errors import InputError
 
-KITTI_LINE = "P0: 707.09 0 601.89 0 0 707.09 183.11 0 0 0 1 0\nP1: 707.09 0 601.89 -379.8 0 707.09 183.11 0 0 0 1 0\n"
+KITTI_LINE = (
+    "P0: 707.09 0 601.89 0 0 707.09 183.11 0 0 0 1 0\nP1: 707.09 0 601.89 -379.8 0 707.09 183.11 0 0 0 1 0\n"
+)
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -164,3 +165,35 @@ def test_modified_graph_file_fails_its_hash_unless_unchecked(tmp_path):
     with pytest.raises(ContractError, match="flow.onnx does not match its sha256"):
         load_manifest(tmp_path)
     assert load_manifest(tmp_path, verify_hashes=False) == written
+
+
+def test_training_camera_is_recorded_and_older_manifests_fall_back(tmp_path):
+    from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
+
+    written = write_folder(tmp_path, DIS)
+    camera = CameraIntrinsics(200.0, 210.0, 96.0, 32.0, DIS.width, DIS.height)
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps(replace(written, intrinsics=camera).to_dict()))
+    assert load_manifest(tmp_path).training_camera == camera
+    # A manifest from before the field: KITTI's camera 0 at the model's size.
+    edit_manifest(tmp_path, lambda data: data.pop("intrinsics"))
+    assert load_manifest(tmp_path).training_camera == KITTI_INTRINSICS.scaled(
+        width=DIS.width, height=DIS.height
+    )
+
+
+@pytest.mark.parametrize(
+    "intrinsics, message",
+    [
+        (
+            {"fx": 200.0, "fy": 210.0, "cx": 96.0, "cy": 32.0, "width": 640, "height": 192},
+            "expected the model's",
+        ),
+        ({"fx": -1.0, "fy": 210.0, "cx": 96.0, "cy": 32.0, "width": 192, "height": 64}, "focal length"),
+        ({"fx": 200.0}, "bad intrinsics"),
+    ],
+)
+def test_bad_training_camera_is_a_contract_error(tmp_path, intrinsics, message):
+    write_folder(tmp_path, DIS)
+    edit_manifest(tmp_path, lambda data: data.update(intrinsics=intrinsics))
+    with pytest.raises(ContractError, match=message):
+        load_manifest(tmp_path)

@@ -88,4 +88,7 @@ def test_squashed_16_9_frame_keeps_its_geometry():
     # Treating the squashed frame as square-pixelled (the wrong K) bends the motion.
     square = CameraIntrinsics(camera.fx, camera.fx, camera.cx, camera.cy, WIDTH, HEIGHT)
     wrong = estimate_two_view(scene_flow(camera, R, t), square)
-    assert not wrong.ok or float(np.arccos(np.clip(wrong.t_prev_curr_unit @ (t / np.linalg.norm(t)), -1, 1))) > 5e-3
+    assert (
+        not wrong.ok
+        or float(np.arccos(np.clip(wrong.t_prev_curr_unit @ (t / np.linalg.norm(t)), -1, 1))) > 5e-3
+    )

@@ -26,6 +26,7 @@ from typer.testing import CliRunner
 
 from deepvo.runtime.cli.run import ProgressLine, app
 from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
 from deepvo.runtime.stream.sources import Frame
@@ -194,6 +195,39 @@ def test_synthetic_mp4_default_prefix_and_model_from_env(tiny_model, tmp_path, m
     assert "GeoJSON skipped" in result.stderr
 
 
+def test_principal_point_outside_the_frames_is_one_error_line(bad_input_targets, tiny_model):
+    # The frame size is known only once the first frame is decoded: the error ends the run at once.
+    result = vo_run(bad_input_targets["video"], "--model", tiny_model, "--intrinsics", "700,700,400,12")
+    assert result.returncode == 1, result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("vo-run: error: --intrinsics: principal point cx=400.0 is outside the image")
+    assert "Traceback" not in result.stderr
+
+
+def test_motion_modes_label_every_row_and_deepvo_is_the_head(tiny_model, tmp_path, make_frames):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, frame in enumerate(make_frames(8, height=96, width=160, shift_px=3)):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), frame)
+    deepvo = CliRunner().invoke(
+        app, [str(folder), "--model", str(tiny_model), "--motion", "deepvo", "--out", str(tmp_path / "d")]
+    )
+    assert deepvo.exit_code == 0, deepvo.output
+    rows = read_csv(tmp_path / "d.csv")
+    assert [r["motion"] for r in rows] == ["start"] + ["head"] * 7
+    # The tiny head moves 1 m forward and yaws 0.01 rad per frame: deepvo composes exactly that.
+    tiny_head_motion = [0.01, 0.0, 0.0, 0.0, 0.0, 1.0]  # conftest's CONSTANT_MOTION
+    expected = relative_to_absolute(np.tile(tiny_head_motion, (7, 1)))
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "d.kitti.txt"), expected, atol=1e-5)
+    assert "motion: head 7, start 1" in deepvo.output
+    hybrid = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model), "--out", str(tmp_path / "h")])
+    assert hybrid.exit_code == 0, hybrid.output
+    assert "warning: no camera intrinsics given" in hybrid.output
+    assert "geometry" in hybrid.output and "motion: " in hybrid.output
+    labels = [r["motion"] for r in read_csv(tmp_path / "h.csv")]
+    assert labels[0] == "start" and set(labels[1:]) <= {"essential", "static", "head"}
+
+
 def test_kitti_sequence_uses_times_txt(shared_data, tiny_model, tmp_path):
     seq = shared_data / KITTI_SEQ
     result = CliRunner().invoke(
@@ -331,6 +365,23 @@ BAD_INPUTS = {
     ),
     "bad origin": (lambda t, m: [t["video"], "--model", m, "--origin", "north"], "--origin expects LAT,LON"),
     "origin off the globe": (lambda t, m: [t["video"], "--model", m, "--origin", "95,8"], "latitude"),
+    "calib without the camera's line": (
+        lambda t, m: [t["video"], "--model", m, "--calib", t["calib_p1"]],
+        "no P0 line for camera 0",
+    ),
+    "unparsable calib": (
+        lambda t, m: [t["video"], "--model", m, "--calib", t["text"]],
+        "unparsable calibration",
+    ),
+    "zero focal length": (
+        lambda t, m: [t["video"], "--model", m, "--intrinsics", "0,700,20,12"],
+        "focal length FX must be a positive",
+    ),
+    "two camera options": (
+        lambda t, m: [t["video"], "--model", m, "--hfov", "80", "--intrinsics", "700,700,20,12"],
+        "at most one of --calib, --intrinsics and --hfov",
+    ),
+    "unknown motion mode": (lambda t, m: [t["video"], "--model", m, "--motion", "magic"], "--motion must be"),
 }
 
 
@@ -341,7 +392,10 @@ def bad_input_targets(tmp_path_factory, tiny_model, make_frames) -> dict[str, Pa
     text.write_text("this is not a video")
     empty = tmp / "empty.avi"
     cv2.VideoWriter(str(empty), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24)).release()
+    calib_p1 = tmp / "calib.txt"
+    calib_p1.write_text("P1: 700 0 20 -380 0 700 12 0 0 0 1 0\n")
     targets = {
+        "calib_p1": calib_p1,
         "text": text,
         "empty": empty,
         "video": write_video(tmp / "ok.mp4", make_frames(3, height=24, width=40)),
