@@ -20,7 +20,7 @@ from deepvo.export.exporter import (  # noqa: E402
     staged_folder,
 )
 from deepvo.export.graphs import graph_modules  # noqa: E402
-from deepvo.runtime.core.config import ModelConfig  # noqa: E402
+from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.runtime.core.contract import (  # noqa: E402
     HEAD_INPUTS,
     MANIFEST_FILE,
@@ -156,3 +156,24 @@ def test_unwritable_out(tmp_path):
         staged_folder(tmp_path / "file" / "onnx"),
     ):
         pass
+
+
+def test_manifest_records_the_training_camera_at_model_resolution(kitti_clip, dis_checkpoint, tmp_path):
+    from deepvo.export.exporter import training_intrinsics
+    from deepvo.runtime.core.camera import CameraIntrinsics
+    from deepvo.runtime.core.contract import fallback_intrinsics
+
+    config = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis"))
+    # The clip's frames are 384x128 with K = [700 0 192; 0 700 64]: halved at 192x64.
+    camera = training_intrinsics(data=kitti_clip, sequences=("00",), camera=0, config=config)
+    assert camera == CameraIntrinsics(350.0, 350.0, 96.0, 32.0, 192, 64)
+    missing = training_intrinsics(data=tmp_path / "gone", sequences=("00",), camera=0, config=config)
+    assert missing == fallback_intrinsics(config)
+    checkpoint = load_checkpoint(dis_checkpoint)
+    out = tmp_path / "export"
+    out.mkdir()
+    trained = CameraIntrinsics(
+        300.0, 310.0, 96.0, 32.0, checkpoint.model_config.width, checkpoint.model_config.height
+    )
+    export_model(checkpoint.model, out, camera=0, state_reset_period=0, intrinsics=trained)
+    assert load_manifest(out).training_camera == trained
