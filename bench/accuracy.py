@@ -4,7 +4,10 @@ Generates synthetic KITTI-format sequences (deepvo.runtime.synth) at 384x128, tr
 the ordinary training loop (its own settings, on the bench's synthetic split: train 00-02, validate
 03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
 (../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
-checkpoint's state reset period, frames through the runtime's preprocessing. Each prediction and the
+checkpoint's state reset period, frames through the runtime's preprocessing. Beside the head's own
+motions (deepvo), the runtime's hybrid motion (deepvo.runtime.stream.motion.MotionEstimator: rotation
+and direction from the essential matrix of the DIS flow, the head's motion as the fallback) is scored
+with each scale source: the head's translation norm and the ground plane. Each prediction and the
 two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
 training sequences; zero motion) are scored with deepvo.runtime.evaluation.metrics, unaligned and sim3-aligned.
 
@@ -26,20 +29,25 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import cv2
 import numpy as np
 import typer
 from common import KITTI_CLIP, command_line, machine, machine_load, write_report
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
 from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
 from deepvo.runtime.evaluation.metrics import evaluate, relative_to_first
+from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
@@ -54,7 +62,8 @@ KITTI_CLIP_KEY = "kitti_06"
 ALIGNS = ("none", "sim3")
 # Seconds kept back from a preset's training for predicting and scoring its test sequences.
 EVAL_RESERVE_S = 60.0
-METHODS = ("deepvo", "constant_velocity", "zero_motion")
+METHODS = ("deepvo", "hybrid_head_scale", "hybrid_ground_scale", "constant_velocity", "zero_motion")
+HYBRID_SCALES = {"hybrid_head_scale": "head", "hybrid_ground_scale": "ground"}
 
 
 def _names(value: str) -> list[str]:
@@ -79,6 +88,36 @@ def score(gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray) -> d
         result = evaluate(gt_poses_world_cam, pred_poses_world_cam, align=align)
         report[f"align_{align}"] = {**result.to_json_dict(), "null_reasons": result.reasons}
     return report
+
+
+def hybrid_motions(
+    seq: KittiSequence, head_motions: np.ndarray, config: ModelConfig, *, scale: str
+) -> tuple[np.ndarray, dict[str, int]]:
+    """(N-1, 6) motions of vo-run's hybrid mode given the head's, and how many pairs took each label.
+
+    The flow is OpenCV DIS with the model's preset (the flow a DIS model's head got), the camera the
+    sequence's own calib.txt, and the road is tracked on the source frames, as vo-run does.
+    """
+    spec = read_calibration(seq.root / "sequences" / seq.sequence / "calib.txt", camera=seq.camera)
+    estimator = MotionEstimator(intrinsics=spec, width=config.width, height=config.height, scale=scale)
+    dis = DisFlow(preset=config.flow.dis_preset)
+    motions, labels = [], {}
+    prev = None
+    for k, path in enumerate(seq.image_paths):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        chw = preprocess_frame(image, width=config.width, height=config.height)
+        estimator.set_source_size(width=image.shape[1], height=image.shape[0])
+        gray = dis.gray(chw)
+        if prev is None:
+            estimator.prime(chw, image)
+        else:
+            motion, label = estimator.estimate(
+                chw, dis.flow_gray(prev, gray)[None], head_motions[k - 1], image
+            )
+            motions.append(motion)
+            labels[label] = labels.get(label, 0) + 1
+        prev = gray
+    return np.array(motions), labels
 
 
 def baseline_trajectories(velocity_6: np.ndarray, frames: int) -> dict[str, np.ndarray]:
@@ -273,10 +312,16 @@ def command(
                 checkpoint.model, frames_chw, state_reset_period=checkpoint.state_reset_period
             )  # (N-1, 6)
             seconds[f"{name}/predict/{seq_name}"] = time.perf_counter() - stage
-            per_seq[seq_name] = {
-                "deepvo": score(gt[seq_name], relative_to_absolute(motions)),
-                **baselines[seq_name],
-            }
+            per_seq[seq_name] = {"deepvo": score(gt[seq_name], relative_to_absolute(motions))}
+            for method, scale in HYBRID_SCALES.items():
+                stage = time.perf_counter()
+                hybrid, labels = hybrid_motions(seq, motions, model_config, scale=scale)
+                seconds[f"{name}/{method}/{seq_name}"] = time.perf_counter() - stage
+                per_seq[seq_name][method] = {
+                    **score(gt[seq_name], relative_to_absolute(hybrid)),
+                    "motion": labels,
+                }
+            per_seq[seq_name].update(baselines[seq_name])
         results[name] = {
             "model": model_config.to_dict(),
             "train": train_config.to_dict(),
@@ -286,8 +331,12 @@ def command(
 
     tables = []
     for seq_name, info in infos.items():
-        rows = {f"deepvo ({p})": results[p]["sequences"][seq_name]["deepvo"] for p in results}
-        rows.update({m.replace("_", " "): baselines[seq_name][m] for m in METHODS[1:]})
+        rows = {}
+        for p in results:
+            rows.update(
+                {f"{m.replace('_', ' ')} ({p})": results[p]["sequences"][seq_name][m] for m in METHODS[:3]}
+            )
+        rows.update({m.replace("_", " "): baselines[seq_name][m] for m in METHODS[3:]})
         tables.append(markdown_table(seq_name, info, rows))
     seconds["total"] = time.perf_counter() - started
     report = {
@@ -306,6 +355,10 @@ def command(
             "constant_velocity_6": velocity.tolist(),
             "methods": {
                 "deepvo": "the preset's best.pt, predicted with its state reset period",
+                "hybrid_head_scale": "vo-run --motion hybrid --scale head: essential matrix of the DIS flow, "
+                "the head's translation norm as the scale, the head's motion where a pair has no geometry",
+                "hybrid_ground_scale": "vo-run --motion hybrid (the default): the same with the ground-plane "
+                "scale (camera height 1.65 m)",
                 "constant_velocity": f"the mean per-frame motion of training sequences {', '.join(split['train'])}",
                 "zero_motion": "identity poses: a camera that never moves",
             },

@@ -1,0 +1,168 @@
+"""Geometry bench: vo-run's hybrid motion on the real KITTI 06 clip, as a folder and as an mp4, and its cost.
+
+For each model size (DIS at 384x128 and 640x192; random-weight heads, since the hybrid's geometry
+uses the head only where a pair has no usable geometry), runs the real ``vo-run`` CLI on the clip
+folder with default settings (which read the sequence's calib.txt) and with each motion mode, then
+on an mp4 made from the same frames (``cv2.VideoWriter``, 'mp4v', 10 fps) with ``--calib``. Every
+trajectory is scored with ``vo-eval``'s metrics, unaligned, against the clip's ground truth; the
+distance ratio is the predicted path length over the true one. The geometry stage is timed twice:
+vo-run's own latency line, and ``MotionEstimator.estimate`` alone over the clip's pairs, the two
+resolutions alternating pair by pair (medians). The clip is a test: nothing here tunes anything::
+
+    python bench/geometry.py --out bench/results/geometry.json
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+import typer
+from common import KITTI_CLIP, command_line, export_random_model, machine, machine_load, run_vo, write_report
+
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.camera import read_calibration
+from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.core.geometry import path_length
+from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.stream.motion import MotionEstimator
+
+app = make_app(__doc__)
+SIZES = ((384, 128), (640, 192))
+DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-geometry"
+RUNS = {
+    "hybrid (default: ground scale)": [],
+    "hybrid, head scale": ["--scale", "head"],
+    "deepvo (random head)": ["--motion", "deepvo"],
+}
+
+
+def score(gt: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
+    result = evaluate(gt, pred, align="none")
+    return {
+        "ate_m": result.ate_rmse_m,
+        "rpe_m_per_frame": result.rpe_trans_m,
+        "rpe_deg_per_frame": result.rpe_rot_deg,
+        "distance_ratio": float(path_length(pred[:, :3, 3])[-1] / path_length(gt[:, :3, 3])[-1]),
+    }
+
+
+def write_mp4(paths: list[Path], out: Path) -> Path:
+    """The frames as an mp4 (even size, as the codec needs: the odd last column is cut, K unchanged)."""
+    first = cv2.imread(str(paths[0]))
+    h, w = first.shape[:2]
+    size = (w - w % 2, h - h % 2)
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), 10.0, size)
+    for path in paths:
+        writer.write(np.ascontiguousarray(cv2.imread(str(path))[: size[1], : size[0]]))
+    writer.release()
+    return out
+
+
+def time_geometry(seq_dir: Path, paths: list[Path]) -> dict[str, Any]:
+    """Median ms of MotionEstimator.estimate per pair at each size, the sizes alternating pair by pair."""
+    spec = read_calibration(seq_dir / "calib.txt", camera=0)
+    images = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in paths]
+    state = {}
+    for w, h in SIZES:
+        estimator = MotionEstimator(intrinsics=spec, width=w, height=h)
+        estimator.set_source_size(width=images[0].shape[1], height=images[0].shape[0])
+        chws = [preprocess_frame(im, width=w, height=h) for im in images]
+        dis = DisFlow(preset="medium")
+        grays = [dis.gray(c) for c in chws]
+        flows = [dis.flow_gray(a, b)[None] for a, b in zip(grays, grays[1:])]
+        estimator.prime(chws[0], images[0])
+        state[f"{w}x{h}"] = (estimator, chws, flows, [])
+    for k in range(1, len(images)):
+        for estimator, chws, flows, times in state.values():
+            start = time.perf_counter()
+            estimator.estimate(chws[k], flows[k - 1], np.zeros(6), images[k])
+            times.append(1000.0 * (time.perf_counter() - start))
+    return {
+        size: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)), "pairs": len(t)}
+        for size, (_, _, _, t) in state.items()
+    }
+
+
+@app.command()
+@reports_errors("bench/geometry.py")
+def command(
+    out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    kitti_clip: Annotated[Path, typer.Option(help="KITTI layout folder with sequence 06.")] = KITTI_CLIP,
+    workdir: Annotated[Path, typer.Option(help="Models, videos and outputs.")] = DEFAULT_WORKDIR,
+) -> None:
+    load_start = machine_load()
+    seq_dir = kitti_clip / "sequences" / "06"
+    sequence = open_sequence(kitti_clip, "06")
+    gt = sequence.poses_world_cam
+    workdir.mkdir(parents=True, exist_ok=True)
+    video = write_mp4(list(sequence.image_paths), workdir / "kitti06.mp4")
+    results: dict[str, Any] = {}
+    lines = [
+        "| model | source | motion | ATE m | RPE m/frame | RPE deg/frame | distance ratio | geometry ms |"
+    ]
+    lines.append("|---|---|---|---:|---:|---:|---:|---:|")
+    for w, h in SIZES:
+        config = ModelConfig(
+            width=w, height=h, flow=FlowConfig(backend="dis", dis_preset="medium"), hidden_size=128
+        )
+        _, model = export_random_model(config, workdir / f"model{w}x{h}")
+        runs: dict[str, Any] = {}
+        cases = [(name, str(seq_dir), args) for name, args in RUNS.items()]
+        cases.append(
+            ("hybrid (default), mp4 with --calib", str(video), ["--calib", str(seq_dir / "calib.txt")])
+        )
+        for name, source, args in cases:
+            prefix = workdir / "out" / f"{w}x{h}-{len(runs)}"
+            run = run_vo([source, "--model", str(model), "--out", str(prefix), *args])
+            metrics = score(gt, read_kitti_poses(f"{prefix}.kitti.txt"))
+            motion = next((line for line in run.stderr.splitlines() if "vo-run: motion:" in line), "")
+            runs[name] = {
+                "argv": run.argv,
+                **metrics,
+                "stage_ms": run.stage_ms,
+                "fps": run.fps,
+                "motion": motion,
+            }
+            kind = "mp4" if source == str(video) else "folder"
+            lines.append(
+                f"| {w}x{h} | {kind} | {name} | {metrics['ate_m']:.2f} | {metrics['rpe_m_per_frame']:.3f} | "
+                f"{metrics['rpe_deg_per_frame']:.3f} | {metrics['distance_ratio']:.3f} | "
+                f"{run.stage_ms.get('geometry', 0.0):.1f} |"
+            )
+        folder_ate = runs["hybrid (default: ground scale)"]["ate_m"]
+        runs["mp4_ate_over_folder_ate"] = runs["hybrid (default), mp4 with --calib"]["ate_m"] / folder_ate
+        results[f"{w}x{h}"] = runs
+    timing = time_geometry(seq_dir, list(sequence.image_paths))
+    report = {
+        "bench": "geometry",
+        "command": command_line(),
+        "setup": {
+            "clip": str(seq_dir),
+            "frames": len(sequence),
+            "length_m": float(path_length(gt[:, :3, 3])[-1]),
+            "models": "random-weight DIS heads (hidden 128): the head is only the hybrid's fallback",
+            "metrics": "evaluate(align='none'); distance_ratio = predicted / true path length",
+            "acceptance": "ATE <= 1.5 m, RPE rot <= 0.15 deg/frame, distance within 7 %; mp4 ATE within 20 %",
+        },
+        "results": results,
+        "geometry_timing_ms": timing,
+        "machine": machine(),
+        "load": {"start": load_start, "end": machine_load()},
+        "table_markdown": "\n".join(lines),
+    }
+    write_report(out, report)
+    print("\n".join(lines))
+    print({size: f"{t['median_ms']:.2f} ms median" for size, t in timing.items()})
+
+
+if __name__ == "__main__":
+    app()
