@@ -1,0 +1,51 @@
+"""MotionEstimator: the per-pair choice between the head's motion, geometry and standstill."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepvo.runtime.core.camera import KITTI_INTRINSICS, IntrinsicsSpec
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.stream.motion import MotionEstimator
+
+HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
+K = KITTI_INTRINSICS
+SPEC = IntrinsicsSpec("test", fx_fy_cx_cy=(K.fx, K.fy, K.cx, K.cy))
+
+
+def estimator(**options) -> MotionEstimator:
+    motion = MotionEstimator(intrinsics=SPEC, width=192, height=64, **options)
+    motion.set_source_size(width=K.width, height=K.height)
+    return motion
+
+
+def frame(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, (3, 64, 192)).astype(np.float32)
+
+
+def test_deepvo_mode_is_the_head_exactly():
+    motion = estimator(mode="deepvo")
+    motion.prime(frame())
+    out, label = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), HEAD)
+    assert label == "head" and out is HEAD
+
+
+def test_standstill_is_zero_motion_and_noise_falls_back_to_the_head():
+    motion = estimator()
+    motion.prime(frame())
+    out, label = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), HEAD)
+    assert label == "static" and not out.any()
+    noise = np.random.default_rng(2).normal(0, 5, (1, 2, 64, 192)).astype(np.float32)
+    out, label = motion.estimate(frame(2), noise, HEAD)  # no camera motion explains random flow
+    assert label == "head"
+    np.testing.assert_array_equal(out, HEAD)
+
+
+def test_options_are_checked():
+    with pytest.raises(InputError, match="motion mode"):
+        estimator(mode="magic")
+    with pytest.raises(InputError, match="scale source"):
+        estimator(scale="gps")
+    with pytest.raises(InputError, match="camera height"):
+        estimator(camera_height_m=0.0)
