@@ -14,6 +14,8 @@ resolutions alternating pair by pair (medians). The clip is a test: nothing here
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -38,10 +40,11 @@ from deepvo.runtime.stream.motion import MotionEstimator
 app = make_app(__doc__)
 SIZES = ((384, 128), (640, 192))
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-geometry"
+# The head is random here, so deepvo mode and the head scale say nothing about a trained model;
+# the head scale is run to show what a head that has learnt nothing gives the hybrid.
 RUNS = {
     "hybrid (default: ground scale)": [],
-    "hybrid, head scale": ["--scale", "head"],
-    "deepvo (random head)": ["--motion", "deepvo"],
+    "hybrid, head scale (random head)": ["--scale", "head"],
 }
 
 
@@ -55,8 +58,36 @@ def score(gt: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
     }
 
 
+def write_h264(seq_dir: Path, out: Path) -> Path | None:
+    """The frames as an H.264 mp4 (ffmpeg, libx264 at crf 18, a dashcam's quality); None without ffmpeg."""
+    if shutil.which("ffmpeg") is None:
+        return None
+    subprocess.run(
+        [
+            "ffmpeg",
+            "-hide_banner",
+            "-loglevel",
+            "error",
+            "-y",
+            "-framerate",
+            "10",
+            "-i",
+            str(seq_dir / "image_0" / "%06d.png"),
+            "-c:v",
+            "libx264",
+            "-crf",
+            "18",
+            "-pix_fmt",
+            "yuv420p",
+            str(out),
+        ],
+        check=True,
+    )
+    return out
+
+
 def write_mp4(paths: list[Path], out: Path) -> Path:
-    """The frames as an mp4 (even size, as the codec needs: the odd last column is cut, K unchanged)."""
+    """The frames as an OpenCV 'mp4v' mp4 (even size, as the codec needs: the odd column is cut, K unchanged)."""
     first = cv2.imread(str(paths[0]))
     h, w = first.shape[:2]
     size = (w - w % 2, h - h % 2)
@@ -104,7 +135,10 @@ def command(
     sequence = open_sequence(kitti_clip, "06")
     gt = sequence.poses_world_cam
     workdir.mkdir(parents=True, exist_ok=True)
-    video = write_mp4(list(sequence.image_paths), workdir / "kitti06.mp4")
+    videos = {"mp4 (cv2 mp4v)": write_mp4(list(sequence.image_paths), workdir / "kitti06-mp4v.mp4")}
+    h264 = write_h264(seq_dir, workdir / "kitti06-h264.mp4")
+    if h264 is not None:
+        videos["mp4 (ffmpeg H.264 crf 18)"] = h264
     results: dict[str, Any] = {}
     lines = [
         "| model | source | motion | ATE m | RPE m/frame | RPE deg/frame | distance ratio | geometry ms |"
@@ -132,14 +166,15 @@ def command(
                 "fps": run.fps,
                 "motion": motion,
             }
-            kind = "mp4" if source == str(video) else "folder"
             lines.append(
                 f"| {w}x{h} | {kind} | {name} | {metrics['ate_m']:.2f} | {metrics['rpe_m_per_frame']:.3f} | "
                 f"{metrics['rpe_deg_per_frame']:.3f} | {metrics['distance_ratio']:.3f} | "
                 f"{run.stage_ms.get('geometry', 0.0):.1f} |"
             )
         folder_ate = runs["hybrid (default: ground scale)"]["ate_m"]
-        runs["mp4_ate_over_folder_ate"] = runs["hybrid (default), mp4 with --calib"]["ate_m"] / folder_ate
+        runs["mp4_ate_over_folder_ate"] = {
+            kind: runs[f"hybrid (default), {kind} with --calib"]["ate_m"] / folder_ate for kind in videos
+        }
         results[f"{w}x{h}"] = runs
     timing = time_geometry(seq_dir, list(sequence.image_paths))
     report = {

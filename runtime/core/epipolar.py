@@ -33,13 +33,13 @@ STATUSES = ("essential", "static", "few_inliers", "low_parallax")
 class EpipolarConfig:
     """Sampling, RANSAC and degeneracy thresholds, in pixels of the flow's resolution."""
 
-    grid_step_px: int = 8
+    grid_step_px: int = 10
     border_px: int = 4
     ransac_threshold_px: float = 0.5
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 200
     # recoverPose triangulates every point it is given four times; a few hundred settle cheirality.
-    cheirality_points: int = 200
+    cheirality_points: int = 100
     # 95th percentile of the flow magnitude below this: the camera stands still.
     static_flow_px: float = 0.25
     min_inliers: int = 40

@@ -30,9 +30,9 @@ class GroundConfig:
     min_y_norm: float = 0.12
     # Road pixels are sampled on this grid of the flow (model pixels) and re-tracked by
     # Lucas-Kanade from the dense flow, on the tracking image (the source frame, see MotionEstimator).
-    step_px: int = 6
+    step_px: int = 8
     border_px: int = 6
-    lk_window_px: int = 13
+    lk_window_px: int = 11
     lk_levels: int = 0
     # Lucas-Kanade's minimum eigenvalue of the window's gradient matrix (per pixel, OpenCV's
     # normalisation): windows of flatter texture than this are not tracked.
