@@ -150,11 +150,12 @@ def command(
         )
         _, model = export_random_model(config, workdir / f"model{w}x{h}")
         runs: dict[str, Any] = {}
-        cases = [(name, str(seq_dir), args) for name, args in RUNS.items()]
-        cases.append(
-            ("hybrid (default), mp4 with --calib", str(video), ["--calib", str(seq_dir / "calib.txt")])
-        )
-        for name, source, args in cases:
+        calib = ["--calib", str(seq_dir / "calib.txt")]
+        cases = [(name, "folder", str(seq_dir), args) for name, args in RUNS.items()]
+        cases += [
+            (f"hybrid (default), {kind} with --calib", kind, str(v), calib) for kind, v in videos.items()
+        ]
+        for name, kind, source, args in cases:
             prefix = workdir / "out" / f"{w}x{h}-{len(runs)}"
             run = run_vo([source, "--model", str(model), "--out", str(prefix), *args])
             metrics = score(gt, read_kitti_poses(f"{prefix}.kitti.txt"))
