@@ -33,6 +33,8 @@ STATUSES = ("essential", "static", "few_inliers", "low_parallax")
 class EpipolarConfig:
     """Sampling, RANSAC and degeneracy thresholds, in pixels of the flow's resolution."""
 
+    # Every 10th flow vector at 384x128 (about 450 points); smaller frames sample more densely so
+    # they keep about as many points (see grid_step), larger ones keep this step.
     grid_step_px: int = 10
     border_px: int = 4
     ransac_threshold_px: float = 0.5
@@ -81,6 +83,15 @@ def grid_correspondences(
     return p1[keep], p1[keep] + d[keep]
 
 
+REFERENCE_PIXELS = 384 * 128  # the frame size the grid steps are given for
+
+
+def grid_step(step_px: int, *, width: int, height: int) -> int:
+    """``step_px`` (meant for 384x128) for a ``width`` x ``height`` flow: finer below that size, never coarser."""
+    shrink = min(1.0, float(np.sqrt(width * height / REFERENCE_PIXELS)))
+    return max(2, round(step_px * shrink))
+
+
 def normalise(points_px: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
     """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 p`` (z = 1)."""
     return np.stack(
@@ -107,7 +118,8 @@ def estimate_two_view(
         raise ValueError(
             f"flow of shape {flow_2hw.shape} does not match the camera's {camera.width}x{camera.height}"
         )
-    p1, p2 = grid_correspondences(flow_2hw, step_px=config.grid_step_px, border_px=config.border_px)
+    step = grid_step(config.grid_step_px, width=camera.width, height=camera.height)
+    p1, p2 = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
     n = len(p1)
     if n < config.min_inliers:
         return _degenerate("few_inliers", n)

@@ -28,7 +28,8 @@ class GroundConfig:
 
     # Normalised image y (tan of the angle below the optical axis) a road point must exceed.
     min_y_norm: float = 0.12
-    # Road pixels are sampled on this grid of the flow (model pixels) and re-tracked by
+    # Road pixels are sampled on this grid of the flow (model pixels at 384x128, finer for smaller
+    # models: epipolar.grid_step) and re-tracked by
     # Lucas-Kanade from the dense flow, on the tracking image (the source frame, see MotionEstimator).
     step_px: int = 8
     border_px: int = 6

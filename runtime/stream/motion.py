@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from ..core.camera import CameraIntrinsics, IntrinsicsSpec
-from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_correspondences, normalise
+from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_correspondences, grid_step, normalise
 from ..core.errors import InputError
 from ..core.geometry import matrix_to_euler
 from ..core.scale import (
@@ -158,7 +158,8 @@ class MotionEstimator:
     def _ground_scale(self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray, pair) -> float | None:
         """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
         config = self.ground
-        p1, p2 = grid_correspondences(flow_2hw, step_px=config.step_px, border_px=config.border_px)
+        step = grid_step(config.step_px, width=self.width, height=self.height)
+        p1, p2 = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
         low = normalise(p1, self.camera)[:, 1] > config.min_y_norm
         tracking = (
             self.tracking_camera
