@@ -98,7 +98,9 @@ def resolve_intrinsics(
 ) -> IntrinsicsSpec | None:
     """The source camera's K as the options or the source give it (see CALIB_HELP); None: use the default."""
     given = [
-        name for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov)) if value
+        name
+        for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov))
+        if value is not None
     ]
     if len(given) > 1:
         raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")

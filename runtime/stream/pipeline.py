@@ -5,8 +5,9 @@ head step with the rolling LSTM state (``VisualOdometer``, which also applies th
 reset period), the pair's motion (``MotionEstimator``: the head's, or two-view geometry with a
 metric scale), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
 decoded frame is the identity pose. Each row says how its motion was obtained (``motion``:
-``start``, ``head``, ``essential``, ``static`` or ``held``), and the summary counts them. Only running totals are kept (distance, counts, stage
-seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
+``start``, ``head``, ``essential``, ``static`` or ``held``), and the summary counts them. Only
+running totals are kept (distance, counts, stage seconds), so memory does not grow with the
+stream; the GeoJSON writer bounds its own vertices.
 
 Failures never end the trajectory silently:
 
@@ -112,10 +113,10 @@ def run_stream(
     """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
 
     ``stop_requested`` is polled between frames, so a stop never splits a frame across the
-    files; a KeyboardInterrupt ends the loop at once. ``motion`` picks each pair's motion from the
-    head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")``). Either way the stream ends like its end:
+    files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
     the returned stats say ``interrupted`` and the caller closes the writers. A stream without
-    one usable frame is an :class:`InputError`.
+    one usable frame is an :class:`InputError`. ``motion`` picks each pair's motion from the
+    head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
     """
     stats = RunStats()
     warnings = _Warnings(warn)
