@@ -48,9 +48,10 @@ $(RUN)/best.pt: $(DATA)/.done models/presets/quickstart.json
 $(MODEL)/manifest.json: $(RUN)/best.pt
 	$(BIN)/vo-export $(RUN) --out $(MODEL) --check-parity
 
-# 4. The torch-free runtime on the held-out video.
+# 4. The torch-free runtime on the held-out video: the trained DeepVO head alone (--motion deepvo),
+#    the model this demo trains; vo-run's default, hybrid, adds the essential matrix and the ground plane.
 $(OUT)/$(TEST_SEQ).kitti.txt: $(MODEL)/manifest.json
-	$(BIN)/vo-run $(DATA)/videos/$(TEST_SEQ).mp4 --model $(MODEL) --out $(OUT)/$(TEST_SEQ) --origin $(ORIGIN) --heading $(HEADING)
+	$(BIN)/vo-run $(DATA)/videos/$(TEST_SEQ).mp4 --model $(MODEL) --motion deepvo --out $(OUT)/$(TEST_SEQ) --origin $(ORIGIN) --heading $(HEADING)
 
 # 5. Score it against its ground truth and against the two baselines.
 demo: $(OUT)/$(TEST_SEQ).kitti.txt

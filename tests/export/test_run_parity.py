@@ -71,7 +71,18 @@ def assert_same_trajectory(poses_run: np.ndarray, motions_ref: np.ndarray) -> No
 
 
 def run_on_kitti_folder(sequence: Path, model_dir: Path, prefix: Path) -> np.ndarray:
-    args = [str(sequence), "--model", str(model_dir), "--out", str(prefix), "--provider", "cpu"]
+    # --motion deepvo: the head's motions composed as they come, the path parity is about.
+    args = [
+        str(sequence),
+        "--model",
+        str(model_dir),
+        "--out",
+        str(prefix),
+        "--provider",
+        "cpu",
+        "--motion",
+        "deepvo",
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     return read_kitti_poses(Path(f"{prefix}.kitti.txt"))
@@ -103,7 +114,10 @@ def test_the_comparison_tells_a_missing_state_reset_apart(dis_checkpoint, dis_ex
 
 def run_torch_free(*args) -> None:
     result = subprocess.run(
-        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)], capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args), "--motion", "deepvo"],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
 
