@@ -30,7 +30,7 @@ from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
 from deepvo.runtime.stream.sources import Frame
-from deepvo.runtime.stream.writers import CSV_COLUMNS, MOTION_LABELS
+from deepvo.runtime.stream.writers import CSV_COLUMNS, MOTIONS
 
 pytest.importorskip("onnx")
 
@@ -99,7 +99,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def check_outputs(prefix: Path, n_frames: int, *, geo: bool) -> None:
+def check_outputs(prefix: Path, n_frames: int, *, geo: bool, complete: bool = True) -> None:
     """All files hold ``n_frames`` poses, parse with the project's readers, and agree with each other."""
     rows = read_csv(Path(f"{prefix}.csv"))
     assert len(rows) == n_frames
@@ -120,7 +120,7 @@ def check_outputs(prefix: Path, n_frames: int, *, geo: bool) -> None:
     coords = feature["geometry"]["coordinates"]
     assert feature["geometry"]["type"] == "LineString" and len(coords) == n_frames
     np.testing.assert_allclose(coords, [[float(r["lon"]), float(r["lat"])] for r in rows], atol=1e-8)
-    assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is True
+    assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is complete
 
 
 def test_help_documents_units_and_the_default_model():
@@ -219,11 +219,11 @@ def test_motion_modes_label_every_row_and_deepvo_is_the_head(tiny_model, tmp_pat
     tiny_head_motion = [0.01, 0.0, 0.0, 0.0, 0.0, 1.0]  # conftest's CONSTANT_MOTION
     expected = relative_to_absolute(np.tile(tiny_head_motion, (7, 1)))
     np.testing.assert_allclose(read_kitti_poses(tmp_path / "d.kitti.txt"), expected, atol=1e-5)
-    assert "motion: head 7, start 1" in deepvo.output
+    assert "rows by motion: start 1, head 7" in deepvo.output
     hybrid = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model), "--out", str(tmp_path / "h")])
     assert hybrid.exit_code == 0, hybrid.output
     assert "warning: no camera intrinsics given" in hybrid.output
-    assert "geometry" in hybrid.output and "motion: " in hybrid.output
+    assert "geometry" in hybrid.output and "rows by motion: start 1" in hybrid.output
     labels = [r["motion"] for r in read_csv(tmp_path / "h.csv")]
     assert labels[0] == "start" and set(labels[1:]) <= {"essential", "static", "head"}
 
@@ -265,11 +265,15 @@ def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
     for k, frame in enumerate(make_frames(5)):
         cv2.imwrite(str(folder / f"{k:04d}.png"), frame)
     (folder / "0002.png").write_bytes(b"broken")
-    result = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model)])
+    # --motion deepvo: every usable pair's row is then the head's (hybrid labels are tested apart).
+    result = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model), "--motion", "deepvo"])
     assert result.exit_code == 0, result.output
     assert "skipped 0002.png: cannot decode" in result.output
     assert "1 frames skipped" in result.output
-    assert [int(r["frame"]) for r in read_csv(tmp_path / "frames.csv")] == [0, 1, 3, 4]
+    rows = read_csv(tmp_path / "frames.csv")
+    assert [int(r["frame"]) for r in rows] == [0, 1, 2, 3, 4]
+    assert [r["motion"] for r in rows] == ["start", "head", "skipped", "head", "head"]
+    assert len(read_kitti_poses(tmp_path / "frames.kitti.txt")) == 5
 
 
 @pytest.fixture(scope="module")
@@ -304,7 +308,7 @@ def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
     rows = read_csv(Path(f"{prefix}.csv"))
     assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
     assert all(np.isfinite([float(v) for k, v in row.items() if k != "motion"]).all() for row in rows)
-    assert {row["motion"] for row in rows} <= set(MOTION_LABELS)
+    assert {row["motion"] for row in rows} <= set(MOTIONS)
     kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
     _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
     doc = json.loads(Path(f"{prefix}.geojson").read_text())
@@ -327,7 +331,7 @@ def test_interrupt_closes_everything_cleanly(tiny_model, tmp_path, long_folder, 
     assert "interrupted" in stderr and "Traceback" not in stderr
     n = len(read_csv(Path(f"{prefix}.csv")))
     assert 20 <= n < 2000
-    check_outputs(prefix, n, geo=True)
+    check_outputs(prefix, n, geo=True, complete=False)  # the GeoJSON says the run was cut short
 
 
 def make_broken_model(source: Path, tmp_path: Path, how: str) -> Path:
