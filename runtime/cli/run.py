@@ -13,9 +13,12 @@ from typing import Annotated, TextIO
 import cv2
 import typer
 
+from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
 from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
 from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from ..stream.motion import MOTION_MODES, SCALE_SOURCES, MotionEstimator
 from ..stream.pipeline import RunStats, run_stream
 from ..stream.session import (
     MAX_DEFAULT_THREADS,
@@ -46,12 +49,13 @@ COMMAND_HELP = (
     "Estimate the camera trajectory of SOURCE with an exported DeepVO model and write it as CSV, GeoJSON, KITTI "
     "and TUM files while it runs. Poses are T_world_cam in the frame-0 camera frame (x right, y down, z forward, "
     "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion (+ "
-    "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Every "
-    "source frame gets a row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model "
-    "output ('held'). Rows are written whole every frame and the GeoJSON is replaced atomically, so a killed run "
-    "leaves readable files; a full disk stops the run with every file cut back to its last complete row. A second "
-    "run writing the same files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, "
-    "files closed (exit 130); a second one stops at once."
+    "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES; motion "
+    "says how each pose was obtained (start, head, essential, static, held, skipped). Every source frame gets a "
+    "row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model output ('held'). Rows "
+    "are written whole every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files; "
+    "a full disk stops the run with every file cut back to its last complete row. A second run writing the same "
+    "files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, files closed (exit "
+    "130); a second one stops at once."
 )
 REALTIME_HELP = (
     "Live sources (camera, stream URL): drop the frames that arrive while the model is busy, counted, so the "
@@ -82,6 +86,51 @@ FPS_HELP = (
     "Timestamps become frame_index / FPS, overriding the source's clock (video timestamps, KITTI times.txt, "
     "camera arrival times). Image folders and globs without it use the frame index."
 )
+
+MOTION_HELP = (
+    "deepvo: the DeepVO head's motion, composed (the model alone). hybrid: rotation and translation direction "
+    "from the essential matrix of the same optical flow (RANSAC), with a metric scale from --scale; a standstill "
+    "is zero motion, and a pair without usable geometry takes the head's motion."
+)
+SCALE_HELP = (
+    "hybrid's translation length: ground (camera height / distance to the road plane triangulated below the "
+    "horizon, filtered over frames) or head (the DeepVO head's translation norm)."
+)
+CALIB_HELP = (
+    "Camera intrinsics file, in source pixels: a KITTI calib.txt (the P line of the model's camera) or a plain "
+    "3x3 K. Default: a KITTI sequence's own calib.txt; other sources get the training camera's field of view, "
+    "centred, with a warning. Used by --motion hybrid."
+)
+INTRINSICS_HELP = "FX,FY,CX,CY in source pixels (instead of --calib)."
+HFOV_HELP = "Horizontal field of view in degrees, principal point centred (when nothing better is known)."
+HEIGHT_HELP = f"Camera height over the road in metres, for --scale ground (KITTI: {KITTI_CAMERA_HEIGHT_M})."
+
+
+def resolve_intrinsics(
+    spec: SourceSpec,
+    *,
+    calib: Path | None,
+    intrinsics: str | None,
+    hfov: float | None,
+    camera: int,
+) -> IntrinsicsSpec | None:
+    """The source camera's K as the options or the source give it (see CALIB_HELP); None: use the default."""
+    given = [
+        name
+        for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov))
+        if value is not None
+    ]
+    if len(given) > 1:
+        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
+    if calib is not None:
+        return read_calibration(calib, camera=camera)
+    if intrinsics is not None:
+        return parse_intrinsics(intrinsics)
+    if hfov is not None:
+        return IntrinsicsSpec("--hfov", hfov_deg=hfov)
+    if spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
+        return read_calibration(spec.path / "calib.txt", camera=camera)
+    return None
 
 
 class ProgressLine:
@@ -257,6 +306,16 @@ def vo_run(
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
     realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help=REALTIME_HELP)] = False,
+    motion: Annotated[str, typer.Option("--motion", help=MOTION_HELP)] = "hybrid",
+    scale: Annotated[str, typer.Option("--scale", help=SCALE_HELP)] = "ground",
+    camera_height: Annotated[
+        float, typer.Option("--camera-height", help=HEIGHT_HELP)
+    ] = KITTI_CAMERA_HEIGHT_M,
+    calib: Annotated[Path | None, typer.Option("--calib", help=CALIB_HELP, show_default=False)] = None,
+    intrinsics: Annotated[
+        str | None, typer.Option("--intrinsics", help=INTRINSICS_HELP, show_default=False)
+    ] = None,
+    hfov: Annotated[float | None, typer.Option("--hfov", help=HFOV_HELP, show_default=False)] = None,
 ) -> None:
     """Stream SOURCE through the model into the trajectory files and report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
@@ -266,6 +325,15 @@ def vo_run(
     _check_threads(threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
+    _check_positive("--camera-height", camera_height)
+    if motion not in MOTION_MODES:
+        raise InputError(f"--motion must be one of {', '.join(MOTION_MODES)}, got {motion!r}")
+    if scale not in SCALE_SOURCES:
+        raise InputError(f"--scale must be one of {', '.join(SCALE_SOURCES)}, got {scale!r}")
+    if intrinsics is not None:
+        parse_intrinsics(intrinsics)
+    if hfov is not None:
+        IntrinsicsSpec("--hfov", hfov_deg=hfov)
     spec = parse_source(source)
     model_dir = _model_dir(model)
     paths = OutputPaths.from_prefix(
@@ -277,6 +345,24 @@ def vo_run(
 
     odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
     config = odometer.manifest.model
+    camera_spec = resolve_intrinsics(
+        spec,
+        calib=calib,
+        intrinsics=intrinsics,
+        hfov=hfov,
+        camera=odometer.manifest.camera,
+    )
+    defaulted_camera = camera_spec is None
+    if camera_spec is None:
+        camera_spec = default_intrinsics(odometer.manifest.training_camera)
+    estimator = MotionEstimator(
+        mode=motion,
+        intrinsics=camera_spec,
+        width=config.width,
+        height=config.height,
+        scale=scale,
+        camera_height_m=camera_height,
+    )
     with open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime) as frames:
         geo_properties = None
         if geo_origin is not None:
@@ -299,14 +385,20 @@ def vo_run(
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
             _say(
                 f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
-                f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}"
+                f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}; motion {motion}"
+                + (f" ({scale} scale, camera {camera_spec.origin})" if motion == "hybrid" else "")
             )
+            if motion == "hybrid" and defaulted_camera:
+                _say(
+                    f"warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the {camera_spec.origin}"
+                )
             if geo_origin is None:
                 _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
             stats = run_stream(
                 frames=frames,
                 odometer=odometer,
                 writers=writers,
+                estimator=estimator,
                 georef=CameraGeoreference(origin=geo_origin) if geo_origin is not None else None,
                 max_frames=max_frames,
                 on_frame=progress.update,

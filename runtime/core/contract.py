@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from .camera import KITTI_INTRINSICS, CameraIntrinsics
 from .config import ModelConfig
 from .errors import ContractError, InputError
 from .onnx_scan import GraphScan, scan_graph
@@ -77,8 +78,19 @@ MANIFEST_FIELDS = (
     "parity",
     "created",
 )
-# Fields that older manifests lack: every graph fp32 and nothing quantised.
-OPTIONAL_MANIFEST_FIELDS = ("precision", "quantization")
+# Fields that older manifests lack, each with its documented fallback: every graph fp32 and
+# nothing quantised; ``intrinsics`` (the training camera's K at the model's width x height)
+# read as KITTI camera 0 resized; ``export`` (how the graphs were made) empty.
+OPTIONAL_MANIFEST_FIELDS = ("precision", "quantization", "intrinsics", "export")
+
+
+def fallback_intrinsics(config: ModelConfig) -> CameraIntrinsics:
+    """The training camera of a manifest that does not record one: KITTI's camera 0 resized to the model.
+
+    Every model exported before the field existed was trained on KITTI-format data (real KITTI or
+    vo-synth, which renders with KITTI's camera), so this is the camera it saw.
+    """
+    return KITTI_INTRINSICS.scaled(width=config.width, height=config.height)
 
 
 def flow_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
@@ -146,6 +158,13 @@ class Manifest:
     precision: dict[str, str] = field(default_factory=dict)
     # {role: {"method", "calibration": {"source", "flow_fields"}, "gate": report}} for each int8 graph.
     quantization: dict[str, Any] | None = None
+    # The training camera at the model's resolution; None (older manifests) reads as the fallback.
+    intrinsics: CameraIntrinsics | None = None
+
+    @property
+    def training_camera(self) -> CameraIntrinsics:
+        """K of the camera the model was trained on, at the model's width x height."""
+        return self.intrinsics if self.intrinsics is not None else fallback_intrinsics(self.model)
 
     @property
     def has_flow_graph(self) -> bool:
@@ -170,6 +189,7 @@ class Manifest:
             "export": self.export,
             "precision": {role: self.precision_of(role) for role in self.graphs},
             "quantization": self.quantization,
+            "intrinsics": None if self.intrinsics is None else self.intrinsics.to_dict(),
         }
 
     @classmethod
@@ -215,6 +235,20 @@ class Manifest:
                 f"got graphs {sorted(graphs)}"
             )
         precision, quantization = _check_precision(data, graphs, source=source)
+        intrinsics = None
+        if data.get("intrinsics") is not None:
+            _require(source, "intrinsics", data["intrinsics"], dict, "an object")
+            for key, value in data["intrinsics"].items():
+                _require(source, f"intrinsics.{key}", value, (int, float), "a number")
+            try:
+                intrinsics = CameraIntrinsics.from_dict(data["intrinsics"])
+            except InputError as exc:
+                raise ContractError(f"{source}: bad intrinsics ({exc})") from None
+            if (intrinsics.width, intrinsics.height) != (model.width, model.height):
+                raise ContractError(
+                    f"{source}: intrinsics are for {intrinsics.width}x{intrinsics.height}, expected the model's "
+                    f"{model.width}x{model.height}"
+                )
         return cls(
             model=model,
             camera=camera,
@@ -228,6 +262,7 @@ class Manifest:
             export=dict(export),
             precision=precision,
             quantization=quantization,
+            intrinsics=intrinsics,
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:

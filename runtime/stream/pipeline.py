@@ -2,7 +2,8 @@
 
 Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
 head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
-reset period), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
+reset period), the pair's motion (``MotionEstimator``: the head's, or two-view geometry with a
+metric scale), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
 decoded frame is the identity pose. Only running totals are kept (distance, counts, stage
 seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
 
@@ -35,11 +36,12 @@ from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference
 from ..core.geometry import PoseIntegrator
 from ..core.preprocess import preprocess_frame
+from .motion import MotionEstimator
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
 from .writers import PoseRecord, TrajectoryWriters
 
-STAGES = ("decode", "preprocess", "flow", "head", "write")
+STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.
 WARNINGS_PER_KIND = 10
 
@@ -67,7 +69,7 @@ class RunStats:
 
     def stage_ms(self) -> dict[str, float]:
         """Mean milliseconds per frame of each stage (flow and head per step)."""
-        counts = {"flow": self.steps, "head": self.steps}
+        counts = {"flow": self.steps, "head": self.steps, "geometry": self.steps}
         return {s: 1000.0 * t / max(1, counts.get(s, self.frames)) for s, t in self.stage_s.items()}
 
     def summary(self) -> list[str]:
@@ -113,6 +115,7 @@ def run_stream(
     frames: Iterable[Frame],
     odometer: VisualOdometer,
     writers: TrajectoryWriters,
+    estimator: MotionEstimator | None = None,
     georef: CameraGeoreference | None = None,
     max_frames: int | None = None,
     on_frame: Callable[[RunStats, Frame], None] | None = None,
@@ -124,12 +127,15 @@ def run_stream(
     ``stop_requested`` is polled between frames, so a stop never splits a frame across the
     files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
     the returned stats say ``interrupted`` and the caller closes the writers. A stream without
-    one usable frame is an :class:`InputError`.
+    one usable frame is an :class:`InputError`. ``estimator`` picks each pair's motion from the
+    head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
     """
     stats = RunStats()
     warnings = _Warnings(warn)
     integrator = PoseIntegrator()
     odometer.reset()
+    if estimator is not None:
+        estimator.reset()
     position = np.zeros(3)
     last_time_s = -math.inf
     width, height = odometer.width, odometer.height
@@ -189,18 +195,28 @@ def run_stream(
                 continue
             tick = time.perf_counter()
             stage["preprocess"] += tick - now
+            if estimator is not None:
+                estimator.set_source_size(width=frame.image.shape[1], height=frame.image.shape[0])
             if stats.decoded == 0:
                 odometer.prime(chw)
+                if estimator is not None:
+                    estimator.prime(chw, frame.image)
                 motion = "start"
             else:
                 stats.steps += 1
                 motion = "head"
                 try:
-                    step, _ = odometer.step(chw)
+                    step, flow = odometer.step(chw)
+                    if estimator is not None:
+                        geometry_start = time.perf_counter()
+                        step, motion = estimator.estimate(chw, flow, step, frame.image)
+                        stage["geometry"] += time.perf_counter() - geometry_start
                     integrator.step(step)
                 except NonFiniteOutput as exc:
                     stats.held += 1
                     motion = "held"
+                    if estimator is not None:
+                        estimator.prime(chw, frame.image)  # the odometer moved on to this frame too
                     warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
                 stage["flow"] += odometer.last_step_s["flow"]
                 stage["head"] += odometer.last_step_s["head"]
