@@ -1,4 +1,4 @@
-"""Evaluation plots: a top-down trajectory view and the KITTI errors per segment length (PNG).
+"""Trajectory plots: one run on its own (vo-run --plot), and a run against its ground truth (vo-eval --plot).
 
 matplotlib is an optional extra (``deepvo[plot]``), imported only when a plot is drawn. The figure
 renders through the Agg canvas directly, so drawing never switches the caller's pyplot backend.
@@ -12,10 +12,17 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.geodesy import camera_to_enu
 from .metrics import EvaluationResult
 
 GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"
+START_COLOUR = "#2ca02c"
+END_COLOUR = "#111111"
+SPEED_CMAP = "viridis"
+# Markers of the frames whose pose was not measured, by the CSV's motion value.
+MARK_STYLES = {"held": ("x", "#ff7f0e"), "skipped": ("+", "#e377c2")}
+FIGURE_FORMATS = {".png": "png", ".svg": "svg", ".pdf": "pdf"}
 
 
 def require_matplotlib():
@@ -93,6 +100,124 @@ def save_evaluation_plot(
     path = Path(path)
     try:
         fig.savefig(path, format="png")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
+    return path
+
+
+def segment_speeds(times_s: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """(N,) times and cumulative distances -> (N-1,) mean speed of each step in m/s (NaN where time stands still)."""
+    dt = np.diff(np.asarray(times_s, dtype=np.float64))
+    dd = np.diff(np.asarray(distance_m, dtype=np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(dt > 0, dd / dt, np.nan)
+
+
+def save_run_plot(
+    path: str | Path,
+    *,
+    positions_xyz: np.ndarray,
+    times_s: np.ndarray,
+    distance_m: np.ndarray,
+    frames: int | None = None,
+    heading_deg: float | None = None,
+    marks: dict[str, np.ndarray] | None = None,
+    title: str = "",
+) -> Path:
+    """Write the top-down view of one run, no ground truth needed, as PNG, SVG or PDF (by suffix).
+
+    ``positions_xyz`` (N, 3) are camera positions in the frame-0 camera frame with their times
+    and cumulative distance. The track is coloured by speed, starts at a green dot and ends at a
+    black square, on a grid in metres; the title gives the frame count (``frames``, default N),
+    the distance and the duration. Without ``heading_deg`` the view is the frame-0 camera's x-z
+    plane; with it (the compass heading of the frame-0 forward axis) it is east-north, north up,
+    with a north arrow. ``marks`` maps a name (``held``, ``skipped``) to (M, 3) positions of
+    frames to mark.
+    """
+    Figure, FigureCanvasAgg = require_matplotlib()
+    import matplotlib
+    from matplotlib.collections import LineCollection
+
+    path = Path(path)
+    fmt = figure_format(path)
+    positions = np.asarray(positions_xyz, dtype=np.float64)
+    n = len(positions)
+    if n == 0 or positions.shape != (n, 3) or len(times_s) != n or len(distance_m) != n:
+        raise InputError(
+            f"a run plot needs (N, 3) positions with one time and distance each, N >= 1; got positions "
+            f"{positions.shape}, {len(times_s)} times and {len(distance_m)} distances"
+        )
+
+    def view(xyz: np.ndarray) -> np.ndarray:
+        # KITTI cameras look along z with x to the right, so x-z is the bird's-eye view of the road.
+        if heading_deg is None:
+            return np.asarray(xyz, dtype=np.float64).reshape(-1, 3)[:, [0, 2]]
+        return camera_to_enu(np.asarray(xyz, dtype=np.float64).reshape(-1, 3), heading_deg=heading_deg)[:, :2]
+
+    xy = view(positions)
+    fig = Figure(figsize=(8, 7), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    speeds = segment_speeds(times_s, distance_m)
+    if n > 1:
+        cmap = matplotlib.colormaps[SPEED_CMAP].with_extremes(bad="#bbbbbb")
+        line = LineCollection(np.stack([xy[:-1], xy[1:]], axis=1), cmap=cmap, linewidths=2.5, zorder=2)
+        line.set_array(speeds)  # (N-1,) one colour per step
+        if np.any(np.isfinite(speeds)):
+            line.set_clim(0.0, max(float(np.nanmax(speeds)), 1e-3))
+            fig.colorbar(line, ax=ax, label="speed [m/s]", shrink=0.8)
+        ax.add_collection(line)
+    ax.plot(*xy[0], "o", color=START_COLOUR, ms=10, label="start", zorder=4)
+    ax.plot(*xy[-1], "s", color=END_COLOUR, ms=9, label="end", zorder=4)
+    for name, marked_xyz in (marks or {}).items():
+        marked = view(marked_xyz)
+        if len(marked):
+            symbol, colour = MARK_STYLES.get(name, ("x", "#7f7f7f"))
+            ax.plot(*marked.T, symbol, color=colour, ms=8, mew=2, label=f"{name} ({len(marked)})", zorder=3)
+    # A metre grid with the same spacing on both axes: equal aspect, the view grown to fit the track.
+    ax.update_datalim(xy)
+    ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.35)
+    if heading_deg is None:
+        ax.set_xlabel("x [m] (right of the frame-0 camera)")
+        ax.set_ylabel("z [m] (forward of the frame-0 camera)")
+    else:
+        ax.set_xlabel("east [m]")
+        ax.set_ylabel("north [m]")
+        ax.annotate(
+            "N",
+            xy=(0.06, 0.97),
+            xytext=(0.06, 0.85),
+            xycoords="axes fraction",
+            ha="center",
+            va="center",
+            fontsize=14,
+            fontweight="bold",
+            arrowprops={"arrowstyle": "-|>", "color": "black", "lw": 2},
+        )
+    duration_s = float(times_s[-1] - times_s[0])
+    summary = (
+        f"{frames if frames is not None else n} frames, {float(distance_m[-1]):.1f} m in {duration_s:.1f} s"
+    )
+    ax.set_title(f"{title}: {summary}" if title else summary)
+    ax.legend(loc="best", fontsize=9)
+    return _save_figure(fig, path, fmt)
+
+
+def figure_format(path: Path) -> str:
+    """The matplotlib format for ``path``'s suffix, or an InputError naming the ones written."""
+    fmt = FIGURE_FORMATS.get(path.suffix.lower())
+    if fmt is None:
+        raise InputError(
+            f"{path}: a plot is written as {', '.join(FIGURE_FORMATS)}; got {path.suffix or 'no suffix'}"
+        )
+    return fmt
+
+
+def _save_figure(fig, path: Path, fmt: str) -> Path:
+    try:
+        fig.savefig(path, format=fmt)
     except OSError as exc:
         raise InputError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
     return path
