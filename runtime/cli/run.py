@@ -13,19 +13,14 @@ import cv2
 import typer
 
 from ..core.errors import InputError
-from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
-from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
-from ..stream.pipeline import RunStats, run_stream
-from ..stream.session import PROVIDERS, VisualOdometer, resolve_providers
-from ..stream.sources import (
-    MAX_CAMERA_READ_FAILURES,
-    SOURCE_HELP,
-    CameraSource,
-    Frame,
-    VideoSource,
-    open_source,
-    parse_source,
-)
+from ..core.geodesy import parse_origin
+from ..core.paths import MODEL_ENV, checkout_model_dir
+from ..evaluation import maps, plots
+from ..stream.pipeline import RunStats
+from ..stream.recorder import RecordedTrack, TrackRecorder
+from ..stream.session import PROVIDERS, resolve_providers
+from ..stream.sources import MAX_CAMERA_READ_FAILURES, SOURCE_HELP, CameraSource, VideoSource
+from ..stream.track import Track, track
 from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
@@ -46,7 +41,8 @@ MODEL_HELP = (
     f"set, else models/default in the checkout ({checkout_model_dir()})."
 )
 OUT_HELP = (
-    "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt. Default: beside "
+    "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt (and the map, "
+    "PREFIX.html, with --origin and folium installed). Default: beside "
     "the source, named after it (video.mp4 -> video.csv ...; FOLDER -> FOLDER/../FOLDERNAME.csv ...; camera N "
     "-> ./cameraN.csv ...)."
 )
@@ -58,6 +54,16 @@ ORIGIN_HELP = (
 )
 HEADING_HELP = (
     "Compass heading of the camera's forward axis at frame 0, degrees clockwise from north (with --origin)."
+)
+MAP_HELP = (
+    "HTML map of the track (needs --origin and the map extra: pip install 'deepvo[map]'), written at the end: "
+    "the polyline on OpenStreetMap, start and end markers, a popup every --map-every frames. It opens offline "
+    "(Leaflet is inline; tiles load when online). Default with --origin: PREFIX.html if folium is installed."
+)
+MAP_EVERY_HELP = "Frames between the map's popups (frame, time, distance). Default: 10, 20, 50, ... for ~25."
+PLOT_HELP = (
+    "Top-down plot of the run, no ground truth needed (.png, .svg or .pdf; the plot extra), written at the "
+    "end: coloured by speed, start and end marked, a metre grid; north-up with a north arrow with --origin."
 )
 FPS_HELP = (
     "Timestamps become frame_index / FPS, overriding the source's clock (video timestamps, KITTI times.txt, "
@@ -73,22 +79,22 @@ class ProgressLine:
         self._last_draw = -float("inf")
         self._width = 0
 
-    def render(self, stats: RunStats, frame: Frame) -> str:
+    def render(self, stats: RunStats, frame_index: int) -> str:
         status = f"{stats.fps:5.1f} fps  {stats.distance_m:8.1f} m"
         if stats.skipped or stats.held:
             status += f"  skipped {stats.skipped}  held {stats.held}"
         if self.total:
-            done = min(frame.index + 1, self.total)
+            done = min(frame_index + 1, self.total)
             filled = round(30 * done / self.total)
             return f"[{'#' * filled}{'.' * (30 - filled)}] {done}/{self.total}  {status}"
-        return f"frame {frame.index}  {status}"
+        return f"frame {frame_index}  {status}"
 
-    def update(self, stats: RunStats, frame: Frame) -> None:
+    def update(self, stats: RunStats, frame_index: int) -> None:
         now = time.monotonic()
         if not self.enabled or now - self._last_draw < self.interval_s:
             return
         self._last_draw = now
-        line = self.render(stats, frame)
+        line = self.render(stats, frame_index)
         self.stream.write("\r" + line.ljust(self._width))
         self.stream.flush()
         self._width = len(line)
@@ -134,18 +140,6 @@ def _check_positive(option: str, value: float | None) -> None:
         raise InputError(f"{option} must be a positive number, got {value}")
 
 
-def _model_dir(model: Path | None) -> Path:
-    if model is not None:
-        return model
-    path = default_model_dir()
-    if not path.is_dir():
-        raise InputError(
-            f"no --model given and the default model folder {path} does not exist; pass --model DIR or set "
-            f"{MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
-        )
-    return path
-
-
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
 
 
@@ -178,60 +172,90 @@ def vo_run(
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
+    map_every: Annotated[
+        int | None, typer.Option("--map-every", help=MAP_EVERY_HELP, show_default=False)
+    ] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help=PLOT_HELP, show_default=False)] = None,
 ) -> None:
     """Stream SOURCE through the model into the trajectory files and report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
-    geo_origin = GeoOrigin(*parse_origin(origin), heading_deg=heading) if origin is not None else None
+    lat_lon = parse_origin(origin) if origin is not None else None
     resolve_providers(provider)
     _check_positive("--threads", threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
-    spec = parse_source(source)
-    model_dir = _model_dir(model)
+    _check_positive("--map-every", map_every)
+    if map_path is not None and lat_lon is None:
+        raise InputError("--map needs --origin LAT,LON: a map shows where the track is on the globe")
+    if map_path is not None:
+        maps.require_folium()
+    if plot is not None:
+        plots.require_matplotlib()
+        plots.figure_format(plot)
 
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
-    config = odometer.manifest.model
-    with open_source(spec, camera=odometer.manifest.camera, fps=fps) as frames:
-        paths = OutputPaths.from_prefix(
-            out or spec.default_prefix(), csv=csv, geojson=geojson, kitti=kitti, tum=tum
-        )
+    def warn(message: str) -> None:
+        progress.clear()
+        _say(f"warning: {message}")
+
+    progress = ProgressLine(stream=sys.stderr, total=None, enabled=False)
+    with track(
+        source,
+        model=model,
+        origin=lat_lon,
+        heading=heading,
+        fps=fps,
+        max_frames=max_frames,
+        provider=provider,
+        threads=threads,
+        on_warning=warn,
+    ) as poses:
+        frames, odometer = poses.source, poses.odometer
+        prefix = out or poses.spec.default_prefix()
+        paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
         geo_properties = None
-        if geo_origin is None:
+        if lat_lon is None:
             paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
         else:
             geo_properties = {
                 "source": source,
-                "model": str(model_dir),
-                "origin": {"lat": geo_origin.lat_deg, "lon": geo_origin.lon_deg},
-                "heading": geo_origin.heading_deg,
+                "model": str(odometer.model_dir),
+                "origin": {"lat": lat_lon[0], "lon": lat_lon[1]},
+                "heading": heading,
             }
+        config = odometer.manifest.model
         _say(
-            f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+            f"model {odometer.model_dir} ({config.flow.backend} {config.width}x{config.height}, "
             f"{', '.join(odometer.providers)}); {frames.description}"
         )
-        if geo_origin is None:
-            _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
+        if lat_lon is None:
+            _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)")
+        elif map_path is None:
+            try:
+                maps.require_folium()
+                map_path = Path(f"{prefix}.html")
+            except InputError as exc:
+                _say(f"map skipped: {exc}")
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
         progress = ProgressLine(stream=sys.stderr, total=total, enabled=sys.stderr.isatty())
-
-        def warn(message: str) -> None:
-            progress.clear()
-            _say(f"warning: {message}")
+        recorder = TrackRecorder() if map_path is not None or plot is not None else None
 
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
-            stats = run_stream(
-                frames=frames,
-                odometer=odometer,
-                writers=writers,
-                georef=CameraGeoreference(origin=geo_origin) if geo_origin is not None else None,
-                max_frames=max_frames,
-                on_frame=progress.update,
-                warn=warn,
-                stop_requested=lambda: stop.requested,
-            )
+            try:
+                for pose in poses:
+                    writers.write(pose)
+                    if recorder is not None:
+                        recorder.write(pose)
+                    progress.update(poses.stats, pose.frame)
+                    if stop.requested:
+                        poses.close()  # marks the run interrupted
+                        break
+            except KeyboardInterrupt:
+                pass  # the second signal: the stream says interrupted, the files close below
         progress.clear()
+    stats = poses.stats
     if isinstance(frames, VideoSource) and frames.missing_at_end:
         _say(
             f"warning: the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
@@ -242,9 +266,56 @@ def vo_run(
         )
     for line in stats.summary():
         _say(line)
-    _say("wrote " + ", ".join(str(p) for p in writers.paths))
+    written = list(writers.paths)
+    if recorder is not None and recorder.poses:
+        written += _draw(
+            recorder.track(), poses, source=source, map_path=map_path, map_every=map_every, plot=plot
+        )
+    _say("wrote " + ", ".join(str(p) for p in written))
     if stats.interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _draw(
+    recorded: RecordedTrack,
+    poses: Track,
+    *,
+    source: str,
+    map_path: Path | None,
+    map_every: int | None,
+    plot: Path | None,
+) -> list[Path]:
+    """The end-of-run views: the map and the plot, from the poses kept while streaming."""
+    stats, origin = poses.stats, poses.origin
+    name = Path(source).name or source
+    note = f"{stats.frames} frames, {stats.distance_m:.1f} m" + (", interrupted" if stats.interrupted else "")
+    written = []
+    if map_path is not None and recorded.lat_lon is not None:
+        written.append(
+            maps.save_run_map(
+                map_path,
+                lat_lon=recorded.lat_lon,
+                frames=recorded.frames,
+                times_s=recorded.times_s,
+                distance_m=recorded.distance_m,
+                popup_every=map_every,
+                title=f"deepvo: {name}",
+                note=note,
+            )
+        )
+    if plot is not None:
+        written.append(
+            plots.save_run_plot(
+                plot,
+                positions_xyz=recorded.positions_xyz,
+                times_s=recorded.times_s,
+                distance_m=recorded.distance_m,
+                frames=stats.frames,
+                heading_deg=origin.heading_deg if origin is not None else None,
+                title=name,
+            )
+        )
+    return written
 
 
 def main() -> None:

@@ -128,6 +128,11 @@ class GeoOrigin:
     def __post_init__(self) -> None:
         if not all(math.isfinite(v) for v in (self.lat_deg, self.lon_deg, self.heading_deg)):
             raise InputError(f"origin and heading must be finite numbers, got {self}")
+        if not (-90.0 <= self.lat_deg <= 90.0 and -180.0 <= self.lon_deg <= 180.0):
+            raise InputError(
+                f"origin must lie on the globe (latitude within [-90, 90], longitude within [-180, 180] "
+                f"degrees), got {self.lat_deg}, {self.lon_deg}"
+            )
 
 
 class CameraGeoreference:

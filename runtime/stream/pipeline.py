@@ -1,4 +1,4 @@
-"""The streaming loop: frames in, one pose per decoded frame out, in constant memory.
+"""The streaming loop: frames in, one pose per decoded frame out, in constant memory, as a generator.
 
 Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
 head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
@@ -18,7 +18,7 @@ Failures never end the trajectory silently:
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from itertools import islice
 
@@ -30,7 +30,7 @@ from ..core.geometry import PoseIntegrator
 from ..core.preprocess import preprocess_frame
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
-from .writers import PoseRecord, TrajectoryWriters
+from .writers import PoseRecord
 
 STAGES = ("decode", "preprocess", "flow", "head", "write")
 # Past this many warnings of one kind, only the final count is reported.
@@ -91,25 +91,23 @@ class _Warnings:
             )
 
 
-def run_stream(
+def stream_poses(
     *,
     frames: Iterable[Frame],
     odometer: VisualOdometer,
-    writers: TrajectoryWriters,
+    stats: RunStats,
     georef: CameraGeoreference | None = None,
     max_frames: int | None = None,
-    on_frame: Callable[[RunStats, Frame], None] | None = None,
     warn: Callable[[str], None] = lambda message: None,
-    stop_requested: Callable[[], bool] = lambda: False,
-) -> RunStats:
-    """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
+) -> Iterator[PoseRecord]:
+    """Yield the pose of each decoded frame of ``frames`` (at most ``max_frames`` source frames), as it comes.
 
-    ``stop_requested`` is polled between frames, so a stop never splits a frame across the
-    files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
-    the returned stats say ``interrupted`` and the caller closes the writers. A stream without
+    ``stats`` is updated before each pose is yielded, so a consumer may read it between poses; the
+    time the consumer keeps the generator waiting (vo-run: writing the files) is the ``write``
+    stage. A consumer that stops early (``close()``) or a KeyboardInterrupt while a frame is being
+    worked on leaves ``stats.interrupted`` set; the interrupt propagates. A stream that ends without
     one usable frame is an :class:`InputError`.
     """
-    stats = RunStats()
     warnings = _Warnings(warn)
     integrator = PoseIntegrator()
     odometer.reset()
@@ -119,9 +117,6 @@ def run_stream(
     start = tick = time.perf_counter()
     try:
         for frame in islice(frames, max_frames):
-            if stop_requested():
-                stats.interrupted = True
-                break
             now = time.perf_counter()
             stage["decode"] += now - tick
             chw = None
@@ -156,18 +151,16 @@ def run_stream(
             stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
             position = T_world_cam[:3, 3].copy()
             lat_lon = georef.lat_lon(position) if georef is not None else None
-            writers.write(PoseRecord(frame.index, frame.time_s, T_world_cam, stats.distance_m, lat_lon))
             stats.frames += 1
+            stats.elapsed_s = now - start
+            yield PoseRecord(frame.index, frame.time_s, T_world_cam.copy(), stats.distance_m, lat_lon)
             tick = time.perf_counter()
             stage["write"] += tick - now
-            stats.elapsed_s = tick - start
-            if on_frame is not None:
-                on_frame(stats, frame)
-            tick = time.perf_counter()
-    except KeyboardInterrupt:
+    except (GeneratorExit, KeyboardInterrupt):
         stats.interrupted = True
-    stats.elapsed_s = time.perf_counter() - start
-    if stats.frames == 0 and not stats.interrupted:
+        raise
+    finally:
+        stats.elapsed_s = time.perf_counter() - start
+    if stats.frames == 0:
         detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
         raise InputError(f"no usable frame in the source{detail}")
-    return stats

@@ -20,7 +20,7 @@ import glob
 import math
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sized
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +31,7 @@ from ..core.errors import InputError
 from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, read_times
 
 SOURCE_KINDS = ("camera", "video", "images", "kitti", "glob")
+COLOUR_ORDERS = ("bgr", "rgb")
 SOURCE_HELP = (
     "a video file (anything OpenCV decodes), a camera index (0) or device (/dev/video0), a folder of images, "
     "a glob ('frames/*.png') or a KITTI sequence folder (DATA/sequences/XX)"
@@ -263,6 +264,45 @@ class CameraSource(FrameSource):
 
     def close(self) -> None:
         self.capture.release()
+
+
+class ArraySource(FrameSource):
+    """Frames the caller already holds: numpy images from any iterable, pulled one at a time.
+
+    Images are taken as OpenCV's channel order (gray, BGR, BGRA) unless ``colour="rgb"`` says they
+    are RGB(A), as from PIL or imageio. Timestamps are ``index / fps``, or the index without fps.
+    Closing the source closes the iterable too when it can be closed (a generator), so whatever
+    the caller's generator holds is released with it.
+    """
+
+    kind = "arrays"
+
+    def __init__(
+        self, *, frames: Iterable[np.ndarray], fps: float | None = None, colour: str = "bgr"
+    ) -> None:
+        if colour not in COLOUR_ORDERS:
+            raise InputError(f"colour must be one of {', '.join(COLOUR_ORDERS)}, got {colour!r}")
+        if fps is not None and not (math.isfinite(fps) and fps > 0):
+            raise InputError(f"fps must be a positive number of frames per second, got {fps}")
+        self.frames = frames
+        self.fps = fps
+        self.colour = colour
+        self.frame_count = len(frames) if isinstance(frames, Sized) else None
+        count_text = f"{self.frame_count} frames" if self.frame_count is not None else "unknown length"
+        self.description = f"in-memory frames ({colour.upper()}): {count_text}"
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, image in enumerate(self.frames):
+            if not isinstance(image, np.ndarray):
+                raise InputError(f"frame {index}: expected a numpy array image, got {type(image).__name__}")
+            if self.colour == "rgb" and image.ndim == 3 and image.shape[2] in (3, 4):
+                image = image[:, :, [2, 1, 0, 3][: image.shape[2]]]  # RGB(A) -> BGR(A), a copy
+            yield Frame(index, index / self.fps if self.fps else float(index), image)
+
+    def close(self) -> None:
+        close = getattr(self.frames, "close", None)
+        if callable(close):
+            close()
 
 
 def open_source(spec: SourceSpec, *, camera: int = 0, fps: float | None = None) -> FrameSource:

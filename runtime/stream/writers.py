@@ -50,6 +50,21 @@ class PoseRecord:
     distance_m: float
     lat_lon: tuple[float, float] | None = None
 
+    @property
+    def position_xyz(self) -> np.ndarray:
+        """(3,) camera position in metres in the frame-0 camera frame (x right, y down, z forward)."""
+        return self.T_world_cam[:3, 3]
+
+    @property
+    def lat(self) -> float | None:
+        """WGS84 latitude in degrees (None without an origin)."""
+        return self.lat_lon[0] if self.lat_lon is not None else None
+
+    @property
+    def lon(self) -> float | None:
+        """WGS84 longitude in degrees (None without an origin)."""
+        return self.lat_lon[1] if self.lat_lon is not None else None
+
 
 @dataclass(frozen=True)
 class OutputPaths:
@@ -146,19 +161,22 @@ class TumWriter(LineWriter):
 
 
 class DecimatedPath:
-    """A growing polyline in bounded memory: every ``stride``-th point (stride doubles when full) plus the latest."""
+    """A growing polyline in bounded memory: every ``stride``-th point (stride doubles when full) plus the latest.
 
-    def __init__(self, *, max_vertices: int = MAX_GEOJSON_VERTICES) -> None:
+    A point is ``columns`` floats: lon, lat for the GeoJSON; the end-of-run map and plot keep more.
+    """
+
+    def __init__(self, *, max_vertices: int = MAX_GEOJSON_VERTICES, columns: int = 2) -> None:
         if max_vertices < 2:
             raise ValueError(f"max_vertices must be >= 2, got {max_vertices}")
         self.max_vertices = max_vertices
         self.stride = 1
         self.points_seen = 0
-        self._kept = np.empty((max_vertices, 2), np.float64)  # (max_vertices, 2) lon, lat
+        self._kept = np.empty((max_vertices, columns), np.float64)  # (max_vertices, columns)
         self._n_kept = 0
-        self._latest: tuple[float, float] | None = None
+        self._latest: tuple[float, ...] | None = None
 
-    def append(self, lon: float, lat: float) -> None:
+    def append(self, *point: float) -> None:
         if self.points_seen % self.stride == 0:
             if self._n_kept == self.max_vertices:
                 # Keep every other vertex (indices that stay multiples of the doubled stride).
@@ -167,13 +185,13 @@ class DecimatedPath:
                 self._kept[: self._n_kept] = half
                 self.stride *= 2
             if self.points_seen % self.stride == 0:
-                self._kept[self._n_kept] = (lon, lat)
+                self._kept[self._n_kept] = point
                 self._n_kept += 1
         self.points_seen += 1
-        self._latest = (lon, lat)
+        self._latest = point
 
     def vertices(self) -> np.ndarray:
-        """(N, 2) lon/lat vertices, ending at the latest point."""
+        """(N, columns) vertices (lon/lat for the GeoJSON), ending at the latest point."""
         kept = self._kept[: self._n_kept]
         if self._latest is None or (self.points_seen - 1) % self.stride == 0:
             return kept.copy()

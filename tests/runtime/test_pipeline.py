@@ -13,7 +13,7 @@ from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
 from deepvo.runtime.core.geometry import absolute_to_relative, relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.stream.pipeline import STAGES, run_stream
+from deepvo.runtime.stream.pipeline import STAGES, RunStats, stream_poses
 from deepvo.runtime.stream.session import VisualOdometer
 from deepvo.runtime.stream.sources import Frame
 from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
@@ -35,10 +35,12 @@ def run(tmp_path, model_dir, frames, *, georef=None, **options):
     paths = OutputPaths.from_prefix(tmp_path / "run")
     properties = {"source": "test"} if georef is not None else None
     warnings: list[str] = []
+    stats = RunStats()
     with TrajectoryWriters(paths=paths, geo_properties=properties) as writers:
-        stats = run_stream(
-            frames=frames, odometer=odometer, writers=writers, georef=georef, warn=warnings.append, **options
-        )
+        for record in stream_poses(
+            frames=frames, odometer=odometer, stats=stats, georef=georef, warn=warnings.append, **options
+        ):
+            writers.write(record)
     return stats, paths, warnings
 
 
@@ -115,28 +117,40 @@ def test_no_usable_frame_is_an_input_error(tmp_path, tiny_model):
         run(tmp_path, tiny_model, frames)
 
 
-def test_ctrl_c_ends_the_stream_cleanly(tmp_path, tiny_model, make_frames):
+def test_ctrl_c_propagates_and_marks_the_stream_interrupted(tiny_model, make_frames):
     images = make_frames(10)
 
     def interrupted():
         yield from as_stream(images[:4])
         raise KeyboardInterrupt
 
-    stats, paths, _ = run(tmp_path, tiny_model, interrupted())
-    assert stats.interrupted and stats.frames == 4
-    assert len(read_kitti_poses(paths.kitti)) == 4
+    stats, poses = RunStats(), []
+    odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
+    with pytest.raises(KeyboardInterrupt):
+        for record in stream_poses(frames=interrupted(), odometer=odometer, stats=stats):
+            poses.append(record)
+    assert stats.interrupted and stats.frames == len(poses) == 4
 
 
-def test_a_requested_stop_ends_between_frames(tmp_path, tiny_model, make_frames):
-    polls = []
+def test_closing_the_stream_early_marks_it_interrupted(tiny_model, make_frames):
+    stats = RunStats()
+    odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
+    poses = stream_poses(frames=as_stream(make_frames(10)), odometer=odometer, stats=stats)
+    first = [next(poses) for _ in range(3)]
+    poses.close()
+    assert stats.interrupted and stats.frames == 3 and [p.frame for p in first] == [0, 1, 2]
 
-    def stop_after_three() -> bool:
-        polls.append(1)
-        return len(polls) > 3
 
-    stats, paths, _ = run(tmp_path, tiny_model, as_stream(make_frames(10)), stop_requested=stop_after_three)
-    assert stats.interrupted and stats.frames == 3
-    assert len(read_kitti_poses(paths.kitti)) == len(read_tum_trajectory(paths.tum)[0]) == 3
+def test_stats_are_current_when_each_pose_arrives(tiny_model, make_frames):
+    stats = RunStats()
+    odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
+    for k, record in enumerate(
+        stream_poses(frames=as_stream(make_frames(5)), odometer=odometer, stats=stats)
+    ):
+        assert stats.frames == k + 1 and stats.distance_m == pytest.approx(
+            record.distance_m
+        ) == pytest.approx(k)
+    assert not stats.interrupted
 
 
 def test_positions_are_georeferenced(tmp_path, tiny_model, make_frames):
@@ -166,7 +180,8 @@ def test_memory_stays_flat_over_the_stream(tmp_path, tiny_model, make_frames):
         with TrajectoryWriters(paths=paths, geo_properties={}, max_vertices=32) as writers:
             georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
             tracemalloc.start()
-            run_stream(frames=stream(n), odometer=odometer, writers=writers, georef=georef)
+            for record in stream_poses(frames=stream(n), odometer=odometer, stats=RunStats(), georef=georef):
+                writers.write(record)
             gc.collect()  # count what is kept, not garbage a collection happened to leave behind
             current, _ = tracemalloc.get_traced_memory()
             tracemalloc.stop()

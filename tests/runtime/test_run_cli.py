@@ -28,7 +28,6 @@ from deepvo.runtime.cli.run import ProgressLine, app
 from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
-from deepvo.runtime.stream.sources import Frame
 from deepvo.runtime.stream.writers import CSV_COLUMNS
 
 pytest.importorskip("onnx")
@@ -317,7 +316,7 @@ BAD_INPUTS = {
     "camera index": (lambda t, m: ["97", "--model", m], "camera 97 cannot be opened"),
     "camera device": (lambda t, m: ["/dev/video97", "--model", m], "camera /dev/video97 cannot be opened"),
     "missing model": (lambda t, m: [t["video"], "--model", t["nomodel"]], "does not exist"),
-    "no default model": (lambda t, m: [t["video"]], "no --model given"),
+    "no default model": (lambda t, m: [t["video"]], "no model given"),
     "incomplete model": (lambda t, m: [t["video"], "--model", t["incomplete"]], "head.onnx is missing"),
     "tampered model": (lambda t, m: [t["video"], "--model", t["tampered"]], "does not match its sha256"),
     "other manifest version": (
@@ -364,18 +363,17 @@ def test_bad_input_is_one_line_and_exit_1(case, bad_input_targets, tiny_model):
 
 def test_progress_bar_and_live_status_line():
     stats = RunStats(frames=50, distance_m=12.5, elapsed_s=2.0)
-    frame = Frame(49, 4.9, None)
-    bar = ProgressLine(stream=sys.stderr, total=200, enabled=False).render(stats, frame)
+    bar = ProgressLine(stream=sys.stderr, total=200, enabled=False).render(stats, 49)
     assert bar.startswith("[" + "#" * 8 + "." * 22 + "] 50/200") and "25.0 fps" in bar and "12.5 m" in bar
-    status = ProgressLine(stream=sys.stderr, total=None, enabled=False).render(stats, frame)
+    status = ProgressLine(stream=sys.stderr, total=None, enabled=False).render(stats, 49)
     assert status.startswith("frame 49") and "25.0 fps" in status
 
 
 def test_progress_line_redraws_in_place(tmp_path):
     with open(tmp_path / "tty.txt", "w") as stream:
         line = ProgressLine(stream=stream, total=None, enabled=True, interval_s=0.0)
-        line.update(RunStats(frames=1, elapsed_s=1.0), Frame(0, 0.0, None))
-        line.update(RunStats(frames=2, elapsed_s=1.0), Frame(1, 0.1, None))
+        line.update(RunStats(frames=1, elapsed_s=1.0), 0)
+        line.update(RunStats(frames=2, elapsed_s=1.0), 1)
         line.clear()
     text = (tmp_path / "tty.txt").read_bytes().decode()
     assert "\n" not in text and text.count("\r") == 4 and "frame 1" in text
