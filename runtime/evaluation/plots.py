@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import textwrap
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..core.errors import InputError
 from ..core.geodesy import camera_to_enu
 from .metrics import EvaluationResult
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"
@@ -113,8 +117,7 @@ def segment_speeds(times_s: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
         return np.where(dt > 0, dd / dt, np.nan)
 
 
-def save_run_plot(
-    path: str | Path,
+def run_figure(
     *,
     positions_xyz: np.ndarray,
     times_s: np.ndarray,
@@ -123,8 +126,8 @@ def save_run_plot(
     heading_deg: float | None = None,
     marks: dict[str, np.ndarray] | None = None,
     title: str = "",
-) -> Path:
-    """Write the top-down view of one run, no ground truth needed, as PNG, SVG or PDF (by suffix).
+) -> Figure:
+    """The matplotlib Figure of one run seen from above, no ground truth needed.
 
     ``positions_xyz`` (N, 3) are camera positions in the frame-0 camera frame with their times
     and cumulative distance. The track is coloured by speed, starts at a green dot and ends at a
@@ -138,8 +141,6 @@ def save_run_plot(
     import matplotlib
     from matplotlib.collections import LineCollection
 
-    path = Path(path)
-    fmt = figure_format(path)
     positions = np.asarray(positions_xyz, dtype=np.float64)
     n = len(positions)
     if n == 0 or positions.shape != (n, 3) or len(times_s) != n or len(distance_m) != n:
@@ -202,7 +203,14 @@ def save_run_plot(
     )
     ax.set_title(f"{title}: {summary}" if title else summary)
     ax.legend(loc="best", fontsize=9)
-    return _save_figure(fig, path, fmt)
+    return fig
+
+
+def save_run_plot(path: str | Path, **run) -> Path:
+    """Write :func:`run_figure` as PNG, SVG or PDF, by ``path``'s suffix."""
+    path = Path(path)
+    fmt = figure_format(path)
+    return _save_figure(run_figure(**run), path, fmt)
 
 
 def figure_format(path: Path) -> str:

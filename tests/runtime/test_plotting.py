@@ -10,7 +10,14 @@ import pytest
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.evaluation.metrics import aligned_positions, evaluate
-from deepvo.runtime.evaluation.plots import GT_COLOUR, PRED_COLOUR, save_evaluation_plot
+from deepvo.runtime.evaluation.plots import (
+    GT_COLOUR,
+    PRED_COLOUR,
+    run_figure,
+    save_evaluation_plot,
+    save_run_plot,
+    segment_speeds,
+)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -75,3 +82,60 @@ def test_missing_matplotlib_names_the_extra(tmp_path, monkeypatch):
             result=evaluate(gt, pred),
         )
     assert not (tmp_path / "eval.png").exists()
+
+
+def straight_run(n_frames: int, *, speed_m_s: float = 5.0) -> dict:
+    """A drive straight ahead (+z) at a constant speed, 10 Hz."""
+    times = np.arange(n_frames) / 10.0
+    positions = np.zeros((n_frames, 3))
+    positions[:, 2] = speed_m_s * times
+    return {"positions_xyz": positions, "times_s": times, "distance_m": positions[:, 2].copy()}
+
+
+def test_segment_speeds_are_metres_per_second_and_nan_where_time_stands_still():
+    speeds = segment_speeds(np.array([0.0, 0.1, 0.1, 0.3]), np.array([0.0, 1.0, 1.5, 2.5]))
+    np.testing.assert_allclose(speeds[[0, 2]], [10.0, 5.0])
+    assert np.isnan(speeds[1])
+
+
+def test_run_plot_is_north_up_with_an_origin_and_camera_x_z_without():
+    pytest.importorskip("matplotlib")
+    run = straight_run(50)
+    camera_view = run_figure(**run).axes[0]
+    east_view = run_figure(**run, heading_deg=90.0).axes[0]  # the camera looked east at frame 0
+    (camera_line,) = camera_view.collections
+    (east_line,) = east_view.collections
+    camera_ends = np.array([camera_line.get_segments()[0][0], camera_line.get_segments()[-1][1]])
+    east_ends = np.array([east_line.get_segments()[0][0], east_line.get_segments()[-1][1]])
+    np.testing.assert_allclose(camera_ends, [[0, 0], [0, 24.5]], atol=1e-9)  # up the z axis
+    np.testing.assert_allclose(east_ends, [[0, 0], [24.5, 0]], atol=1e-9)  # to the right: east
+    assert east_view.get_ylabel() == "north [m]" and "forward" in camera_view.get_ylabel()
+    assert [t.get_text() for t in east_view.texts] == ["N"] and len(camera_view.texts) == 0
+    # Coloured by speed (5 m/s everywhere), and the title says how far and how long.
+    np.testing.assert_allclose(camera_line.get_array(), 5.0)
+    assert camera_view.get_title() == "50 frames, 24.5 m in 4.9 s"
+
+
+def test_run_plot_marks_held_and_skipped_frames():
+    pytest.importorskip("matplotlib")
+    run = straight_run(30)
+    marks = {"held": run["positions_xyz"][[5, 6]], "skipped": run["positions_xyz"][[20]]}
+    ax = run_figure(**run, marks=marks, title="drive.mp4").axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["start", "end", "held (2)", "skipped (1)"]
+    assert ax.get_title().startswith("drive.mp4: 30 frames")
+
+
+@pytest.mark.parametrize("suffix", [".png", ".svg", ".pdf"])
+def test_run_plot_is_written_in_the_format_its_suffix_names(tmp_path, suffix):
+    pytest.importorskip("matplotlib")
+    out = save_run_plot(tmp_path / f"run{suffix}", **straight_run(20))
+    head = out.read_bytes()[:8]
+    assert {".png": head == PNG_SIGNATURE, ".svg": b"<?xml" in head, ".pdf": head.startswith(b"%PDF")}[suffix]
+
+
+def test_a_run_plot_of_one_frame_or_a_bad_suffix(tmp_path):
+    pytest.importorskip("matplotlib")
+    assert save_run_plot(tmp_path / "one.png", **straight_run(1)).read_bytes()[:8] == PNG_SIGNATURE
+    with pytest.raises(InputError, match=r"\.png, \.svg, \.pdf; got \.jpg"):
+        save_run_plot(tmp_path / "run.jpg", **straight_run(5))
