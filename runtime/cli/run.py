@@ -229,7 +229,9 @@ def vo_run(
             f"{', '.join(odometer.providers)}); {frames.description}"
         )
         if lat_lon is None:
-            _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)")
+            _say(
+                "GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)"
+            )
         elif map_path is None:
             try:
                 maps.require_folium()

@@ -54,7 +54,10 @@ def require_folium():
 def leaflet_assets() -> tuple[str, str]:
     """The vendored Leaflet (JavaScript, CSS) as text."""
     folder = files("deepvo.runtime.evaluation") / "leaflet"
-    return (folder / "leaflet.js").read_text("utf-8"), (folder / "leaflet.css").read_text("utf-8")
+    # Bytes, decoded: read_text would turn the CSS's CRLF line ends into LF, and the copy would differ.
+    return (folder / "leaflet.js").read_bytes().decode("utf-8"), (folder / "leaflet.css").read_bytes().decode(
+        "utf-8"
+    )
 
 
 def popup_spacing(frames: int) -> int:
@@ -121,11 +124,11 @@ def render_run_map(
     )
     root = figure.get_root()
     leaflet_js, leaflet_css = leaflet_assets()
-    root.header.add_child(folium.Element(f"<style>{leaflet_css}</style>"), name="leaflet_css")
-    root.header.add_child(folium.Element(f"<script>{leaflet_js}</script>"), name="leaflet")
-    root.header.add_child(folium.Element(f"<style>{PAGE_CSS}</style>"), name="deepvo_css")
     info = html.escape(title) + (f"<br>{html.escape(note)}" if note else "")
-    root.html.add_child(folium.Element(f'<div class="deepvo-info">{info}</div>'), name="deepvo_info")
+    root.header.add_child(_verbatim(folium, "<style>", leaflet_css, "</style>"), name="leaflet_css")
+    root.header.add_child(_verbatim(folium, "<script>", leaflet_js, "</script>"), name="leaflet")
+    root.header.add_child(_verbatim(folium, "<style>", PAGE_CSS, "</style>"), name="deepvo_css")
+    root.html.add_child(_verbatim(folium, '<div class="deepvo-info">', info, "</div>"), name="deepvo_info")
 
     points = lat_lon.tolist()
     # smoothFactor 0 and noClip: Leaflet would otherwise drop vertices closer than a pixel or off screen.
@@ -164,6 +167,13 @@ def save_run_map(path: str | Path, **track) -> Path:
     except OSError as exc:
         raise InputError(f"{path}: cannot write the map ({exc.strerror or exc})") from None
     return path
+
+
+def _verbatim(folium, opening: str, text: str, closing: str):
+    """An element that writes ``text`` as it is: an Element's own string would be parsed as a Jinja template."""
+    element = folium.Element(opening + "{{ this.text }}" + closing)
+    element.text = text
+    return element
 
 
 @functools.cache
