@@ -53,7 +53,7 @@ def require_folium():
 
 def leaflet_assets() -> tuple[str, str]:
     """The vendored Leaflet (JavaScript, CSS) as text."""
-    folder = files("deepvo.runtime.evaluation") / "leaflet"
+    folder = files("deepvo.runtime.evaluation.leaflet")
     # Bytes, decoded: read_text would turn the CSS's CRLF line ends into LF, and the copy would differ.
     return (folder / "leaflet.js").read_bytes().decode("utf-8"), (folder / "leaflet.css").read_bytes().decode(
         "utf-8"

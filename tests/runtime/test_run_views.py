@@ -160,7 +160,7 @@ def test_the_page_links_no_cdn_asset_and_carries_leaflet_unmodified():
     assert addresses - in_leaflet == {"https://tile.openstreetmap.org", "https://www.openstreetmap.org"}
     assert leaflet_js in page and leaflet_css in page
     # The vendored files are the npm package's, as recorded beside them.
-    readme = (files("deepvo.runtime.evaluation") / "leaflet" / "README.md").read_text()
+    readme = (files("deepvo.runtime.evaluation.leaflet") / "README.md").read_text()
     for name, text in (("leaflet.js", leaflet_js), ("leaflet.css", leaflet_css)):
         digest = hashlib.sha256(text.encode()).hexdigest()
         assert f"| {name} | {digest} |" in readme
