@@ -48,9 +48,10 @@ $(RUN)/best.pt: $(DATA)/.done models/presets/quickstart.json
 $(MODEL)/manifest.json: $(RUN)/best.pt
 	$(BIN)/vo-export $(RUN) --out $(MODEL) --check-parity
 
-# 4. The torch-free runtime on the held-out video.
+# 4. The torch-free runtime on the held-out video, with its map (04.html) and run plot.
 $(OUT)/$(TEST_SEQ).kitti.txt: $(MODEL)/manifest.json
-	$(BIN)/vo-run $(DATA)/videos/$(TEST_SEQ).mp4 --model $(MODEL) --out $(OUT)/$(TEST_SEQ) --origin $(ORIGIN) --heading $(HEADING)
+	$(BIN)/vo-run $(DATA)/videos/$(TEST_SEQ).mp4 --model $(MODEL) --out $(OUT)/$(TEST_SEQ) --origin $(ORIGIN) --heading $(HEADING) \
+		--plot $(OUT)/$(TEST_SEQ).run.png
 
 # 5. Score it against its ground truth and against the two baselines.
 demo: $(OUT)/$(TEST_SEQ).kitti.txt
@@ -59,7 +60,8 @@ demo: $(OUT)/$(TEST_SEQ).kitti.txt
 		--plot $(OUT)/$(TEST_SEQ).png --json $(OUT)/$(TEST_SEQ).eval.json
 	@echo
 	@echo "trajectory: $(OUT)/$(TEST_SEQ).csv  $(OUT)/$(TEST_SEQ).geojson  $(OUT)/$(TEST_SEQ).kitti.txt  $(OUT)/$(TEST_SEQ).tum.txt"
-	@echo "plot:       $(OUT)/$(TEST_SEQ).png   metrics: $(OUT)/$(TEST_SEQ).eval.json"
+	@echo "look at it: $(OUT)/$(TEST_SEQ).html (map)  $(OUT)/$(TEST_SEQ).run.png (run plot)"
+	@echo "plot:       $(OUT)/$(TEST_SEQ).png (against ground truth)   metrics: $(OUT)/$(TEST_SEQ).eval.json"
 	@echo "model:      $(MODEL) (vo-run's default; try: $(BIN)/vo-run VIDEO.mp4)"
 
 clean:

@@ -38,7 +38,7 @@ def test_make_demo_runs_every_stage_and_reuses_them(tmp_path):
 
     assert (model / "manifest.json").is_file() and (model / "head.onnx").is_file()
     out = demo / "out"
-    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt", ".png", ".eval.json"):
+    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt", ".html", ".run.png", ".png", ".eval.json"):
         assert (out / f"04{suffix}").is_file(), suffix
     assert len((out / "04.kitti.txt").read_text().splitlines()) == 40
     report = json.loads((out / "04.eval.json").read_text())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import collections.abc
 import csv
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -185,3 +187,33 @@ def test_importing_deepvo_loads_neither_torch_nor_the_runtime_until_used():
     assert "track_frames" in result.stdout
     with pytest.raises(AttributeError, match="no attribute 'trak'"):
         deepvo.trak  # noqa: B018
+
+
+def readme_examples() -> list[str]:
+    """The Python blocks of the README's "Look at it" section."""
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split("\n## Look at it\n", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```python\n(.*?)```", section, re.S)
+
+
+def test_the_readme_examples_run_as_written(shared_data, tiny_model):
+    examples = readme_examples()
+    assert len(examples) == 2
+    outputs = []
+    for code in examples:
+        result = subprocess.run(
+            [sys.executable, "-c", code],
+            cwd=Path(__file__).resolve().parents[2],  # the README's paths are relative to the checkout
+            env={**os.environ, "DEEPVO_MODEL": str(tiny_model)},
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert result.returncode == 0, result.stderr
+        outputs.append(result.stdout.splitlines())
+    poses, stopped = outputs
+    assert len(poses) == 51 and poses[0].startswith(
+        "frame  0   0.00 s  x   0.00 m  z   0.00 m  49.049526, 8.396598"
+    )
+    # The tiny model drives 1 m per frame: past 20 m at frame 21.
+    assert len(stopped) == 1 and stopped[0].startswith("past 20 m at frame 21,")
