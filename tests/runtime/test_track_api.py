@@ -212,8 +212,6 @@ def test_the_readme_examples_run_as_written(shared_data, tiny_model):
         assert result.returncode == 0, result.stderr
         outputs.append(result.stdout.splitlines())
     poses, stopped = outputs
-    assert len(poses) == 51 and poses[0].startswith(
-        "frame  0   0.00 s  x   0.00 m  z   0.00 m  49.049526, 8.396598"
-    )
+    assert len(poses) == 51 and poses[0] == " 0  0.00 s  x   0.00 z   0.00 m  49.049526 8.396598"
     # The tiny model drives 1 m per frame: past 20 m at frame 21.
     assert len(stopped) == 1 and stopped[0].startswith("past 20 m at frame 21,")
