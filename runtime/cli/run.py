@@ -314,6 +314,7 @@ def _draw(
                 distance_m=recorded.distance_m,
                 frames=stats.frames,
                 heading_deg=origin.heading_deg if origin is not None else None,
+                marks=recorded.marks,
                 title=name,
             )
         )

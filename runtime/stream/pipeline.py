@@ -136,13 +136,16 @@ def stream_poses(
             stage["preprocess"] += tick - now
             if stats.frames == 0:
                 odometer.prime(chw)
+                how = "start"
             else:
                 stats.steps += 1
+                how = "head"
                 try:
                     motion, _ = odometer.step(chw)
                     integrator.step(motion)
                 except NonFiniteOutput as exc:
                     stats.held += 1
+                    how = "held"
                     warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
                 stage["flow"] += odometer.last_step_s["flow"]
                 stage["head"] += odometer.last_step_s["head"]
@@ -153,7 +156,7 @@ def stream_poses(
             lat_lon = georef.lat_lon(position) if georef is not None else None
             stats.frames += 1
             stats.elapsed_s = now - start
-            yield PoseRecord(frame.index, frame.time_s, T_world_cam.copy(), stats.distance_m, lat_lon)
+            yield PoseRecord(frame.index, frame.time_s, T_world_cam.copy(), stats.distance_m, lat_lon, how)
             tick = time.perf_counter()
             stage["write"] += tick - now
     except (GeneratorExit, KeyboardInterrupt):

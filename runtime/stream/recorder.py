@@ -10,6 +10,9 @@ from .writers import MAX_GEOJSON_VERTICES, DecimatedPath, PoseRecord
 
 # frame, time_s, x, y, z, distance_m, lat, lon
 _COLUMNS = 8
+# Poses that were not measured, marked on the plot; each kind is thinned like the track past MAX_MARKS.
+MARKED_MOTIONS = ("held", "skipped")
+MAX_MARKS = 4096
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,7 @@ class RecordedTrack:
     lat_lon: np.ndarray | None  # (N, 2) WGS84 degrees, with an origin
     poses: int  # poses recorded, before decimation
     stride: int
+    marks: dict[str, np.ndarray]  # motion value (held, skipped) -> (M, 3) positions of those frames
 
 
 class TrackRecorder:
@@ -30,12 +34,15 @@ class TrackRecorder:
 
     def __init__(self, *, max_rows: int = MAX_GEOJSON_VERTICES) -> None:
         self._rows = DecimatedPath(max_vertices=max_rows, columns=_COLUMNS)
+        self._marks = {m: DecimatedPath(max_vertices=MAX_MARKS, columns=3) for m in MARKED_MOTIONS}
         self._with_geo: bool | None = None
 
     def write(self, record: PoseRecord) -> None:
         lat, lon = record.lat_lon if record.lat_lon is not None else (np.nan, np.nan)
         self._with_geo = record.lat_lon is not None if self._with_geo is None else self._with_geo
         self._rows.append(record.frame, record.time_s, *record.position_xyz, record.distance_m, lat, lon)
+        if record.motion in self._marks:
+            self._marks[record.motion].append(*record.position_xyz)
 
     @property
     def poses(self) -> int:
@@ -51,4 +58,5 @@ class TrackRecorder:
             lat_lon=rows[:, 6:8] if self._with_geo else None,
             poses=self._rows.points_seen,
             stride=self._rows.stride,
+            marks={m: path.vertices() for m, path in self._marks.items() if path.points_seen},
         )

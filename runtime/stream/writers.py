@@ -49,6 +49,7 @@ class PoseRecord:
     T_world_cam: np.ndarray
     distance_m: float
     lat_lon: tuple[float, float] | None = None
+    motion: str = "head"  # how the pose came about: start (frame 0), head, or held (non-finite output)
 
     @property
     def position_xyz(self) -> np.ndarray:

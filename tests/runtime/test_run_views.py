@@ -192,3 +192,49 @@ def test_bad_tracks_are_input_errors():
         render_run_map(**{**track(3), "frames": np.arange(2)})
     with pytest.raises(InputError, match="finite"):
         render_run_map(**{**track(3), "lat_lon": np.full((3, 2), np.nan)})
+
+
+def test_the_recorder_keeps_the_track_bounded_and_the_held_frames():
+    from deepvo.runtime.stream.recorder import TrackRecorder
+    from deepvo.runtime.stream.writers import PoseRecord
+
+    recorder = TrackRecorder(max_rows=16)
+    for k in range(100):
+        T = np.eye(4)
+        T[2, 3] = float(k)
+        motion = "start" if k == 0 else ("held" if k in (40, 41) else "head")
+        recorder.write(PoseRecord(k, 0.1 * k, T, float(k), (49.0 + 1e-6 * k, 8.0), motion))
+    recorded = recorder.track()
+    assert recorded.poses == 100 and len(recorded.frames) <= 17 and recorded.frames[-1] == 99
+    np.testing.assert_array_equal(recorded.positions_xyz[:, 2], recorded.frames)
+    np.testing.assert_array_equal(recorded.distance_m, recorded.frames)
+    assert recorded.lat_lon.shape == (len(recorded.frames), 2)
+    assert list(recorded.marks) == ["held"]
+    np.testing.assert_array_equal(recorded.marks["held"][:, 2], [40, 41])
+
+
+def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frames, monkeypatch):
+    pytest.importorskip("matplotlib")
+    import cv2
+    from typer.testing import CliRunner
+
+    from deepvo.runtime.cli import run as run_cli
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, image in enumerate(make_frames(8)):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), image)
+    model = make_model(motion=(0, 0, 0, 0, 0, 1), state_gain=1.0, nan_at=2)  # steps 3 and 6 are held
+    drawn = {}
+    save_run_plot = run_cli.plots.save_run_plot
+
+    def spy(path, **run):
+        drawn.update(run)
+        return save_run_plot(path, **run)
+
+    monkeypatch.setattr(run_cli.plots, "save_run_plot", spy)
+    args = [folder, "--model", model, "--out", tmp_path / "r", "--plot", tmp_path / "p.png"]
+    result = CliRunner().invoke(run_cli.app, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+    np.testing.assert_allclose(drawn["marks"]["held"][:, 2], [2.0, 4.0])  # held at z = 2 and 4 m
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
