@@ -7,7 +7,7 @@
 
 * :func:`track` streams the poses of anything vo-run reads (video, camera, image folder, glob,
   KITTI sequence); :func:`track_frames` those of numpy images already in memory. Both return a
-  :class:`Track`, a generator of :class:`PoseRecord` (one per decoded frame) with running
+  :class:`Track`, a generator of :class:`PoseRecord` (one per source frame) with running
   :class:`RunStats`, and vo-run itself is a loop over it.
 * Errors: :class:`DeepVOError`, subclassed by :class:`InputError` (bad input) and
   :class:`ContractError` (a model that breaks the export contract).

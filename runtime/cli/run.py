@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -14,13 +15,23 @@ import typer
 
 from ..core.errors import InputError
 from ..core.geodesy import parse_origin
+from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir
 from ..evaluation import maps, plots
 from ..stream.pipeline import RunStats
 from ..stream.recorder import RecordedTrack, TrackRecorder
 from ..stream.session import PROVIDERS, resolve_providers
-from ..stream.sources import MAX_CAMERA_READ_FAILURES, SOURCE_HELP, CameraSource, VideoSource
-from ..stream.track import Track, track
+from ..stream.sources import (
+    MAX_CAMERA_READ_FAILURES,
+    SOURCE_HELP,
+    CameraSource,
+    LiveSource,
+    SourceSpec,
+    StreamSource,
+    VideoSource,
+    parse_source,
+)
+from ..stream.track import Track, resolve_model_dir, track
 from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
@@ -30,12 +41,21 @@ EXIT_INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C
 COMMAND_HELP = (
     "Estimate the camera trajectory of SOURCE with an exported DeepVO model and write it as CSV, GeoJSON, KITTI "
     "and TUM files while it runs. Poses are T_world_cam in the frame-0 camera frame (x right, y down, z forward, "
-    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll (+ lat,lon with "
-    "--origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Rows are flushed "
-    "every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files. Undecodable "
-    "frames are skipped and counted; a non-finite model output holds the pose. Ctrl-C or SIGTERM stops after the "
-    "current frame, files closed (exit 130); a second one stops at once."
+    "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion (+ "
+    "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES. Every "
+    "source frame gets a row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model "
+    "output ('held'). Rows are written whole every frame and the GeoJSON is replaced atomically, so a killed run "
+    "leaves readable files; a full disk stops the run with every file cut back to its last complete row. A second "
+    "run writing the same files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, "
+    "files closed (exit 130); a second one stops at once."
 )
+REALTIME_HELP = (
+    "Live sources (camera, stream URL): drop the frames that arrive while the model is busy, counted, so the "
+    "trajectory keeps up with the present. Off by default: every frame is processed (the model's steps are "
+    "learned at the training frame rate, so dropping frames costs accuracy), and a slow model falls behind."
+)
+# onnxruntime spends its time in thread start-up and contention far below this.
+MAX_THREADS_PER_CPU = 4
 MODEL_HELP = (
     f"Exported model folder (manifest.json + graphs; checked before the first frame). Default: ${MODEL_ENV} if "
     f"set, else models/default in the checkout ({checkout_model_dir()})."
@@ -62,8 +82,9 @@ MAP_HELP = (
 )
 MAP_EVERY_HELP = "Frames between the map's popups (frame, time, distance). Default: 10, 20, 50, ... for ~25."
 PLOT_HELP = (
-    "Top-down plot of the run, no ground truth needed (.png, .svg or .pdf; the plot extra), written at the "
-    "end: coloured by speed, start and end marked, a metre grid; north-up with a north arrow with --origin."
+    "Top-down plot of the run, no ground truth needed (.png, .pdf or .svg; the plot extra), written at the "
+    "end: coloured by speed, start, end and held or skipped frames marked, a metre grid; north-up with a north "
+    "arrow with --origin."
 )
 FPS_HELP = (
     "Timestamps become frame_index / FPS, overriding the source's clock (video timestamps, KITTI times.txt, "
@@ -136,8 +157,54 @@ def _say(message: str) -> None:
 
 
 def _check_positive(option: str, value: float | None) -> None:
-    if value is not None and not value > 0:
-        raise InputError(f"{option} must be a positive number, got {value}")
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise InputError(f"{option} must be a positive finite number, got {value}")
+
+
+def _check_threads(threads: int | None) -> None:
+    limit = (os.cpu_count() or 1) * MAX_THREADS_PER_CPU
+    if threads is not None and not 1 <= threads <= limit:
+        raise InputError(
+            f"--threads must be between 1 and {limit} ({MAX_THREADS_PER_CPU} per CPU), got {threads}"
+        )
+
+
+def _check_heading(heading: float) -> None:
+    if not math.isfinite(heading):
+        raise InputError(f"--heading must be a finite number of degrees, got {heading}")
+
+
+def _check_outputs(
+    paths: OutputPaths, views: dict[str, Path | None], spec: SourceSpec, model_dir: Path
+) -> None:
+    """Outputs (the map and plot too) must be files, distinct, and clear of the source and the model (before any work)."""
+    files, folders = spec.inputs()
+    outputs = [(f"--{key}", path) for key, path in paths.items()]
+    outputs += [(option, path) for option, path in views.items() if path is not None]
+    check_output_paths(outputs, protected_files=files, protected_dirs=[*folders, model_dir])
+
+
+def _source_warnings(frames) -> list[str]:
+    """What the source repaired, dropped or lost, for the end-of-run report."""
+    notes = []
+    if isinstance(frames, VideoSource) and frames.missing_at_end:
+        notes.append(
+            f"the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
+        )
+    if isinstance(frames, VideoSource) and frames.repaired_times:
+        notes.append(
+            f"{frames.repaired_times} video timestamps were missing or not increasing; each was set one frame "
+            "period after the previous"
+        )
+    if isinstance(frames, CameraSource) and frames.stopped:
+        notes.append(
+            f"{frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
+        )
+    if isinstance(frames, StreamSource) and frames.stopped:
+        notes.append(f"stream {frames.url} ended or dropped the connection after {frames.frames_read} frames")
+    if isinstance(frames, LiveSource) and frames.dropped:
+        notes.append(f"--realtime dropped {frames.dropped} frames to keep up")
+    return notes
 
 
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
@@ -172,17 +239,19 @@ def vo_run(
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
+    realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help=REALTIME_HELP)] = False,
     map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
     map_every: Annotated[
         int | None, typer.Option("--map-every", help=MAP_EVERY_HELP, show_default=False)
     ] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help=PLOT_HELP, show_default=False)] = None,
 ) -> None:
-    """Stream SOURCE through the model into the trajectory files and report speed and latency."""
+    """Stream SOURCE through the model (deepvo.track, the Python API) into the files; report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
+    _check_heading(heading)
     lat_lon = parse_origin(origin) if origin is not None else None
     resolve_providers(provider)
-    _check_positive("--threads", threads)
+    _check_threads(threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
     _check_positive("--map-every", map_every)
@@ -191,8 +260,22 @@ def vo_run(
     if map_path is not None:
         maps.require_folium()
     if plot is not None:
+        plots.plot_format(plot)
         plots.require_matplotlib()
-        plots.figure_format(plot)
+    spec = parse_source(source)
+    model_dir = resolve_model_dir(model)
+    prefix = out or spec.default_prefix()
+    paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
+    map_note = None
+    if lat_lon is None:
+        paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
+    elif map_path is None:
+        try:
+            maps.require_folium()
+            map_path = Path(f"{prefix}.html")
+        except InputError as exc:
+            map_note = f"map skipped: {exc}"
+    _check_outputs(paths, {"--map": map_path, "--plot": plot}, spec, model_dir)
 
     def warn(message: str) -> None:
         progress.clear()
@@ -201,50 +284,44 @@ def vo_run(
     progress = ProgressLine(stream=sys.stderr, total=None, enabled=False)
     with track(
         source,
-        model=model,
+        model=model_dir,
         origin=lat_lon,
         heading=heading,
         fps=fps,
         max_frames=max_frames,
+        realtime=realtime,
         provider=provider,
         threads=threads,
         on_warning=warn,
     ) as poses:
         frames, odometer = poses.source, poses.odometer
-        prefix = out or poses.spec.default_prefix()
-        paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
+        config = odometer.manifest.model
         geo_properties = None
-        if lat_lon is None:
-            paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
-        else:
+        if lat_lon is not None:
             geo_properties = {
                 "source": source,
-                "model": str(odometer.model_dir),
+                "model": str(model_dir),
                 "origin": {"lat": lat_lon[0], "lon": lat_lon[1]},
                 "heading": heading,
             }
-        config = odometer.manifest.model
-        _say(
-            f"model {odometer.model_dir} ({config.flow.backend} {config.width}x{config.height}, "
-            f"{', '.join(odometer.providers)}); {frames.description}"
-        )
-        if lat_lon is None:
-            _say(
-                "GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)"
-            )
-        elif map_path is None:
-            try:
-                maps.require_folium()
-                map_path = Path(f"{prefix}.html")
-            except InputError as exc:
-                _say(f"map skipped: {exc}")
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
         progress = ProgressLine(stream=sys.stderr, total=total, enabled=sys.stderr.isatty())
         recorder = TrackRecorder() if map_path is not None or plot is not None else None
 
+        # The outputs are opened (and locked) before anything is printed: a refused run is one line.
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
+            _say(
+                f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+                f"{', '.join(odometer.providers)}); {frames.description}"
+            )
+            if lat_lon is None:
+                _say(
+                    "GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)"
+                )
+            if map_note is not None:
+                _say(map_note)
             try:
                 for pose in poses:
                     writers.write(pose)
@@ -256,16 +333,12 @@ def vo_run(
                         break
             except KeyboardInterrupt:
                 pass  # the second signal: the stream says interrupted, the files close below
-        progress.clear()
-    stats = poses.stats
-    if isinstance(frames, VideoSource) and frames.missing_at_end:
-        _say(
-            f"warning: the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
-        )
-    if isinstance(frames, CameraSource) and frames.stopped:
-        _say(
-            f"warning: {frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
-        )
+            stats = poses.stats
+            progress.clear()
+            # The GeoJSON says complete only for a stream that reached its end (or --max-frames).
+            writers.close(complete=not stats.interrupted)
+    for note in _source_warnings(frames):
+        _say(f"warning: {note}")
     for line in stats.summary():
         _say(line)
     written = list(writers.paths)

@@ -1,24 +1,29 @@
 """Trajectory plots: one run on its own (vo-run --plot), and a run against its ground truth (vo-eval --plot).
 
+Both are written as PNG, PDF or SVG, as the file's extension says.
+
 matplotlib is an optional extra (``deepvo[plot]``), imported only when a plot is drawn. The figure
 renders through the Agg canvas directly, so drawing never switches the caller's pyplot backend.
 """
 
 from __future__ import annotations
 
+import io
 import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, OutputError
 from ..core.geodesy import camera_to_enu
+from ..core.io import atomic_write_bytes
 from .metrics import EvaluationResult
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+PLOT_FORMATS = ("png", "pdf", "svg")
 GT_COLOUR = "#222222"
 PRED_COLOUR = "#d62728"
 START_COLOUR = "#2ca02c"
@@ -26,7 +31,17 @@ END_COLOUR = "#111111"
 SPEED_CMAP = "viridis"
 # Markers of the frames whose pose was not measured, by the CSV's motion value.
 MARK_STYLES = {"held": ("x", "#ff7f0e"), "skipped": ("+", "#e377c2")}
-FIGURE_FORMATS = {".png": "png", ".svg": "svg", ".pdf": "pdf"}
+
+
+def plot_format(path: str | Path) -> str:
+    """The format a plot file's extension asks for; an extension other than PLOT_FORMATS is an InputError."""
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in PLOT_FORMATS:
+        raise InputError(
+            f"--plot {path}: expected a file ending in {', '.join('.' + f for f in PLOT_FORMATS)}, got "
+            f"{'.' + suffix if suffix else 'no extension'}"
+        )
+    return suffix
 
 
 def require_matplotlib():
@@ -91,7 +106,8 @@ def save_evaluation_plot(
     pred_positions_xyz: np.ndarray,
     result: EvaluationResult,
 ) -> Path:
-    """Write a PNG: the x-z trajectories on the left, t_rel and r_rel per segment length on the right."""
+    """Write the plot in the format its extension names: the x-z trajectories left, errors per length right."""
+    file_format = plot_format(path)
     Figure, FigureCanvasAgg = require_matplotlib()
     fig = Figure(figsize=(13, 6.5), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
@@ -101,12 +117,21 @@ def save_evaluation_plot(
     _draw_per_length(
         fig.add_subplot(grid[1, 1]), result, "r_rel_deg_per_100m", "rotational error", "deg/100m"
     )
-    path = Path(path)
+    return _write_figure(fig, Path(path), file_format)
+
+
+def _write_figure(fig, path: Path, file_format: str) -> Path:
+    buffer = io.BytesIO()
+    # metadata without dates, so one plot of one result is the same bytes every time
+    fig.savefig(buffer, format=file_format, metadata=_STABLE_METADATA.get(file_format))
     try:
-        fig.savefig(path, format="png")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
+        atomic_write_bytes(path, buffer.getvalue())
+    except OutputError as exc:
+        raise InputError(f"{path}: cannot write the plot ({exc})") from None
     return path
+
+
+_STABLE_METADATA = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}
 
 
 def segment_speeds(times_s: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
@@ -207,25 +232,6 @@ def run_figure(
 
 
 def save_run_plot(path: str | Path, **run) -> Path:
-    """Write :func:`run_figure` as PNG, SVG or PDF, by ``path``'s suffix."""
-    path = Path(path)
-    fmt = figure_format(path)
-    return _save_figure(run_figure(**run), path, fmt)
-
-
-def figure_format(path: Path) -> str:
-    """The matplotlib format for ``path``'s suffix, or an InputError naming the ones written."""
-    fmt = FIGURE_FORMATS.get(path.suffix.lower())
-    if fmt is None:
-        raise InputError(
-            f"{path}: a plot is written as {', '.join(FIGURE_FORMATS)}; got {path.suffix or 'no suffix'}"
-        )
-    return fmt
-
-
-def _save_figure(fig, path: Path, fmt: str) -> Path:
-    try:
-        fig.savefig(path, format=fmt)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
-    return path
+    """Write :func:`run_figure` as PNG, PDF or SVG, as ``path``'s extension says."""
+    file_format = plot_format(path)
+    return _write_figure(run_figure(**run), Path(path), file_format)

@@ -9,7 +9,8 @@
 :func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
 pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
 Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.writers.PoseRecord`,
-one per decoded frame, computed only when pulled, in constant memory.
+one per source frame (``motion`` says how its pose came about: start, head, held or skipped),
+computed only when pulled, in constant memory.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ logger = logging.getLogger("deepvo")
 
 
 class Track(Generator[PoseRecord, None, None]):
-    """The poses of one opened source, one per decoded frame, computed as they are pulled.
+    """The poses of one opened source, one per source frame, computed as they are pulled.
 
     A generator (iterate it, ``next()``, ``close()``) and a context manager. It owns the source and
     the model's sessions; ``stats`` holds the running totals (frames, distance, skipped and held
@@ -104,18 +105,20 @@ def track(
     heading: float = 0.0,
     fps: float | None = None,
     max_frames: int | None = None,
+    realtime: bool = False,
     provider: str = "auto",
     threads: int | None = None,
     on_warning: Callable[[str], None] | None = None,
 ) -> Track:
     """Open ``source`` with an exported model and return the generator of its poses.
 
-    ``source`` is what vo-run takes: a video file, a camera index or device, an image folder, a
-    glob or a KITTI sequence folder. ``model`` is an exported model folder (default:
+    ``source`` is what vo-run takes: a video file, a camera index or device, a stream URL, an
+    image folder, a glob or a KITTI sequence folder. ``model`` is an exported model folder (default:
     ``$DEEPVO_MODEL``, else the checkout's ``models/default``). With ``origin=(lat, lon)``, the
     WGS84 degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its
     forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
-    clock; ``max_frames`` stops after that many source frames. Warnings (skipped frames, held
+    clock; ``max_frames`` stops after that many source frames; ``realtime`` (cameras and stream
+    URLs) drops the frames that arrive while the model is busy. Warnings (skipped frames, held
     poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad arguments, a missing source
     and a model that breaks the contract raise :class:`~deepvo.runtime.core.errors.InputError` or
     ``ContractError`` here, before any frame is read.
@@ -125,7 +128,7 @@ def track(
     _check_count("threads", threads)
     spec = parse_source(str(source))
     odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
-    frames = open_source(spec, camera=odometer.manifest.camera, fps=fps)
+    frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
     return Track(
         source=frames,
         odometer=odometer,

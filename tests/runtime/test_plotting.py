@@ -137,5 +137,5 @@ def test_run_plot_is_written_in_the_format_its_suffix_names(tmp_path, suffix):
 def test_a_run_plot_of_one_frame_or_a_bad_suffix(tmp_path):
     pytest.importorskip("matplotlib")
     assert save_run_plot(tmp_path / "one.png", **straight_run(1)).read_bytes()[:8] == PNG_SIGNATURE
-    with pytest.raises(InputError, match=r"\.png, \.svg, \.pdf; got \.jpg"):
+    with pytest.raises(InputError, match=r"expected a file ending in \.png, \.pdf, \.svg, got \.jpg"):
         save_run_plot(tmp_path / "run.jpg", **straight_run(5))

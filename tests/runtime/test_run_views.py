@@ -106,8 +106,8 @@ def test_the_map_is_a_default_output_with_an_origin(tiny_model, tmp_path, make_f
     ("args", "message"),
     [
         (["--map", "m.html"], "--map needs --origin LAT,LON"),
-        (["--plot", "p.jpg"], "a plot is written as .png, .svg, .pdf; got .jpg"),
-        ([*ORIGIN, "--map-every", "0"], "--map-every must be a positive number"),
+        (["--plot", "p.jpg"], "--plot p.jpg: expected a file ending in .png, .pdf, .svg, got .jpg"),
+        ([*ORIGIN, "--map-every", "0"], "--map-every must be a positive finite number"),
     ],
 )
 def test_bad_view_options_are_one_line_before_any_work(tiny_model, tmp_path, make_frames, args, message):
@@ -202,15 +202,16 @@ def test_the_recorder_keeps_the_track_bounded_and_the_held_frames():
     for k in range(100):
         T = np.eye(4)
         T[2, 3] = float(k)
-        motion = "start" if k == 0 else ("held" if k in (40, 41) else "head")
-        recorder.write(PoseRecord(k, 0.1 * k, T, float(k), (49.0 + 1e-6 * k, 8.0), motion))
+        motion = "start" if k == 0 else ("held" if k in (40, 41) else "skipped" if k == 70 else "head")
+        recorder.write(PoseRecord(k, 0.1 * k, T, float(k), motion, (49.0 + 1e-6 * k, 8.0)))
     recorded = recorder.track()
     assert recorded.poses == 100 and len(recorded.frames) <= 17 and recorded.frames[-1] == 99
     np.testing.assert_array_equal(recorded.positions_xyz[:, 2], recorded.frames)
     np.testing.assert_array_equal(recorded.distance_m, recorded.frames)
     assert recorded.lat_lon.shape == (len(recorded.frames), 2)
-    assert list(recorded.marks) == ["held"]
+    assert list(recorded.marks) == ["held", "skipped"]
     np.testing.assert_array_equal(recorded.marks["held"][:, 2], [40, 41])
+    np.testing.assert_array_equal(recorded.marks["skipped"][:, 2], [70])
 
 
 def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frames, monkeypatch):

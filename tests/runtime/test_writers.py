@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 
 import numpy as np
 import pytest
@@ -40,7 +39,14 @@ def records(poses: np.ndarray, *, geo: bool) -> list[PoseRecord]:
         # Latitude and longitude differ by far more than a frame's motion, so their order is checkable.
         lat_lon = (ORIGIN[0] + 1e-5 * k, ORIGIN[1] - 2e-5 * k) if geo else None
         out.append(
-            PoseRecord(frame=2 * k, time_s=0.1 * k, T_world_cam=T, distance_m=distance, lat_lon=lat_lon)
+            PoseRecord(
+                frame=2 * k,
+                time_s=0.1 * k,
+                T_world_cam=T,
+                distance_m=distance,
+                motion="start" if k == 0 else "head",
+                lat_lon=lat_lon,
+            )
         )
     return out
 
@@ -188,7 +194,7 @@ def test_geojson_memory_is_bounded(tmp_path):
     writer = GeoJsonWriter(path=tmp_path / "t.geojson", properties={}, every=1000, max_vertices=16)
     T = np.eye(4)
     for k in range(500):
-        writer.write(PoseRecord(k, 0.1 * k, T, 0.0, (ORIGIN[0] + 1e-6 * k, ORIGIN[1])))
+        writer.write(PoseRecord(k, 0.1 * k, T, 0.0, "head", (ORIGIN[0] + 1e-6 * k, ORIGIN[1])))
     writer.close()
     props = json.loads((tmp_path / "t.geojson").read_text())["features"][0]["properties"]
     assert props["frames"] == 500 and props["vertices"] <= 17 and props["decimation"] > 1
@@ -203,11 +209,25 @@ def test_unwritable_output_is_an_input_error(tmp_path):
         TrajectoryWriters(paths=OutputPaths(geojson=blocker / "run.geojson"), geo_properties={})
 
 
-def test_a_failed_open_closes_the_writers_already_open(tmp_path):
+def test_a_failed_open_closes_the_writers_already_open_and_changes_nothing(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    good = tmp_path / "good.csv"
+    new, old = tmp_path / "new.csv", tmp_path / "old.kitti.txt"
+    old.write_text("an earlier run's rows\n")
     with pytest.raises(InputError):
-        TrajectoryWriters(paths=OutputPaths(csv=good, kitti=blocker / "k.txt"), geo_properties=None)
-    assert good.read_text() == ",".join(CSV_COLUMNS) + "\n"
-    assert os.path.getsize(good) > 0
+        TrajectoryWriters(paths=OutputPaths(csv=new, kitti=old, tum=blocker / "t.txt"), geo_properties=None)
+    # Nothing is cleared or created until every output is open and locked.
+    assert not new.exists() and old.read_text() == "an earlier run's rows\n"
+
+
+def test_rows_after_a_truncation_follow_the_kept_rows(tmp_path):
+    writer = KittiWriter(path=tmp_path / "k.txt")
+    rows = records(trajectory(4), geo=False)
+    writer.write(rows[0])
+    kept = writer.size
+    writer.write(rows[1])
+    writer.truncate(kept)  # as after a frame that failed part way
+    writer.write(rows[2])
+    writer.close()
+    poses = read_kitti_poses(tmp_path / "k.txt")  # no hole of NUL bytes before the new row
+    np.testing.assert_allclose(poses, [rows[0].T_world_cam, rows[2].T_world_cam], atol=1e-8)
