@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.io import atomic_write_text
 
 LEAFLET_VERSION = "1.9.4"
 # Class names on the SVG paths, for styling and for the browser test to find them.
@@ -159,14 +160,8 @@ def render_run_map(
 
 
 def save_run_map(path: str | Path, **track) -> Path:
-    """Write :func:`render_run_map`'s page to ``path``."""
-    text = render_run_map(**track)
-    path = Path(path)
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write the map ({exc.strerror or exc})") from None
-    return path
+    """Write :func:`render_run_map`'s page to ``path``, atomically (a reader sees the old page or the new one)."""
+    return atomic_write_text(path, render_run_map(**track))
 
 
 def _verbatim(folium, opening: str, text: str, closing: str):

@@ -239,3 +239,14 @@ def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frame
     assert result.exit_code == 0, result.output
     np.testing.assert_allclose(drawn["marks"]["held"][:, 2], [2.0, 4.0])  # held at z = 2 and 4 m
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_an_unwritable_map_is_one_error(tmp_path):
+    pytest.importorskip("folium")
+    from deepvo.runtime.core.errors import DeepVOError
+    from deepvo.runtime.evaluation.maps import save_run_map
+
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DeepVOError, match="cannot write"):
+        save_run_map(tmp_path / "file" / "m.html", **track(3))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
