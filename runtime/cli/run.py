@@ -20,7 +20,7 @@ from ..core.paths import MODEL_ENV, checkout_model_dir
 from ..evaluation import maps, plots
 from ..stream.pipeline import RunStats
 from ..stream.recorder import RecordedTrack, TrackRecorder
-from ..stream.session import PROVIDERS, resolve_providers
+from ..stream.session import MAX_DEFAULT_THREADS, PROVIDERS, VisualOdometer, resolve_providers
 from ..stream.sources import (
     MAX_CAMERA_READ_FAILURES,
     SOURCE_HELP,
@@ -207,6 +207,15 @@ def _source_warnings(frames) -> list[str]:
     return notes
 
 
+def precision_text(odometer: VisualOdometer) -> str:
+    """'fp32' when every graph is, else each graph's, e.g. 'flow fp32, head int8'."""
+    manifest = odometer.manifest
+    precisions = {role: manifest.precision_of(role) for role in manifest.graphs}
+    if set(precisions.values()) == {"fp32"}:
+        return "fp32"
+    return ", ".join(f"{role} {value}" for role, value in precisions.items())
+
+
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
 
 
@@ -234,7 +243,15 @@ def vo_run(
             "--provider", help=f"onnxruntime provider: {'|'.join(PROVIDERS)} (auto: CUDA if present)."
         ),
     ] = "auto",
-    threads: Annotated[int | None, typer.Option("--threads", help="onnxruntime intra-op threads.")] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            help=f"onnxruntime intra-op threads. Default: the physical cores this process may use, at most "
+            f"{MAX_DEFAULT_THREADS}. On a machine busy with other work, 1 can be faster (README, Speed).",
+            show_default=False,
+        ),
+    ] = None,
     max_frames: Annotated[
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
@@ -314,7 +331,7 @@ def vo_run(
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
             _say(
                 f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
-                f"{', '.join(odometer.providers)}); {frames.description}"
+                f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}"
             )
             if lat_lon is None:
                 _say(

@@ -27,7 +27,7 @@ from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin
 from ..core.paths import MODEL_ENV, default_model_dir
 from .pipeline import RunStats, stream_poses
-from .session import VisualOdometer, resolve_providers
+from .session import VisualOdometer, default_threads, resolve_providers
 from .sources import ArraySource, FrameSource, SourceSpec, open_source, parse_source
 from .writers import PoseRecord
 
@@ -117,7 +117,8 @@ def track(
     ``$DEEPVO_MODEL``, else the checkout's ``models/default``). With ``origin=(lat, lon)``, the
     WGS84 degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its
     forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
-    clock; ``max_frames`` stops after that many source frames; ``realtime`` (cameras and stream
+    clock; ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's
+    (the physical cores, at most ``MAX_DEFAULT_THREADS``); ``realtime`` (cameras and stream
     URLs) drops the frames that arrive while the model is busy. Warnings (skipped frames, held
     poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad arguments, a missing source
     and a model that breaks the contract raise :class:`~deepvo.runtime.core.errors.InputError` or
@@ -127,7 +128,7 @@ def track(
     _check_count("max_frames", max_frames)
     _check_count("threads", threads)
     spec = parse_source(str(source))
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
+    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
     frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
     return Track(
         source=frames,
@@ -163,7 +164,7 @@ def track_frames(
     _check_count("max_frames", max_frames)
     _check_count("threads", threads)
     source = ArraySource(frames=frames, fps=fps, colour=colour)
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
+    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
     return Track(
         source=source, odometer=odometer, georef=georef, max_frames=max_frames, on_warning=on_warning
     )
