@@ -13,33 +13,29 @@ from typing import Annotated, TextIO
 import cv2
 import typer
 
-from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
+from ..core.camera import IntrinsicsSpec, parse_intrinsics
 from ..core.errors import InputError
-from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
-from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from ..core.geodesy import parse_origin
+from ..core.io import check_output_paths
+from ..core.paths import MODEL_ENV, checkout_model_dir
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
-from ..stream.motion import MOTION_MODES, SCALE_SOURCES, MotionEstimator
-from ..stream.pipeline import RunStats, run_stream
-from ..stream.session import (
-    MAX_DEFAULT_THREADS,
-    PROVIDERS,
-    VisualOdometer,
-    default_threads,
-    resolve_providers,
-)
+from ..evaluation import maps, plots
+from ..stream.motion import MOTION_MODES, SCALE_SOURCES
+from ..stream.pipeline import RunStats
+from ..stream.recorder import RecordedTrack, TrackRecorder
+from ..stream.session import MAX_DEFAULT_THREADS, PROVIDERS, VisualOdometer, resolve_providers
 from ..stream.sources import (
     MAX_CAMERA_READ_FAILURES,
     SOURCE_HELP,
     CameraSource,
-    Frame,
     LiveSource,
     SourceSpec,
     StreamSource,
     VideoSource,
-    open_source,
     parse_source,
 )
-from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters, check_outputs
+from ..stream.track import Track, resolve_model_dir, track
+from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
 PROG = "vo-run"
@@ -69,7 +65,8 @@ MODEL_HELP = (
     f"set, else models/default in the checkout ({checkout_model_dir()})."
 )
 OUT_HELP = (
-    "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt. Default: beside "
+    "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt (and the map, "
+    "PREFIX.html, with --origin and folium installed). Default: beside "
     "the source, named after it (video.mp4 -> video.csv ...; FOLDER -> FOLDER/../FOLDERNAME.csv ...; camera N "
     "-> ./cameraN.csv ...)."
 )
@@ -81,6 +78,17 @@ ORIGIN_HELP = (
 )
 HEADING_HELP = (
     "Compass heading of the camera's forward axis at frame 0, degrees clockwise from north (with --origin)."
+)
+MAP_HELP = (
+    "HTML map of the track (needs --origin and the map extra: pip install 'deepvo[map]'), written at the end: "
+    "the polyline on OpenStreetMap, start and end markers, a popup every --map-every frames. It opens offline "
+    "(Leaflet is inline; tiles load when online). Default with --origin: PREFIX.html if folium is installed."
+)
+MAP_EVERY_HELP = "Frames between the map's popups (frame, time, distance). Default: 10, 20, 50, ... for ~25."
+PLOT_HELP = (
+    "Top-down plot of the run, no ground truth needed (.png, .pdf or .svg; the plot extra), written at the "
+    "end: coloured by speed, start, end and held or skipped frames marked, a metre grid; north-up with a north "
+    "arrow with --origin."
 )
 FPS_HELP = (
     "Timestamps become frame_index / FPS, overriding the source's clock (video timestamps, KITTI times.txt, "
@@ -106,33 +114,6 @@ HFOV_HELP = "Horizontal field of view in degrees, principal point centred (when 
 HEIGHT_HELP = f"Camera height over the road in metres, for --scale ground (KITTI: {KITTI_CAMERA_HEIGHT_M})."
 
 
-def resolve_intrinsics(
-    spec: SourceSpec,
-    *,
-    calib: Path | None,
-    intrinsics: str | None,
-    hfov: float | None,
-    camera: int,
-) -> IntrinsicsSpec | None:
-    """The source camera's K as the options or the source give it (see CALIB_HELP); None: use the default."""
-    given = [
-        name
-        for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov))
-        if value is not None
-    ]
-    if len(given) > 1:
-        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
-    if calib is not None:
-        return read_calibration(calib, camera=camera)
-    if intrinsics is not None:
-        return parse_intrinsics(intrinsics)
-    if hfov is not None:
-        return IntrinsicsSpec("--hfov", hfov_deg=hfov)
-    if spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
-        return read_calibration(spec.path / "calib.txt", camera=camera)
-    return None
-
-
 class ProgressLine:
     """A one-line progress bar (known length) or live status (cameras) on a terminal, redrawn in place."""
 
@@ -141,22 +122,22 @@ class ProgressLine:
         self._last_draw = -float("inf")
         self._width = 0
 
-    def render(self, stats: RunStats, frame: Frame) -> str:
+    def render(self, stats: RunStats, frame_index: int) -> str:
         status = f"{stats.fps:5.1f} fps  {stats.distance_m:8.1f} m"
         if stats.skipped or stats.held:
             status += f"  skipped {stats.skipped}  held {stats.held}"
         if self.total:
-            done = min(frame.index + 1, self.total)
+            done = min(frame_index + 1, self.total)
             filled = round(30 * done / self.total)
             return f"[{'#' * filled}{'.' * (30 - filled)}] {done}/{self.total}  {status}"
-        return f"frame {frame.index}  {status}"
+        return f"frame {frame_index}  {status}"
 
-    def update(self, stats: RunStats, frame: Frame) -> None:
+    def update(self, stats: RunStats, frame_index: int) -> None:
         now = time.monotonic()
         if not self.enabled or now - self._last_draw < self.interval_s:
             return
         self._last_draw = now
-        line = self.render(stats, frame)
+        line = self.render(stats, frame_index)
         self.stream.write("\r" + line.ljust(self._width))
         self.stream.flush()
         self._width = len(line)
@@ -215,10 +196,14 @@ def _check_heading(heading: float) -> None:
         raise InputError(f"--heading must be a finite number of degrees, got {heading}")
 
 
-def _check_outputs(paths: OutputPaths, spec: SourceSpec, model_dir: Path) -> None:
-    """Outputs must be files, distinct, and clear of the source and the model (before any work)."""
+def _check_outputs(
+    paths: OutputPaths, views: dict[str, Path | None], spec: SourceSpec, model_dir: Path
+) -> None:
+    """Outputs (the map and plot too) must be files, distinct, and clear of the source and the model (before any work)."""
     files, folders = spec.inputs()
-    check_outputs(paths, protected_files=files, protected_dirs=[*folders, model_dir])
+    outputs = [(f"--{key}", path) for key, path in paths.items()]
+    outputs += [(option, path) for option, path in views.items() if path is not None]
+    check_output_paths(outputs, protected_files=files, protected_dirs=[*folders, model_dir])
 
 
 def _source_warnings(frames) -> list[str]:
@@ -251,18 +236,6 @@ def precision_text(odometer: VisualOdometer) -> str:
     if set(precisions.values()) == {"fp32"}:
         return "fp32"
     return ", ".join(f"{role} {value}" for role, value in precisions.items())
-
-
-def _model_dir(model: Path | None) -> Path:
-    if model is not None:
-        return model
-    path = default_model_dir()
-    if not path.is_dir():
-        raise InputError(
-            f"no --model given and the default model folder {path} does not exist; pass --model DIR or set "
-            f"{MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
-        )
-    return path
 
 
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
@@ -306,6 +279,11 @@ def vo_run(
     ] = None,
     fps: Annotated[float | None, typer.Option("--fps", help=FPS_HELP, show_default=False)] = None,
     realtime: Annotated[bool, typer.Option("--realtime/--no-realtime", help=REALTIME_HELP)] = False,
+    map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
+    map_every: Annotated[
+        int | None, typer.Option("--map-every", help=MAP_EVERY_HELP, show_default=False)
+    ] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help=PLOT_HELP, show_default=False)] = None,
     motion: Annotated[str, typer.Option("--motion", help=MOTION_HELP)] = "hybrid",
     scale: Annotated[str, typer.Option("--scale", help=SCALE_HELP)] = "ground",
     camera_height: Annotated[
@@ -317,94 +295,122 @@ def vo_run(
     ] = None,
     hfov: Annotated[float | None, typer.Option("--hfov", help=HFOV_HELP, show_default=False)] = None,
 ) -> None:
-    """Stream SOURCE through the model into the trajectory files and report speed and latency."""
+    """Stream SOURCE through the model (deepvo.track, the Python API) into the files; report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
     _check_heading(heading)
-    geo_origin = GeoOrigin(*parse_origin(origin), heading_deg=heading) if origin is not None else None
+    lat_lon = parse_origin(origin) if origin is not None else None
     resolve_providers(provider)
     _check_threads(threads)
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
+    _check_positive("--map-every", map_every)
     _check_positive("--camera-height", camera_height)
     if motion not in MOTION_MODES:
         raise InputError(f"--motion must be one of {', '.join(MOTION_MODES)}, got {motion!r}")
     if scale not in SCALE_SOURCES:
         raise InputError(f"--scale must be one of {', '.join(SCALE_SOURCES)}, got {scale!r}")
+    given = [
+        name
+        for name, value in (("--calib", calib), ("--intrinsics", intrinsics), ("--hfov", hfov))
+        if value is not None
+    ]
+    if len(given) > 1:
+        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
     if intrinsics is not None:
         parse_intrinsics(intrinsics)
     if hfov is not None:
         IntrinsicsSpec("--hfov", hfov_deg=hfov)
+    if map_path is not None and lat_lon is None:
+        raise InputError("--map needs --origin LAT,LON: a map shows where the track is on the globe")
+    if map_path is not None:
+        maps.require_folium()
+    if plot is not None:
+        plots.plot_format(plot)
+        plots.require_matplotlib()
     spec = parse_source(source)
-    model_dir = _model_dir(model)
-    paths = OutputPaths.from_prefix(
-        out or spec.default_prefix(), csv=csv, geojson=geojson, kitti=kitti, tum=tum
-    )
-    if geo_origin is None:
+    model_dir = resolve_model_dir(model)
+    prefix = out or spec.default_prefix()
+    paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
+    map_note = None
+    if lat_lon is None:
         paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
-    _check_outputs(paths, spec, model_dir)
+    elif map_path is None:
+        try:
+            maps.require_folium()
+            map_path = Path(f"{prefix}.html")
+        except InputError as exc:
+            map_note = f"map skipped: {exc}"
+    _check_outputs(paths, {"--map": map_path, "--plot": plot}, spec, model_dir)
 
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
-    config = odometer.manifest.model
-    camera_spec = resolve_intrinsics(
-        spec,
-        calib=calib,
-        intrinsics=intrinsics,
-        hfov=hfov,
-        camera=odometer.manifest.camera,
-    )
-    defaulted_camera = camera_spec is None
-    if camera_spec is None:
-        camera_spec = default_intrinsics(odometer.manifest.training_camera)
-    estimator = MotionEstimator(
-        mode=motion,
-        intrinsics=camera_spec,
-        width=config.width,
-        height=config.height,
+    def warn(message: str) -> None:
+        progress.clear()
+        _say(f"warning: {message}")
+
+    progress = ProgressLine(stream=sys.stderr, total=None, enabled=False)
+    with track(
+        source,
+        model=model_dir,
+        origin=lat_lon,
+        heading=heading,
+        fps=fps,
+        max_frames=max_frames,
+        realtime=realtime,
+        provider=provider,
+        threads=threads,
+        on_warning=warn,
+        motion=motion,
         scale=scale,
         camera_height_m=camera_height,
-    )
-    with open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime) as frames:
+        calib=calib,
+        intrinsics=intrinsics,
+        hfov_deg=hfov,
+    ) as poses:
+        frames, odometer, estimator = poses.source, poses.odometer, poses.estimator
+        config = odometer.manifest.model
         geo_properties = None
-        if geo_origin is not None:
+        if lat_lon is not None:
             geo_properties = {
                 "source": source,
                 "model": str(model_dir),
-                "origin": {"lat": geo_origin.lat_deg, "lon": geo_origin.lon_deg},
-                "heading": geo_origin.heading_deg,
+                "origin": {"lat": lat_lon[0], "lon": lat_lon[1]},
+                "heading": heading,
             }
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
         progress = ProgressLine(stream=sys.stderr, total=total, enabled=sys.stderr.isatty())
-
-        def warn(message: str) -> None:
-            progress.clear()
-            _say(f"warning: {message}")
+        recorder = TrackRecorder() if map_path is not None or plot is not None else None
 
         # The outputs are opened (and locked) before anything is printed: a refused run is one line.
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
             _say(
                 f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
                 f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}; motion {motion}"
-                + (f" ({scale} scale, camera {camera_spec.origin})" if motion == "hybrid" else "")
+                + (f" ({scale} scale, camera {estimator.intrinsics.origin})" if motion == "hybrid" else "")
             )
-            if motion == "hybrid" and defaulted_camera:
+            if motion == "hybrid" and estimator.intrinsics_defaulted:
                 _say(
-                    f"warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the {camera_spec.origin}"
+                    "warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
+                    f"{estimator.intrinsics.origin}"
                 )
-            if geo_origin is None:
-                _say("GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too)")
-            stats = run_stream(
-                frames=frames,
-                odometer=odometer,
-                writers=writers,
-                estimator=estimator,
-                georef=CameraGeoreference(origin=geo_origin) if geo_origin is not None else None,
-                max_frames=max_frames,
-                on_frame=progress.update,
-                warn=warn,
-                stop_requested=lambda: stop.requested,
-            )
+            if lat_lon is None:
+                _say(
+                    "GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)"
+                )
+            if map_note is not None:
+                _say(map_note)
+            try:
+                for pose in poses:
+                    writers.write(pose)
+                    if recorder is not None:
+                        recorder.write(pose)
+                    progress.update(poses.stats, pose.frame)
+                    if stop.requested:
+                        poses.close()  # marks the run interrupted
+                        break
+            except KeyboardInterrupt:
+                pass  # the second signal: the stream says interrupted, the files close below
+            stats = poses.stats
             progress.clear()
             # The GeoJSON says complete only for a stream that reached its end (or --max-frames).
             writers.close(complete=not stats.interrupted)
@@ -412,9 +418,57 @@ def vo_run(
         _say(f"warning: {note}")
     for line in stats.summary():
         _say(line)
-    _say("wrote " + ", ".join(str(p) for p in writers.paths))
+    written = list(writers.paths)
+    if recorder is not None and recorder.poses:
+        written += _draw(
+            recorder.track(), poses, source=source, map_path=map_path, map_every=map_every, plot=plot
+        )
+    _say("wrote " + ", ".join(str(p) for p in written))
     if stats.interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _draw(
+    recorded: RecordedTrack,
+    poses: Track,
+    *,
+    source: str,
+    map_path: Path | None,
+    map_every: int | None,
+    plot: Path | None,
+) -> list[Path]:
+    """The end-of-run views: the map and the plot, from the poses kept while streaming."""
+    stats, origin = poses.stats, poses.origin
+    name = Path(source).name or source
+    note = f"{stats.frames} frames, {stats.distance_m:.1f} m" + (", interrupted" if stats.interrupted else "")
+    written = []
+    if map_path is not None and recorded.lat_lon is not None:
+        written.append(
+            maps.save_run_map(
+                map_path,
+                lat_lon=recorded.lat_lon,
+                frames=recorded.frames,
+                times_s=recorded.times_s,
+                distance_m=recorded.distance_m,
+                popup_every=map_every,
+                title=f"deepvo: {name}",
+                note=note,
+            )
+        )
+    if plot is not None:
+        written.append(
+            plots.save_run_plot(
+                plot,
+                positions_xyz=recorded.positions_xyz,
+                times_s=recorded.times_s,
+                distance_m=recorded.distance_m,
+                frames=stats.frames,
+                heading_deg=origin.heading_deg if origin is not None else None,
+                marks=recorded.marks,
+                title=name,
+            )
+        )
+    return written
 
 
 def main() -> None:

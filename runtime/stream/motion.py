@@ -51,6 +51,7 @@ class MotionEstimator:
         *,
         mode: str = "hybrid",
         intrinsics: IntrinsicsSpec,
+        intrinsics_defaulted: bool = False,
         width: int,
         height: int,
         scale: str = "ground",
@@ -65,6 +66,8 @@ class MotionEstimator:
         if not (np.isfinite(camera_height_m) and camera_height_m > 0):
             raise InputError(f"camera height must be a positive number of metres, got {camera_height_m}")
         self.mode, self.intrinsics, self.scale_source = mode, intrinsics, scale
+        # True when nobody said what the camera is: vo-run warns that a default K is in use.
+        self.intrinsics_defaulted = intrinsics_defaulted
         self.width, self.height = width, height
         self.camera_height_m = camera_height_m
         self.epipolar, self.ground = epipolar or EpipolarConfig(), ground or GroundConfig()

@@ -1,4 +1,4 @@
-"""The streaming loop: frames in, one pose per decoded frame out, in constant memory.
+"""The streaming loop as a generator: frames in, one pose per source frame out, in constant memory.
 
 Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
 head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from itertools import islice
 
@@ -39,7 +39,7 @@ from ..core.preprocess import preprocess_frame
 from .motion import MotionEstimator
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
-from .writers import PoseRecord, TrajectoryWriters
+from .writers import PoseRecord
 
 STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.
@@ -110,27 +110,25 @@ class _Warnings:
             )
 
 
-def run_stream(
+def stream_poses(
     *,
     frames: Iterable[Frame],
     odometer: VisualOdometer,
-    writers: TrajectoryWriters,
+    stats: RunStats,
     estimator: MotionEstimator | None = None,
     georef: CameraGeoreference | None = None,
     max_frames: int | None = None,
-    on_frame: Callable[[RunStats, Frame], None] | None = None,
     warn: Callable[[str], None] = lambda message: None,
-    stop_requested: Callable[[], bool] = lambda: False,
-) -> RunStats:
-    """Run ``frames`` (at most ``max_frames`` of them) through the odometer into ``writers``.
+) -> Iterator[PoseRecord]:
+    """Yield the pose row of each source frame of ``frames`` (at most ``max_frames`` of them), as it comes.
 
-    ``stop_requested`` is polled between frames, so a stop never splits a frame across the
-    files; a KeyboardInterrupt ends the loop at once. Either way the stream ends like its end:
-    the returned stats say ``interrupted`` and the caller closes the writers. A stream without
-    one usable frame is an :class:`InputError`. ``estimator`` picks each pair's motion from the
-    head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
+    ``stats`` is updated before each row is yielded, so a consumer may read it between rows; the
+    time the consumer keeps the generator waiting (vo-run: writing the files) is the ``write``
+    stage. A consumer that stops early (``close()``), or a KeyboardInterrupt while a frame is being
+    worked on, leaves ``stats.interrupted`` set; the interrupt propagates. A stream that ends
+    without one usable frame is an :class:`InputError`. ``estimator`` picks each pair's motion from
+    the head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
     """
-    stats = RunStats()
     warnings = _Warnings(warn)
     integrator = PoseIntegrator()
     odometer.reset()
@@ -141,7 +139,7 @@ def run_stream(
     width, height = odometer.width, odometer.height
     stage = stats.stage_s
 
-    def write_row(frame: Frame, motion: str) -> None:
+    def row(frame: Frame, motion: str) -> PoseRecord:
         nonlocal position, last_time_s
         time_s = frame.time_s
         if not time_s >= last_time_s:  # NaN, infinity or a step back
@@ -152,29 +150,24 @@ def run_stream(
             )
             time_s = last_time_s if math.isfinite(last_time_s) else 0.0
         last_time_s = time_s
-        T_world_cam = integrator.T_world_cam
+        T_world_cam = integrator.T_world_cam.copy()
         stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
         position = T_world_cam[:3, 3].copy()
         lat_lon = georef.lat_lon(position) if georef is not None else None
-        writers.write(
-            PoseRecord(
-                frame=frame.index,
-                time_s=time_s,
-                T_world_cam=T_world_cam,
-                distance_m=stats.distance_m,
-                motion=motion,
-                lat_lon=lat_lon,
-            )
-        )
         stats.frames += 1
         stats.motions[motion] = stats.motions.get(motion, 0) + 1
+        return PoseRecord(
+            frame=frame.index,
+            time_s=time_s,
+            T_world_cam=T_world_cam,
+            distance_m=stats.distance_m,
+            motion=motion,
+            lat_lon=lat_lon,
+        )
 
     start = tick = time.perf_counter()
     try:
         for frame in islice(frames, max_frames):
-            if stop_requested():
-                stats.interrupted = True
-                break
             now = time.perf_counter()
             stage["decode"] += now - tick
             chw = None
@@ -189,50 +182,48 @@ def run_stream(
                 warnings("skip", f"skipped {frame.problem}")
                 tick = time.perf_counter()
                 stage["preprocess"] += tick - now
-                write_row(frame, "skipped")
-                now, tick = tick, time.perf_counter()
-                stage["write"] += tick - now
-                continue
-            tick = time.perf_counter()
-            stage["preprocess"] += tick - now
-            if estimator is not None:
-                estimator.set_source_size(width=frame.image.shape[1], height=frame.image.shape[0])
-            if stats.decoded == 0:
-                odometer.prime(chw)
-                if estimator is not None:
-                    estimator.prime(chw, frame.image)
-                motion = "start"
+                now = tick
+                record = row(frame, "skipped")
             else:
-                stats.steps += 1
-                motion = "head"
-                try:
-                    step, flow = odometer.step(chw)
+                tick = time.perf_counter()
+                stage["preprocess"] += tick - now
+                if estimator is not None:
+                    estimator.set_source_size(width=frame.image.shape[1], height=frame.image.shape[0])
+                if stats.decoded == 0:
+                    odometer.prime(chw)
                     if estimator is not None:
-                        geometry_start = time.perf_counter()
-                        step, motion = estimator.estimate(chw, flow, step, frame.image)
-                        stage["geometry"] += time.perf_counter() - geometry_start
-                    integrator.step(step)
-                except NonFiniteOutput as exc:
-                    stats.held += 1
-                    motion = "held"
-                    if estimator is not None:
-                        estimator.prime(chw, frame.image)  # the odometer moved on to this frame too
-                    warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
-                stage["flow"] += odometer.last_step_s["flow"]
-                stage["head"] += odometer.last_step_s["head"]
-            stats.decoded += 1
-            now = time.perf_counter()
-            write_row(frame, motion)
+                        estimator.prime(chw, frame.image)
+                    motion = "start"
+                else:
+                    stats.steps += 1
+                    motion = "head"
+                    try:
+                        step, flow = odometer.step(chw)
+                        if estimator is not None:
+                            geometry_start = time.perf_counter()
+                            step, motion = estimator.estimate(chw, flow, step, frame.image)
+                            stage["geometry"] += time.perf_counter() - geometry_start
+                        integrator.step(step)
+                    except NonFiniteOutput as exc:
+                        stats.held += 1
+                        motion = "held"
+                        if estimator is not None:
+                            estimator.prime(chw, frame.image)  # the odometer moved on to this frame too
+                        warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
+                    stage["flow"] += odometer.last_step_s["flow"]
+                    stage["head"] += odometer.last_step_s["head"]
+                stats.decoded += 1
+                now = time.perf_counter()
+                record = row(frame, motion)
+            stats.elapsed_s = now - start
+            yield record
             tick = time.perf_counter()
             stage["write"] += tick - now
-            stats.elapsed_s = tick - start
-            if on_frame is not None:
-                on_frame(stats, frame)
-            tick = time.perf_counter()
-    except KeyboardInterrupt:
+    except (GeneratorExit, KeyboardInterrupt):
         stats.interrupted = True
-    stats.elapsed_s = time.perf_counter() - start
-    if stats.decoded == 0 and not stats.interrupted:
+        raise
+    finally:
+        stats.elapsed_s = time.perf_counter() - start
+    if stats.decoded == 0:
         detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
         raise InputError(f"no usable frame in the source{detail}")
-    return stats

@@ -8,6 +8,7 @@ runs, a full disk, a network stream) run the real console entry points in subpro
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -33,6 +34,7 @@ from deepvo.runtime.stream import writers as writers_module
 from deepvo.runtime.stream.sources import LiveSource
 
 pytest.importorskip("onnx")
+HAVE_FOLIUM = importlib.util.find_spec("folium") is not None
 
 RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"
 ORIGIN = ("--origin", "49.0,8.4")
@@ -229,7 +231,10 @@ def test_pipes_dev_stdout_and_dev_null_past_the_fsync_interval(tmp_path, tiny_mo
     assert len(rows) == 150 and all(len(r) == 8 for r in rows)
     assert len(read_kitti_poses(tmp_path / "p.kitti.txt")) == 150
     json.loads((tmp_path / "p.geojson").read_text())
-    assert_only_changed(before, tmp_path, {"p.kitti.txt", "p.geojson"})
+    # With an origin the map (PREFIX.html) is a default output too, where folium is installed.
+    assert_only_changed(
+        before, tmp_path, {"p.kitti.txt", "p.geojson"} | ({"p.html"} if HAVE_FOLIUM else set())
+    )
 
 
 def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(tmp_path, tiny_model, long_folder):

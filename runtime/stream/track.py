@@ -1,0 +1,289 @@
+"""The Python API: the poses of a video, camera, folder or in-memory frames, streamed as a generator.
+
+    from deepvo import track
+
+    for pose in track("drive.mp4", model="models/default", origin=(49.05, 8.40), heading=350):
+        print(pose.frame, pose.time_s, pose.position_xyz, pose.lat, pose.lon)
+
+``track`` opens what vo-run opens (the same source classes, ``VisualOdometer`` and integrator, in
+:func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
+pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
+Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.writers.PoseRecord`,
+one per source frame (``motion`` says how its pose came about: start, head, held or skipped),
+computed only when pulled, in constant memory. ``motion="hybrid"`` (the default, as in vo-run)
+takes each pair's rotation and direction from the essential matrix of the flow and its length from
+the ground plane (or the head); ``motion="deepvo"`` composes the head's motions alone.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Callable, Generator, Iterable
+from pathlib import Path
+
+import numpy as np
+
+from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
+from ..core.errors import InputError
+from ..core.geodesy import CameraGeoreference, GeoOrigin
+from ..core.paths import MODEL_ENV, default_model_dir
+from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from .motion import MotionEstimator
+from .pipeline import RunStats, stream_poses
+from .session import VisualOdometer, default_threads, resolve_providers
+from .sources import ArraySource, FrameSource, SourceSpec, open_source, parse_source
+from .writers import PoseRecord
+
+logger = logging.getLogger("deepvo")
+
+
+class Track(Generator[PoseRecord, None, None]):
+    """The poses of one opened source, one per source frame, computed as they are pulled.
+
+    A generator (iterate it, ``next()``, ``close()``) and a context manager. It owns the source and
+    the model's sessions; ``stats`` holds the running totals (frames, distance, skipped and held
+    frames, per-stage seconds), read at any time. The source is released when the stream ends,
+    fails or is closed early, and on leaving a ``with`` block.
+    """
+
+    def __init__(
+        self,
+        *,
+        source: FrameSource,
+        odometer: VisualOdometer,
+        estimator: MotionEstimator,
+        georef: CameraGeoreference | None = None,
+        max_frames: int | None = None,
+        on_warning: Callable[[str], None] | None = None,
+        spec: SourceSpec | None = None,
+    ) -> None:
+        self.source = source
+        self.odometer = odometer
+        self.estimator = estimator
+        self.georef = georef
+        self.spec = spec
+        self.stats = RunStats()
+        self._poses = self._stream(max_frames, on_warning or logger.warning)
+
+    def _stream(self, max_frames: int | None, warn: Callable[[str], None]):
+        try:
+            yield from stream_poses(
+                frames=self.source,
+                odometer=self.odometer,
+                stats=self.stats,
+                estimator=self.estimator,
+                georef=self.georef,
+                max_frames=max_frames,
+                warn=warn,
+            )
+        finally:
+            self.source.close()
+
+    @property
+    def origin(self) -> GeoOrigin | None:
+        return self.georef.origin if self.georef is not None else None
+
+    def send(self, value: None) -> PoseRecord:
+        return self._poses.send(value)
+
+    def throw(self, typ, val=None, tb=None):
+        return self._poses.throw(typ if val is None else val)
+
+    def close(self) -> None:
+        """Stop the stream (``stats.interrupted`` if it had not ended) and release the source."""
+        try:
+            self._poses.close()
+        finally:
+            self.source.close()
+
+    def __enter__(self) -> Track:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def track(
+    source: str | os.PathLike | int,
+    *,
+    model: str | os.PathLike | None = None,
+    origin: tuple[float, float] | None = None,
+    heading: float = 0.0,
+    fps: float | None = None,
+    max_frames: int | None = None,
+    realtime: bool = False,
+    provider: str = "auto",
+    threads: int | None = None,
+    on_warning: Callable[[str], None] | None = None,
+    motion: str = "hybrid",
+    scale: str = "ground",
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+    calib: str | os.PathLike | None = None,
+    intrinsics: str | None = None,
+    hfov_deg: float | None = None,
+) -> Track:
+    """Open ``source`` with an exported model and return the generator of its poses.
+
+    ``source`` is what vo-run takes: a video file, a camera index or device, a stream URL, an
+    image folder, a glob or a KITTI sequence folder. ``model`` is an exported model folder (default:
+    ``$DEEPVO_MODEL``, else the checkout's ``models/default``). With ``origin=(lat, lon)``, the
+    WGS84 degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its
+    forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
+    clock; ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's
+    (the physical cores, at most ``MAX_DEFAULT_THREADS``); ``realtime`` (cameras and stream
+    URLs) drops the frames that arrive while the model is busy. Warnings (skipped frames, held
+    poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad arguments, a missing source
+    and a model that breaks the contract raise :class:`~deepvo.runtime.core.errors.InputError` or
+    ``ContractError`` here, before any frame is read.
+
+    ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
+    ``--camera-height``. The source camera's intrinsics, in source pixels, come from at most one of
+    ``calib`` (a KITTI calib.txt or a 3x3 K file), ``intrinsics`` ("FX,FY,CX,CY") and ``hfov_deg``;
+    a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
+    field of view, centred (``Track.camera_defaulted`` is then True).
+    """
+    georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
+    _check_count("max_frames", max_frames)
+    _check_count("threads", threads)
+    spec = parse_source(str(source))
+    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
+    camera = source_intrinsics(
+        spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
+    )
+    estimator = _estimator(odometer, camera, motion=motion, scale=scale, height_m=camera_height_m)
+    frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
+    return Track(
+        source=frames,
+        odometer=odometer,
+        estimator=estimator,
+        georef=georef,
+        max_frames=max_frames,
+        on_warning=on_warning,
+        spec=spec,
+    )
+
+
+def track_frames(
+    frames: Iterable[np.ndarray],
+    *,
+    model: str | os.PathLike | None = None,
+    fps: float | None = None,
+    colour: str = "bgr",
+    origin: tuple[float, float] | None = None,
+    heading: float = 0.0,
+    max_frames: int | None = None,
+    provider: str = "auto",
+    threads: int | None = None,
+    on_warning: Callable[[str], None] | None = None,
+    motion: str = "hybrid",
+    scale: str = "ground",
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+    calib: str | os.PathLike | None = None,
+    intrinsics: str | None = None,
+    hfov_deg: float | None = None,
+) -> Track:
+    """:func:`track` for images already in memory: any iterable of numpy arrays, pulled one at a time.
+
+    Images may be gray (H, W), BGR (H, W, 3) or BGRA, uint8, uint16 or float in [0, 1], of any
+    size; ``colour="rgb"`` takes three- and four-channel images as RGB(A) instead. A generator
+    passed as ``frames`` is closed when the track is. Timestamps are ``index / fps`` (the index
+    without ``fps``). The motion and camera arguments are :func:`track`'s.
+    """
+    georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
+    _check_count("max_frames", max_frames)
+    _check_count("threads", threads)
+    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
+    camera = source_intrinsics(
+        None, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
+    )
+    estimator = _estimator(odometer, camera, motion=motion, scale=scale, height_m=camera_height_m)
+    source = ArraySource(frames=frames, fps=fps, colour=colour)
+    return Track(
+        source=source,
+        odometer=odometer,
+        estimator=estimator,
+        georef=georef,
+        max_frames=max_frames,
+        on_warning=on_warning,
+    )
+
+
+def source_intrinsics(
+    spec: SourceSpec | None,
+    *,
+    calib: str | os.PathLike | None = None,
+    intrinsics: str | None = None,
+    hfov_deg: float | None = None,
+    camera: int = 0,
+) -> IntrinsicsSpec | None:
+    """The source camera's K as given (at most one of the three) or as a KITTI folder's calib.txt says.
+
+    None: nothing is known, and the caller falls back to the training camera's field of view.
+    ``camera`` is the calib.txt line (``P<camera>``) to read: the model's camera.
+    """
+    given = [
+        name
+        for name, value in (("calib", calib), ("intrinsics", intrinsics), ("hfov", hfov_deg))
+        if value is not None
+    ]
+    if len(given) > 1:
+        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
+    if calib is not None:
+        return read_calibration(Path(calib), camera=camera)
+    if intrinsics is not None:
+        return parse_intrinsics(intrinsics)
+    if hfov_deg is not None:
+        return IntrinsicsSpec("--hfov", hfov_deg=hfov_deg)
+    if spec is not None and spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
+        return read_calibration(spec.path / "calib.txt", camera=camera)
+    return None
+
+
+def _estimator(
+    odometer: VisualOdometer, camera: IntrinsicsSpec | None, *, motion: str, scale: str, height_m: float
+) -> MotionEstimator:
+    """The per-pair motion of ``motion`` mode; an unknown camera gets the training camera's field of view."""
+    manifest = odometer.manifest
+    return MotionEstimator(
+        mode=motion,
+        intrinsics=camera if camera is not None else default_intrinsics(manifest.training_camera),
+        intrinsics_defaulted=camera is None,
+        width=manifest.model.width,
+        height=manifest.model.height,
+        scale=scale,
+        camera_height_m=height_m,
+    )
+
+
+def resolve_model_dir(model: str | os.PathLike | None) -> Path:
+    """The model folder to load: ``model`` if given, else the default one, which must exist."""
+    if model is not None:
+        return Path(model)
+    path = default_model_dir()
+    if not path.is_dir():
+        raise InputError(
+            f"no model given and the default model folder {path} does not exist; give one (vo-run --model DIR, "
+            f"track(..., model=DIR)) or set {MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
+        )
+    return path
+
+
+def _check_common(*, origin, heading: float, model, provider: str) -> tuple[CameraGeoreference | None, Path]:
+    georef = None
+    if origin is not None:
+        try:
+            lat, lon = (float(v) for v in origin)
+        except (TypeError, ValueError):
+            raise InputError(f"origin must be (latitude, longitude) in degrees, got {origin!r}") from None
+        georef = CameraGeoreference(origin=GeoOrigin(lat, lon, heading_deg=float(heading)))
+    elif not math.isfinite(heading):
+        raise InputError(f"heading must be a finite number of degrees, got {heading}")
+    resolve_providers(provider)
+    return georef, resolve_model_dir(model)
+
+
+def _check_count(name: str, value: int | None) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise InputError(f"{name} must be a positive whole number, got {value!r}")
