@@ -14,7 +14,7 @@ import json
 import os
 import struct
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ import torch
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.errors import InputError
 
-from .data import SequenceData, read_frame
+from .data import read_frame
 from .model import FlowFrontEnd, build_flow
 
 CACHE_FORMAT = 1
@@ -188,7 +188,7 @@ class FlowCache:
 
     def fill(
         self,
-        sequences: list[SequenceData],
+        sequences: Sequence[Sequence[Path]],
         *,
         flow: FlowFrontEnd,
         device: torch.device,
@@ -197,21 +197,21 @@ class FlowCache:
         world_size: int = 1,
         on_block: Callable[[int, int, int], None] | None = None,
     ) -> int:
-        """Compute every missing or incomplete entry of the sequences' pairs; returns how many were written.
+        """Compute every missing or incomplete entry of each image sequence's pairs; returns how many were written.
 
-        Blocks of consecutive pairs are dealt round-robin to the ranks, so every rank fills its share of one
-        shared cache. ``on_block(done, total, computed)`` reports progress in pairs.
+        ``sequences`` holds one list of image paths per sequence, in frame order. Blocks of consecutive
+        pairs are dealt round-robin to the ranks, so every rank fills its share of one shared cache.
+        ``on_block(done, total, computed)`` reports progress in pairs.
         """
         blocks = [
-            (seq, first, min(first + batch_pairs, len(seq) - 1))
-            for seq in sequences
-            for first in range(0, len(seq) - 1, batch_pairs)
+            (paths, first, min(first + batch_pairs, len(paths) - 1))
+            for paths in sequences
+            for first in range(0, len(paths) - 1, batch_pairs)
         ]
         total = sum(stop - first for _, first, stop in blocks)
         done = written = 0
-        for block_index, (seq, first, stop) in enumerate(blocks):
+        for block_index, (paths, first, stop) in enumerate(blocks):
             done += stop - first
-            paths = seq.image_paths
             mine = block_index % world_size == rank
             missing = [i for i in range(first, stop) if mine and not self.is_complete(paths[i], paths[i + 1])]
             if missing:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -21,9 +21,6 @@ from deepvo.runtime.core.geometry import absolute_to_relative
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.sources import read_image
-
-if TYPE_CHECKING:
-    from .cache import FlowCache
 
 
 def read_frame(path: str | Path, *, width: int, height: int) -> np.ndarray:
@@ -71,6 +68,14 @@ def chunk_starts(n_frames: int, *, chunk_frames: int, overlap: int) -> list[int]
     return list(range(0, n_frames - chunk_frames + 1, stride))
 
 
+class PairFlows(Protocol):
+    """What the dataset needs of a flow cache (training.cache.FlowCache): the flow of one frame pair."""
+
+    def load(self, path1: Path, path2: Path) -> np.ndarray:
+        """(2, H, W) float32 flow from the first image to the second."""
+        ...
+
+
 class ChunkDataset(Dataset):
     """Chunks of every sequence in order: frames (or cached flow) and their n-1 target motions."""
 
@@ -82,7 +87,7 @@ class ChunkDataset(Dataset):
         overlap: int,
         width: int,
         height: int,
-        cache: FlowCache | None = None,
+        cache: PairFlows | None = None,
     ) -> None:
         self.sequences = sequences
         self.chunk_frames = chunk_frames

@@ -47,7 +47,7 @@ def test_cached_chunks_hold_flow_instead_of_frames(tmp_path, synth_data, dis_con
     model = DeepVO(config=config)
     seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
     cache = FlowCache(root=tmp_path, config=config, flow_state=model.flow.state_dict())
-    cache.fill(seqs, flow=model.flow, device=torch.device("cpu"))
+    cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"))
     cached = ChunkDataset(sequences=seqs, chunk_frames=5, overlap=1, width=192, height=64, cache=cache)[0]
     plain = ChunkDataset(sequences=seqs, chunk_frames=5, overlap=1, width=192, height=64)[0]
     assert "frames" not in cached and cached["flow"].shape == (4, 2, 64, 192)

@@ -182,5 +182,11 @@ def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
     model = DeepVO(config=config)
     seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
     cache = FlowCache(root=tmp_path, config=config, flow_state=model.flow.state_dict())
-    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 12
-    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 0
+    assert (
+        cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"), batch_pairs=5)
+        == 12
+    )
+    assert (
+        cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"), batch_pairs=5)
+        == 0
+    )
