@@ -2,8 +2,9 @@
 
 A checkpoint is a ``torch.save`` dict (read back with ``weights_only=True``): the ModelConfig and
 TrainConfig as plain dicts, the full model state dict (the front-end's weights included: 'none' RAFT
-weights are random, so only the saved ones rebuild the same model), the state reset period a
-runtime must use, the camera, the epoch, and optionally optimizer, scheduler and ``extra`` state.
+weights are random, so only the saved ones rebuild the same model), the epoch, and optionally
+optimizer, scheduler and ``extra`` state. The camera and the state reset period a runtime must use
+are read from the TrainConfig; version 1 files also stored them beside it, and still load.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ from .config import TrainConfig
 from .model import DeepVO
 
 CHECKPOINT_FORMAT = "deepvo-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+# Version 1 repeated the camera and state reset period beside the train config; it reads the same.
+READABLE_VERSIONS = (1, CHECKPOINT_VERSION)
 BEST_FILE = "best.pt"
 LAST_FILE = "last.pt"
 
@@ -35,13 +38,19 @@ class Checkpoint:
     model: DeepVO
     model_config: ModelConfig
     train_config: TrainConfig
-    state_reset_period: int
-    camera: int
     epoch: int
     path: Path
     optimizer_state: dict[str, Any] | None = None
     scheduler_state: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def state_reset_period(self) -> int:
+        return self.train_config.state_reset_period
+
+    @property
+    def camera(self) -> int:
+        return self.train_config.camera
 
 
 def save_checkpoint(
@@ -61,8 +70,6 @@ def save_checkpoint(
         "format_version": CHECKPOINT_VERSION,
         "model_config": model.config.to_dict(),
         "train_config": train_config.to_dict(),
-        "state_reset_period": train_config.state_reset_period,
-        "camera": train_config.camera,
         "epoch": int(epoch),
         "model_state": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "optimizer": None if optimizer is None else optimizer.state_dict(),
@@ -90,15 +97,19 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise ContractError(f"{path}: expected a {CHECKPOINT_FORMAT} file, got {got!r}")
-    if data.get("format_version") != CHECKPOINT_VERSION:
+    if data.get("format_version") not in READABLE_VERSIONS:
         raise ContractError(
-            f"{path}: expected checkpoint version {CHECKPOINT_VERSION}, got {data.get('format_version')!r}"
+            f"{path}: expected checkpoint version {' or '.join(map(str, READABLE_VERSIONS))}, "
+            f"got {data.get('format_version')!r}"
         )
     missing = [k for k in ("model_config", "train_config", "model_state") if data.get(k) is None]
     if missing:
         raise ContractError(f"{path}: checkpoint lacks {', '.join(missing)}; cannot rebuild its model")
     model_config = ModelConfig.from_dict(data["model_config"])
     train_config = TrainConfig.from_dict(data["train_config"])
+    for name in ("camera", "state_reset_period"):  # version 1's copies must agree with the config
+        if name in data and data[name] != getattr(train_config, name):
+            raise ContractError(f"{path}: {name} {data[name]!r} disagrees with its train config's")
     model = DeepVO(config=model_config, load_flow_weights=False)
     try:
         model.load_state_dict(data["model_state"])
@@ -109,8 +120,6 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
         model=model,
         model_config=model_config,
         train_config=train_config,
-        state_reset_period=int(data["state_reset_period"]),
-        camera=int(data["camera"]),
         epoch=int(data["epoch"]),
         path=path,
         optimizer_state=data.get("optimizer"),

@@ -101,3 +101,20 @@ def test_resolve_checkpoint_takes_a_run_dir_or_a_file(tmp_path):
     (tmp_path / "best.pt").unlink()
     with pytest.raises(InputError, match="no best.pt"):
         resolve_checkpoint(tmp_path)
+
+
+def test_a_version_1_checkpoint_with_its_duplicated_fields_still_loads(tmp_path, dis_config):
+    model = DeepVO(config=dis_config())
+    train_config = TrainConfig(camera=2, chunk_frames=6)
+    save_checkpoint(tmp_path / "new.pt", model=model, train_config=train_config, epoch=3)
+    data = torch.load(tmp_path / "new.pt", weights_only=True)
+    assert "camera" not in data and "state_reset_period" not in data  # each field is stored once
+    # Version 1 repeated the camera and the reset period beside the train config.
+    old = {**data, "format_version": 1, "camera": 2, "state_reset_period": 5}
+    torch.save(old, tmp_path / "old.pt")
+    loaded = load_checkpoint(tmp_path / "old.pt")
+    assert (loaded.epoch, loaded.camera, loaded.state_reset_period) == (3, 2, 5)
+    assert loaded.train_config == train_config
+    torch.save({**old, "camera": 1}, tmp_path / "inconsistent.pt")
+    with pytest.raises(ContractError, match="camera 1 disagrees"):
+        load_checkpoint(tmp_path / "inconsistent.pt")
