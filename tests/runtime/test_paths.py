@@ -1,23 +1,62 @@
-"""The default model folder: the checkout's models/default unless DEEPVO_MODEL says otherwise."""
+"""vo-run's model search order: --model, $DEEPVO_MODEL, the checkout's models/default, a shipped model."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import deepvo.runtime
-from deepvo.runtime.core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+import pytest
+
+from deepvo.runtime.core import paths
+from deepvo.runtime.core.contract import MANIFEST_FILE
+from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.paths import MODEL_ENV, find_model
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def test_default_is_models_default_in_the_checkout(monkeypatch):
+@pytest.fixture
+def models(tmp_path, monkeypatch) -> Path:
+    """An empty stand-in for the deepvo.models package folder, with no $DEEPVO_MODEL set."""
+    monkeypatch.setattr(paths, "models_dir", lambda: tmp_path / "models")
     monkeypatch.delenv(MODEL_ENV, raising=False)
-    assert checkout_model_dir() == Path(deepvo.runtime.__file__).resolve().parents[1] / "models" / "default"
-    assert default_model_dir() == REPO / "models" / "default"
+    (tmp_path / "models").mkdir()
+    return tmp_path / "models"
 
 
-def test_environment_variable_overrides(monkeypatch, tmp_path):
-    monkeypatch.setenv(MODEL_ENV, str(tmp_path / "m"))
-    assert default_model_dir() == tmp_path / "m"
+def shipped(models: Path, name: str) -> Path:
+    folder = models / "pretrained" / name
+    folder.mkdir(parents=True)
+    (folder / MANIFEST_FILE).write_text("{}")
+    return folder
+
+
+def test_each_step_of_the_search_order_wins_over_the_next(models, monkeypatch, tmp_path):
+    first = shipped(models, "b_model")
+    shipped(models, "c_model")
+    (models / "pretrained" / "a_no_manifest").mkdir()  # not a model folder: never chosen
+    assert find_model(None).path == first
+
+    (models / "default").mkdir()
+    assert find_model(None).path == models / "default"
+
+    (tmp_path / "env").mkdir()
+    monkeypatch.setenv(MODEL_ENV, str(tmp_path / "env"))
+    assert find_model(None).path == tmp_path / "env"
+
+    assert find_model(tmp_path / "given").path == tmp_path / "given"
+    assert [find_model(m).origin for m in (None, tmp_path / "given")] == [f"${MODEL_ENV}", "--model"]
+
+
+def test_an_empty_variable_is_unset_and_a_missing_folder_is_one_error(models, monkeypatch):
     monkeypatch.setenv(MODEL_ENV, "")
-    assert default_model_dir() == checkout_model_dir()
+    with pytest.raises(InputError, match="no --model given"):
+        find_model(None)
+    monkeypatch.setenv(MODEL_ENV, str(models / "nowhere"))
+    with pytest.raises(InputError, match="nowhere, which does not exist"):
+        find_model(None)
+
+
+def test_the_editable_install_finds_the_checkouts_models_folder():
+    # The package data is read in place from the checkout under `pip install -e .`.
+    assert paths.models_dir() == REPO / "models"
+    assert (paths.models_dir() / "presets" / "quickstart.json").is_file()
