@@ -5,19 +5,30 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.core.config import FlowConfig, ModelConfig, check_int, check_real
 from deepvo.runtime.core.errors import ContractError, InputError
 
-# The presets ship in the source tree beside the packages (models/presets/NAME.json).
-PRESETS_DIR = Path(__file__).resolve().parents[1] / "models" / "presets"
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
+
+# The presets are package data of deepvo.models (the models/ folder), so a wheel install has them too.
+PRESETS = resources.files("deepvo.models") / "presets"
 PRESET_SECTIONS = ("model", "train")
 
 # The seed's KITTI split.
 SEED_TRAIN_SEQS = ("00", "02", "08", "09")
 SEED_VAL_SEQS = ("03", "04", "06", "07", "10")
+
+# Bounds beyond which a setting is a typo rather than a choice.
+MAX_CHUNK_FRAMES = 10_000
+MAX_BATCH_SIZE = 65_536
+MAX_WORKERS = 256
+MAX_EPOCHS = 1_000_000
+MAX_SEED = 2**32 - 1  # the per-epoch seeds derived from it stay within torch's 64-bit range
 
 
 @dataclass(frozen=True)
@@ -54,26 +65,26 @@ class TrainConfig:
             raise InputError(
                 f"expected at least one train and one val sequence, got {self.train_seqs} and {self.val_seqs}"
             )
-        if self.chunk_frames < 2:
-            raise InputError(f"chunk frames must be >= 2 (one frame pair), got {self.chunk_frames}")
-        if not 0 <= self.overlap < self.chunk_frames:
-            raise InputError(f"overlap must be in [0, {self.chunk_frames - 1}], got {self.overlap}")
+        check_int("camera", self.camera, low=0, high=3)
+        check_int("chunk_frames", self.chunk_frames, low=2, high=MAX_CHUNK_FRAMES)
+        check_int("overlap", self.overlap, low=0, high=self.chunk_frames - 1)
         if self.stateful and self.overlap != 1:
             # Carried state needs each chunk to start on the previous chunk's last frame: no pair twice or skipped.
             raise InputError(f"stateful training needs overlap 1 (consecutive chunks), got {self.overlap}")
-        for name in ("batch_size", "max_epochs", "lr_patience", "early_stop_patience"):
-            if getattr(self, name) < 1:
-                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.workers < 0 or self.camera not in (0, 1, 2, 3):
-            raise InputError(f"expected workers >= 0 and camera 0-3, got {self.workers} and {self.camera}")
+        check_int("batch_size", self.batch_size, low=1, high=MAX_BATCH_SIZE)
+        check_int("workers", self.workers, low=0, high=MAX_WORKERS)
+        for name in ("max_epochs", "lr_patience", "early_stop_patience"):
+            check_int(name, getattr(self, name), low=1, high=MAX_EPOCHS)
         for name in ("limit_train_batches", "limit_val_batches"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise InputError(f"{name} must be >= 1 when given, got {value}")
-        if self.lr <= 0 or self.angle_weight < 0 or self.translation_weight < 0:
-            raise InputError(
-                f"expected lr > 0 and loss weights >= 0, got {self.lr}, {self.angle_weight}, {self.translation_weight}"
-            )
+            if getattr(self, name) is not None:
+                check_int(name, getattr(self, name), low=1)
+        check_int("seed", self.seed, low=0, high=MAX_SEED)
+        # No upper bound on the rate: too large a one shows as a non-finite loss, which stops the run.
+        check_real("lr", self.lr, low=0.0, low_open=True)
+        for name in ("angle_weight", "translation_weight"):
+            check_real(name, getattr(self, name), low=0.0)
+        if self.angle_weight == self.translation_weight == 0:
+            raise InputError("angle_weight and translation_weight are both 0: the loss would be 0")
 
     @property
     def state_reset_period(self) -> int:
@@ -96,23 +107,23 @@ class TrainConfig:
 
 
 def available_presets() -> list[str]:
-    return sorted(p.stem for p in PRESETS_DIR.glob("*.json"))
+    return sorted(p.name.removesuffix(".json") for p in PRESETS.iterdir() if p.name.endswith(".json"))
 
 
-def preset_path(name_or_path: str) -> Path:
-    """models/presets/NAME.json for a bare name, else the JSON file the argument names."""
+def preset_path(name_or_path: str) -> Path | Traversable:
+    """models/presets/NAME.json (package data) for a bare name, else the JSON file the argument names."""
     path = Path(name_or_path)
     if path.suffix == ".json" or len(path.parts) > 1:
         if not path.is_file():
             raise InputError(f"preset file {path} does not exist")
         return path
-    path = PRESETS_DIR / f"{name_or_path}.json"
-    if not path.is_file():
+    preset = PRESETS / f"{name_or_path}.json"
+    if not preset.is_file():
         raise InputError(
             f"unknown preset {name_or_path!r}; available: {', '.join(available_presets())} "
             "(or a path to a JSON file)"
         )
-    return path
+    return preset
 
 
 def load_preset(name_or_path: str) -> dict[str, dict[str, Any]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,46 @@ RAFT_MULTIPLE = 8
 RAFT_MIN_SIZE = 128
 # Below this, DIS's coarsest pyramid level is a handful of pixels and the flow is meaningless.
 MIN_SIZE = 32
+# Upper bounds that no real model comes near; past them a setting is a typo, not a choice.
+MAX_SIZE = 8192
+MAX_HIDDEN_SIZE = 65536
+MAX_LAYERS = 16
+MAX_FLOW_ITERS = 1000
+
+
+def check_int(name: str, value: Any, *, low: int, high: int | None = None) -> None:
+    """Refuse anything but an integer in [low, high] (bool is not an integer here)."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int)
+        or value < low
+        or (high is not None and value > high)
+    ):
+        span = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise InputError(f"{name} must be an integer {span}, got {value!r}")
+
+
+def check_real(
+    name: str,
+    value: Any,
+    *,
+    low: float,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> None:
+    """Refuse anything but a finite number in the interval (open at an end where asked)."""
+    number = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    if number:
+        number = (value > low if low_open else value >= low) and (
+            high is None or (value < high if high_open else value <= high)
+        )
+    if not number:
+        if high is None:
+            span = f"{'>' if low_open else '>='} {low:g}"
+        else:
+            span = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise InputError(f"{name} must be a finite number {span}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -40,8 +81,7 @@ class FlowConfig:
             raise InputError(
                 f"unknown DIS preset {self.dis_preset!r}; expected one of {', '.join(DIS_PRESETS)}"
             )
-        if self.iters < 1:
-            raise InputError(f"flow iterations must be >= 1, got {self.iters}")
+        check_int("flow iterations", self.iters, low=1, high=MAX_FLOW_ITERS)
 
     @property
     def is_raft(self) -> bool:
@@ -67,6 +107,11 @@ class ModelConfig:
     dropout: float = 0.5
 
     def __post_init__(self) -> None:
+        for name, value in (("width", self.width), ("height", self.height)):
+            check_int(name, value, low=1, high=MAX_SIZE)
+        check_int("hidden_size", self.hidden_size, low=1, high=MAX_HIDDEN_SIZE)
+        check_int("num_layers", self.num_layers, low=1, high=MAX_LAYERS)
+        check_real("dropout", self.dropout, low=0.0, high=1.0, high_open=True)
         if self.flow.is_raft:
             for name, value in (("width", self.width), ("height", self.height)):
                 if value % RAFT_MULTIPLE or value < RAFT_MIN_SIZE:
@@ -77,12 +122,6 @@ class ModelConfig:
         for name, value in (("width", self.width), ("height", self.height)):
             if value < MIN_SIZE:
                 raise InputError(f"{name} must be at least {MIN_SIZE} px for optical flow, got {value}")
-        if self.hidden_size < 1 or self.num_layers < 1:
-            raise InputError(
-                f"hidden_size and num_layers must be >= 1, got {self.hidden_size}, {self.num_layers}"
-            )
-        if not 0.0 <= self.dropout < 1.0:
-            raise InputError(f"dropout must be in [0, 1), got {self.dropout}")
 
     @property
     def feature_size(self) -> int:
