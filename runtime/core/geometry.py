@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import InputError
+
 EULER_ORDER = "YXZ"
 ANGLE_NAMES = ("yaw", "pitch", "roll")
 TRANSLATION_NAMES = ("tx", "ty", "tz")
@@ -56,6 +58,13 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
     """Project (..., 3, 3) matrices onto the nearest rotation (SVD), removing accumulated drift."""
+    R = np.asarray(R)
+    if not np.all(np.isfinite(R)):
+        # The SVD would fail with "did not converge", which says nothing about where the NaN came from.
+        raise InputError(
+            f"expected finite rotation matrices, got {int(np.size(R) - np.isfinite(R).sum())} non-finite "
+            f"entries in an array of shape {R.shape}"
+        )
     U, _, Vt = np.linalg.svd(R)
     det = np.linalg.det(U @ Vt)
     D = np.ones(R.shape[:-2] + (3,))

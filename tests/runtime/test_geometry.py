@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core import geometry as g
+from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.poses_io import read_kitti_poses
 
 
@@ -78,6 +79,18 @@ def test_orthonormalize_projects_to_nearest_rotation():
     fixed = g.orthonormalize(noisy)
     np.testing.assert_allclose(fixed.T @ fixed, np.eye(3), atol=1e-12)
     assert np.abs(fixed - R).max() < 1e-3
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_orthonormalize_refuses_non_finite_matrices_with_a_clear_error(bad):
+    stack = np.stack([np.eye(3)] * 4)
+    stack[2, 1, 0] = bad
+    with pytest.raises(InputError, match="1 non-finite entries .* shape \\(4, 3, 3\\)"):
+        g.orthonormalize(stack)
+    motions = np.zeros((5, 6))
+    motions[3, 0] = bad  # a diverged model's angle reaches the integrator as a clear error too
+    with pytest.raises(InputError, match="non-finite"):
+        g.relative_to_absolute(motions)
 
 
 def test_rotation_angle_exact_near_zero_and_pi():
