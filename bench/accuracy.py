@@ -39,7 +39,7 @@ from deepvo.runtime.evaluation.baselines import (
     mean_motion,
     zero_motion_trajectory,
 )
-from deepvo.runtime.evaluation.metrics import evaluate, relative_to_first
+from deepvo.runtime.evaluation.metrics import evaluate, format_metric, relative_to_first
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
@@ -132,10 +132,6 @@ def train_within_budget(
     }
 
 
-def _fmt(value: float | None, spec: str) -> str:
-    return "null" if value is None else format(value, spec)
-
-
 TABLE_COLUMNS = (
     ("t_rel % (none)", lambda m: m["align_none"]["t_rel_pct"], ".2f"),
     ("t_rel % (sim3)", lambda m: m["align_sim3"]["t_rel_pct"], ".2f"),
@@ -162,7 +158,7 @@ def markdown_table(name: str, info: dict[str, Any], rows: dict[str, dict[str, An
     ]
     where: dict[str, dict[str, list[str]]] = {}  # reason -> {"metrics": [...], "methods": [...]}
     for method, metrics in rows.items():
-        cells = [_fmt(get(metrics), spec) for _, get, spec in TABLE_COLUMNS]
+        cells = [format_metric(get(metrics), spec) for _, get, spec in TABLE_COLUMNS]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
         for align in ALIGNS:
             for key, reason in metrics[f"align_{align}"]["null_reasons"].items():

@@ -14,10 +14,12 @@ from ..core.errors import InputError
 from ..core.poses_io import read_kitti_poses, read_tum_trajectory
 from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from ..evaluation.metrics import (
+    ALIGNMENTS,
     EvaluationResult,
     aligned_positions,
     associate_timestamps,
     evaluate,
+    format_metric,
     format_table,
 )
 from ..evaluation.plots import require_matplotlib, save_evaluation_plot
@@ -31,11 +33,8 @@ class PoseFormat(str, Enum):
     tum = "tum"
 
 
-class Align(str, Enum):
-    none = "none"
-    scale = "scale"
-    se3 = "se3"
-    sim3 = "sim3"
+# The choices typer offers, made from the metrics' own list so the two cannot drift apart.
+Align = Enum("Align", {name: name for name in ALIGNMENTS}, type=str)
 
 
 COMMAND_HELP = (
@@ -78,17 +77,13 @@ def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> t
     return gt_poses[gt_idx], pred_poses[pred_idx]
 
 
-def _fmt(value: float | None, spec: str) -> str:
-    return "null" if value is None else format(value, spec)
-
-
 def baseline_table(rows: dict[str, EvaluationResult]) -> str:
     """One line per method: the headline metrics side by side."""
     lines = [f"{'method':<20} {'t_rel_%':>9} {'r_rel_deg/100m':>15} {'ATE_m':>9} {'RPE_m':>9} {'RPE_deg':>9}"]
     for name, r in rows.items():
         lines.append(
-            f"{name:<20} {_fmt(r.t_rel_pct, '9.2f'):>9} {_fmt(r.r_rel_deg_per_100m, '15.2f'):>15} "
-            f"{_fmt(r.ate_rmse_m, '9.3f'):>9} {_fmt(r.rpe_trans_m, '9.4f'):>9} {_fmt(r.rpe_rot_deg, '9.4f'):>9}"
+            f"{name:<20} {format_metric(r.t_rel_pct, '9.2f'):>9} {format_metric(r.r_rel_deg_per_100m, '15.2f'):>15} "
+            f"{format_metric(r.ate_rmse_m, '9.3f'):>9} {format_metric(r.rpe_trans_m, '9.4f'):>9} {format_metric(r.rpe_rot_deg, '9.4f'):>9}"
         )
     return "\n".join(lines)
 
@@ -106,7 +101,7 @@ def vo_eval(
             "tum: 't tx ty tz qx qy qz qw', associated by timestamp.",
         ),
     ] = PoseFormat.kitti,
-    align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align.none,
+    align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align("none"),
     t_tol: Annotated[
         float, typer.Option("--t-tol", help="TUM only: largest timestamp difference (s) to associate.")
     ] = 0.02,

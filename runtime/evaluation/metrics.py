@@ -347,25 +347,26 @@ def evaluate(
     )
 
 
-def _fmt(value: float | None, spec: str) -> str:
-    return "null" if value is None else format(value, spec)
+def format_metric(value: float | None, spec: str, *, null: str = "null") -> str:
+    """A metric as text with ``spec``; ``null`` for one that could not be computed (None)."""
+    return null if value is None else format(value, spec)
 
 
 def format_table(result: EvaluationResult) -> str:
     """A compact text table of ``result``, ending with the reason for each null metric."""
     lines = [
         f"frames {result.frames}, ground-truth path {result.gt_length_m:.1f} m, "
-        f"align {result.align}, scale {_fmt(result.scale, '.4f')}",
-        f"  t_rel  {_fmt(result.t_rel_pct, '9.3f')} %          over {result.segments} segments",
-        f"  r_rel  {_fmt(result.r_rel_deg_per_100m, '9.3f')} deg/100m",
-        f"  ATE    {_fmt(result.ate_rmse_m, '9.3f')} m (RMSE)",
-        f"  RPE    {_fmt(result.rpe_trans_m, '9.4f')} m/frame, {_fmt(result.rpe_rot_deg, '.4f')} deg/frame",
+        f"align {result.align}, scale {format_metric(result.scale, '.4f')}",
+        f"  t_rel  {format_metric(result.t_rel_pct, '9.3f')} %          over {result.segments} segments",
+        f"  r_rel  {format_metric(result.r_rel_deg_per_100m, '9.3f')} deg/100m",
+        f"  ATE    {format_metric(result.ate_rmse_m, '9.3f')} m (RMSE)",
+        f"  RPE    {format_metric(result.rpe_trans_m, '9.4f')} m/frame, {format_metric(result.rpe_rot_deg, '.4f')} deg/frame",
         "  length_m   t_rel_%   r_rel_deg/100m   segments",
     ]
     for entry in result.per_length:
         lines.append(
-            f"  {entry.length_m:8.0f}  {_fmt(entry.t_rel_pct, '8.3f'):>8}  "
-            f"{_fmt(entry.r_rel_deg_per_100m, '15.3f'):>15}   {entry.segments:8d}"
+            f"  {entry.length_m:8.0f}  {format_metric(entry.t_rel_pct, '8.3f'):>8}  "
+            f"{format_metric(entry.r_rel_deg_per_100m, '15.3f'):>15}   {entry.segments:8d}"
         )
     for key, reason in result.reasons.items():
         lines.append(f"null {key}: {reason}")

@@ -5,13 +5,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..core.config import DIS_PRESETS
 from ..core.errors import InputError
 
-_PRESETS = {
-    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
-}
+# The presets a model config may name (core.config.DIS_PRESETS) -> OpenCV's constants of the same name.
+_PRESETS = {name: getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{name.upper()}") for name in DIS_PRESETS}
 # ITU-R BT.601 luma, the weights OpenCV's own RGB->gray conversion uses.
 _LUMA_RGB = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
