@@ -16,7 +16,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +27,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.errors import DeepVOError, InputError
 from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.evaluation.metrics import evaluate, format_metric
 
 from .cache import FlowCache, atomic_write_bytes, quantize_flow
 from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint
@@ -40,6 +40,10 @@ from .predict import endpoint_drift_pct, predict_motions_from_flow
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
+
+
+class TrainingDiverged(DeepVOError):
+    """The loss became NaN or infinite: nothing more can be learned from this run's settings."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,9 @@ def run_epoch(
         with torch.set_grad_enabled(training), torch.autocast(device.type, enabled=use_amp):
             angles, translations, new_state = head(flow, state)  # (B, T, 3) each
             loss = motion_loss(angles.float(), translations.float(), targets, config)
+        if not torch.isfinite(loss):
+            # Before the step: the weights stay those of the last finite batch.
+            raise TrainingDiverged(f"non-finite loss ({loss.item()}) in {label}, batch {i + 1}/{n_batches}")
         if training:
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
@@ -219,6 +226,10 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(present)) if present and len(present) == len(values) else None
 
 
+def _fmt(value: float | None) -> str:
+    return format_metric(value, ".6g", null="")
+
+
 def write_metrics(path: Path, history: list[dict[str, float | int | str]]) -> None:
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(history[0]))
@@ -227,8 +238,261 @@ def write_metrics(path: Path, history: list[dict[str, float | int | str]]) -> No
     atomic_write_bytes(path, buffer.getvalue().encode())
 
 
-def _fmt(value: float | None) -> str:
-    return "" if value is None else f"{value:.6g}"
+@dataclass(frozen=True)
+class Processes:
+    """This process's place in the run: rank of world_size (0 of 1 without torchrun), device and AMP."""
+
+    ddp: bool
+    rank: int
+    world_size: int
+    device: torch.device
+    use_amp: bool
+
+    @property
+    def master(self) -> bool:
+        return self.rank == 0
+
+
+def start_processes(cfg: TrainConfig) -> Processes:
+    """torchrun sets RANK/WORLD_SIZE/LOCAL_RANK; alone, this is rank 0 of 1."""
+    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
+    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if ddp and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Processes(
+        ddp=ddp,
+        rank=int(os.environ.get("RANK", 0)),
+        world_size=int(os.environ.get("WORLD_SIZE", 1)),
+        device=device,
+        use_amp=cfg.amp and device.type == "cuda",
+    )
+
+
+def build_model(model_config: ModelConfig, cfg: TrainConfig, resume_from: Checkpoint | None) -> DeepVO:
+    """The resumed model, or a fresh one from the seed: the same on every rank ('none' RAFT weights are random)."""
+    if resume_from is None:
+        torch.manual_seed(cfg.seed)
+        return DeepVO(config=model_config)
+    if resume_from.model_config != model_config:
+        raise InputError(
+            f"--resume continues {resume_from.path} as saved; its model config "
+            f"{resume_from.model_config} differs from {model_config}"
+        )
+    return resume_from.model
+
+
+def fill_flow_cache(model: DeepVO, seqs: list[SequenceData], cfg: TrainConfig, procs: Processes) -> FlowCache:
+    """The front-end is frozen, so its output per pair is computed once for all epochs and runs."""
+    cache = FlowCache(root=cfg.cache_dir, config=model.config, flow_state=model.flow.state_dict())
+    progress = ProgressLine("flow cache", total=0, enabled=procs.master)
+
+    def on_block(done: int, total: int, computed: int) -> None:
+        progress.total = total
+        progress.update(done, pairs=computed)
+
+    written = cache.fill(
+        [seq.image_paths for seq in seqs],
+        flow=model.flow,
+        device=procs.device,
+        rank=procs.rank,
+        world_size=procs.world_size,
+        on_block=on_block,
+    )
+    progress.close()
+    written_t = torch.tensor([written], device=procs.device)
+    if dist.is_initialized():
+        dist.all_reduce(written_t)  # also the barrier: no rank trains before the cache is whole
+    if procs.master:
+        log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the others were cached")
+    return cache
+
+
+@dataclass(frozen=True)
+class Loaders:
+    train: DataLoader
+    val: DataLoader
+    train_sampler: DistributedSampler | StreamSampler
+
+
+def make_loaders(
+    train_seqs: list[SequenceData],
+    val_seqs: list[SequenceData],
+    *,
+    cfg: TrainConfig,
+    model_config: ModelConfig,
+    cache: FlowCache | None,
+    procs: Processes,
+) -> Loaders:
+    """Shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful."""
+    train_set, val_set = (
+        ChunkDataset(
+            sequences=seqs,
+            chunk_frames=cfg.chunk_frames,
+            overlap=cfg.overlap,
+            width=model_config.width,
+            height=model_config.height,
+            cache=cache,
+        )
+        for seqs in (train_seqs, val_seqs)
+    )
+    ranks = dict(num_replicas=procs.world_size, rank=procs.rank)
+    if cfg.stateful:
+        val_batch = max(1, min(cfg.batch_size, len(val_set) // procs.world_size))
+        train_sampler = StreamSampler(dataset=train_set, batch_size=cfg.batch_size, seed=cfg.seed, **ranks)
+        val_sampler = StreamSampler(dataset=val_set, batch_size=val_batch, shuffle=False, **ranks)
+    else:
+        val_batch = cfg.batch_size
+        train_sampler = DistributedSampler(train_set, shuffle=True, seed=cfg.seed, **ranks)
+        val_sampler = DistributedSampler(val_set, shuffle=False, **ranks)
+    loader_args = dict(num_workers=cfg.workers, pin_memory=procs.device.type == "cuda")
+    return Loaders(
+        train=DataLoader(train_set, batch_size=cfg.batch_size, sampler=train_sampler, **loader_args),
+        val=DataLoader(val_set, batch_size=val_batch, sampler=val_sampler, **loader_args),
+        train_sampler=train_sampler,
+    )
+
+
+@dataclass(frozen=True)
+class Optimisation:
+    """Only the head learns; under DDP ``head`` is its wrapper, which averages gradients across ranks."""
+
+    head: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.ReduceLROnPlateau
+    scaler: torch.amp.GradScaler
+
+    @property
+    def lr(self) -> float:
+        return self.optimizer.param_groups[0]["lr"]
+
+
+def make_optimisation(model: DeepVO, cfg: TrainConfig, procs: Processes) -> Optimisation:
+    head: torch.nn.Module = model.head
+    if procs.ddp:
+        device_ids = [procs.device.index] if procs.device.type == "cuda" else None
+        head = DistributedDataParallel(model.head, device_ids=device_ids)
+    optimizer = torch.optim.Adam(model.head.parameters(), lr=cfg.lr)
+    return Optimisation(
+        head=head,
+        optimizer=optimizer,
+        scheduler=torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, mode="min", patience=cfg.lr_patience),
+        scaler=torch.amp.GradScaler(procs.device.type, enabled=procs.use_amp),
+    )
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where the run stands after ``epoch`` whole epochs: what early stopping and resume need."""
+
+    epoch: int = 0
+    best_val: float = math.inf
+    bad_epochs: int = 0
+    history: tuple[dict[str, float | int | str], ...] = field(default_factory=tuple)
+
+    def after(self, val_loss: float, row: dict[str, float | int | str]) -> Progress:
+        improved = val_loss < self.best_val
+        return Progress(
+            epoch=self.epoch + 1,
+            best_val=val_loss if improved else self.best_val,
+            bad_epochs=0 if improved else self.bad_epochs + 1,
+            history=(*self.history, row),
+        )
+
+    def extra(self, opt: Optimisation, *, interrupted: bool) -> dict:
+        """The checkpoint's ``extra``: everything resume restores beyond the weights and optimiser."""
+        return {
+            "best_val_loss": self.best_val,
+            "bad_epochs": self.bad_epochs,
+            "history": list(self.history),
+            "scaler": opt.scaler.state_dict(),
+            "interrupted": interrupted,
+        }
+
+
+def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs: Processes) -> Progress:
+    """Optimiser, scheduler, scaler and progress as a checkpoint left them."""
+    opt.optimizer.load_state_dict(resume_from.optimizer_state)
+    opt.scheduler.load_state_dict(resume_from.scheduler_state)
+    # A resumed run may change settings such as the patience; those flags win over the saved ones.
+    opt.scheduler.patience = cfg.lr_patience
+    extra = resume_from.extra
+    if procs.use_amp and extra["scaler"]:  # a run begun on the CPU has no scale to restore
+        opt.scaler.load_state_dict(extra["scaler"])
+    if procs.master:
+        log(f"resuming {resume_from.path} after epoch {resume_from.epoch}")
+    return Progress(resume_from.epoch, extra["best_val_loss"], extra["bad_epochs"], tuple(extra["history"]))
+
+
+def one_epoch(
+    epoch: int, *, model: DeepVO, loaders: Loaders, opt: Optimisation, cfg: TrainConfig, procs: Processes
+) -> tuple[float, float]:
+    """Train on every training batch, then the validation loss; returns (train loss, val loss)."""
+    # Randomness (dropout) is a function of seed, epoch and rank: a resumed run draws what the
+    # uninterrupted one would have drawn.
+    torch.manual_seed(cfg.seed + 1_000_003 * (epoch + 1) + procs.rank)
+    loaders.train_sampler.set_epoch(epoch)
+    tag = f"epoch {epoch + 1}/{cfg.max_epochs}"
+    shared = dict(model=model, config=cfg, device=procs.device, use_amp=procs.use_amp, show=procs.master)
+    train_loss = run_epoch(
+        head=opt.head,
+        loader=loaders.train,
+        label=f"{tag} train",
+        limit=cfg.limit_train_batches,
+        optimizer=opt.optimizer,
+        scaler=opt.scaler,
+        **shared,
+    )
+    val_loss = run_epoch(
+        head=model.head, loader=loaders.val, label=f"{tag} val", limit=cfg.limit_val_batches, **shared
+    )
+    opt.scheduler.step(val_loss)
+    return train_loss, val_loss
+
+
+def epoch_record(
+    epoch: int, *, train_loss: float, val_loss: float, scores: dict, lr: float, seconds: float
+) -> dict[str, float | int | str]:
+    """One metrics.csv row: losses, mean and per-sequence validation drift, learning rate, time."""
+    row: dict[str, float | int | str] = {
+        "epoch": epoch + 1,
+        "train_loss": _fmt(train_loss),
+        "val_loss": _fmt(val_loss),
+        "val_drift_pct": _fmt(_mean([s["drift_pct"] for s in scores.values()])),
+        "val_t_rel_pct": _fmt(_mean([s["t_rel_pct"] for s in scores.values()])),
+        "lr": _fmt(lr),
+        "seconds": f"{seconds:.1f}",
+    }
+    row.update({f"drift_pct_{name}": _fmt(s["drift_pct"]) for name, s in scores.items()})
+    return row
+
+
+def save_last(
+    out_dir: Path,
+    model: DeepVO,
+    cfg: TrainConfig,
+    opt: Optimisation,
+    progress: Progress,
+    *,
+    interrupted: bool = False,
+) -> None:
+    extra = progress.extra(opt, interrupted=interrupted)
+    save_checkpoint(
+        out_dir / LAST_FILE,
+        model=model,
+        train_config=cfg,
+        epoch=progress.epoch,
+        optimizer=opt.optimizer,
+        scheduler=opt.scheduler,
+        extra=extra,
+    )
+
+
+def write_run_config(out_dir: Path, model_config: ModelConfig, cfg: TrainConfig) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config_json = json.dumps(run_config_dict(model_config, cfg), indent=2) + "\n"
+    atomic_write_bytes(out_dir / CONFIG_FILE, config_json.encode())
 
 
 def train(
@@ -239,236 +503,96 @@ def train(
     resume_from: Checkpoint | None = None,
 ) -> TrainResult:
     """Train a DeepVO head on KITTI-layout data; writes config.json, best.pt, last.pt and metrics.csv."""
-    cfg = train_config
-    out_dir = Path(out_dir)
-
-    # Processes: torchrun sets RANK/WORLD_SIZE/LOCAL_RANK; alone, this is rank 0 of 1.
-    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
-    rank = int(os.environ.get("RANK", 0))
-    world_size = int(os.environ.get("WORLD_SIZE", 1))
-    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    if ddp and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    master = rank == 0
-    use_amp = cfg.amp and device.type == "cuda"
+    cfg, out_dir = train_config, Path(out_dir)
+    procs = start_processes(cfg)
     try:
-        # Data: the ground truth in the training camera's frame, and the chunks of each split.
-        train_seqs = open_sequences(
-            cfg.data, cfg.train_seqs, camera=cfg.camera, chunk_frames=cfg.chunk_frames
+        # The ground truth in the training camera's frame, and the chunks of each split.
+        train_seqs, val_seqs = (
+            open_sequences(cfg.data, names, camera=cfg.camera, chunk_frames=cfg.chunk_frames)
+            for names in (cfg.train_seqs, cfg.val_seqs)
         )
-        val_seqs = open_sequences(cfg.data, cfg.val_seqs, camera=cfg.camera, chunk_frames=cfg.chunk_frames)
-
-        # Model: the same seed on every rank, since DDP wraps only the head and 'none' RAFT weights are random.
-        if resume_from is not None:
-            if resume_from.model_config != model_config:
-                raise InputError(
-                    f"--resume continues {resume_from.path} as saved; its model config "
-                    f"{resume_from.model_config} differs from {model_config}"
-                )
-            model = resume_from.model
-        else:
-            torch.manual_seed(cfg.seed)
-            model = DeepVO(config=model_config)
-        model.to(device)
-        if master:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            config_json = json.dumps(run_config_dict(model_config, cfg), indent=2) + "\n"
-            atomic_write_bytes(out_dir / CONFIG_FILE, config_json.encode())
-
-        # Flow cache: the front-end is frozen, so its output per pair is computed once for all epochs and runs.
-        cache = None
-        if cfg.cache_dir:
-            cache = FlowCache(root=cfg.cache_dir, config=model_config, flow_state=model.flow.state_dict())
-            fill_progress = ProgressLine("flow cache", total=0, enabled=master)
-
-            def on_block(done: int, total: int, computed: int) -> None:
-                fill_progress.total = total
-                fill_progress.update(done, pairs=computed)
-
-            written = cache.fill(
-                train_seqs + val_seqs,
-                flow=model.flow,
-                device=device,
-                rank=rank,
-                world_size=world_size,
-                on_block=on_block,
-            )
-            fill_progress.close()
-            written_t = torch.tensor([written], device=device)
-            if dist.is_initialized():
-                dist.all_reduce(written_t)  # also the barrier: no rank trains before the cache is whole
-            if master:
-                log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the others were cached")
-
-        # Loaders: shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful.
-        def dataset(seqs: list[SequenceData]) -> ChunkDataset:
-            return ChunkDataset(
-                sequences=seqs,
-                chunk_frames=cfg.chunk_frames,
-                overlap=cfg.overlap,
-                width=model_config.width,
-                height=model_config.height,
-                cache=cache,
-            )
-
-        train_set, val_set = dataset(train_seqs), dataset(val_seqs)
-        if cfg.stateful:
-            val_batch = max(1, min(cfg.batch_size, len(val_set) // world_size))
-            train_sampler = StreamSampler(
-                dataset=train_set,
-                batch_size=cfg.batch_size,
-                num_replicas=world_size,
-                rank=rank,
-                seed=cfg.seed,
-            )
-            val_sampler = StreamSampler(
-                dataset=val_set, batch_size=val_batch, num_replicas=world_size, rank=rank, shuffle=False
-            )
-        else:
-            val_batch = cfg.batch_size
-            train_sampler = DistributedSampler(
-                train_set, num_replicas=world_size, rank=rank, shuffle=True, seed=cfg.seed
-            )
-            val_sampler = DistributedSampler(val_set, num_replicas=world_size, rank=rank, shuffle=False)
-        loader_args = dict(num_workers=cfg.workers, pin_memory=device.type == "cuda")
-        train_loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=train_sampler, **loader_args)
-        val_loader = DataLoader(val_set, batch_size=val_batch, sampler=val_sampler, **loader_args)
-
-        # Optimisation: only the head learns; DDP averages its gradients across ranks.
-        head: torch.nn.Module = model.head
-        if ddp:
-            head = DistributedDataParallel(
-                model.head, device_ids=[device.index] if device.type == "cuda" else None
-            )
-        optimizer = torch.optim.Adam(model.head.parameters(), lr=cfg.lr)
-        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            optimizer, mode="min", patience=cfg.lr_patience
+        model = build_model(model_config, cfg, resume_from).to(procs.device)
+        if procs.master:
+            write_run_config(out_dir, model_config, cfg)
+        cache = fill_flow_cache(model, train_seqs + val_seqs, cfg, procs) if cfg.cache_dir else None
+        loaders = make_loaders(
+            train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
         )
-        scaler = torch.amp.GradScaler(device.type, enabled=use_amp)
-        start_epoch, best_val, bad_epochs, history = 0, math.inf, 0, []
-        if resume_from is not None:
-            optimizer.load_state_dict(resume_from.optimizer_state)
-            scheduler.load_state_dict(resume_from.scheduler_state)
-            # A resumed run may change settings such as the patience; those flags win over the saved ones.
-            scheduler.patience = cfg.lr_patience
-            extra = resume_from.extra
-            if use_amp and extra["scaler"]:  # a run begun on the CPU has no scale to restore
-                scaler.load_state_dict(extra["scaler"])
-            start_epoch, best_val, bad_epochs = resume_from.epoch, extra["best_val_loss"], extra["bad_epochs"]
-            history = list(extra["history"])
-            if master:
-                log(f"resuming {resume_from.path} after epoch {start_epoch}")
-
-        def checkpoint_extra(*, interrupted: bool) -> dict:
-            return {
-                "best_val_loss": best_val,
-                "bad_epochs": bad_epochs,
-                "history": history,
-                "scaler": scaler.state_dict(),
-                "interrupted": interrupted,
-            }
-
-        completed, stopped_early = start_epoch, False
+        opt = make_optimisation(model, cfg, procs)
+        progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
+        stopped_early = False
         try:
-            for epoch in range(start_epoch, cfg.max_epochs):
+            while progress.epoch < cfg.max_epochs and not stopped_early:
                 started = time.perf_counter()
-                # Randomness (dropout) is a function of seed, epoch and rank: a resumed run draws what the
-                # uninterrupted one would have drawn.
-                torch.manual_seed(cfg.seed + 1_000_003 * (epoch + 1) + rank)
-                train_sampler.set_epoch(epoch)
-                tag = f"epoch {epoch + 1}/{cfg.max_epochs}"
-                train_loss = run_epoch(
-                    model=model,
-                    head=head,
-                    loader=train_loader,
-                    config=cfg,
-                    device=device,
-                    label=f"{tag} train",
-                    limit=cfg.limit_train_batches,
-                    optimizer=optimizer,
-                    scaler=scaler,
-                    use_amp=use_amp,
-                    show=master,
+                losses = one_epoch(
+                    progress.epoch, model=model, loaders=loaders, opt=opt, cfg=cfg, procs=procs
                 )
-                val_loss = run_epoch(
-                    model=model,
-                    head=model.head,
-                    loader=val_loader,
-                    config=cfg,
-                    device=device,
-                    label=f"{tag} val",
-                    limit=cfg.limit_val_batches,
-                    use_amp=use_amp,
-                    show=master,
-                )
-                scheduler.step(val_loss)
-                if val_loss < best_val:
-                    best_val, bad_epochs = val_loss, 0
-                else:
-                    bad_epochs += 1
-                if master:
-                    scores = validate_trajectories(
-                        model, val_seqs, cache=cache, period=cfg.state_reset_period, device=device
-                    )
-                    row: dict[str, float | int | str] = {
-                        "epoch": epoch + 1,
-                        "train_loss": _fmt(train_loss),
-                        "val_loss": _fmt(val_loss),
-                        "val_drift_pct": _fmt(_mean([s["drift_pct"] for s in scores.values()])),
-                        "val_t_rel_pct": _fmt(_mean([s["t_rel_pct"] for s in scores.values()])),
-                        "lr": _fmt(optimizer.param_groups[0]["lr"]),
-                        "seconds": f"{time.perf_counter() - started:.1f}",
-                    }
-                    row.update({f"drift_pct_{name}": _fmt(s["drift_pct"]) for name, s in scores.items()})
-                    history.append(row)
-                    extra = checkpoint_extra(interrupted=False)
-                    save_checkpoint(
-                        out_dir / LAST_FILE,
-                        model=model,
-                        train_config=cfg,
-                        epoch=epoch + 1,
-                        optimizer=optimizer,
-                        scheduler=scheduler,
-                        extra=extra,
-                    )
-                    if bad_epochs == 0:
-                        save_checkpoint(
-                            out_dir / BEST_FILE, model=model, train_config=cfg, epoch=epoch + 1, extra=extra
-                        )
-                    write_metrics(out_dir / METRICS_FILE, history)
-                    per_seq = ", ".join(f"{name} {_fmt(s['drift_pct'])}%" for name, s in scores.items())
-                    log(
-                        f"{tag}: train {train_loss:.4f} val {val_loss:.4f} drift {per_seq} "
-                        f"lr {optimizer.param_groups[0]['lr']:.2g} ({row['seconds']} s)"
-                    )
-                completed = epoch + 1
-                if bad_epochs >= cfg.early_stop_patience:
-                    stopped_early = True
-                    if master:
-                        log(f"early stop: no val improvement in {bad_epochs} epochs")
-                    break
+                progress = record_epoch(
+                    out_dir, progress, losses=losses, started=started, model=model, val_seqs=val_seqs,
+                    cache=cache, cfg=cfg, opt=opt, procs=procs,
+                )  # fmt: skip
+                stopped_early = progress.bad_epochs >= cfg.early_stop_patience
+            if stopped_early and procs.master:
+                log(f"early stop: no val improvement in {progress.bad_epochs} epochs")
         except KeyboardInterrupt:
-            if master:
+            if procs.master:
                 # Weights mid-epoch, counted as the last whole epoch: --resume redoes the interrupted one.
-                save_checkpoint(
-                    out_dir / LAST_FILE,
-                    model=model,
-                    train_config=cfg,
-                    epoch=completed,
-                    optimizer=optimizer,
-                    scheduler=scheduler,
-                    extra=checkpoint_extra(interrupted=True),
-                )
+                save_last(out_dir, model, cfg, opt, progress, interrupted=True)
             raise
+        except TrainingDiverged as exc:
+            kept = (
+                f"{out_dir / LAST_FILE} holds epoch {progress.epoch}"
+                if progress.epoch
+                else "nothing was saved"
+            )
+            raise TrainingDiverged(f"{exc}; {kept}, the last finite one (try a lower --lr)") from None
         return TrainResult(
             out_dir=out_dir,
-            epochs=completed,
-            best_val_loss=best_val,
+            epochs=progress.epoch,
+            best_val_loss=progress.best_val,
             stopped_early=stopped_early,
-            history=history,
+            history=list(progress.history),
         )
     finally:
-        if ddp and dist.is_initialized():
+        if procs.ddp and dist.is_initialized():
             dist.destroy_process_group()
+
+
+def record_epoch(
+    out_dir: Path,
+    progress: Progress,
+    *,
+    losses: tuple[float, float],
+    started: float,
+    model: DeepVO,
+    val_seqs: list[SequenceData],
+    cache: FlowCache | None,
+    cfg: TrainConfig,
+    opt: Optimisation,
+    procs: Processes,
+) -> Progress:
+    """The progress after an epoch; rank 0 also scores the validation trajectories and writes last.pt,
+    best.pt (when the val loss improved), metrics.csv and a log line."""
+    train_loss, val_loss = losses
+    scores = {}
+    if procs.master:
+        period = cfg.state_reset_period
+        scores = validate_trajectories(model, val_seqs, cache=cache, period=period, device=procs.device)
+    row = epoch_record(
+        progress.epoch, train_loss=train_loss, val_loss=val_loss, scores=scores, lr=opt.lr,
+        seconds=time.perf_counter() - started,
+    )  # fmt: skip
+    progress = progress.after(val_loss, row)
+    if not procs.master:
+        return progress
+    save_last(out_dir, model, cfg, opt, progress)
+    if progress.bad_epochs == 0:
+        extra = progress.extra(opt, interrupted=False)
+        save_checkpoint(out_dir / BEST_FILE, model=model, train_config=cfg, epoch=progress.epoch, extra=extra)
+    write_metrics(out_dir / METRICS_FILE, list(progress.history))
+    per_seq = ", ".join(f"{name} {_fmt(s['drift_pct'])}%" for name, s in scores.items())
+    log(
+        f"epoch {progress.epoch}/{cfg.max_epochs}: train {train_loss:.4f} val {val_loss:.4f} drift {per_seq} "
+        f"lr {opt.lr:.2g} ({row['seconds']} s)"
+    )
+    return progress
