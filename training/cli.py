@@ -1,134 +1,122 @@
-"""``vo-train``: train DeepVO on KITTI-layout data (settings: defaults < --preset < flags)."""
+"""``vo-train``: train DeepVO on KITTI-layout data (settings: defaults < --preset < flags).
+
+Every setting flag is made from a field of TrainConfig, ModelConfig or FlowConfig: its type and its
+shown default come from the dataclass, so the command line cannot drift from the configs.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 import sys
+import typing
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.config import FlowConfig, ModelConfig
 from deepvo.runtime.core.errors import InputError
 
 from .checkpoint import LAST_FILE, load_checkpoint
-from .config import build_model_config, build_train_config, load_preset
+from .config import TrainConfig, build_model_config, build_train_config, load_preset
 from .train import train
 
-app = make_app(__doc__)
+app = make_app(__doc__.splitlines()[0])
+
+# Flag name -> (config class, field, help). Model flags go to ModelConfig, or to FlowConfig for its fields.
+MODEL_FLAGS: dict[str, tuple[type, str, str]] = {
+    "width": (ModelConfig, "width", "Model input width."),
+    "height": (ModelConfig, "height", "Model input height."),
+    "backend": (FlowConfig, "backend", "Flow front-end: raft_large, raft_small or dis."),
+    "raft_weights": (FlowConfig, "weights", "RAFT weights: default (pretrained), none (random) or PATH."),
+    "flow_iters": (FlowConfig, "iters", "RAFT flow refinement iterations."),
+    "dis_preset": (FlowConfig, "dis_preset", "DIS preset: ultrafast, fast or medium."),
+    "hidden_size": (ModelConfig, "hidden_size", "LSTM hidden size."),
+    "dropout": (ModelConfig, "dropout", "Dropout after the LSTM."),
+}
+TRAIN_HELP = {
+    "data": "KITTI odometry folder (sequences/XX, poses/XX.txt).",
+    "train_seqs": "Comma-separated training sequences.",
+    "val_seqs": "Comma-separated validation sequences.",
+    "camera": "KITTI camera whose images and poses to use.",
+    "chunk_frames": "Frames per training chunk.",
+    "overlap": "Frames shared by consecutive chunks.",
+    "stateful": "Carry LSTM state across chunks.",
+    "batch_size": "Chunks per batch (streams when stateful).",
+    "workers": "Data-loader worker processes.",
+    "lr": "Adam learning rate.",
+    "max_epochs": "Epoch cap.",
+    "lr_patience": "ReduceLROnPlateau patience in epochs.",
+    "early_stop_patience": "Epochs without val improvement before stopping.",
+    "angle_weight": "Loss weight of the angle MSE.",
+    "translation_weight": "Loss weight of the translation MSE.",
+    "seed": "Random seed.",
+    "device": "auto, cpu, cuda or cuda:N.",
+    "amp": "Mixed precision on CUDA.",
+    "limit_train_batches": "Train batches per epoch at most.",
+    "limit_val_batches": "Validation batches per epoch at most.",
+    "cache_dir": "Flow cache folder (float16 flow per frame pair).",
+}
+TRAIN_FLAGS = {name: (TrainConfig, name, text) for name, text in TRAIN_HELP.items()}
 
 
-def _seqs(value: str | None) -> tuple[str, ...] | None:
-    return None if value is None else tuple(s.strip() for s in value.split(",") if s.strip())
+def _shown(value: Any) -> str:
+    if isinstance(value, tuple):
+        return ",".join(value)
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return "" if value in (None, "") else str(value)
 
 
-def _given(**values) -> dict:
-    return {k: v for k, v in values.items() if v is not None}
+def _flag_parameter(name: str, config: type, field_name: str, text: str) -> inspect.Parameter:
+    """A keyword parameter typer turns into ``--name``: the field's type (sequences as one string), None if not given."""
+    field = next(f for f in dataclasses.fields(config) if f.name == field_name)
+    kind = typing.get_type_hints(config)[field_name]
+    kind = next((a for a in typing.get_args(kind) if a is not type(None)), kind)  # X | None -> X
+    if typing.get_origin(kind) is tuple:
+        kind = str  # "00,02"
+    default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+    declaration = f"--{name.replace('_', '-')}"
+    if kind is bool:
+        declaration += f"/--no-{name.replace('_', '-')}"
+    option = typer.Option(declaration, help=text, show_default=_shown(default) or False)
+    return inspect.Parameter(
+        name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[kind | None, option]
+    )
 
 
-@app.command()
-@reports_errors("vo-train")
-def command(
+def _seqs(value: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in value.split(",") if s.strip())
+
+
+def _settings(flags: dict[str, tuple[type, str, str]], given: dict[str, Any]) -> dict[str, Any]:
+    """Field name -> value of the flags given on the command line."""
+    out = {}
+    for name, (_, field_name, _) in flags.items():
+        value = given.get(name)
+        if value is not None:
+            out[field_name] = _seqs(value) if field_name in ("train_seqs", "val_seqs") else value
+    return out
+
+
+def vo_train(
     out: Annotated[
         Path, typer.Option("--out", help="Run folder: config.json, best.pt, last.pt, metrics.csv.")
     ],
-    data: Annotated[
-        str | None, typer.Option("--data", help="KITTI odometry folder (sequences/XX, poses/XX.txt).")
-    ] = None,
     preset: Annotated[
         str | None, typer.Option(help="models/presets/NAME.json, or a path to such a JSON file.")
-    ] = None,
-    train_seqs: Annotated[
-        str | None, typer.Option(help="Comma-separated training sequences [00,02,08,09].")
-    ] = None,
-    val_seqs: Annotated[
-        str | None, typer.Option(help="Comma-separated validation sequences [03,04,06,07,10].")
-    ] = None,
-    camera: Annotated[
-        int | None, typer.Option(help="KITTI camera whose images and poses to use [0].")
-    ] = None,
-    width: Annotated[int | None, typer.Option(help="Model input width [640].")] = None,
-    height: Annotated[int | None, typer.Option(help="Model input height [192].")] = None,
-    backend: Annotated[
-        str | None, typer.Option(help="Flow front-end: raft_large, raft_small or dis [raft_large].")
-    ] = None,
-    raft_weights: Annotated[
-        str | None, typer.Option(help="RAFT weights: default (pretrained), none (random) or PATH.")
-    ] = None,
-    flow_iters: Annotated[int | None, typer.Option(help="RAFT flow refinement iterations [12].")] = None,
-    dis_preset: Annotated[
-        str | None, typer.Option(help="DIS preset: ultrafast, fast or medium [medium].")
-    ] = None,
-    hidden_size: Annotated[int | None, typer.Option(help="LSTM hidden size [1000].")] = None,
-    dropout: Annotated[float | None, typer.Option(help="Dropout after the LSTM [0.5].")] = None,
-    chunk_frames: Annotated[int | None, typer.Option(help="Frames per training chunk [5].")] = None,
-    overlap: Annotated[int | None, typer.Option(help="Frames shared by consecutive chunks [1].")] = None,
-    stateful: Annotated[
-        bool | None, typer.Option("--stateful/--no-stateful", help="Carry LSTM state across chunks.")
-    ] = None,
-    batch_size: Annotated[
-        int | None, typer.Option(help="Chunks per batch (streams when stateful) [8].")
-    ] = None,
-    workers: Annotated[int | None, typer.Option(help="Data-loader worker processes [2].")] = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate [1e-4].")] = None,
-    max_epochs: Annotated[int | None, typer.Option(help="Epoch cap [100].")] = None,
-    lr_patience: Annotated[int | None, typer.Option(help="ReduceLROnPlateau patience in epochs [3].")] = None,
-    early_stop_patience: Annotated[
-        int | None, typer.Option(help="Epochs without val improvement before stopping [6].")
-    ] = None,
-    angle_weight: Annotated[float | None, typer.Option(help="Loss weight of the angle MSE [100].")] = None,
-    translation_weight: Annotated[
-        float | None, typer.Option(help="Loss weight of the translation MSE [1].")
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="Random seed [0].")] = None,
-    device: Annotated[str | None, typer.Option(help="auto, cpu, cuda or cuda:N [auto].")] = None,
-    amp: Annotated[bool | None, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA [on].")] = None,
-    limit_train_batches: Annotated[int | None, typer.Option(help="Train batches per epoch at most.")] = None,
-    limit_val_batches: Annotated[
-        int | None, typer.Option(help="Validation batches per epoch at most.")
-    ] = None,
-    cache_dir: Annotated[
-        str | None, typer.Option(help="Flow cache folder (float16 flow per frame pair).")
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue OUT/last.pt (flags override its settings).")
     ] = False,
+    **flags: Any,
 ) -> None:
     """Train a DeepVO model: frozen optical flow, conv + LSTM head, relative-motion targets."""
-    model_flags = _given(
-        width=width,
-        height=height,
-        backend=backend,
-        weights=raft_weights,
-        iters=flow_iters,
-        dis_preset=dis_preset,
-        hidden_size=hidden_size,
-        dropout=dropout,
-    )
-    train_flags = _given(
-        data=data,
-        train_seqs=_seqs(train_seqs),
-        val_seqs=_seqs(val_seqs),
-        camera=camera,
-        chunk_frames=chunk_frames,
-        overlap=overlap,
-        stateful=stateful,
-        batch_size=batch_size,
-        workers=workers,
-        lr=lr,
-        max_epochs=max_epochs,
-        lr_patience=lr_patience,
-        early_stop_patience=early_stop_patience,
-        angle_weight=angle_weight,
-        translation_weight=translation_weight,
-        seed=seed,
-        device=device,
-        amp=amp,
-        limit_train_batches=limit_train_batches,
-        limit_val_batches=limit_val_batches,
-        cache_dir=cache_dir,
-    )
+    model_flags = _settings(MODEL_FLAGS, flags)
+    train_flags = _settings(TRAIN_FLAGS, flags)
     checkpoint = None
     if resume:
         if preset is not None:
@@ -159,6 +147,22 @@ def command(
             f"best val loss {result.best_val_loss:.4f}; {out / 'best.pt'}",
             file=sys.stderr,
         )
+
+
+def _command_signature() -> inspect.Signature:
+    """vo_train's own options, then one per config field flag (train settings first, as --help lists them)."""
+    own = [p for p in inspect.signature(vo_train, eval_str=True).parameters.values() if p.name != "flags"]
+    made = [_flag_parameter(name, *spec) for name, spec in {**TRAIN_FLAGS, **MODEL_FLAGS}.items()]
+    return inspect.Signature(
+        [own[0].replace(kind=inspect.Parameter.KEYWORD_ONLY)]
+        + made
+        + [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own[1:]]
+    )
+
+
+vo_train.__signature__ = _command_signature()
+vo_train.__annotations__ = {p.name: p.annotation for p in vo_train.__signature__.parameters.values()}
+command = app.command()(reports_errors("vo-train")(vo_train))
 
 
 def main() -> None:

@@ -417,6 +417,9 @@ def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs:
     opt.scheduler.load_state_dict(resume_from.scheduler_state)
     # A resumed run may change settings such as the patience; those flags win over the saved ones.
     opt.scheduler.patience = cfg.lr_patience
+    if cfg.lr != resume_from.train_config.lr:  # a new --lr replaces the saved (perhaps reduced) rate
+        for group in opt.optimizer.param_groups:
+            group["lr"] = cfg.lr
     extra = resume_from.extra
     if procs.use_amp and extra["scaler"]:  # a run begun on the CPU has no scale to restore
         opt.scaler.load_state_dict(extra["scaler"])

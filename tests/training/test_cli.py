@@ -24,6 +24,24 @@ def run_cli(*args: str):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
+def test_every_config_field_is_a_flag_showing_the_dataclass_default():
+    import dataclasses
+
+    import typer.main
+
+    from deepvo.runtime.core.config import ModelConfig
+    from deepvo.training.config import TrainConfig
+
+    options = {p.name: p for p in typer.main.get_command(app).params}
+    assert {f.name for f in dataclasses.fields(TrainConfig)} <= set(options)
+    # The model flags: every ModelConfig field but the fixed 2-layer LSTM, and the front-end's settings.
+    model = {f.name for f in dataclasses.fields(ModelConfig)} - {"flow", "num_layers"}
+    assert model | {"backend", "raft_weights", "flow_iters", "dis_preset"} <= set(options)
+    defaults = TrainConfig()
+    assert options["lr"].show_default == str(defaults.lr)
+    assert options["train_seqs"].show_default == ",".join(defaults.train_seqs)
+
+
 def test_preset_with_flag_overrides_writes_the_run(tmp_path, synth_data):
     out = tmp_path / "run"
     result = run_cli(

@@ -48,6 +48,16 @@ def test_state_reset_period_is_one_chunk_or_never():
         {"lr": 0},
         {"camera": 4},
         {"val_seqs": ()},
+        {"lr": float("nan")},
+        {"lr": float("inf")},
+        {"angle_weight": -1.0},
+        {"translation_weight": float("nan")},
+        {"angle_weight": 0.0, "translation_weight": 0.0},
+        {"workers": 10**6},
+        {"batch_size": True},
+        {"max_epochs": 1.5},
+        {"seed": -1},
+        {"lr": "0.001"},
     ],
 )
 def test_bad_settings_are_input_errors(settings):
