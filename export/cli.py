@@ -11,12 +11,10 @@ import typer
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.errors import InputError
 
+from .limits import DEFAULT_OPSET, MAX_OPSET, MIN_OPSET, MIN_STEPS, check_opset
+
 app = make_app("Export a DeepVO checkpoint to ONNX and check its parity with PyTorch.")
 
-# Kept in step with exporter.DEFAULT_OPSET and parity.MIN_STEPS (tests compare them): the option
-# defaults must be known before the heavy modules that define them are imported.
-DEFAULT_OPSET = 17
-MIN_STEPS = 20
 INSTALL_HINT = "pip install 'deepvo[export]'"
 
 COMMAND_HELP = (
@@ -67,7 +65,9 @@ def vo_export(
     steps: Annotated[int, typer.Option("--steps", help=f"Frame pairs to compare (at least {MIN_STEPS}).")] = (
         MIN_STEPS
     ),
-    opset: Annotated[int, typer.Option("--opset", help="ONNX opset, 17 to 20.")] = DEFAULT_OPSET,
+    opset: Annotated[
+        int, typer.Option("--opset", help=f"ONNX opset, {MIN_OPSET} to {MAX_OPSET}.")
+    ] = DEFAULT_OPSET,
 ) -> None:
     if (data is None) != (sequence is None):
         raise InputError("--data and --sequence go together: a KITTI folder and one of its sequences")
@@ -77,7 +77,7 @@ def vo_export(
     _require_export_stack()
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
-    from .exporter import check_opset, export_model, staged_folder, write_manifest
+    from .exporter import export_model, staged_folder, write_manifest
     from .parity import ParityError, check_parity, read_frames, reset_text, synthetic_frames
 
     check_opset(opset)

@@ -52,22 +52,13 @@ from deepvo.runtime.core.errors import ContractError, InputError
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
+from .limits import DEFAULT_OPSET, check_opset
 
-# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises,
-# 20 the newest the TorchScript exporter writes.
-DEFAULT_OPSET = 17
-MIN_OPSET, MAX_OPSET = 17, 20
 EXPORTER = "torch.onnx.export(dynamo=False)"
 GRAPH_FILES = {"flow": FLOW_GRAPH_FILE, "head": HEAD_GRAPH_FILE}
 # Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
 # the small shape constants stay inline where onnx tools can read them.
 EXTERNAL_DATA_THRESHOLD = 1024
-
-
-def check_opset(opset: int) -> int:
-    if not MIN_OPSET <= opset <= MAX_OPSET:
-        raise InputError(f"opset must be between {MIN_OPSET} and {MAX_OPSET}, got {opset}")
-    return opset
 
 
 def versions() -> dict[str, str]:

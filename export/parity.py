@@ -36,8 +36,6 @@ from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
 
-# Long enough for state errors to compound and, at the usual chunk sizes, to cross several resets.
-MIN_STEPS = 20
 # Head steps run past the first state reset, so the reset itself is compared, not only the roll.
 STEPS_AFTER_RESET = 5
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +17,7 @@ onnx = pytest.importorskip("onnx")
 from onnx import numpy_helper  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-from deepvo.export import cli, exporter, parity  # noqa: E402
+from deepvo.export import cli, parity  # noqa: E402
 from deepvo.runtime.core.contract import MANIFEST_FILE, load_manifest, sha256_file  # noqa: E402
 from deepvo.runtime.stream.session import VisualOdometer  # noqa: E402
 
@@ -56,11 +57,6 @@ def scale_largest_head_weight(model_dir: Path) -> None:
     entry = manifest["graphs"]["head"]
     entry["sha256"] = {name: sha256_file(model_dir / name) for name in entry["sha256"]}
     (model_dir / MANIFEST_FILE).write_text(json.dumps(manifest))
-
-
-def test_option_defaults_match_the_modules_that_define_them():
-    assert cli.DEFAULT_OPSET == exporter.DEFAULT_OPSET
-    assert cli.MIN_STEPS == parity.MIN_STEPS
 
 
 def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, kitti_clip, tmp_path):
@@ -186,3 +182,10 @@ def test_bad_options(dis_checkpoint, tmp_path, args, message):
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "onnx", *args)
     assert_one_line_error(code, output, message)
     assert not (tmp_path / "onnx").exists()
+
+
+def test_the_cli_and_its_defaults_load_without_torch():
+    # The option defaults live in export/limits.py, which the exporter uses too: --help needs no torch.
+    code = "import sys, deepvo.export.cli; assert 'torch' not in sys.modules, sorted(sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr

@@ -12,14 +12,9 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from deepvo.export.exporter import (  # noqa: E402
-    DEFAULT_OPSET,
-    EXPORTER,
-    check_opset,
-    export_model,
-    staged_folder,
-)
+from deepvo.export.exporter import EXPORTER, export_model, staged_folder  # noqa: E402
 from deepvo.export.graphs import graph_modules  # noqa: E402
+from deepvo.export.limits import DEFAULT_OPSET, check_opset  # noqa: E402
 from deepvo.runtime.core.config import ModelConfig  # noqa: E402
 from deepvo.runtime.core.contract import (  # noqa: E402
     HEAD_INPUTS,

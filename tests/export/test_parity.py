@@ -17,9 +17,9 @@ from onnx import numpy_helper  # noqa: E402
 
 from deepvo.export import parity as parity_module  # noqa: E402
 from deepvo.export.exporter import export_model  # noqa: E402
+from deepvo.export.limits import MIN_STEPS  # noqa: E402
 from deepvo.export.parity import (  # noqa: E402
     FLOAT32,
-    MIN_STEPS,
     STEPS_AFTER_RESET,
     Figure,
     check_parity,

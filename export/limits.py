@@ -1,0 +1,19 @@
+"""The export settings' defaults and bounds, torch-free so vo-export can show them before importing torch."""
+
+from __future__ import annotations
+
+from deepvo.runtime.core.errors import InputError
+
+# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises,
+# 20 the newest the TorchScript exporter writes.
+DEFAULT_OPSET = 17
+MIN_OPSET, MAX_OPSET = 17, 20
+# Parity frame pairs: long enough for state errors to compound and, at the usual chunk sizes, to
+# cross several state resets.
+MIN_STEPS = 20
+
+
+def check_opset(opset: int) -> int:
+    if not MIN_OPSET <= opset <= MAX_OPSET:
+        raise InputError(f"opset must be between {MIN_OPSET} and {MAX_OPSET}, got {opset}")
+    return opset
