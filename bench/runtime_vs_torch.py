@@ -39,6 +39,7 @@ import typer
 from common import command_line, describe, export_random_model, machine, machine_load, median, write_report
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.contract import state_reset_due
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
@@ -109,7 +110,7 @@ class TorchStepper:
         self.prev = curr
         self._sync()
         flow_done = time.perf_counter()
-        if self.reset_period and self.steps_since_reset >= self.reset_period:
+        if state_reset_due(steps_since_reset=self.steps_since_reset, period=self.reset_period):
             self.state, self.steps_since_reset = None, 0
         angles, translations, self.state = self.model.head(flow[:, None], self.state)  # (1, 1, 3) each
         motion = torch.cat([angles[0, 0], translations[0, 0]]).double().cpu().numpy()

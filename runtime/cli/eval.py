@@ -101,7 +101,7 @@ def vo_eval(
             "tum: 't tx ty tz qx qy qz qw', associated by timestamp.",
         ),
     ] = PoseFormat.kitti,
-    align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align("none"),
+    align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align["none"],
     t_tol: Annotated[
         float, typer.Option("--t-tol", help="TUM only: largest timestamp difference (s) to associate.")
     ] = 0.02,

@@ -37,6 +37,16 @@ META_ROLE = "deepvo_role"
 META_MODEL_CONFIG = "deepvo_model_config"
 META_STATE_RESET = "deepvo_state_reset_period"
 
+
+def state_reset_due(*, steps_since_reset: int, period: int) -> bool:
+    """The manifest's reset rule: zero the LSTM state before a step once ``period`` steps ran since the last reset.
+
+    ``period`` 0 means never (a stateful model). Every stepper (the runtime's session, the benches'
+    PyTorch side) asks this, so they cannot disagree on when a reset happens.
+    """
+    return period > 0 and steps_since_reset >= period
+
+
 PREPROCESSING = {
     "function": "deepvo.runtime.core.preprocess.preprocess_frame",
     "color": "RGB",

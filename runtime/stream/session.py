@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from ..core.contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest
+from ..core.contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest, state_reset_due
 from ..core.errors import ContractError, InputError
 from .flow_dis import DisFlow
 
@@ -149,7 +149,7 @@ class VisualOdometer:
 
     def head_step(self, flow: np.ndarray) -> np.ndarray:
         """One head step with the rolling state and the trained reset period -> (6,) motion."""
-        if self.reset_period and self.steps_since_reset >= self.reset_period:
+        if state_reset_due(steps_since_reset=self.steps_since_reset, period=self.reset_period):
             self.reset_state()
         angles, translations, h, c = self.head_session.run(dict(zip(HEAD_INPUTS, (flow, self.h, self.c))))
         motion = np.concatenate([angles[0], translations[0]]).astype(np.float64)
