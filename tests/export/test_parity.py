@@ -244,5 +244,10 @@ def test_read_frames_from_a_kitti_folder(kitti_clip, raft_frames, tiny_raft_conf
         read_frames(kitti_clip, "00", camera=0, count=40, config=tiny_raft_config)
 
 
-def test_cpu_is_always_a_parity_provider():
-    assert parity_providers()[0] == "cpu"
+@pytest.mark.parametrize(
+    ("available", "expected"),
+    [(["CPUExecutionProvider"], ["cpu"]), (["CUDAExecutionProvider", "CPUExecutionProvider"], ["cpu", "cuda"])],
+)
+def test_parity_runs_on_cpu_and_on_cuda_where_onnxruntime_has_it(available, expected, monkeypatch):
+    monkeypatch.setattr(parity_module.ort, "get_available_providers", lambda: available)
+    assert parity_providers() == expected

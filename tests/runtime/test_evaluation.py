@@ -305,10 +305,29 @@ def test_rpe_agrees_with_evo():
         assert ours == pytest.approx(metric.get_statistic(evo_metrics.StatisticsType.mean), rel=1e-6)
 
 
+def devkit_segment_counts(poses: np.ndarray) -> dict[float, int]:
+    """Segments per length as evaluate_odometry.cpp finds them, transcribed loop for loop.
+
+    trajectoryDistances: dist[i] = dist[i-1] + |t_i - t_(i-1)|; lastFrameFromSegmentLength: the first
+    i >= first with dist[i] > dist[first] + len; first frames every step_size = 10; lengths 100..800.
+    """
+    dist = [0.0]
+    for i in range(1, len(poses)):
+        dist.append(dist[-1] + float(np.sqrt(((poses[i, :3, 3] - poses[i - 1, :3, 3]) ** 2).sum())))
+    counts = {}
+    for length in (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0):
+        counts[length] = 0
+        for first in range(0, len(poses), 10):
+            if any(dist[i] > dist[first] + length for i in range(first, len(poses))):
+                counts[length] += 1
+    return counts
+
+
 def test_real_kitti_ground_truth_against_a_perturbed_copy(shared_data):
     gt = read_kitti_poses(shared_data / "kitti_gt_poses" / "04.txt")
     exact = evaluate(gt, gt)
-    assert exact.frames == 271 and exact.segments == 43
+    devkit = devkit_segment_counts(gt)
+    assert exact.frames == 271 and exact.segments == sum(devkit.values())
     assert 380.0 < exact.gt_length_m < 400.0  # sequence 04 is a ~394 m straight road
     assert exact.t_rel_pct == pytest.approx(0.0, abs=1e-9)
     pred = perturbed(gt, seed=12, rot_sigma=5e-4, trans_sigma=0.02)
@@ -317,7 +336,7 @@ def test_real_kitti_ground_truth_against_a_perturbed_copy(shared_data):
     # A 5% scale error plus noise: t_rel near 5% (the devkit's overshoot adds ~1%), sane rotation drift.
     assert 4.5 < result.t_rel_pct < 8.0
     assert 0.0 < result.r_rel_deg_per_100m < 10.0
-    assert [entry.segments for entry in result.per_length][:3] == [21, 15, 7]
+    assert {entry.length_m: entry.segments for entry in result.per_length} == devkit
     assert "400" in result.reasons["per_length"]
     sim3 = evaluate(gt, pred, align="sim3")
     assert sim3.scale == pytest.approx(1 / 1.05, rel=0.02)

@@ -51,7 +51,10 @@ def test_constant_motion_composes_exactly(tmp_path, tiny_model, make_frames):
     assert stats.distance_m == pytest.approx(7.0)
     stamps, _ = read_tum_trajectory(paths.tum)
     np.testing.assert_allclose(stamps, np.arange(8) / 10.0)
-    assert set(stats.stage_s) == set(STAGES) and all(t >= 0 for t in stats.stage_s.values())
+    # Every stage is timed, the model's stages took time, and the parts do not add up to more than the run.
+    assert set(stats.stage_s) == set(STAGES)
+    assert stats.stage_s["flow"] > 0 and stats.stage_s["head"] > 0
+    assert sum(stats.stage_s.values()) <= stats.elapsed_s
     assert warnings == []
 
 

@@ -8,11 +8,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+import numpy as np  # noqa: E402
+
+from deepvo.runtime.core.geometry import relative_to_absolute  # noqa: E402
 from deepvo.training import train as train_module  # noqa: E402
 from deepvo.training.cache import FlowCache  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
-from deepvo.training.data import open_sequences  # noqa: E402
+from deepvo.training.data import open_sequences, read_frame  # noqa: E402
 from deepvo.training.model import DeepVO, DeepVOHead  # noqa: E402
+from deepvo.training.predict import predict_motions  # noqa: E402
 from deepvo.training.train import carry_state, train  # noqa: E402
 
 
@@ -36,11 +40,21 @@ def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train
     assert [int(r["epoch"]) for r in rows] == list(range(1, 7))
     assert float(rows[-1]["train_loss"]) < 0.8 * float(rows[0]["train_loss"])
     assert {"val_loss", "val_drift_pct", "lr", "seconds", "drift_pct_01"} <= set(rows[0])
-    assert float(rows[-1]["val_drift_pct"]) >= 0
     assert result.epochs == 6 and not result.stopped_early
     for name in ("config.json", "best.pt", "last.pt"):
         assert (tmp_path / "run" / name).is_file()
-    assert load_checkpoint(tmp_path / "run" / "last.pt").epoch == 6
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert last.epoch == 6
+    # The recorded drift, recomputed from the saved model by the plain (unquantised, uncached) path.
+    seq = open_sequences(config.data, ["01"], camera=0, chunk_frames=5)[0]
+    frames = [read_frame(p, width=192, height=64) for p in seq.image_paths]
+    motions = predict_motions(last.model, frames, state_reset_period=last.state_reset_period)
+    end_gap_m = np.linalg.norm(
+        relative_to_absolute(motions)[-1, :3, 3] - relative_to_absolute(seq.motions_6)[-1, :3, 3]
+    )
+    gt_length_m = np.linalg.norm(np.diff(seq.poses_world_cam[:, :3, 3], axis=0), axis=1).sum()
+    assert float(rows[-1]["drift_pct_01"]) == pytest.approx(100 * end_gap_m / gt_length_m, rel=0.01)
+    assert rows[-1]["val_drift_pct"] == rows[-1]["drift_pct_01"]  # the mean over one sequence
 
 
 def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_config):
