@@ -246,7 +246,10 @@ def test_read_frames_from_a_kitti_folder(kitti_clip, raft_frames, tiny_raft_conf
 
 @pytest.mark.parametrize(
     ("available", "expected"),
-    [(["CPUExecutionProvider"], ["cpu"]), (["CUDAExecutionProvider", "CPUExecutionProvider"], ["cpu", "cuda"])],
+    [
+        (["CPUExecutionProvider"], ["cpu"]),
+        (["CUDAExecutionProvider", "CPUExecutionProvider"], ["cpu", "cuda"]),
+    ],
 )
 def test_parity_runs_on_cpu_and_on_cuda_where_onnxruntime_has_it(available, expected, monkeypatch):
     monkeypatch.setattr(parity_module.ort, "get_available_providers", lambda: available)

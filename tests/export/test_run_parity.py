@@ -8,8 +8,6 @@ along the whole path within the end-point bound that tolerance implies.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -27,27 +25,12 @@ from deepvo.runtime.core.kitti import list_images  # noqa: E402
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
 from deepvo.runtime.core.preprocess import preprocess_frame  # noqa: E402
 from deepvo.runtime.stream.sources import read_image  # noqa: E402
+from deepvo.runtime.synth import generate_dataset  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402
 
 DASH_FRAMES = 6
 ORIGIN = ("--origin", "49.049526,8.396598", "--heading", "350")
-# vo-run in a process where torch cannot be imported, as on a runtime-only install.
-TORCH_FREE_MAIN = """
-import sys
-
-
-class NoTorch:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "torchvision"):
-            raise ImportError(f"torch is not installed here ({name})")
-
-
-sys.meta_path.insert(0, NoTorch())
-from deepvo.runtime.cli.run import main
-
-main()
-"""
 
 
 def reference_motions(
@@ -101,11 +84,15 @@ def test_the_comparison_tells_a_missing_state_reset_apart(dis_checkpoint, dis_ex
     assert np.abs(absolute_to_relative(poses_run) - motions_no_reset).max() > step_limit
 
 
-def run_torch_free(*args) -> None:
-    result = subprocess.run(
-        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)], capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, result.stderr
+@pytest.fixture
+def run_torch_free(torch_free):
+    """vo-run with these arguments where torch cannot be imported; it must succeed."""
+
+    def run(*args) -> None:
+        result = torch_free.run(*args, timeout=300)
+        assert result.returncode == 0, result.stderr
+
+    return run
 
 
 def decode_video(path: Path, max_frames: int | None = None) -> list[np.ndarray]:
@@ -123,14 +110,13 @@ def assert_all_outputs(prefix: Path) -> None:
         assert Path(f"{prefix}{suffix}").stat().st_size > 0
 
 
-def test_torch_free_vo_run_on_an_mp4_matches_pytorch(dis_checkpoint, dis_export, kitti_clip, tmp_path):
+def test_torch_free_vo_run_on_an_mp4_matches_pytorch(
+    video_writer, run_torch_free, dis_checkpoint, dis_export, kitti_clip, tmp_path
+):
     images = [read_image(p) for p in list_images(kitti_clip / "sequences" / "00" / "image_0")]
     video = tmp_path / "drive.mp4"
     h, w = images[0].shape[:2]
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
-    for image in images:
-        writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
-    writer.release()
+    video_writer(video, [cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) for image in images])
     run_torch_free(video, "--model", dis_export, *ORIGIN)
     assert_all_outputs(tmp_path / "drive")
     decoded = decode_video(video)
@@ -140,7 +126,9 @@ def test_torch_free_vo_run_on_an_mp4_matches_pytorch(dis_checkpoint, dis_export,
 
 
 @pytest.mark.parametrize("backend", ["dis", "raft"])
-def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(backend, request, shared_data, tmp_path):
+def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(
+    run_torch_free, backend, request, shared_data, tmp_path
+):
     video = shared_data / "video" / "solidWhiteRight.mp4"
     model_dir = request.getfixturevalue(f"{backend}_export")
     run_torch_free(
@@ -153,14 +141,13 @@ def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(backend, request, s
     assert_same_trajectory(read_kitti_poses(tmp_path / "dash.kitti.txt"), motions_ref)
 
 
-def test_vo_run_on_the_synthetic_generator_matches_pytorch(dis_checkpoint, dis_export, tmp_path):
-    synth = pytest.importorskip(
-        "deepvo.runtime.synth", reason="the synthetic generator (vo-synth) is not built yet"
-    )
+def test_vo_run_on_the_synthetic_generator_matches_pytorch(
+    run_torch_free, dis_checkpoint, dis_export, tmp_path
+):
     checkpoint = load_checkpoint(dis_checkpoint)
     config = checkpoint.model_config
     root = tmp_path / "data"
-    synth.generate_dataset(
+    generate_dataset(
         root, sequences=["00"], frames=11, seed=3, width=config.width, height=config.height, video=True
     )
     # The KITTI folder, through the manifest's camera...

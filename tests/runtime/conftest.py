@@ -11,7 +11,6 @@ The head computes something known in closed form, so trajectories can be checked
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,14 +18,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.contract import (
-    HEAD_GRAPH_FILE,
-    MANIFEST_FILE,
-    GraphEntry,
-    Manifest,
-    head_io_shapes,
-    sha256_file,
-)
+from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, head_io_shapes
 
 CONSTANT_MOTION = (0.01, 0.0, 0.0, 0.0, 0.0, 1.0)  # yaw 0.01 rad and 1 m forward per frame
 TINY_CONFIG = ModelConfig(
@@ -81,45 +73,36 @@ def head_model(config: ModelConfig, *, motion, state_gain: float, nan_at: int | 
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
 
 
-def write_model(
-    folder: Path,
-    *,
-    config: ModelConfig = TINY_CONFIG,
-    motion=CONSTANT_MOTION,
-    state_reset_period: int = 0,
-    state_gain: float = 0.0,
-    nan_at: int | None = None,
-    flow_gain: float = 0.0,
-    camera: int = 0,
-) -> Path:
-    """Write a DIS-backed model folder (manifest + head.onnx) and return it."""
-    import onnx
-
-    folder.mkdir(parents=True, exist_ok=True)
-    model = head_model(config, motion=motion, state_gain=state_gain, nan_at=nan_at, flow_gain=flow_gain)
-    onnx.checker.check_model(model)
-    onnx.save_model(model, str(folder / HEAD_GRAPH_FILE))
-    inputs, outputs = head_io_shapes(config)
-    head = GraphEntry(
-        file=HEAD_GRAPH_FILE,
-        sha256={HEAD_GRAPH_FILE: sha256_file(folder / HEAD_GRAPH_FILE)},
-        inputs=inputs,
-        outputs=outputs,
-    )
-    manifest = Manifest(
-        model=config, camera=camera, state_reset_period=state_reset_period, graphs={"head": head}, opset=17
-    )
-    (folder / MANIFEST_FILE).write_text(json.dumps(manifest.to_dict(), indent=2))
-    return folder
-
-
 @pytest.fixture(scope="session")
-def make_model(tmp_path_factory) -> Callable[..., Path]:
-    """``make_model(**options)`` -> a fresh tiny model folder (see :func:`write_model` for options)."""
-    pytest.importorskip("onnx")
+def make_model(tmp_path_factory, model_folder_writer) -> Callable[..., Path]:
+    """``make_model(**options)`` -> a fresh DIS-backed model folder (manifest + head.onnx).
 
-    def make(**options) -> Path:
-        return write_model(tmp_path_factory.mktemp("model"), **options)
+    Options: ``config``, ``motion``, ``state_reset_period``, ``state_gain``, ``nan_at``, ``flow_gain``
+    and ``camera``, as described at the top of this file.
+    """
+    onnx = pytest.importorskip("onnx")
+
+    def make(
+        *,
+        config: ModelConfig = TINY_CONFIG,
+        motion=CONSTANT_MOTION,
+        state_reset_period: int = 0,
+        state_gain: float = 0.0,
+        nan_at: int | None = None,
+        flow_gain: float = 0.0,
+        camera: int = 0,
+    ) -> Path:
+        model = head_model(config, motion=motion, state_gain=state_gain, nan_at=nan_at, flow_gain=flow_gain)
+        onnx.checker.check_model(model)
+        folder = tmp_path_factory.mktemp("model")
+        model_folder_writer(
+            folder,
+            config=config,
+            files={"head": {HEAD_GRAPH_FILE: model.SerializeToString()}},
+            camera=camera,
+            state_reset_period=state_reset_period,
+        )
+        return folder
 
     return make
 

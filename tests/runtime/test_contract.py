@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -13,7 +12,6 @@ from deepvo.runtime.core.contract import (
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
-    GraphEntry,
     Manifest,
     flow_io_shapes,
     head_io_shapes,
@@ -26,29 +24,26 @@ RAFT = ModelConfig(width=384, height=128, flow=FlowConfig(backend="raft_small", 
 DIS = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16)
 
 
-def write_folder(folder: Path, config: ModelConfig) -> Manifest:
-    """A model folder whose graph files are stand-in bytes: load_manifest checks hashes, not graphs."""
-    folder.mkdir(parents=True, exist_ok=True)
-    roles = {"head": HEAD_GRAPH_FILE} | ({"flow": FLOW_GRAPH_FILE} if config.flow.is_raft else {})
-    graphs = {}
-    for role, file in roles.items():
-        files = {file: f"{role} graph".encode(), f"{file}.data": f"{role} weights".encode()}
-        for name, content in files.items():
-            (folder / name).write_bytes(content)
-        inputs, outputs = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
-        digests = {name: hashlib.sha256(content).hexdigest() for name, content in files.items()}
-        graphs[role] = GraphEntry(file=file, sha256=digests, inputs=inputs, outputs=outputs)
-    manifest = Manifest(
-        model=config,
-        camera=0,
-        state_reset_period=10,
-        graphs=graphs,
-        opset=17,
-        versions={"onnx": "1.16"},
-        export={"exporter": "test", "bytes": {HEAD_GRAPH_FILE: 10}},
-    )
-    (folder / MANIFEST_FILE).write_text(json.dumps(manifest.to_dict()))
-    return manifest
+@pytest.fixture
+def write_folder(model_folder_writer):
+    """``write_folder(folder, config) -> Manifest``: graph files of stand-in bytes (hashes are checked, not graphs)."""
+
+    def write(folder: Path, config: ModelConfig) -> Manifest:
+        roles = {"head": HEAD_GRAPH_FILE} | ({"flow": FLOW_GRAPH_FILE} if config.flow.is_raft else {})
+        files = {
+            role: {file: f"{role} graph".encode(), f"{file}.data": f"{role} weights".encode()}
+            for role, file in roles.items()
+        }
+        return model_folder_writer(
+            folder,
+            config=config,
+            files=files,
+            state_reset_period=10,
+            versions={"onnx": "1.16"},
+            export={"exporter": "test", "bytes": {HEAD_GRAPH_FILE: 10}},
+        )
+
+    return write
 
 
 def edit_manifest(folder: Path, edit) -> None:
@@ -74,7 +69,7 @@ def test_sha256_file_matches_the_standard_test_vector(tmp_path):
 
 
 @pytest.mark.parametrize("config", [RAFT, DIS], ids=["raft", "dis"])
-def test_written_folder_loads_back_equal(tmp_path, config):
+def test_written_folder_loads_back_equal(write_folder, tmp_path, config):
     written = write_folder(tmp_path / "model", config)
     loaded = load_manifest(tmp_path / "model")
     assert loaded == written
@@ -111,21 +106,21 @@ def test_unreadable_manifest(tmp_path, text):
     ],
     ids=["format", "version", "missing-field", "malformed-entry", "no-head", "foreign-model-key"],
 )
-def test_malformed_manifests(tmp_path, edit, message):
+def test_malformed_manifests(write_folder, tmp_path, edit, message):
     write_folder(tmp_path, RAFT)
     edit_manifest(tmp_path, edit)
     with pytest.raises(ContractError, match=message):
         load_manifest(tmp_path)
 
 
-def test_raft_model_without_its_flow_graph(tmp_path):
+def test_raft_model_without_its_flow_graph(write_folder, tmp_path):
     write_folder(tmp_path, RAFT)
     edit_manifest(tmp_path, lambda d: d["graphs"].pop("flow"))
     with pytest.raises(ContractError, match="raft_small expects a flow graph, got graphs \\['head'\\]"):
         load_manifest(tmp_path)
 
 
-def test_dis_model_with_a_flow_graph(tmp_path):
+def test_dis_model_with_a_flow_graph(write_folder, tmp_path):
     write_folder(tmp_path / "raft", RAFT)
     write_folder(tmp_path / "dis", DIS)
 
@@ -137,28 +132,28 @@ def test_dis_model_with_a_flow_graph(tmp_path):
         load_manifest(tmp_path / "dis")
 
 
-def test_io_shapes_that_do_not_match_the_config(tmp_path):
+def test_io_shapes_that_do_not_match_the_config(write_folder, tmp_path):
     write_folder(tmp_path, RAFT)
     edit_manifest(tmp_path, lambda d: d["graphs"]["head"]["inputs"]["h"].__setitem__(2, 1000))
     with pytest.raises(ContractError, match="head graph I/O .* does not match the model config"):
         load_manifest(tmp_path)
 
 
-def test_missing_graph_file(tmp_path):
+def test_missing_graph_file(write_folder, tmp_path):
     write_folder(tmp_path, RAFT)
     (tmp_path / f"{HEAD_GRAPH_FILE}.data").unlink()
     with pytest.raises(ContractError, match="head graph file head.onnx.data is missing"):
         load_manifest(tmp_path)
 
 
-def test_graph_file_without_a_hash(tmp_path):
+def test_graph_file_without_a_hash(write_folder, tmp_path):
     write_folder(tmp_path, RAFT)
     edit_manifest(tmp_path, lambda d: d["graphs"]["flow"]["sha256"].pop(FLOW_GRAPH_FILE))
     with pytest.raises(ContractError, match="flow graph file flow.onnx has no sha256"):
         load_manifest(tmp_path)
 
 
-def test_modified_graph_file_fails_its_hash_unless_unchecked(tmp_path):
+def test_modified_graph_file_fails_its_hash_unless_unchecked(write_folder, tmp_path):
     written = write_folder(tmp_path, RAFT)
     (tmp_path / FLOW_GRAPH_FILE).write_bytes(b"flow graph, edited")
     with pytest.raises(ContractError, match="flow.onnx does not match its sha256"):

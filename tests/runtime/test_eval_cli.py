@@ -22,20 +22,6 @@ from deepvo.runtime.core.poses_io import (
 )
 from deepvo.runtime.evaluation.metrics import evaluate
 
-JSON_KEYS = {
-    "t_rel_pct",
-    "r_rel_deg_per_100m",
-    "segments",
-    "per_length",
-    "ate_rmse_m",
-    "rpe_trans_m",
-    "rpe_rot_deg",
-    "align",
-    "scale",
-    "frames",
-    "gt_length_m",
-}
-
 
 def drive(n_frames: int, *, yaw_rate: float, step_m: float) -> np.ndarray:
     motions = np.zeros((n_frames - 1, 6))
@@ -69,7 +55,7 @@ def assert_one_line_error(result, *fragments: str) -> None:
 
 
 @pytest.mark.parametrize("align", ["none", "sim3"])
-def test_kitti_files_give_table_json_and_plot(tmp_path, kitti_pair, align):
+def test_kitti_files_give_table_json_and_plot(eval_json_keys, tmp_path, kitti_pair, align):
     gt_path, pred_path, gt, pred = kitti_pair
     json_path, plot_path = tmp_path / "metrics.json", tmp_path / "eval.png"
     result = run(
@@ -77,7 +63,7 @@ def test_kitti_files_give_table_json_and_plot(tmp_path, kitti_pair, align):
     )
     assert result.exit_code == 0, result.output
     report = json.loads(json_path.read_text())
-    assert set(report) == JSON_KEYS
+    assert set(report) == eval_json_keys
     expected = evaluate(read_kitti_poses(gt_path), read_kitti_poses(pred_path), align=align)
     assert report["align"] == align and report["frames"] == 300 and report["segments"] == expected.segments
     for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_rmse_m", "rpe_trans_m", "rpe_rot_deg", "scale"):

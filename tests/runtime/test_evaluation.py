@@ -22,20 +22,6 @@ from deepvo.runtime.evaluation.metrics import (
     umeyama_alignment,
 )
 
-JSON_KEYS = {
-    "t_rel_pct",
-    "r_rel_deg_per_100m",
-    "segments",
-    "per_length",
-    "ate_rmse_m",
-    "rpe_trans_m",
-    "rpe_rot_deg",
-    "align",
-    "scale",
-    "frames",
-    "gt_length_m",
-}
-
 
 def straight_line(n_frames: int, *, step_m: float = 1.0) -> np.ndarray:
     """(N, 4, 4) poses driving forward along z, ``step_m`` per frame, without turning."""
@@ -151,7 +137,9 @@ def test_segment_ends_at_the_first_frame_beyond_the_length():
     assert segments.last_frame.tolist() == [101]
 
 
-def test_short_sequence_gives_null_with_a_reason():
+def test_short_sequence_gives_null_with_a_reason(
+    eval_json_keys,
+):
     gt = straight_line(60)
     result = evaluate(gt, straight_line(60, step_m=1.1))
     assert result.segments == 0
@@ -160,7 +148,7 @@ def test_short_sequence_gives_null_with_a_reason():
     assert all(entry.t_rel_pct is None and entry.segments == 0 for entry in result.per_length)
     assert result.ate_rmse_m > 0  # the other metrics still report
     report = result.to_json_dict()
-    assert set(report) == JSON_KEYS
+    assert set(report) == eval_json_keys
     assert report["t_rel_pct"] is None
     assert json.loads(json.dumps(report))["per_length"][0] == {
         "length_m": 100.0,

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -33,64 +32,9 @@ from deepvo.runtime.stream.writers import CSV_COLUMNS
 
 pytest.importorskip("onnx")
 
-TORCH_FREE_MAIN = """
-import atexit, os, sys
-
-attempts = []
-
-
-class NoTorch:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "torchvision"):
-            attempts.append(name)
-            raise ImportError(f"torch is not installed here ({name})")
-
-
-@atexit.register
-def report():
-    if attempts:
-        print("TORCH IMPORTED:", attempts, file=sys.stderr, flush=True)
-        os._exit(3)
-
-
-sys.meta_path.insert(0, NoTorch())
-from deepvo.runtime.cli.run import main
-
-main()
-"""
 DASH = Path("video") / "solidWhiteRight.mp4"
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 ORIGIN = ["--origin", "49.049526,8.396598", "--heading", "350"]
-
-
-def vo_run(*args, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    full_env = {k: v for k, v in os.environ.items() if k != "DEEPVO_MODEL"} | (env or {})
-    return subprocess.run(
-        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)],
-        capture_output=True,
-        text=True,
-        env=full_env,
-        timeout=timeout,
-    )
-
-
-def start_vo_run(*args) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-c", TORCH_FREE_MAIN, *map(str, args)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def write_video(path: Path, frames: list[np.ndarray], *, fourcc: str = "mp4v", fps: float = 10.0) -> Path:
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
-    assert writer.isOpened()
-    for frame in frames:
-        writer.write(frame)
-    writer.release()
-    return path
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -152,11 +96,12 @@ def test_every_runtime_module_imports_with_torch_blocked():
     assert result.returncode == 0, result.stderr
 
 
-def test_torch_import_attempts_are_caught(tmp_path):
-    # Guards the hook itself: a run that imports torch must fail.
-    code = TORCH_FREE_MAIN.replace("from deepvo.runtime.cli.run import main", "import torch.nn")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+def test_torch_import_attempts_are_caught(torch_free):
+    # Guards the hook itself: a run that imports torch must fail, and one that tries and recovers too.
+    result = torch_free.run(code="import torch.nn\n", timeout=60)
     assert result.returncode != 0 and "torch is not installed here" in result.stderr
+    recovered = torch_free.run(code="try:\n    import torch\nexcept ImportError:\n    pass\n", timeout=60)
+    assert recovered.returncode == 3 and "TORCH IMPORTED: ['torch']" in recovered.stderr
 
 
 def test_installed_console_script():
@@ -167,8 +112,8 @@ def test_installed_console_script():
     assert result.returncode == 0 and "SOURCE" in result.stdout
 
 
-def test_dash_video_torch_free_all_four_outputs(shared_data, tiny_model, tmp_path):
-    result = vo_run(
+def test_dash_video_torch_free_all_four_outputs(torch_free, shared_data, tiny_model, tmp_path):
+    result = torch_free.run(
         shared_data / DASH, "--model", tiny_model, "--out", tmp_path / "dash", "--max-frames", 15, *ORIGIN
     )
     assert result.returncode == 0, result.stderr
@@ -186,9 +131,11 @@ def test_dash_video_torch_free_all_four_outputs(shared_data, tiny_model, tmp_pat
     assert "15 frames" in result.stderr and "fps" in result.stderr
 
 
-def test_synthetic_mp4_default_prefix_and_model_from_env(tiny_model, tmp_path, make_frames):
-    video = write_video(tmp_path / "drive.mp4", make_frames(12, height=48, width=80))
-    result = vo_run(video, env={"DEEPVO_MODEL": str(tiny_model)})
+def test_synthetic_mp4_default_prefix_and_model_from_env(
+    video_writer, torch_free, tiny_model, tmp_path, make_frames
+):
+    video = video_writer(tmp_path / "drive.mp4", make_frames(12, height=48, width=80))
+    result = torch_free.run(video, env={"DEEPVO_MODEL": str(tiny_model)})
     assert result.returncode == 0, result.stderr
     check_outputs(tmp_path / "drive", 12, geo=False)
     assert "GeoJSON skipped" in result.stderr
@@ -260,9 +207,9 @@ def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: f
     pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
 
 
-def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
+def test_kill_9_leaves_every_file_parseable(torch_free, tiny_model, tmp_path, long_folder):
     prefix = tmp_path / "killed"
-    process = start_vo_run(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    process = torch_free.start(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 30, process)
     process.send_signal(signal.SIGKILL)
     process.communicate(timeout=30)
@@ -282,9 +229,9 @@ def test_kill_9_leaves_every_file_parseable(tiny_model, tmp_path, long_folder):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_interrupt_closes_everything_cleanly(tiny_model, tmp_path, long_folder, sig):
+def test_interrupt_closes_everything_cleanly(torch_free, tiny_model, tmp_path, long_folder, sig):
     prefix = tmp_path / "stopped"
-    process = start_vo_run(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    process = torch_free.start(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 20, process)
     process.send_signal(sig)
     _, stderr = process.communicate(timeout=60)
@@ -334,7 +281,7 @@ BAD_INPUTS = {
 
 
 @pytest.fixture(scope="module")
-def bad_input_targets(tmp_path_factory, tiny_model, make_frames) -> dict[str, Path]:
+def bad_input_targets(video_writer, tmp_path_factory, tiny_model, make_frames) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("bad")
     text = tmp / "notes.mp4"
     text.write_text("this is not a video")
@@ -343,7 +290,7 @@ def bad_input_targets(tmp_path_factory, tiny_model, make_frames) -> dict[str, Pa
     targets = {
         "text": text,
         "empty": empty,
-        "video": write_video(tmp / "ok.mp4", make_frames(3, height=24, width=40)),
+        "video": video_writer(tmp / "ok.mp4", make_frames(3, height=24, width=40)),
         "nomodel": tmp / "no_such_model",
     }
     for how in ("incomplete", "tampered", "version"):
@@ -352,9 +299,11 @@ def bad_input_targets(tmp_path_factory, tiny_model, make_frames) -> dict[str, Pa
 
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
-def test_bad_input_is_one_line_and_exit_1(case, bad_input_targets, tiny_model):
+def test_bad_input_is_one_line_and_exit_1(torch_free, case, bad_input_targets, tiny_model):
     build_args, message = BAD_INPUTS[case]
-    result = vo_run(*build_args(bad_input_targets, tiny_model), env={"DEEPVO_MODEL": "/no/such/model/folder"})
+    result = torch_free.run(
+        *build_args(bad_input_targets, tiny_model), env={"DEEPVO_MODEL": "/no/such/model/folder"}
+    )
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 1, result.stderr
     assert len(lines) == 1 and lines[0].startswith("vo-run: error: "), result.stderr

@@ -7,7 +7,6 @@ value is known in closed form.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +19,8 @@ from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.runtime.core.contract import (  # noqa: E402
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
-    MANIFEST_FILE,
-    GraphEntry,
-    Manifest,
     flow_io_shapes,
     head_io_shapes,
-    sha256_file,
 )
 from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
 from deepvo.runtime.stream import session as session_module  # noqa: E402
@@ -47,10 +42,11 @@ def value_info(name: str, shape: list[int]):
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
 
-def save(graph, path: Path) -> None:
+def checked(graph) -> bytes:
+    """A graph as a checked opset-17 model file's bytes."""
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     onnx.checker.check_model(model)
-    onnx.save_model(model, str(path))
+    return model.SerializeToString()
 
 
 def ints(name: str, values: list[int]):
@@ -104,23 +100,18 @@ def head_graph(config: ModelConfig):
     )
 
 
-def write_model(folder: Path, config: ModelConfig, *, state_reset_period: int = 0) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    graphs = {}
-    roles = [("head", HEAD_GRAPH_FILE, head_graph, head_io_shapes)]
-    if config.flow.is_raft:
-        roles.append(("flow", FLOW_GRAPH_FILE, flow_graph, flow_io_shapes))
-    for role, file, build, shapes in roles:
-        save(build(config), folder / file)
-        inputs, outputs = shapes(config)
-        graphs[role] = GraphEntry(
-            file=file, sha256={file: sha256_file(folder / file)}, inputs=inputs, outputs=outputs
-        )
-    manifest = Manifest(
-        model=config, camera=0, state_reset_period=state_reset_period, graphs=graphs, opset=17
-    )
-    (folder / MANIFEST_FILE).write_text(json.dumps(manifest.to_dict()))
-    return folder
+@pytest.fixture
+def write_model(model_folder_writer):
+    """``write_model(folder, config, *, state_reset_period=0)``: the closed-form head, and flow graph for RAFT."""
+
+    def write(folder: Path, config: ModelConfig, *, state_reset_period: int = 0) -> Path:
+        files = {"head": {HEAD_GRAPH_FILE: checked(head_graph(config))}}
+        if config.flow.is_raft:
+            files["flow"] = {FLOW_GRAPH_FILE: checked(flow_graph(config))}
+        model_folder_writer(folder, config=config, files=files, state_reset_period=state_reset_period)
+        return folder
+
+    return write
 
 
 def frames(config: ModelConfig, count: int, seed: int = 0) -> list[np.ndarray]:
@@ -156,7 +147,7 @@ def test_cuda_keeps_cpu_as_the_fallback(monkeypatch):
 
 
 def test_graph_session_checks_names_and_shapes(tmp_path):
-    save(head_graph(RAFT), tmp_path / "head.onnx")
+    (tmp_path / "head.onnx").write_bytes(checked(head_graph(RAFT)))
     inputs, outputs = head_io_shapes(RAFT)
     session = GraphSession(
         path=tmp_path / "head.onnx", expected_inputs=inputs, expected_outputs=outputs, provider="cpu"
@@ -184,12 +175,12 @@ def test_graph_session_rejects_an_unloadable_graph(tmp_path):
         GraphSession(path=tmp_path / "head.onnx", expected_inputs=inputs, expected_outputs=outputs)
 
 
-def test_odometer_with_an_unavailable_provider(tmp_path, cpu_only):
+def test_odometer_with_an_unavailable_provider(write_model, tmp_path, cpu_only):
     with pytest.raises(InputError, match="provider cuda is not available"):
         VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cuda")
 
 
-def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(tmp_path):
+def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
     assert odometer.flow_session is not None and odometer.dis is None
     sequence = frames(RAFT, 4)
@@ -206,13 +197,13 @@ def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(tmp_path):
     assert set(odometer.last_step_s) == {"flow", "head"} and all(v > 0 for v in odometer.last_step_s.values())
 
 
-def test_step_needs_a_primed_frame(tmp_path):
+def test_step_needs_a_primed_frame(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
     with pytest.raises(InputError, match="call prime\\(\\) with the first frame"):
         odometer.step(frames(RAFT, 1)[0])
 
 
-def test_dis_model_computes_flow_with_opencv(tmp_path):
+def test_dis_model_computes_flow_with_opencv(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS), provider="cpu")
     assert odometer.flow_session is None and odometer.dis.preset == "fast"
     first, second = frames(DIS, 2)
@@ -221,7 +212,7 @@ def test_dis_model_computes_flow_with_opencv(tmp_path):
     np.testing.assert_array_equal(flow[0], DisFlow(preset="fast")(first, second))
 
 
-def test_state_resets_every_period_steps(tmp_path):
+def test_state_resets_every_period_steps(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=3), provider="cpu")
     flow = np.ones((1, 2, DIS.height, DIS.width), np.float32)
     yaws = [odometer.head_step(flow)[0] for _ in range(8)]
@@ -229,13 +220,13 @@ def test_state_resets_every_period_steps(tmp_path):
     assert yaws == [1, 2, 3, 1, 2, 3, 1, 2]
 
 
-def test_no_reset_without_a_period(tmp_path):
+def test_no_reset_without_a_period(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=0), provider="cpu")
     flow = np.zeros((1, 2, DIS.height, DIS.width), np.float32)
     assert [odometer.head_step(flow)[0] for _ in range(5)] == [1, 2, 3, 4, 5]
 
 
-def test_reset_keeps_the_previous_frame_only_when_asked(tmp_path):
+def test_reset_keeps_the_previous_frame_only_when_asked(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT), provider="cpu")
     sequence = frames(RAFT, 3)
     odometer.prime(sequence[0])
@@ -248,7 +239,7 @@ def test_reset_keeps_the_previous_frame_only_when_asked(tmp_path):
         odometer.step(sequence[0])
 
 
-def test_non_finite_output_resets_the_state_and_is_reported(tmp_path):
+def test_non_finite_output_resets_the_state_and_is_reported(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS), provider="cpu")
     flow = np.ones((1, 2, DIS.height, DIS.width), np.float32)
     odometer.head_step(flow)

@@ -22,16 +22,6 @@ KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 DASH = Path("video") / "solidWhiteRight.mp4"
 
 
-def write_mjpg(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Path:
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
-    assert writer.isOpened()
-    for frame in frames:
-        writer.write(frame)
-    writer.release()
-    return path
-
-
 def corrupt_jpeg_frames(path: Path, indices: list[int]) -> None:
     """Zero the given MJPG frames' JPEG data (from their start marker to their end marker)."""
     data = bytearray(path.read_bytes())
@@ -42,12 +32,12 @@ def corrupt_jpeg_frames(path: Path, indices: list[int]) -> None:
     path.write_bytes(bytes(data))
 
 
-def test_parse_source_kinds(tmp_path, make_frames):
+def test_parse_source_kinds(video_writer, tmp_path, make_frames):
     (tmp_path / "seq" / "image_0").mkdir(parents=True)
     (tmp_path / "seq" / "times.txt").write_text("0.0\n")
     (tmp_path / "imgs").mkdir()
     cv2.imwrite(str(tmp_path / "imgs" / "a.png"), make_frames(1)[0])
-    video = write_mjpg(tmp_path / "v.avi", make_frames(3))
+    video = video_writer(tmp_path / "v.avi", make_frames(3), fourcc="MJPG")
     assert parse_source("0").kind == "camera" and parse_source("0").camera_index == 0
     assert parse_source(str(tmp_path / "seq")).kind == "kitti"
     assert parse_source(str(tmp_path / "imgs")).kind == "images"
@@ -69,8 +59,8 @@ def test_parse_source_rejects_missing_sources(text, message):
         parse_source(text)
 
 
-def test_default_prefix_sits_beside_the_source(tmp_path, make_frames):
-    video = write_mjpg(tmp_path / "clip.avi", make_frames(2))
+def test_default_prefix_sits_beside_the_source(video_writer, tmp_path, make_frames):
+    video = video_writer(tmp_path / "clip.avi", make_frames(2), fourcc="MJPG")
     (tmp_path / "frames").mkdir()
     cv2.imwrite(str(tmp_path / "frames" / "0.png"), make_frames(1)[0])
     assert parse_source(str(video)).default_prefix() == tmp_path / "clip"
@@ -152,8 +142,8 @@ def test_dash_video_all_frames_with_its_own_clock(shared_data):
     assert source.missing_at_end == 0
 
 
-def test_corrupt_video_frames_are_skipped_and_counted(tmp_path, make_frames):
-    video = write_mjpg(tmp_path / "bad.avi", make_frames(12))
+def test_corrupt_video_frames_are_skipped_and_counted(video_writer, tmp_path, make_frames):
+    video = video_writer(tmp_path / "bad.avi", make_frames(12), fourcc="MJPG")
     corrupt_jpeg_frames(video, [0, 4, 5, 11])
     source = open_source(parse_source(str(video)), fps=5.0)
     frames = list(source)
