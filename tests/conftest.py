@@ -189,3 +189,6 @@ def model_folder_writer() -> Callable:
 @pytest.fixture(scope="session")
 def eval_json_keys() -> frozenset[str]:
     return EVAL_JSON_KEYS
+
+
+pytest_plugins = ["pytester"]

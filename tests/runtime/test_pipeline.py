@@ -179,3 +179,62 @@ def test_memory_stays_flat_over_the_stream(tmp_path, tiny_model, make_frames):
     short, long = traced_growth(100), traced_growth(1100)
     # 1000 more frames: keeping each frame's pose alone would hold >= 200 kB; the noise is ~10 kB.
     assert long - short < 40_000
+
+
+RSS_SCRIPT = """
+import ctypes, os, sys
+from pathlib import Path
+
+from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
+from deepvo.runtime.stream.pipeline import run_stream
+from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.stream.sources import Frame
+from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
+import numpy as np
+
+model, out, leak_bytes = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+rng = np.random.default_rng(0)
+images = [rng.integers(0, 256, (96, 160, 3), dtype=np.uint8) for _ in range(4)]
+odometer = VisualOdometer(model_dir=model, provider="cpu")
+
+
+def rss_bytes() -> int:
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def leak(stats, frame) -> None:
+    # The positive control: native memory Python's allocator never sees (touched, so it is resident).
+    if leak_bytes:
+        ctypes.memset(libc.malloc(leak_bytes), 1, leak_bytes)
+
+
+def run(n: int, name: str) -> int:
+    frames = (Frame(k, 0.1 * k, images[k % 4]) for k in range(n))
+    with TrajectoryWriters(paths=OutputPaths.from_prefix(out / name), geo_properties={}, max_vertices=32) as w:
+        georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
+        run_stream(frames=frames, odometer=odometer, writers=w, georef=georef, on_frame=leak)
+    return rss_bytes()
+
+
+run(200, "warm")
+first = run(1000, "first")
+second = run(2000, "second")
+print(second - first)
+"""
+
+
+@pytest.mark.slow
+def test_resident_memory_stays_flat_over_the_stream(torch_free, tiny_model, tmp_path):
+    """RSS, not tracemalloc: onnxruntime's and OpenCV's own allocations count too."""
+
+    def growth(leak_bytes: int) -> int:
+        result = torch_free.run(tiny_model, tmp_path, leak_bytes, code=RSS_SCRIPT, timeout=300)
+        assert result.returncode == 0, result.stderr
+        return int(result.stdout.split()[-1])
+
+    # Twice the frames after the same warm-up: a per-frame leak of even 2 kB would add 2 MB.
+    assert growth(0) < 2_000_000
+    # The control proves the measure sees native memory: 20 kB of malloc per frame is >= 20 MB more.
+    assert growth(20_000) > 15_000_000

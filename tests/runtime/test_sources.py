@@ -176,3 +176,47 @@ def test_fps_must_be_positive(tmp_path, make_frames):
     cv2.imwrite(str(tmp_path / "a.png"), make_frames(1)[0])
     with pytest.raises(InputError, match="--fps"):
         open_source(parse_source(str(tmp_path)), fps=0.0)
+
+
+class FakeCapture:
+    """Stands in for cv2.VideoCapture of a camera: reads follow a script of frames (arrays) and failures (None)."""
+
+    def __init__(self, script: list) -> None:
+        self.script = list(script)
+        self.released = False
+
+    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self):
+        image = self.script.pop(0) if self.script else None
+        return image is not None, image
+
+    def release(self) -> None:
+        self.released = True
+
+
+@pytest.mark.parametrize("fps", [None, 5.0])
+def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkeypatch, make_frames):
+    from deepvo.runtime.stream import sources
+
+    images = make_frames(3)
+    # A frame, one failed read, two frames; then the camera goes quiet (every read fails).
+    capture = FakeCapture([images[0], None, images[1], images[2]])
+    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda device: capture)
+    source = open_source(parse_source("0"), fps=fps)
+    assert isinstance(source, CameraSource) and source.description == "camera 0"
+    with source:
+        frames = list(source)
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    assert [f.image is None for f in frames] == [False, True, False, False]
+    assert frames[1].problem == "camera frame 1 could not be read"
+    for got, image in zip([frames[0], frames[2], frames[3]], images):
+        np.testing.assert_array_equal(got.image, image)
+    times = [frames[0].time_s, frames[2].time_s, frames[3].time_s]
+    if fps is None:  # arrival times since the first frame
+        assert times[0] == 0.0 and times == sorted(times) and times[-1] < 5.0
+    else:
+        assert times == [0.0, 2 / fps, 3 / fps]
+    assert source.stopped and capture.released
+    assert not capture.script  # every scripted read was consumed before giving up

@@ -204,3 +204,65 @@ def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
         cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"), batch_pairs=5)
         == 0
     )
+
+
+def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatch, dis_config, train_config):
+    # The real loop trains; only the validation losses are scripted: best at epoch 2, then 2 worse ones.
+    val_losses = iter([3.0, 2.0, 2.5, 2.1, 9.0, 9.0])
+    real_run_epoch = train_module.run_epoch
+
+    def scripted_val(**kwargs):
+        loss = real_run_epoch(**kwargs)
+        return next(val_losses) if kwargs["label"].endswith("val") else loss
+
+    monkeypatch.setattr(train_module, "run_epoch", scripted_val)
+    config = train_config(max_epochs=6, early_stop_patience=2, lr_patience=10)
+    result = train(dis_config(), config, out_dir=tmp_path / "run")
+
+    assert result.stopped_early and result.epochs == 4 and result.best_val_loss == 2.0
+    assert [float(r["val_loss"]) for r in read_metrics(tmp_path / "run")] == [3.0, 2.0, 2.5, 2.1]
+    best, last = (load_checkpoint(tmp_path / "run" / name) for name in ("best.pt", "last.pt"))
+    assert (best.epoch, last.epoch) == (2, 4)
+    assert best.extra["best_val_loss"] == 2.0 and last.extra["bad_epochs"] == 2
+    changed = [
+        n for n, t in best.model.state_dict().items() if not torch.equal(t, last.model.state_dict()[n])
+    ]
+    assert changed  # best.pt holds epoch 2's weights, not the last ones
+
+
+def test_data_loader_workers_read_the_flow_cache_and_repair_it(tmp_path, dis_config, train_config):
+    cache_dir = tmp_path / "cache"
+    reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "inline")
+    entry = sorted(cache_dir.rglob("*.flow"))[3]
+    original = entry.read_bytes()
+    entry.write_bytes(original[:-2] + bytes(255 - b for b in original[-2:]))  # same size, bad checksum
+
+    # Two worker processes (the default setting) load the cached flow; one of them meets the bad entry.
+    workers = train(
+        dis_config(), train_config(cache_dir=str(cache_dir), workers=2), out_dir=tmp_path / "workers"
+    )
+
+    assert [r["train_loss"] for r in workers.history] == [r["train_loss"] for r in reference.history]
+    assert [r["val_loss"] for r in workers.history] == [r["val_loss"] for r in reference.history]
+    assert entry.read_bytes() == original  # recomputed and rewritten inside the worker
+    assert_same_weights(
+        load_checkpoint(tmp_path / "inline" / "last.pt").model,
+        load_checkpoint(tmp_path / "workers" / "last.pt").model,
+    )
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="AMP and GradScaler need a CUDA GPU")
+def test_amp_resume_restores_the_grad_scaler_and_continues_identically(tmp_path, dis_config, train_config):
+    cuda = dict(device="cuda", amp=True)
+    straight = train(dis_config(), train_config(max_epochs=3, **cuda), out_dir=tmp_path / "straight")
+    train(dis_config(), train_config(max_epochs=1, **cuda), out_dir=tmp_path / "split")
+    saved = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert saved.extra["scaler"]["scale"] > 0  # a CUDA AMP run saves its loss scale
+    resumed = train(
+        dis_config(), train_config(max_epochs=3, **cuda), out_dir=tmp_path / "split", resume_from=saved
+    )
+    assert [r["train_loss"] for r in resumed.history] == [r["train_loss"] for r in straight.history]
+    last_straight = load_checkpoint(tmp_path / "straight" / "last.pt")
+    last_split = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert last_split.extra["scaler"] == last_straight.extra["scaler"]
+    assert_same_weights(last_split.model, last_straight.model)
