@@ -20,6 +20,8 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
+# The wheel is built with this environment's setuptools (no build isolation, no download).
+pytest.importorskip("setuptools", minversion="77")
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCES = ("pyproject.toml", "README.md", "runtime", "training", "export", "models")
