@@ -14,6 +14,7 @@ pytest.importorskip("torch")
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
 def test_make_demo_runs_every_stage_and_reuses_them(tmp_path):
     venv = Path(sys.executable).parents[1]

@@ -59,6 +59,7 @@ def scale_largest_head_weight(model_dir: Path) -> None:
     (model_dir / MANIFEST_FILE).write_text(json.dumps(manifest))
 
 
+@pytest.mark.slow
 def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, kitti_clip, tmp_path):
     run = run_folder(raft_checkpoint, tmp_path)
     code, output = vo_export(
@@ -76,6 +77,7 @@ def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, k
     assert odometer.flow_session is not None
 
 
+@pytest.mark.slow
 def test_dis_checkpoint_exports_and_passes_parity_on_synthetic_frames(dis_checkpoint, tmp_path):
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "onnx", "--check-parity")
     assert code == 0, output
@@ -95,6 +97,7 @@ def test_export_without_parity_replaces_an_earlier_export(dis_checkpoint, dis_ex
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"]
 
 
+@pytest.mark.slow
 def test_perturbed_graph_fails_the_parity_check(dis_checkpoint, dis_export, tmp_path):
     out = tmp_path / "onnx"
     shutil.copytree(dis_export, out)
@@ -105,6 +108,7 @@ def test_perturbed_graph_fails_the_parity_check(dis_checkpoint, dis_export, tmp_
     assert "FAIL" in output and "parity: FAILED" in output
 
 
+@pytest.mark.slow
 def test_graph_from_another_checkpoint_fails_the_parity_check(
     dis_export, tmp_path, checkpoint_factory, tiny_dis_config
 ):
@@ -113,6 +117,7 @@ def test_graph_from_another_checkpoint_fails_the_parity_check(
     assert_one_line_error(code, output, f"does not match {other}")
 
 
+@pytest.mark.slow
 def test_a_failed_parity_check_writes_nothing(dis_checkpoint, dis_export, tmp_path, monkeypatch):
     out = tmp_path / "onnx"
     shutil.copytree(dis_export, out)

@@ -27,6 +27,7 @@ def test_raft_models_get_both_graphs_and_dis_models_only_the_head(tiny_raft_conf
     assert dis["head"][1:] == (HEAD_INPUTS, HEAD_OUTPUTS)
 
 
+@pytest.mark.slow
 def test_flow_graph_is_the_front_end(tiny_raft_config):
     deepvo = model(tiny_raft_config)
     image1, image2 = example_inputs("flow", tiny_raft_config)

@@ -88,6 +88,7 @@ def raft_report(raft_checkpoint, raft_export, raft_frames):
     return run(raft_checkpoint, raft_export, raft_frames)
 
 
+@pytest.mark.slow
 def test_honest_raft_export_passes(raft_report):
     assert raft_report.passed, raft_report.table()
     assert raft_report.steps == MIN_STEPS and raft_report.head_steps == MIN_STEPS
@@ -117,6 +118,7 @@ def test_report_table_and_dict(raft_report):
     assert all(f["value"] <= f["limit"] for f in data["figures"])
 
 
+@pytest.mark.slow
 def test_honest_dis_export_passes_with_identical_flow(dis_checkpoint, dis_export, dis_frames):
     report = run(dis_checkpoint, dis_export, dis_frames)
     assert report.passed, report.table()
@@ -125,6 +127,7 @@ def test_honest_dis_export_passes_with_identical_flow(dis_checkpoint, dis_export
     assert flow["flow max |diff|"] == 0.0 and flow["flow mean EPE"] == 0.0
 
 
+@pytest.mark.slow
 def test_head_weight_scaled_by_one_percent_fails(dis_checkpoint, dis_export, dis_frames, tmp_path):
     broken = edited_copy(dis_export, tmp_path / "onnx", "head", scaled)
     report = run(dis_checkpoint, broken, dis_frames)
@@ -133,12 +136,14 @@ def test_head_weight_scaled_by_one_percent_fails(dis_checkpoint, dis_export, dis
     assert "FAIL" in report.table() and report.table().endswith("parity: FAILED")
 
 
+@pytest.mark.slow
 def test_flow_weight_scaled_by_one_percent_fails(raft_checkpoint, raft_export, raft_frames, tmp_path):
     broken = edited_copy(raft_export, tmp_path / "onnx", "flow", scaled)
     report = run(raft_checkpoint, broken, raft_frames[:6])  # flow figures are per pair: a few pairs suffice
     assert {"flow max |diff|", "flow mean EPE"} <= failed_names(report)
 
 
+@pytest.mark.slow
 def test_graph_exported_from_another_checkpoint_fails(
     dis_export, dis_frames, tmp_path, checkpoint_factory, tiny_dis_config
 ):
@@ -163,6 +168,7 @@ def test_a_runtime_that_skipped_the_state_reset_would_fail(
     assert {"head h max |diff|", "head c max |diff|"} <= failed_names(report)
 
 
+@pytest.mark.slow
 def test_head_roll_runs_past_a_reset_longer_than_the_clip(
     dis_frames, tmp_path, tiny_dis_config, checkpoint_factory
 ):
@@ -174,6 +180,7 @@ def test_head_roll_runs_past_a_reset_longer_than_the_clip(
     assert (report.steps, report.head_steps) == (20, 30 + STEPS_AFTER_RESET)
 
 
+@pytest.mark.slow
 def test_non_finite_head_output_fails(dis_checkpoint, dis_export, dis_frames, tmp_path):
     # A NaN bias reaches the output (a NaN conv weight would not: Relu turns NaN into 0).
     nan = edited_copy(
@@ -213,6 +220,7 @@ def test_export_from_a_different_setup_is_a_contract_error(
         run(dis_checkpoint, folder, dis_frames)
 
 
+@pytest.mark.slow
 def test_raft_large_export_passes(kitti_clip, tmp_path, checkpoint_factory):
     config = ModelConfig(
         width=128, height=128, flow=FlowConfig(backend="raft_large", iters=1, weights="none"), hidden_size=16

@@ -60,6 +60,7 @@ def run_on_kitti_folder(sequence: Path, model_dir: Path, prefix: Path) -> np.nda
     return read_kitti_poses(Path(f"{prefix}.kitti.txt"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["dis", "raft"])
 def test_vo_run_on_a_kitti_folder_matches_pytorch(backend, request, kitti_clip, tmp_path):
     checkpoint_path = request.getfixturevalue(f"{backend}_checkpoint")
@@ -125,6 +126,7 @@ def test_torch_free_vo_run_on_an_mp4_matches_pytorch(
     assert_same_trajectory(read_kitti_poses(tmp_path / "drive.kitti.txt"), motions_ref)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["dis", "raft"])
 def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(
     run_torch_free, backend, request, shared_data, tmp_path
@@ -141,6 +143,7 @@ def test_torch_free_vo_run_on_the_dash_video_matches_pytorch(
     assert_same_trajectory(read_kitti_poses(tmp_path / "dash.kitti.txt"), motions_ref)
 
 
+@pytest.mark.slow
 def test_vo_run_on_the_synthetic_generator_matches_pytorch(
     run_torch_free, dis_checkpoint, dis_export, tmp_path
 ):

@@ -156,6 +156,7 @@ def test_positions_are_georeferenced(tmp_path, tiny_model, make_frames):
     assert float(rows[2]["lat"]) == pytest.approx(origin.lat_deg, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_memory_stays_flat_over_the_stream(tmp_path, tiny_model, make_frames):
     images = make_frames(4)
     odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")

@@ -75,6 +75,7 @@ def test_resume_flag_continues_the_saved_run(tmp_path, synth_data):
     assert changed.exit_code == 1 and "cannot change the model" in changed.stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_last_and_exits_130(tmp_path, synth_data, monkeypatch):
     from deepvo.training import train as train_module
 
@@ -150,6 +151,7 @@ def test_bad_input_is_one_line_and_exit_1(
     assert "Traceback" not in result.output
 
 
+@pytest.mark.slow
 def test_torchrun_ddp_on_cpu_with_two_processes(tmp_path, synth_data):
     out, cache = tmp_path / "run", tmp_path / "cache"
     command = [

@@ -32,6 +32,7 @@ def assert_same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
         assert torch.equal(sa[name], sb[name]), name
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train_config):
     config = train_config(lr=1e-3, max_epochs=6, batch_size=3, early_stop_patience=10)
     result = train(dis_config(dropout=0.0), config, out_dir=tmp_path / "run")
@@ -57,6 +58,7 @@ def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train
     assert rows[-1]["val_drift_pct"] == rows[-1]["drift_pct_01"]  # the mean over one sequence
 
 
+@pytest.mark.slow
 def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_config):
     torch.manual_seed(0)
     before = DeepVO(config=raft_config(), load_flow_weights=False).flow.state_dict()
@@ -75,6 +77,7 @@ def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_confi
     assert changed
 
 
+@pytest.mark.slow
 def test_cached_and_uncached_runs_train_the_same_model(tmp_path, dis_config, train_config):
     plain = train(dis_config(), train_config(), out_dir=tmp_path / "plain")
     cache_dir = tmp_path / "cache"
@@ -89,6 +92,7 @@ def test_cached_and_uncached_runs_train_the_same_model(tmp_path, dis_config, tra
     assert len(list(cache_dir.rglob("*.flow"))) == 2 * 12  # every pair of 00 and 01
 
 
+@pytest.mark.slow
 def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config, train_config, capsys):
     cache_dir = tmp_path / "cache"
     reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "first")
@@ -110,6 +114,7 @@ def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config
     assert [r["val_loss"] for r in again.history] == [r["val_loss"] for r in reference.history]
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_epoch(tmp_path, dis_config, train_config):
     straight = train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "straight")
     train(dis_config(), train_config(max_epochs=1), out_dir=tmp_path / "split")
@@ -206,6 +211,7 @@ def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
     )
 
 
+@pytest.mark.slow
 def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatch, dis_config, train_config):
     # The real loop trains; only the validation losses are scripted: best at epoch 2, then 2 worse ones.
     val_losses = iter([3.0, 2.0, 2.5, 2.1, 9.0, 9.0])
@@ -230,6 +236,7 @@ def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatc
     assert changed  # best.pt holds epoch 2's weights, not the last ones
 
 
+@pytest.mark.slow
 def test_data_loader_workers_read_the_flow_cache_and_repair_it(tmp_path, dis_config, train_config):
     cache_dir = tmp_path / "cache"
     reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "inline")
@@ -251,6 +258,7 @@ def test_data_loader_workers_read_the_flow_cache_and_repair_it(tmp_path, dis_con
     )
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="AMP and GradScaler need a CUDA GPU")
 def test_amp_resume_restores_the_grad_scaler_and_continues_identically(tmp_path, dis_config, train_config):
     cuda = dict(device="cuda", amp=True)
