@@ -85,6 +85,11 @@ class ProgressLine:
         if self.enabled and self.text:
             print(f"\r{self.text}\033[K" if self.tty else self.text, file=sys.stderr, flush=True)
 
+    def break_line(self) -> None:
+        """On a terminal, end the line being redrawn, so that an error message starts on its own line."""
+        if self.enabled and self.tty and self.text:
+            print(file=sys.stderr, flush=True)
+
 
 def resolve_device(name: str, local_rank: int) -> torch.device:
     """``auto`` is CUDA when present; under torchrun each process takes the GPU of its local rank."""
@@ -163,6 +168,7 @@ def run_epoch(
             loss = motion_loss(angles.float(), translations.float(), targets, config)
         if not torch.isfinite(loss):
             # Before the step: the weights stay those of the last finite batch.
+            progress.break_line()
             raise TrainingDiverged(f"non-finite loss ({loss.item()}) in {label}, batch {i + 1}/{n_batches}")
         if training:
             optimizer.zero_grad(set_to_none=True)
