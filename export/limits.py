@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+from deepvo.runtime.core.contract import MAX_OPSET, MIN_OPSET
 from deepvo.runtime.core.errors import InputError
 
-# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises,
-# 20 the newest the TorchScript exporter writes.
+# GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises
+# (contract.MIN_OPSET), 20 the newest the TorchScript exporter writes (MAX_OPSET).
 DEFAULT_OPSET = 17
-MIN_OPSET, MAX_OPSET = 17, 20
 # Parity frame pairs: long enough for state errors to compound and, at the usual chunk sizes, to
 # cross several state resets.
 MIN_STEPS = 20

@@ -57,6 +57,7 @@ if os.environ.get("DEEPVO_BLOCK_TORCH") == "1":
 # vo-eval's JSON report: the keys a consumer may rely on.
 EVAL_JSON_KEYS = frozenset(
     {
+        "reasons",
         "t_rel_pct",
         "r_rel_deg_per_100m",
         "segments",

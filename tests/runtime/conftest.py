@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, head_io_shapes
+from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, graph_metadata, head_io_shapes
 
 CONSTANT_MOTION = (0.01, 0.0, 0.0, 0.0, 0.0, 1.0)  # yaw 0.01 rad and 1 m forward per frame
 TINY_CONFIG = ModelConfig(
@@ -93,6 +93,7 @@ def make_model(tmp_path_factory, model_folder_writer) -> Callable[..., Path]:
         camera: int = 0,
     ) -> Path:
         model = head_model(config, motion=motion, state_gain=state_gain, nan_at=nan_at, flow_gain=flow_gain)
+        onnx.helper.set_model_props(model, graph_metadata("head", config, state_reset_period))
         onnx.checker.check_model(model)
         folder = tmp_path_factory.mktemp("model")
         model_folder_writer(

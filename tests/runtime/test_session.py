@@ -20,6 +20,7 @@ from deepvo.runtime.core.contract import (  # noqa: E402
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     flow_io_shapes,
+    graph_metadata,
     head_io_shapes,
 )
 from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
@@ -42,9 +43,10 @@ def value_info(name: str, shape: list[int]):
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
 
-def checked(graph) -> bytes:
-    """A graph as a checked opset-17 model file's bytes."""
+def checked(graph, metadata: dict[str, str] | None = None) -> bytes:
+    """A graph (with the given metadata_props) as a checked opset-17 model file's bytes."""
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    helper.set_model_props(model, metadata or {})
     onnx.checker.check_model(model)
     return model.SerializeToString()
 
@@ -105,9 +107,16 @@ def write_model(model_folder_writer):
     """``write_model(folder, config, *, state_reset_period=0)``: the closed-form head, and flow graph for RAFT."""
 
     def write(folder: Path, config: ModelConfig, *, state_reset_period: int = 0) -> Path:
-        files = {"head": {HEAD_GRAPH_FILE: checked(head_graph(config))}}
+        files = {
+            "head": {
+                HEAD_GRAPH_FILE: checked(
+                    head_graph(config), graph_metadata("head", config, state_reset_period)
+                )
+            }
+        }
         if config.flow.is_raft:
-            files["flow"] = {FLOW_GRAPH_FILE: checked(flow_graph(config))}
+            metadata = graph_metadata("flow", config, state_reset_period)
+            files["flow"] = {FLOW_GRAPH_FILE: checked(flow_graph(config), metadata)}
         model_folder_writer(folder, config=config, files=files, state_reset_period=state_reset_period)
         return folder
 
