@@ -110,16 +110,12 @@ def write_kitti_sequence(root: Path, frames: list[np.ndarray], *, times: str | N
 
 
 @pytest.fixture()
-def work(tmp_path, tiny_model, make_frames):
+def work(tmp_path, tiny_model, make_frames, video_writer):
     """A scratch folder holding a copy of the tiny model, a video and an image folder."""
     model = tmp_path / "model"
     shutil.copytree(tiny_model, model)
-    video = tmp_path / "in.avi"
     frames = make_frames(6)
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, frames[0].shape[1::-1])
-    for frame in frames:
-        writer.write(frame)
-    writer.release()
+    video_writer(tmp_path / "in.avi", frames, fourcc="MJPG")
     write_frames(tmp_path / "frames", frames)
     return tmp_path
 

@@ -203,7 +203,7 @@ def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkey
     images = make_frames(3)
     # A frame, one failed read, two frames; then the camera goes quiet (every read fails).
     capture = FakeCapture([images[0], None, images[1], images[2]])
-    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda device: capture)
+    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda device, *api: capture)
     source = open_source(parse_source("0"), fps=fps)
     assert isinstance(source, CameraSource) and source.description == "camera 0"
     with source:
