@@ -30,6 +30,8 @@ import onnxruntime
 import torch
 import torchvision
 
+from deepvo.runtime.core.camera import CameraIntrinsics, read_calibration
+from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import (
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
@@ -37,13 +39,14 @@ from deepvo.runtime.core.contract import (
     MANIFEST_FORMAT,
     GraphEntry,
     Manifest,
+    fallback_intrinsics,
     flow_io_shapes,
     graph_metadata,
     head_io_shapes,
     sha256_file,
 )
 from deepvo.runtime.core.errors import ContractError, InputError
-from deepvo.runtime.core.io import atomic_write_text, default_file_mode, umask
+from deepvo.runtime.core.io import atomic_write_text, default_file_mode, read_image, umask
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
@@ -116,7 +119,18 @@ def export_graph(
     finally:
         shutil.rmtree(raw_dir, ignore_errors=True)
     onnx.helper.set_model_props(graph, graph_metadata(role, model.config, state_reset_period))
+    return save_graph(graph, folder, role=role, config=model.config)
+
+
+def save_graph(
+    graph: onnx.ModelProto, folder: Path, *, role: str, config
+) -> tuple[GraphEntry, dict[str, int]]:
+    """Write ``graph`` as ``role``'s file and external data in ``folder``, checked; -> its entry and {file: bytes}."""
+    file = GRAPH_FILES[role]
     data_file = f"{file}.data"
+    for stale in (folder / file, folder / data_file):
+        # onnx appends external data to an existing file; a re-save (the int8 head) starts afresh.
+        stale.unlink(missing_ok=True)
     onnx.save_model(
         graph,
         str(folder / file),
@@ -128,7 +142,7 @@ def export_graph(
     # The path form: the checker then reads the external data and checks it too.
     onnx.checker.check_model(str(folder / file), full_check=True)
     inputs, outputs = graph_io(graph)
-    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(model.config)
+    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
     if (inputs, outputs) != expected:
         raise ContractError(f"exported {file} has I/O {inputs} -> {outputs}, the contract expects {expected}")
     files = [file] + ([data_file] if (folder / data_file).is_file() else [])
@@ -149,10 +163,12 @@ def export_model(
     state_reset_period: int,
     opset: int = DEFAULT_OPSET,
     source: dict[str, Any] | None = None,
+    intrinsics: CameraIntrinsics | None = None,
 ) -> Manifest:
     """Write the graphs and ``manifest.json`` of ``model`` into the existing folder ``folder``.
 
-    ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info.
+    ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info;
+    ``intrinsics`` is the training camera at the model's resolution (default: the contract's fallback).
     """
     folder = Path(folder)
     check_opset(opset)
@@ -176,9 +192,35 @@ def export_model(
         versions=versions(),
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         export={"exporter": EXPORTER, "seconds": seconds, "bytes": sizes, "source": source or {}},
+        intrinsics=intrinsics,
     )
     write_manifest(folder, manifest)
     return manifest
+
+
+def training_intrinsics(
+    *, data: str | Path, sequences: tuple[str, ...], camera: int, config: ModelConfig
+) -> CameraIntrinsics:
+    """The training camera at model resolution, from the first training sequence's ``calib.txt``.
+
+    Training resizes each frame whole to the model's size, so K scales per axis. Without the data
+    (moved, or a run trained elsewhere) the contract's fallback (KITTI's camera) is used.
+    """
+    for sequence in sequences[:1]:
+        seq_dir = Path(data) / "sequences" / sequence
+        images = sorted((seq_dir / f"image_{camera}").glob("*.png"))
+        if not ((seq_dir / "calib.txt").is_file() and images):
+            break
+        first = read_image(images[0])
+        if first is None:
+            break
+        try:
+            spec = read_calibration(seq_dir / "calib.txt", camera=camera)
+            source = spec.resolve(width=first.shape[1], height=first.shape[0])
+        except InputError:
+            break
+        return source.scaled(width=config.width, height=config.height)
+    return fallback_intrinsics(config)
 
 
 def write_manifest(folder: str | Path, manifest: Manifest) -> None:

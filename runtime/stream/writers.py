@@ -57,6 +57,9 @@ MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
 MOTIONS = {
     "start": "the first usable frame: the identity pose",
     "head": "the DeepVO head's motion composed onto the previous pose",
+    "essential": "rotation and direction from the essential matrix of the flow, with the metric scale "
+    "(--motion hybrid)",
+    "static": "a standstill (the flow is tiny everywhere): zero motion (--motion hybrid)",
     "held": "the head's output was not finite: the previous pose is held",
     "skipped": "the frame could not be decoded or used: the previous pose is held (identity before the start)",
 }

@@ -54,7 +54,18 @@ def assert_same_trajectory(poses_run: np.ndarray, motions_ref: np.ndarray) -> No
 
 
 def run_on_kitti_folder(sequence: Path, model_dir: Path, prefix: Path) -> np.ndarray:
-    args = [str(sequence), "--model", str(model_dir), "--out", str(prefix), "--provider", "cpu"]
+    # --motion deepvo: the head's motions composed as they come, the path parity is about.
+    args = [
+        str(sequence),
+        "--model",
+        str(model_dir),
+        "--out",
+        str(prefix),
+        "--provider",
+        "cpu",
+        "--motion",
+        "deepvo",
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     return read_kitti_poses(Path(f"{prefix}.kitti.txt"))
@@ -90,7 +101,7 @@ def run_torch_free(torch_free):
     """vo-run with these arguments where torch cannot be imported; it must succeed."""
 
     def run(*args) -> None:
-        result = torch_free.run(*args, timeout=300)
+        result = torch_free.run(*args, "--motion", "deepvo", timeout=300)
         assert result.returncode == 0, result.stderr
 
     return run

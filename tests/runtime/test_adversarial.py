@@ -103,7 +103,10 @@ def write_frames(folder: Path, frames: list[np.ndarray]) -> Path:
 def write_kitti_sequence(root: Path, frames: list[np.ndarray], *, times: str | None) -> Path:
     """A KITTI sequence folder: image_0/, calib.txt and, unless ``times`` is None, times.txt."""
     write_frames(root / "image_0", [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames])
-    (root / "calib.txt").write_text("".join(f"P{k}: 700 0 320 0 0 700 100 0 0 0 1 0\n" for k in range(4)))
+    # A K whose principal point lies in the frames (vo-run's hybrid motion checks it against them).
+    height, width = frames[0].shape[:2]
+    projection = f"200 0 {width / 2} 0 0 200 {height / 2} 0 0 0 1 0"
+    (root / "calib.txt").write_text("".join(f"P{k}: {projection}\n" for k in range(4)))
     if times is not None:
         (root / "times.txt").write_text(times)
     return root
@@ -262,7 +265,10 @@ def test_a_full_disk_is_one_line_with_every_file_cut_to_its_last_row(tmp_path, t
         pytest.skip("cannot mount a tmpfs here (needs root); the injected-error test covers the logic")
     try:
         prefix = disk / "run"
-        process = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+        # --motion deepvo: no intrinsics warning for the uncalibrated folder, and the disk fills fast.
+        process = vo_run_process(
+            long_folder, "--model", tiny_model, "--out", prefix, "--motion", "deepvo", *ORIGIN
+        )
         _, stderr = process.communicate(timeout=300)
         line = assert_one_line_error((process.returncode, stderr.split("\n", 1)[1]), "vo-run")
         assert "No space left on device" in line and "all complete" in line

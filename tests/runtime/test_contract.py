@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -191,3 +192,104 @@ def test_modified_graph_file_fails_its_hash_unless_unchecked(tmp_path):
     with pytest.raises(ContractError, match="flow.onnx.data does not match its sha256"):
         load_manifest(tmp_path)
     assert load_manifest(tmp_path, verify_hashes=False) == written
+
+
+INT8_HEAD = {
+    "head": {"method": "test", "calibration": {"source": "synthetic drive", "flow_fields": 24}, "gate": {}}
+}
+
+
+def test_older_manifests_without_precision_are_float32(tmp_path):
+    write_folder(tmp_path, RAFT)
+    edit_manifest(tmp_path, lambda d: [d.pop("precision"), d.pop("quantization")])
+    manifest = load_manifest(tmp_path)
+    assert manifest.precision_of("flow") == manifest.precision_of("head") == "fp32"
+    assert manifest.to_dict()["precision"] == {"flow": "fp32", "head": "fp32"}
+
+
+def int8_head_folder(folder: Path, *, graph_precision: str = "int8") -> None:
+    """A DIS folder whose manifest says int8 head, its head graph's metadata ``graph_precision``."""
+    write_folder(folder, DIS)
+    stand_in_graph(
+        folder / HEAD_GRAPH_FILE,
+        "head",
+        DIS,
+        metadata=graph_metadata("head", DIS, PERIOD, precision=graph_precision),
+    )
+
+    def edit(data):
+        data.update(precision={"head": "int8"}, quantization=INT8_HEAD)
+        entry = data["graphs"]["head"]
+        entry["sha256"] = {name: sha256_file(folder / name) for name in entry["sha256"]}
+
+    edit_manifest(folder, edit)
+
+
+def test_an_int8_head_with_its_calibration_loads(tmp_path):
+    int8_head_folder(tmp_path)
+    manifest = load_manifest(tmp_path)
+    assert manifest.precision_of("head") == "int8"
+    assert manifest.quantization["head"]["calibration"]["flow_fields"] == 24
+
+
+def test_graph_precision_must_match_the_manifest(tmp_path):
+    int8_head_folder(tmp_path, graph_precision="fp32")
+    with pytest.raises(
+        ContractError, match="graph metadata deepvo_precision is 'fp32', the manifest says 'int8'"
+    ):
+        load_manifest(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("precision", "quantization", "message"),
+    [
+        ({"head": "int4"}, None, "head graph precision must be one of fp32, int8, got 'int4'"),
+        ({"flow": "fp32"}, None, "expected precision {role: precision} for graphs \\['head'\\]"),
+        ({"head": "int8"}, None, "int8 head graph needs quantization.head.calibration"),
+        (
+            {"head": "int8"},
+            {"head": {"calibration": {"source": "x", "flow_fields": 0}}},
+            "positive flow_fields",
+        ),
+        ({"head": "int8"}, {"head": {"calibration": {"source": "", "flow_fields": 3}}}, "with a source"),
+        ({"head": "int8"}, [], "expected quantization to be an object or null, got list"),
+    ],
+    ids=["unknown-precision", "foreign-role", "no-calibration", "no-fields", "no-source", "not-an-object"],
+)
+def test_malformed_precision(tmp_path, precision, quantization, message):
+    write_folder(tmp_path, DIS)
+    edit_manifest(tmp_path, lambda d: d.update(precision=precision, quantization=quantization))
+    with pytest.raises(ContractError, match=message):
+        load_manifest(tmp_path)
+
+
+def test_training_camera_is_recorded_and_older_manifests_fall_back(tmp_path):
+    from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
+
+    written = write_folder(tmp_path, DIS)
+    camera = CameraIntrinsics(200.0, 210.0, 96.0, 32.0, DIS.width, DIS.height)
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps(replace(written, intrinsics=camera).to_dict()))
+    assert load_manifest(tmp_path).training_camera == camera
+    # A manifest from before the field: KITTI's camera 0 at the model's size.
+    edit_manifest(tmp_path, lambda data: data.pop("intrinsics"))
+    assert load_manifest(tmp_path).training_camera == KITTI_INTRINSICS.scaled(
+        width=DIS.width, height=DIS.height
+    )
+
+
+@pytest.mark.parametrize(
+    "intrinsics, message",
+    [
+        (
+            {"fx": 200.0, "fy": 210.0, "cx": 96.0, "cy": 32.0, "width": 640, "height": 192},
+            "expected the model's",
+        ),
+        ({"fx": -1.0, "fy": 210.0, "cx": 96.0, "cy": 32.0, "width": 192, "height": 64}, "focal length"),
+        ({"fx": 200.0}, "bad intrinsics"),
+    ],
+)
+def test_bad_training_camera_is_a_contract_error(tmp_path, intrinsics, message):
+    write_folder(tmp_path, DIS)
+    edit_manifest(tmp_path, lambda data: data.update(intrinsics=intrinsics))
+    with pytest.raises(ContractError, match=message):
+        load_manifest(tmp_path)
