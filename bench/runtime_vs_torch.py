@@ -53,6 +53,7 @@ from common import (
 )
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.contract import state_reset_due
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
@@ -129,7 +130,7 @@ class TorchStepper:
         self.prev = curr
         self._sync()
         flow_done = time.perf_counter()
-        if self.reset_period and self.steps_since_reset >= self.reset_period:
+        if state_reset_due(steps_since_reset=self.steps_since_reset, period=self.reset_period):
             self.state, self.steps_since_reset = None, 0
         angles, translations, self.state = self.model.head(flow[:, None], self.state)  # (1, 1, 3) each
         motion = torch.cat([angles[0, 0], translations[0, 0]]).double().cpu().numpy()

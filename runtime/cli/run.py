@@ -17,7 +17,7 @@ from ..core.camera import IntrinsicsSpec, parse_intrinsics
 from ..core.errors import InputError
 from ..core.geodesy import parse_origin
 from ..core.io import check_output_paths
-from ..core.paths import MODEL_ENV, checkout_model_dir
+from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..evaluation import maps, plots
 from ..stream.motion import MOTION_MODES, SCALE_SOURCES
@@ -34,7 +34,7 @@ from ..stream.sources import (
     VideoSource,
     parse_source,
 )
-from ..stream.track import Track, resolve_model_dir, track
+from ..stream.track import Track, track
 from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
@@ -62,7 +62,8 @@ REALTIME_HELP = (
 MAX_THREADS_PER_CPU = 4
 MODEL_HELP = (
     f"Exported model folder (manifest.json + graphs; checked before the first frame). Default: ${MODEL_ENV} if "
-    f"set, else models/default in the checkout ({checkout_model_dir()})."
+    f"set, else models/default in the checkout ({checkout_model_dir()}) if it exists, else the shipped "
+    "pretrained model (models/pretrained/NAME). vo-run's first line says which it loaded."
 )
 OUT_HELP = (
     "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt (and the map, "
@@ -328,7 +329,8 @@ def vo_run(
         plots.plot_format(plot)
         plots.require_matplotlib()
     spec = parse_source(source)
-    model_dir = resolve_model_dir(model)
+    choice = find_model(model)
+    model_dir = choice.path
     prefix = out or spec.default_prefix()
     paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
     map_note = None
@@ -384,7 +386,7 @@ def vo_run(
         # The outputs are opened (and locked) before anything is printed: a refused run is one line.
         with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
             _say(
-                f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+                f"model {model_dir} ({choice.origin}; {config.flow.backend} {config.width}x{config.height}, "
                 f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}; motion {motion}"
                 + (f" ({scale} scale, camera {estimator.intrinsics.origin})" if motion == "hybrid" else "")
             )

@@ -58,6 +58,16 @@ GRAPH_ROLES = ("flow", "head")
 GRAPH_ENTRY_FIELDS = ("file", "sha256", "inputs", "outputs")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
+
+def state_reset_due(*, steps_since_reset: int, period: int) -> bool:
+    """The manifest's reset rule: zero the LSTM state before a step once ``period`` steps ran since the last reset.
+
+    ``period`` 0 means never (a stateful model). Every stepper (the runtime's session, the benches'
+    PyTorch side) asks this, so they cannot disagree on when a reset happens.
+    """
+    return period > 0 and steps_since_reset >= period
+
+
 PREPROCESSING = {
     "function": "deepvo.runtime.core.preprocess.preprocess_frame",
     "color": "RGB",

@@ -28,7 +28,7 @@ import numpy as np
 from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
 from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin
-from ..core.paths import MODEL_ENV, default_model_dir
+from ..core.paths import find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
@@ -128,7 +128,7 @@ def track(
 
     ``source`` is what vo-run takes: a video file, a camera index or device, a stream URL, an
     image folder, a glob or a KITTI sequence folder. ``model`` is an exported model folder (default:
-    ``$DEEPVO_MODEL``, else the checkout's ``models/default``). With ``origin=(lat, lon)``, the
+    vo-run's search: ``$DEEPVO_MODEL``, the checkout's ``models/default``, the shipped model). With ``origin=(lat, lon)``, the
     WGS84 degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its
     forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
     clock; ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's
@@ -258,16 +258,8 @@ def _estimator(
 
 
 def resolve_model_dir(model: str | os.PathLike | None) -> Path:
-    """The model folder to load: ``model`` if given, else the default one, which must exist."""
-    if model is not None:
-        return Path(model)
-    path = default_model_dir()
-    if not path.is_dir():
-        raise InputError(
-            f"no model given and the default model folder {path} does not exist; give one (vo-run --model DIR, "
-            f"track(..., model=DIR)) or set {MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
-        )
-    return path
+    """The model folder to load: ``model`` if given, else vo-run's search (core.paths.find_model)."""
+    return find_model(Path(model) if model is not None else None).path
 
 
 def _check_common(*, origin, heading: float, model, provider: str) -> tuple[CameraGeoreference | None, Path]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +17,7 @@ onnx = pytest.importorskip("onnx")
 from onnx import numpy_helper  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-from deepvo.export import cli, exporter, parity  # noqa: E402
+from deepvo.export import cli, parity  # noqa: E402
 from deepvo.runtime.core.contract import MANIFEST_FILE, load_manifest, sha256_file  # noqa: E402
 from deepvo.runtime.stream.session import VisualOdometer  # noqa: E402
 
@@ -58,11 +59,7 @@ def scale_largest_head_weight(model_dir: Path) -> None:
     (model_dir / MANIFEST_FILE).write_text(json.dumps(manifest))
 
 
-def test_option_defaults_match_the_modules_that_define_them():
-    assert cli.DEFAULT_OPSET == exporter.DEFAULT_OPSET
-    assert cli.MIN_STEPS == parity.MIN_STEPS
-
-
+@pytest.mark.slow
 def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, kitti_clip, tmp_path):
     run = run_folder(raft_checkpoint, tmp_path)
     code, output = vo_export(
@@ -80,6 +77,7 @@ def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, k
     assert odometer.flow_session is not None
 
 
+@pytest.mark.slow
 def test_dis_checkpoint_exports_and_passes_parity_on_synthetic_frames(dis_checkpoint, tmp_path):
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "onnx", "--check-parity")
     assert code == 0, output
@@ -97,6 +95,7 @@ def test_export_without_parity_replaces_an_earlier_export(dis_checkpoint, dis_ex
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"]  # the old one moved aside, then removed
 
 
+@pytest.mark.slow
 def test_perturbed_graph_fails_the_parity_check(dis_checkpoint, dis_export, tmp_path):
     out = tmp_path / "onnx"
     shutil.copytree(dis_export, out)
@@ -107,6 +106,7 @@ def test_perturbed_graph_fails_the_parity_check(dis_checkpoint, dis_export, tmp_
     assert "FAIL" in output and "parity: FAILED" in output
 
 
+@pytest.mark.slow
 def test_graph_from_another_checkpoint_fails_the_parity_check(
     dis_export, tmp_path, checkpoint_factory, tiny_dis_config
 ):
@@ -115,6 +115,7 @@ def test_graph_from_another_checkpoint_fails_the_parity_check(
     assert_one_line_error(code, output, f"does not match {other}")
 
 
+@pytest.mark.slow
 def test_a_failed_parity_check_writes_nothing(dis_checkpoint, dis_export, tmp_path, monkeypatch):
     out = tmp_path / "onnx"
     shutil.copytree(dis_export, out)
@@ -184,3 +185,10 @@ def test_bad_options(dis_checkpoint, tmp_path, args, message):
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "onnx", *args)
     assert_one_line_error(code, output, message)
     assert not (tmp_path / "onnx").exists()
+
+
+def test_the_cli_and_its_defaults_load_without_torch():
+    # The option defaults live in export/limits.py, which the exporter uses too: --help needs no torch.
+    code = "import sys, deepvo.export.cli; assert 'torch' not in sys.modules, sorted(sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr

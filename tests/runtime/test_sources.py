@@ -21,16 +21,6 @@ KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 DASH = Path("video") / "solidWhiteRight.mp4"
 
 
-def write_mjpg(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Path:
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
-    assert writer.isOpened()
-    for frame in frames:
-        writer.write(frame)
-    writer.release()
-    return path
-
-
 def corrupt_jpeg_frames(path: Path, indices: list[int]) -> None:
     """Zero the given MJPG frames' JPEG data (from their start marker to their end marker)."""
     data = bytearray(path.read_bytes())
@@ -41,12 +31,12 @@ def corrupt_jpeg_frames(path: Path, indices: list[int]) -> None:
     path.write_bytes(bytes(data))
 
 
-def test_parse_source_kinds(tmp_path, make_frames):
+def test_parse_source_kinds(video_writer, tmp_path, make_frames):
     (tmp_path / "seq" / "image_0").mkdir(parents=True)
     (tmp_path / "seq" / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\n")
     (tmp_path / "imgs").mkdir()
     cv2.imwrite(str(tmp_path / "imgs" / "a.png"), make_frames(1)[0])
-    video = write_mjpg(tmp_path / "v.avi", make_frames(3))
+    video = video_writer(tmp_path / "v.avi", make_frames(3), fourcc="MJPG")
     assert parse_source("0").kind == "camera" and parse_source("0").camera_index == 0
     assert parse_source(str(tmp_path / "seq")).kind == "kitti"
     assert parse_source(str(tmp_path / "imgs")).kind == "images"
@@ -68,8 +58,8 @@ def test_parse_source_rejects_missing_sources(text, message):
         parse_source(text)
 
 
-def test_default_prefix_sits_beside_the_source(tmp_path, make_frames):
-    video = write_mjpg(tmp_path / "clip.avi", make_frames(2))
+def test_default_prefix_sits_beside_the_source(video_writer, tmp_path, make_frames):
+    video = video_writer(tmp_path / "clip.avi", make_frames(2), fourcc="MJPG")
     (tmp_path / "frames").mkdir()
     cv2.imwrite(str(tmp_path / "frames" / "0.png"), make_frames(1)[0])
     assert parse_source(str(video)).default_prefix() == tmp_path / "clip"
@@ -151,8 +141,8 @@ def test_dash_video_all_frames_with_its_own_clock(shared_data):
     assert source.missing_at_end == 0
 
 
-def test_corrupt_video_frames_are_skipped_and_counted(tmp_path, make_frames):
-    video = write_mjpg(tmp_path / "bad.avi", make_frames(12))
+def test_corrupt_video_frames_are_skipped_and_counted(video_writer, tmp_path, make_frames):
+    video = video_writer(tmp_path / "bad.avi", make_frames(12), fourcc="MJPG")
     corrupt_jpeg_frames(video, [0, 4, 5, 11])
     source = open_source(parse_source(str(video)), fps=5.0)
     frames = list(source)
@@ -186,3 +176,47 @@ def test_fps_must_be_positive(tmp_path, make_frames):
     cv2.imwrite(str(tmp_path / "a.png"), make_frames(1)[0])
     with pytest.raises(InputError, match="--fps"):
         open_source(parse_source(str(tmp_path)), fps=0.0)
+
+
+class FakeCapture:
+    """Stands in for cv2.VideoCapture of a camera: reads follow a script of frames (arrays) and failures (None)."""
+
+    def __init__(self, script: list) -> None:
+        self.script = list(script)
+        self.released = False
+
+    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self):
+        image = self.script.pop(0) if self.script else None
+        return image is not None, image
+
+    def release(self) -> None:
+        self.released = True
+
+
+@pytest.mark.parametrize("fps", [None, 5.0])
+def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkeypatch, make_frames):
+    from deepvo.runtime.stream import sources
+
+    images = make_frames(3)
+    # A frame, one failed read, two frames; then the camera goes quiet (every read fails).
+    capture = FakeCapture([images[0], None, images[1], images[2]])
+    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda device, *api: capture)
+    source = open_source(parse_source("0"), fps=fps)
+    assert isinstance(source, CameraSource) and source.description == "camera 0"
+    with source:
+        frames = list(source)
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    assert [f.image is None for f in frames] == [False, True, False, False]
+    assert frames[1].problem == "camera frame 1 could not be read"
+    for got, image in zip([frames[0], frames[2], frames[3]], images):
+        np.testing.assert_array_equal(got.image, image)
+    times = [frames[0].time_s, frames[2].time_s, frames[3].time_s]
+    if fps is None:  # arrival times since the first frame
+        assert times[0] == 0.0 and times == sorted(times) and times[-1] < 5.0
+    else:
+        assert times == [0.0, 2 / fps, 3 / fps]
+    assert source.stopped and capture.released
+    assert not capture.script  # every scripted read was consumed before giving up

@@ -8,11 +8,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+import numpy as np  # noqa: E402
+
+from deepvo.runtime.core.geometry import relative_to_absolute  # noqa: E402
 from deepvo.training import train as train_module  # noqa: E402
 from deepvo.training.cache import FlowCache  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
-from deepvo.training.data import open_sequences  # noqa: E402
+from deepvo.training.data import open_sequences, read_frame  # noqa: E402
 from deepvo.training.model import DeepVO, DeepVOHead  # noqa: E402
+from deepvo.training.predict import predict_motions  # noqa: E402
 from deepvo.training.train import carry_state, train  # noqa: E402
 
 
@@ -28,6 +32,7 @@ def assert_same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
         assert torch.equal(sa[name], sb[name]), name
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train_config):
     config = train_config(lr=1e-3, max_epochs=6, batch_size=3, early_stop_patience=10)
     result = train(dis_config(dropout=0.0), config, out_dir=tmp_path / "run")
@@ -36,13 +41,24 @@ def test_training_lowers_the_loss_and_writes_the_run(tmp_path, dis_config, train
     assert [int(r["epoch"]) for r in rows] == list(range(1, 7))
     assert float(rows[-1]["train_loss"]) < 0.8 * float(rows[0]["train_loss"])
     assert {"val_loss", "val_drift_pct", "lr", "seconds", "drift_pct_01"} <= set(rows[0])
-    assert float(rows[-1]["val_drift_pct"]) >= 0
     assert result.epochs == 6 and not result.stopped_early
     for name in ("config.json", "best.pt", "last.pt"):
         assert (tmp_path / "run" / name).is_file()
-    assert load_checkpoint(tmp_path / "run" / "last.pt").epoch == 6
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert last.epoch == 6
+    # The recorded drift, recomputed from the saved model by the plain (unquantised, uncached) path.
+    seq = open_sequences(config.data, ["01"], camera=0, chunk_frames=5)[0]
+    frames = [read_frame(p, width=192, height=64) for p in seq.image_paths]
+    motions = predict_motions(last.model, frames, state_reset_period=last.state_reset_period)
+    end_gap_m = np.linalg.norm(
+        relative_to_absolute(motions)[-1, :3, 3] - relative_to_absolute(seq.motions_6)[-1, :3, 3]
+    )
+    gt_length_m = np.linalg.norm(np.diff(seq.poses_world_cam[:, :3, 3], axis=0), axis=1).sum()
+    assert float(rows[-1]["drift_pct_01"]) == pytest.approx(100 * end_gap_m / gt_length_m, rel=0.01)
+    assert rows[-1]["val_drift_pct"] == rows[-1]["drift_pct_01"]  # the mean over one sequence
 
 
+@pytest.mark.slow
 def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_config):
     torch.manual_seed(0)
     before = DeepVO(config=raft_config(), load_flow_weights=False).flow.state_dict()
@@ -61,6 +77,7 @@ def test_front_end_weights_stay_bit_identical(tmp_path, raft_config, train_confi
     assert changed
 
 
+@pytest.mark.slow
 def test_cached_and_uncached_runs_train_the_same_model(tmp_path, dis_config, train_config):
     plain = train(dis_config(), train_config(), out_dir=tmp_path / "plain")
     cache_dir = tmp_path / "cache"
@@ -75,6 +92,7 @@ def test_cached_and_uncached_runs_train_the_same_model(tmp_path, dis_config, tra
     assert len(list(cache_dir.rglob("*.flow"))) == 2 * 12  # every pair of 00 and 01
 
 
+@pytest.mark.slow
 def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config, train_config, capsys):
     cache_dir = tmp_path / "cache"
     reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "first")
@@ -96,6 +114,7 @@ def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config
     assert [r["val_loss"] for r in again.history] == [r["val_loss"] for r in reference.history]
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_epoch(tmp_path, dis_config, train_config):
     straight = train(dis_config(), train_config(max_epochs=3), out_dir=tmp_path / "straight")
     train(dis_config(), train_config(max_epochs=1), out_dir=tmp_path / "split")
@@ -182,5 +201,76 @@ def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
     model = DeepVO(config=config)
     seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
     cache = FlowCache(root=tmp_path, config=config, flow_state=model.flow.state_dict())
-    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 12
-    assert cache.fill(seqs, flow=model.flow, device=torch.device("cpu"), batch_pairs=5) == 0
+    assert (
+        cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"), batch_pairs=5)
+        == 12
+    )
+    assert (
+        cache.fill([s.image_paths for s in seqs], flow=model.flow, device=torch.device("cpu"), batch_pairs=5)
+        == 0
+    )
+
+
+@pytest.mark.slow
+def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatch, dis_config, train_config):
+    # The real loop trains; only the validation losses are scripted: best at epoch 2, then 2 worse ones.
+    val_losses = iter([3.0, 2.0, 2.5, 2.1, 9.0, 9.0])
+    real_run_epoch = train_module.run_epoch
+
+    def scripted_val(**kwargs):
+        loss = real_run_epoch(**kwargs)
+        return next(val_losses) if kwargs["label"].endswith("val") else loss
+
+    monkeypatch.setattr(train_module, "run_epoch", scripted_val)
+    config = train_config(max_epochs=6, early_stop_patience=2, lr_patience=10)
+    result = train(dis_config(), config, out_dir=tmp_path / "run")
+
+    assert result.stopped_early and result.epochs == 4 and result.best_val_loss == 2.0
+    assert [float(r["val_loss"]) for r in read_metrics(tmp_path / "run")] == [3.0, 2.0, 2.5, 2.1]
+    best, last = (load_checkpoint(tmp_path / "run" / name) for name in ("best.pt", "last.pt"))
+    assert (best.epoch, last.epoch) == (2, 4)
+    assert best.extra["best_val_loss"] == 2.0 and last.extra["bad_epochs"] == 2
+    changed = [
+        n for n, t in best.model.state_dict().items() if not torch.equal(t, last.model.state_dict()[n])
+    ]
+    assert changed  # best.pt holds epoch 2's weights, not the last ones
+
+
+@pytest.mark.slow
+def test_data_loader_workers_read_the_flow_cache_and_repair_it(tmp_path, dis_config, train_config):
+    cache_dir = tmp_path / "cache"
+    reference = train(dis_config(), train_config(cache_dir=str(cache_dir)), out_dir=tmp_path / "inline")
+    entry = sorted(cache_dir.rglob("*.flow"))[3]
+    original = entry.read_bytes()
+    entry.write_bytes(original[:-2] + bytes(255 - b for b in original[-2:]))  # same size, bad checksum
+
+    # Two worker processes (the default setting) load the cached flow; one of them meets the bad entry.
+    workers = train(
+        dis_config(), train_config(cache_dir=str(cache_dir), workers=2), out_dir=tmp_path / "workers"
+    )
+
+    assert [r["train_loss"] for r in workers.history] == [r["train_loss"] for r in reference.history]
+    assert [r["val_loss"] for r in workers.history] == [r["val_loss"] for r in reference.history]
+    assert entry.read_bytes() == original  # recomputed and rewritten inside the worker
+    assert_same_weights(
+        load_checkpoint(tmp_path / "inline" / "last.pt").model,
+        load_checkpoint(tmp_path / "workers" / "last.pt").model,
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="AMP and GradScaler need a CUDA GPU")
+def test_amp_resume_restores_the_grad_scaler_and_continues_identically(tmp_path, dis_config, train_config):
+    cuda = dict(device="cuda", amp=True)
+    straight = train(dis_config(), train_config(max_epochs=3, **cuda), out_dir=tmp_path / "straight")
+    train(dis_config(), train_config(max_epochs=1, **cuda), out_dir=tmp_path / "split")
+    saved = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert saved.extra["scaler"]["scale"] > 0  # a CUDA AMP run saves its loss scale
+    resumed = train(
+        dis_config(), train_config(max_epochs=3, **cuda), out_dir=tmp_path / "split", resume_from=saved
+    )
+    assert [r["train_loss"] for r in resumed.history] == [r["train_loss"] for r in straight.history]
+    last_straight = load_checkpoint(tmp_path / "straight" / "last.pt")
+    last_split = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert last_split.extra["scaler"] == last_straight.extra["scaler"]
+    assert_same_weights(last_split.model, last_straight.model)
