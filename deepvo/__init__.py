@@ -25,7 +25,7 @@ _EXPORTS = {
     "track": "deepvo.runtime.stream.track",
     "track_frames": "deepvo.runtime.stream.track",
     "Track": "deepvo.runtime.stream.track",
-    "PoseRecord": "deepvo.runtime.stream.writers",
+    "PoseRecord": "deepvo.runtime.stream.records",
     "RunStats": "deepvo.runtime.stream.pipeline",
     "DeepVOError": "deepvo.runtime.core.errors",
     "InputError": "deepvo.runtime.core.errors",

@@ -20,22 +20,15 @@ from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..evaluation import maps, plots
+from ..stream.geojson import MAX_GEOJSON_VERTICES
+from ..stream.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
 from ..stream.motion import MOTION_MODES, SCALE_SOURCES
 from ..stream.pipeline import RunStats
 from ..stream.recorder import RecordedTrack, TrackRecorder
 from ..stream.session import MAX_DEFAULT_THREADS, PROVIDERS, VisualOdometer, resolve_providers
-from ..stream.sources import (
-    MAX_CAMERA_READ_FAILURES,
-    SOURCE_HELP,
-    CameraSource,
-    LiveSource,
-    SourceSpec,
-    StreamSource,
-    VideoSource,
-    parse_source,
-)
+from ..stream.sources import SOURCE_HELP, SourceSpec, VideoSource, parse_source
 from ..stream.track import Track, track
-from ..stream.writers import MAX_GEOJSON_VERTICES, OutputPaths, TrajectoryWriters
+from ..stream.writers import OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
 PROG = "vo-run"

@@ -163,3 +163,8 @@ def atomic_write_text(path: str | Path, text: str, *, sync: bool = True) -> Path
 def read_image(path: str | Path) -> np.ndarray | None:
     """Decode an image file as stored (gray and 16-bit survive); None if it cannot be decoded."""
     return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def output_error(path: Path, exc: OSError, doing: str) -> OutputError:
+    """The one-line error for an output that could not be written (``doing`` is e.g. "writing")."""
+    return OutputError(f"{doing} {path} failed ({exc.strerror or exc})")

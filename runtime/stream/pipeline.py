@@ -37,9 +37,9 @@ from ..core.geodesy import CameraGeoreference
 from ..core.geometry import PoseIntegrator
 from ..core.preprocess import preprocess_frame
 from .motion import MotionEstimator
+from .records import PoseRecord
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
-from .writers import PoseRecord
 
 STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.

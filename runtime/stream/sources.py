@@ -31,8 +31,6 @@ from __future__ import annotations
 import glob
 import math
 import re
-import threading
-import time
 from collections.abc import Iterable, Iterator, Sized
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +41,8 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.io import read_image
 from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
+from .frames import Frame, FrameSource, skipped_frames
+from .live import CameraSource, StreamSource
 
 SOURCE_KINDS = ("camera", "stream", "video", "images", "kitti", "glob")
 COLOUR_ORDERS = ("bgr", "rgb")
@@ -54,24 +54,9 @@ SOURCE_HELP = (
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
 # OpenCV takes a camera index as a C int.
 MAX_CAMERA_INDEX = 2**31 - 1
-# FFmpeg waits this long to connect, and for each read, before a stream counts as gone.
-STREAM_OPEN_TIMEOUT_MS = 10000
-STREAM_READ_TIMEOUT_MS = 5000
 # A container's frame count is an estimate; reads may fail for a while before it and still recover.
 MAX_VIDEO_READ_FAILURES = 100
-# A camera that fails this many reads in a row is taken as unplugged.
-MAX_CAMERA_READ_FAILURES = 50
 _GLOB_MAGIC = re.compile(r"[*?[]")
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One frame of a stream: its position in the source, its time, and its pixels (None if undecodable)."""
-
-    index: int
-    time_s: float
-    image: np.ndarray | None
-    problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -140,38 +125,6 @@ def parse_source(text: str) -> SourceSpec:
             raise InputError(f"glob {text!r} matches no files")
         return SourceSpec("glob", text, path=base)
     raise InputError(f"source {text} does not exist; expected {SOURCE_HELP}")
-
-
-class FrameSource:
-    """A stream of :class:`Frame`; ``frame_count`` is None when the length is unknown (cameras)."""
-
-    kind: str = ""
-    frame_count: int | None = None
-    description: str = ""
-
-    def __iter__(self) -> Iterator[Frame]:
-        raise TypeError(f"{type(self).__name__} is not iterable")
-
-    def close(self) -> None:
-        """Release the device or file; iterating afterwards is an error."""
-
-    def __enter__(self) -> FrameSource:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def _skipped_frames(
-    position: int, failures: int, problem: str, last_time_s: float, time_s: float
-) -> Iterator[Frame]:
-    """The frames that failed just before ``position``, reported once a later frame proves the stream goes on.
-
-    Their times are spread evenly between the last good frame's (``last_time_s``) and this one's.
-    """
-    first = last_time_s if math.isfinite(last_time_s) else time_s
-    for k, index in enumerate(range(position - failures, position), start=1):
-        yield Frame(index, first + (time_s - first) * k / (failures + 1), None, problem.format(index))
 
 
 class ImageSequenceSource(FrameSource):
@@ -261,7 +214,7 @@ class VideoSource(FrameSource):
         while True:
             if ok:
                 time_s = self._time_s(position, last_time_s)
-                yield from _skipped_frames(
+                yield from skipped_frames(
                     position, failures, "video frame {} cannot be decoded", last_time_s, time_s
                 )
                 failures = 0
@@ -283,119 +236,6 @@ class VideoSource(FrameSource):
 
     def close(self) -> None:
         self.capture.release()
-
-
-class LiveSource(FrameSource):
-    """A camera or network stream: unknown length, arrival-time clock, optionally dropping frames to keep up."""
-
-    def __init__(
-        self,
-        *,
-        capture: cv2.VideoCapture,
-        description: str,
-        fps: float | None,
-        realtime: bool,
-        max_failures: int,
-    ) -> None:
-        self.capture = capture
-        self.description = description + (", realtime (drops frames to keep up)" if realtime else "")
-        self.fps = fps
-        self.realtime = realtime
-        self.max_failures = max_failures
-        self.stopped = False  # ended by failed reads rather than by the consumer
-        self.dropped = 0
-        self.frames_read = 0
-        self._start: float | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _time_s(self, position: int, now: float) -> float:
-        self._start = now if self._start is None else self._start
-        return position / self.fps if self.fps else now - self._start
-
-    def _reads(self) -> Iterator[Frame]:
-        """Every frame slot as read: good frames, and the failed ones once a later read succeeds."""
-        position, failures, last_time_s = 0, 0, -math.inf
-        while not self._stop.is_set():
-            ok, image = self.capture.read()
-            if not ok:
-                failures += 1
-                if failures >= self.max_failures:
-                    self.stopped = True
-                    return
-            else:
-                time_s = self._time_s(position, time.monotonic())
-                yield from _skipped_frames(
-                    position, failures, f"{self.kind} frame {{}} could not be read", last_time_s, time_s
-                )
-                failures, last_time_s = 0, time_s
-                self.frames_read += 1
-                yield Frame(position, time_s, image)
-            position += 1
-
-    def __iter__(self) -> Iterator[Frame]:
-        if not self.realtime:
-            yield from self._reads()
-            return
-        # A reader thread keeps the newest frame; whatever it overwrites unseen is dropped.
-        latest: list[Frame] = []
-        ready = threading.Condition()
-        finished = False
-
-        def reader() -> None:
-            nonlocal finished
-            try:
-                for frame in self._reads():
-                    with ready:
-                        if latest and latest[0].image is not None:
-                            self.dropped += 1
-                        latest[:] = [frame]
-                        ready.notify()
-            finally:
-                with ready:
-                    finished = True
-                    ready.notify()
-
-        self._thread = threading.Thread(target=reader, name="deepvo-live-reader", daemon=True)
-        self._thread.start()
-        while True:
-            with ready:
-                while not latest and not finished:
-                    ready.wait()
-                if not latest:
-                    return
-                frame = latest.pop()
-            yield frame
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=STREAM_READ_TIMEOUT_MS / 1000 + 1)
-        self.capture.release()
-
-
-class CameraSource(LiveSource):
-    """A live camera (index or device path); timestamps are seconds since its first frame."""
-
-    kind = "camera"
-
-    def __init__(self, *, device: int | Path, fps: float | None = None, realtime: bool = False) -> None:
-        self.device = device
-        # With an explicit API the index is taken as is (the one-argument form reads index // 100 as
-        # a backend choice, so camera 200 would silently open camera 0 through V4L).
-        if isinstance(device, int):
-            capture = cv2.VideoCapture(device, cv2.CAP_ANY)
-        else:
-            capture = cv2.VideoCapture(str(device))
-        if not capture.isOpened():
-            raise InputError(f"camera {device} cannot be opened (no such camera, busy, or no permission)")
-        super().__init__(
-            capture=capture,
-            description=f"camera {device}",
-            fps=fps,
-            realtime=realtime,
-            max_failures=MAX_CAMERA_READ_FAILURES,
-        )
 
 
 class ArraySource(FrameSource):
@@ -435,42 +275,6 @@ class ArraySource(FrameSource):
         close = getattr(self.frames, "close", None)
         if callable(close):
             close()
-
-
-class StreamSource(LiveSource):
-    """A network stream (``rtsp://``, ``http://`` ...) read through OpenCV's FFmpeg backend.
-
-    A failed read means the stream ended or the connection dropped (FFmpeg has already waited
-    ``STREAM_READ_TIMEOUT_MS`` for data): the source ends there and the run finishes normally.
-    """
-
-    kind = "stream"
-
-    def __init__(self, *, url: str, fps: float | None = None, realtime: bool = False) -> None:
-        self.url = url
-        self._first_pts_s: float | None = None
-        params = [
-            cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
-            STREAM_OPEN_TIMEOUT_MS,
-            cv2.CAP_PROP_READ_TIMEOUT_MSEC,
-            STREAM_READ_TIMEOUT_MS,
-        ]
-        capture = cv2.VideoCapture(url, cv2.CAP_FFMPEG, params)
-        if not capture.isOpened():
-            raise InputError(
-                f"stream {url} cannot be opened (unreachable, refused, not a video stream, or no FFmpeg in OpenCV)"
-            )
-        super().__init__(
-            capture=capture, description=f"stream {url}", fps=fps, realtime=realtime, max_failures=1
-        )
-
-    def _time_s(self, position: int, now: float) -> float:
-        # Frames arrive in bursts (network buffering), so the stream's presentation time is the better clock.
-        pts_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-        if self.fps or not (math.isfinite(pts_s) and pts_s >= 0):
-            return super()._time_s(position, now)
-        self._first_pts_s = pts_s if self._first_pts_s is None else self._first_pts_s
-        return pts_s - self._first_pts_s
 
 
 def open_source(

@@ -8,7 +8,7 @@
 ``track`` opens what vo-run opens (the same source classes, ``VisualOdometer`` and integrator, in
 :func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
 pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
-Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.writers.PoseRecord`,
+Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.records.PoseRecord`,
 one per source frame (``motion`` says how its pose came about: start, head, held or skipped),
 computed only when pulled, in constant memory. ``motion="hybrid"`` (the default, as in vo-run)
 takes each pair's rotation and direction from the essential matrix of the flow and its length from
@@ -32,9 +32,9 @@ from ..core.paths import find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
+from .records import PoseRecord
 from .session import VisualOdometer, default_threads, resolve_providers
 from .sources import ArraySource, FrameSource, SourceSpec, open_source, parse_source
-from .writers import PoseRecord
 
 logger = logging.getLogger("deepvo")
 

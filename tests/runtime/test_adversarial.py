@@ -31,7 +31,7 @@ from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE, sha256_
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory, write_kitti_poses
 from deepvo.runtime.stream import writers as writers_module
-from deepvo.runtime.stream.sources import LiveSource
+from deepvo.runtime.stream.live import LiveSource
 
 pytest.importorskip("onnx")
 HAVE_FOLIUM = importlib.util.find_spec("folium") is not None

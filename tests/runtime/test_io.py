@@ -12,7 +12,7 @@ import pytest
 
 from deepvo.runtime.core import io
 from deepvo.runtime.core.errors import InputError, OutputError
-from deepvo.runtime.stream.writers import geojson_document, split_at_antimeridian
+from deepvo.runtime.stream.geojson import geojson_document, split_at_antimeridian
 
 
 def test_atomic_write_replaces_whole_with_the_usual_mode(tmp_path):
@@ -85,7 +85,8 @@ def test_the_antimeridian_splits_a_line_into_pieces_that_meet_at_180():
 
 
 def test_a_geojson_link_is_written_through(tmp_path):
-    from deepvo.runtime.stream.writers import GeoJsonWriter, PoseRecord
+    from deepvo.runtime.stream.geojson import GeoJsonWriter
+    from deepvo.runtime.stream.records import PoseRecord
 
     target = tmp_path / "real.geojson"
     target.write_text("{}")

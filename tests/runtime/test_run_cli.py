@@ -28,7 +28,8 @@ from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
-from deepvo.runtime.stream.writers import CSV_COLUMNS, MOTIONS
+from deepvo.runtime.stream.records import MOTIONS
+from deepvo.runtime.stream.writers import CSV_COLUMNS
 
 pytest.importorskip("onnx")
 

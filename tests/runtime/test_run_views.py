@@ -196,7 +196,7 @@ def test_bad_tracks_are_input_errors():
 
 def test_the_recorder_keeps_the_track_bounded_and_the_held_frames():
     from deepvo.runtime.stream.recorder import TrackRecorder
-    from deepvo.runtime.stream.writers import PoseRecord
+    from deepvo.runtime.stream.records import PoseRecord
 
     recorder = TrackRecorder(max_rows=16)
     for k in range(100):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.stream.live import CameraSource
 from deepvo.runtime.stream.sources import (
-    CameraSource,
     ImageSequenceSource,
     VideoSource,
     open_source,

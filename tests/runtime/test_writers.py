@@ -12,16 +12,9 @@ from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream import writers as writers_module
-from deepvo.runtime.stream.writers import (
-    CSV_COLUMNS,
-    DecimatedPath,
-    GeoJsonWriter,
-    KittiWriter,
-    OutputPaths,
-    PoseRecord,
-    TrajectoryWriters,
-    geojson_document,
-)
+from deepvo.runtime.stream.geojson import DecimatedPath, GeoJsonWriter, geojson_document
+from deepvo.runtime.stream.records import PoseRecord
+from deepvo.runtime.stream.writers import CSV_COLUMNS, KittiWriter, OutputPaths, TrajectoryWriters
 
 ORIGIN = (49.049526, 8.396598)
 

@@ -1,0 +1,47 @@
+"""One pose row per source frame (:class:`PoseRecord`), what every consumer of the stream receives.
+
+``motion`` says how the row's pose was obtained: one of :data:`MOTIONS` (the CSV's column).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MOTIONS = {
+    "start": "the first usable frame: the identity pose",
+    "head": "the DeepVO head's motion composed onto the previous pose",
+    "essential": "rotation and direction from the essential matrix of the flow, with the metric scale "
+    "(--motion hybrid)",
+    "static": "a standstill (the flow is tiny everywhere): zero motion (--motion hybrid)",
+    "held": "the head's output was not finite: the previous pose is held",
+    "skipped": "the frame could not be decoded or used: the previous pose is held (identity before the start)",
+}
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """One frame's row: where the camera is (T_world_cam), when, how far it went, how, and where on the map."""
+
+    frame: int
+    time_s: float
+    T_world_cam: np.ndarray
+    distance_m: float
+    motion: str
+    lat_lon: tuple[float, float] | None = None
+
+    @property
+    def position_xyz(self) -> np.ndarray:
+        """(3,) camera position in metres in the frame-0 camera frame (x right, y down, z forward)."""
+        return self.T_world_cam[:3, 3]
+
+    @property
+    def lat(self) -> float | None:
+        """WGS84 latitude in degrees (None without an origin)."""
+        return self.lat_lon[0] if self.lat_lon is not None else None
+
+    @property
+    def lon(self) -> float | None:
+        """WGS84 longitude in degrees (None without an origin)."""
+        return self.lat_lon[1] if self.lat_lon is not None else None
