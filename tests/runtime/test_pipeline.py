@@ -210,7 +210,7 @@ import ctypes, os, sys
 from pathlib import Path
 
 from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
-from deepvo.runtime.stream.pipeline import run_stream
+from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 from deepvo.runtime.stream.session import VisualOdometer
 from deepvo.runtime.stream.sources import Frame
 from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
@@ -228,7 +228,7 @@ def rss_bytes() -> int:
     return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def leak(stats, frame) -> None:
+def leak() -> None:
     # The positive control: native memory Python's allocator never sees (touched, so it is resident).
     if leak_bytes:
         ctypes.memset(libc.malloc(leak_bytes), 1, leak_bytes)
@@ -238,7 +238,9 @@ def run(n: int, name: str) -> int:
     frames = (Frame(k, 0.1 * k, images[k % 4]) for k in range(n))
     with TrajectoryWriters(paths=OutputPaths.from_prefix(out / name), geo_properties={}, max_vertices=32) as w:
         georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
-        run_stream(frames=frames, odometer=odometer, writers=w, georef=georef, on_frame=leak)
+        for pose in stream_poses(frames=frames, odometer=odometer, stats=RunStats(), georef=georef):
+            w.write(pose)
+            leak()
     return rss_bytes()
 
 

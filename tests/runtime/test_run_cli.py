@@ -305,7 +305,7 @@ BAD_INPUTS = {
     "camera index": (lambda t, m: ["97", "--model", m], "camera 97 cannot be opened"),
     "camera device": (lambda t, m: ["/dev/video97", "--model", m], "camera /dev/video97 cannot be opened"),
     "missing model": (lambda t, m: [t["video"], "--model", t["nomodel"]], "does not exist"),
-    "no default model": (lambda t, m: [t["video"]], "no model given"),
+    "no default model": (lambda t, m: [t["video"]], "no --model given"),
     "incomplete model": (lambda t, m: [t["video"], "--model", t["incomplete"]], "head.onnx is missing"),
     "tampered model": (lambda t, m: [t["video"], "--model", t["tampered"]], "does not match its sha256"),
     "other manifest version": (
