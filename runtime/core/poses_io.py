@@ -80,14 +80,14 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     return poses
 
 
-def format_kitti_row(T_world_cam: np.ndarray) -> str:
-    """One KITTI line (no newline) for a 4x4 or 3x4 pose."""
-    return " ".join(f"{v:.9e}" for v in np.asarray(T_world_cam)[:3, :4].reshape(-1))
+def format_kitti_row(T_world_cam: np.ndarray, *, digits: int = 10) -> str:
+    """One KITTI line (no newline) for a 4x4 or 3x4 pose, ``digits`` significant digits per entry."""
+    return " ".join(f"{v:.{digits - 1}e}" for v in np.asarray(T_world_cam)[:3, :4].reshape(-1))
 
 
-def write_kitti_poses(path: str | Path, poses_world_cam: np.ndarray) -> None:
-    """Write (N, 4, 4) or (N, 3, 4) poses as a KITTI pose file."""
-    Path(path).write_text("".join(format_kitti_row(T) + "\n" for T in poses_world_cam))
+def write_kitti_poses(path: str | Path, poses_world_cam: np.ndarray, *, digits: int = 10) -> None:
+    """Write (N, 4, 4) or (N, 3, 4) poses as a KITTI pose file (17 digits: float64 round-trips exactly)."""
+    Path(path).write_text("".join(format_kitti_row(T, digits=digits) + "\n" for T in poses_world_cam))
 
 
 def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

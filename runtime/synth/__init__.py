@@ -15,14 +15,17 @@ plane exactly. Depth is therefore exact per pixel, and ground-truth flow follows
 relative pose and the intrinsics. Textures live in one mip-mapped atlas sampled by one
 ``cv2.remap``. Only numpy, scipy and OpenCV are used.
 
-Modules: ``route`` (grid, route, drive), ``textures`` (atlas), ``city`` (walls around the drive),
-``render`` (ray caster), ``flow`` (ground-truth flow), ``dataset`` (the KITTI layout on disk).
+Modules: ``route`` (grid, route, drive, terrain), ``textures`` (atlas), ``city`` (walls around the
+drive), ``corridor`` (a world around a given path, e.g. a real KITTI trajectory), ``look``
+(per-sequence camera randomisation), ``render`` (ray caster), ``flow`` (ground-truth flow),
+``dataset`` (the KITTI layout on disk).
 The names below are the package's public API; other packages import them from here, so the
 modules behind them may be rearranged freely.
 """
 
 from .city import make_sequence
-from .dataset import camera_offset_cam0, format_calib, generate_dataset
+from .corridor import make_path_sequence
+from .dataset import camera_offset_cam0, format_calib, generate_dataset, load_path
 from .flow import flow_from_depth
 from .route import CAMERA_HEIGHT_M, FRAME_RATE_HZ, make_trajectory
 
@@ -33,6 +36,8 @@ __all__ = [
     "flow_from_depth",
     "format_calib",
     "generate_dataset",
+    "load_path",
+    "make_path_sequence",
     "make_sequence",
     "make_trajectory",
 ]

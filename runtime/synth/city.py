@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .route import VIEW_RANGE_M, StreetGrid, _drive, sequence_rngs
-from .textures import SHADE_SUFFIX, TextureAtlas
+from .route import VIEW_RANGE_M, StreetGrid, Terrain, _drive, sequence_rngs
+from .textures import SHADE_SUFFIX, SKY_BGR, TextureAtlas
 
 CLEARANCE_M = 1.8  # nothing stands closer than this to the driven centreline
 
@@ -110,27 +111,29 @@ def _block_boxes(rng: np.random.Generator, grid: StreetGrid, i: int, j: int) -> 
     return boxes
 
 
-def _walls_from_boxes(
-    rng: np.random.Generator, grid: StreetGrid, boxes: list[_Box], atlas: TextureAtlas
+def box_corners(box: _Box) -> np.ndarray:
+    """(4, 2) corners of an axis-aligned box, ordered so each face's outward normal is to its right."""
+    # Walking x0->x1 at z0 the right-hand side is -z: outward for the z0 face. Same all round.
+    return np.array([(box.x0, box.z0), (box.x1, box.z0), (box.x1, box.z1), (box.x0, box.z1)], np.float64)
+
+
+def walls_from_quads(
+    rng: np.random.Generator,
+    ground_y: Callable[[float, float], float],
+    quads: Sequence[tuple[np.ndarray, float, str]],
+    atlas: TextureAtlas,
 ) -> Walls:
+    """Walls of boxes given as ((4, 2) corners, height in m, tile name), facades shaded by a random sun."""
     p0, p1, y_top, u0, v0, texel, two_sided = [], [], [], [], [], [], []
     sun = rng.uniform(0.0, 2 * np.pi)
     sun_xz = np.array([np.sin(sun), np.cos(sun)])
-    for box in boxes:
-        top = float(grid.ground_y((box.x0 + box.x1) / 2, (box.z0 + box.z1) / 2)) - box.height
-        # Corners ordered so each face's outward normal is to the right of its direction.
-        corners = [(box.x0, box.z0), (box.x1, box.z0), (box.x1, box.z1), (box.x0, box.z1)]
-        faces = [
-            (corners[0], corners[1]),
-            (corners[1], corners[2]),
-            (corners[2], corners[3]),
-            (corners[3], corners[0]),
-        ]
-        # Walking x0->x1 at z0 the right-hand side is -z: outward for the z0 face. Same all round.
-        for a, b in faces:
+    for corners, height, tile_name in quads:
+        centre = corners.mean(axis=0)
+        top = float(ground_y(centre[0], centre[1])) - height
+        for a, b in zip(corners, np.roll(corners, -1, axis=0)):
             normal = np.array([b[1] - a[1], a[0] - b[0]])  # outward, to the right of a -> b
-            shaded = box.tile.startswith("facade") and normal @ sun_xz < 0
-            tile = atlas.tiles[box.tile + SHADE_SUFFIX if shaded else box.tile]
+            shaded = tile_name.startswith("facade") and normal @ sun_xz < 0
+            tile = atlas.tiles[tile_name + SHADE_SUFFIX if shaded else tile_name]
             length = np.hypot(b[0] - a[0], b[1] - a[1])
             room = max(0.0, tile.width - length / tile.texel_m)
             p0.append(a)
@@ -139,14 +142,14 @@ def _walls_from_boxes(
             u0.append(tile.x + rng.uniform(0.0, room))
             v0.append(tile.y)
             texel.append(tile.texel_m)
-            two_sided.append(box.height < 4.0)
+            two_sided.append(height < 4.0)
     return Walls(
         p0=np.asarray(p0, np.float64).reshape(-1, 2),
         p1=np.asarray(p1, np.float64).reshape(-1, 2),
-        y_top=np.asarray(y_top),
-        u0=np.asarray(u0),
+        y_top=np.asarray(y_top, np.float64),
+        u0=np.asarray(u0, np.float64),
         v0=np.asarray(v0, np.float64),
-        texel_m=np.asarray(texel),
+        texel_m=np.asarray(texel, np.float64),
         two_sided=np.asarray(two_sided, bool),
     )
 
@@ -179,7 +182,7 @@ def _build_city(
                     continue  # the drive passes here: leave it open
             keep.append(box)
         boxes = keep
-    return _walls_from_boxes(rng, grid, boxes, atlas)
+    return walls_from_quads(rng, grid.ground_y, [(box_corners(b), b.height, b.tile) for b in boxes], atlas)
 
 
 @dataclass(frozen=True)
@@ -190,6 +193,14 @@ class Scene:
     walls: Walls
     atlas: TextureAtlas
     T_scene_world: np.ndarray  # (4, 4) the world frame (camera 0's first pose) in scene coordinates
+    terrain: Terrain | None = None  # local ground planes along a given path; None: the grid's plane
+    sky_bgr: tuple[int, int, int] = SKY_BGR
+
+    def ground_plane(self, x: float, z: float) -> tuple[float, float, float]:
+        """``(slope_x, slope_z, y0)`` of the ground plane ``y = slope_x x + slope_z z + y0`` under (x, z)."""
+        if self.terrain is None:
+            return self.grid.slope_x, self.grid.slope_z, 0.0
+        return self.terrain.plane_at(x, z)
 
 
 @dataclass(frozen=True)
@@ -204,7 +215,7 @@ class SyntheticSequence:
 
 def make_sequence(*, seed: int, sequence: str, frames: int) -> SyntheticSequence:
     """Build the drive and the city around it for one (seed, sequence name)."""
-    route_rng, city_rng, texture_rng = sequence_rngs(seed, sequence)
+    route_rng, city_rng, texture_rng, _ = sequence_rngs(seed, sequence)
     drive = _drive(route_rng, frames)
     atlas = TextureAtlas(rng=texture_rng, grid=drive.grid)
     walls = _build_city(city_rng, drive.grid, drive.path_xz, atlas)

@@ -16,6 +16,7 @@ Layout written by :func:`generate_dataset`::
 
 from __future__ import annotations
 
+import functools
 import re
 import sys
 import time
@@ -28,11 +29,13 @@ import numpy as np
 from ..core.camera import KITTI_INTRINSICS, CameraIntrinsics
 from ..core.errors import DeepVOError, InputError
 from ..core.geometry import invert
-from ..core.poses_io import write_kitti_poses
+from ..core.poses_io import read_kitti_poses, write_kitti_poses
 from .city import make_sequence
+from .corridor import make_path_sequence
 from .flow import flow_from_depth
+from .look import NEUTRAL, Look, jpeg
 from .render import Renderer
-from .route import FRAME_RATE_HZ
+from .route import FRAME_RATE_HZ, sequence_rngs
 
 # The fourth columns of KITTI odometry sequence 00's rectified P1..P3 and the K they were made with:
 # they give each camera's centre in camera 0's frame (a 0.54 m stereo baseline, colour cameras
@@ -131,6 +134,36 @@ def _check_video(path: Path, frames: int, size: tuple[int, int]) -> None:
         )
 
 
+def load_path(path: Path, *, start: int = 0, frames: int | None = None) -> np.ndarray:
+    """Camera-0 poses ``T_world_cam`` from a KITTI pose file, frames ``start .. start + frames - 1``.
+
+    The world frame is re-based onto frame ``start`` (KITTI's convention: the first pose of a
+    sequence is the identity), unless that pose already is the identity to 1e-6, as KITTI's
+    frame 0 is: then the poses are used exactly as read.
+    """
+    poses = read_kitti_poses(path)
+    if start < 0 or start >= len(poses):
+        raise InputError(f"--start {start} out of range; {path} has {len(poses)} poses (0..{len(poses) - 1})")
+    available = len(poses) - start
+    if frames is not None and not 2 <= frames <= available:
+        raise InputError(f"--frames must be 2..{available} from --start {start} of {path}, got {frames}")
+    poses = poses[start : start + (available if frames is None else frames)]
+    if len(poses) < 2:
+        raise InputError(f"{path}: from --start {start} only {len(poses)} pose remains; a sequence needs 2")
+    if not np.allclose(poses[0], np.eye(4), rtol=0.0, atol=1e-6):
+        poses = invert(poses[0]) @ poses
+    return poses
+
+
+def _exposure_flow(
+    depth: np.ndarray, poses: np.ndarray, index: int, offset: np.ndarray, intrinsics: CameraIntrinsics
+) -> np.ndarray:
+    """(2, H, W) image motion of each pixel over one frame interval, towards the previous frame."""
+    other = index - 1 if index > 0 else index + 1
+    T_other_cur = invert(poses[other] @ offset) @ poses[index] @ offset
+    return flow_from_depth(depth, T_other_cur, intrinsics)
+
+
 def generate_dataset(
     out: Path,
     *,
@@ -141,18 +174,31 @@ def generate_dataset(
     height: int = 376,
     video: bool = False,
     flow: bool = False,
+    randomize: bool = False,
+    path_poses: np.ndarray | None = None,
     progress: bool = False,
 ) -> list[Path]:
-    """Write synthetic sequences in the KITTI odometry layout (see module doc); return their folders."""
+    """Write synthetic sequences in the KITTI odometry layout (see module doc); return their folders.
+
+    ``path_poses`` (N, 4, 4): drive every sequence along these camera-0 poses (``frames`` is then
+    N), each in its own world built around them (:mod:`.corridor`). ``randomize``: each
+    sequence's camera gets its own :class:`~.look.Look` (exposure, gamma, noise, blur, ...).
+    """
     sequences = list(sequences)
+    if path_poses is not None:
+        frames = len(path_poses)
     check_request(sequences=sequences, frames=frames, seed=seed, width=width, height=height)
     out = Path(out)
     _make_dir(out / "poses")
     intrinsics = KITTI_INTRINSICS.scaled(width=width, height=height)
-    T_cam0_cam2 = camera_offset_cam0(2)
+    offsets = {0: np.eye(4), 2: camera_offset_cam0(2)}
     written = []
     for name in sequences:
-        seq = make_sequence(seed=seed, sequence=name, frames=frames)
+        if path_poses is None:
+            seq = make_sequence(seed=seed, sequence=name, frames=frames)
+        else:
+            seq = make_path_sequence(seed=seed, sequence=name, poses_world_cam=path_poses)
+        look = Look.draw(sequence_rngs(seed, name)[3]) if randomize else NEUTRAL
         seq_dir = out / "sequences" / name
         for sub in ("image_0", "image_2", "flow_0"):
             # Frames of an earlier, longer run would outnumber this run's poses and timestamps.
@@ -165,7 +211,8 @@ def generate_dataset(
         times = "".join(f"{t:.6e}\n" for t in seq.times_s)
         _write(times_path, times_path.write_text, times)
         poses_path = out / "poses" / f"{name}.txt"
-        _write(poses_path, write_kitti_poses, poses_path, seq.poses_world_cam)
+        # All 17 digits, so the file holds the poses rendered exactly (a given path to < 1e-9).
+        _write(poses_path, functools.partial(write_kitti_poses, digits=17), poses_path, seq.poses_world_cam)
 
         renderer = Renderer(scene=seq.scene, intrinsics=intrinsics)
         writer = None
@@ -178,16 +225,30 @@ def generate_dataset(
                 raise DeepVOError(f"{video_path}: OpenCV cannot open an 'mp4v' video writer")
         previous = None
         started = time.perf_counter()
+        poses = seq.poses_world_cam
         try:
-            for index, T_world_cam0 in enumerate(seq.poses_world_cam):
-                bgr0, depth0 = renderer.render(T_world_cam0)
-                bgr2, _ = renderer.render(T_world_cam0 @ T_cam0_cam2)
+            for index, T_world_cam0 in enumerate(poses):
+                images, depth0 = {}, None
+                for camera, offset in offsets.items():
+                    bgr, depth = renderer.render(T_world_cam0 @ offset)
+                    if camera == 0:
+                        depth0 = depth
+                    if not look.is_neutral:
+                        motion = None
+                        if look.blur_fraction > 0:
+                            motion = _exposure_flow(depth, poses, index, offset, intrinsics)
+                        frame_rng = np.random.default_rng([seed, *name.encode(), index, camera])
+                        bgr = look.apply(bgr, rng=frame_rng, flow_exposure=motion)
+                    images[camera] = bgr
                 gray_path = seq_dir / "image_0" / f"{index:06d}.png"
                 colour_path = seq_dir / "image_2" / f"{index:06d}.png"
-                _write(gray_path, cv2.imwrite, str(gray_path), cv2.cvtColor(bgr0, cv2.COLOR_BGR2GRAY))
-                _write(colour_path, cv2.imwrite, str(colour_path), bgr2)
+                _write(gray_path, cv2.imwrite, str(gray_path), cv2.cvtColor(images[0], cv2.COLOR_BGR2GRAY))
+                _write(colour_path, cv2.imwrite, str(colour_path), images[2])
                 if writer is not None:
-                    writer.write(np.ascontiguousarray(bgr2[: even[1], : even[0]]))
+                    frame = images[2]
+                    if not look.is_neutral and not look.compress_frames:
+                        frame = jpeg(frame, look.jpeg_quality)  # the video path's compression artefacts
+                    writer.write(np.ascontiguousarray(frame[: even[1], : even[0]]))
                 if flow and previous is not None:
                     prev_depth, prev_T = previous
                     flow_path = seq_dir / "flow_0" / f"{index - 1:06d}.npy"

@@ -10,7 +10,6 @@ from .city import Scene
 from .route import GROUND_TEXEL_M, VIEW_RANGE_M
 from .textures import mip_level
 
-SKY_BGR = (232, 212, 196)
 BINS_PER_PIXEL = 4  # slices of horizontal ray direction per pixel column
 MAX_LAYERS = 4  # faces per slice a ray may see over the nearer ones
 NEAR_M = 0.05
@@ -81,8 +80,9 @@ class Renderer:
         inv_depth = inv_s * d_f
 
         grid = scene.grid
-        height = float(grid.ground_y(o[0], o[2]) - o[1])
-        c_g = (R[1] - grid.slope_x * R[0] - grid.slope_z * R[2]) / height  # ground 1/depth, affine
+        slope_x, slope_z, y0 = scene.ground_plane(o[0], o[2])
+        height = float(slope_x * o[0] + slope_z * o[2] + y0 - o[1])
+        c_g = (R[1] - slope_x * R[0] - slope_z * R[2]) / height  # ground 1/depth, affine
         first = self._first_ground_row(c_g)
         if first < k.height:
             rows = slice(first, None)
@@ -113,7 +113,7 @@ class Renderer:
             map_y,
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
-            borderValue=SKY_BGR,
+            borderValue=scene.sky_bgr,
         )
         return image, depth
 

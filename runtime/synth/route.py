@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
 
 from ..core.geometry import euler_to_matrix, invert
 
@@ -264,17 +265,65 @@ def _drive(rng: np.random.Generator, frames: int) -> Drive:
 
 
 def sequence_rngs(seed: int, sequence: str) -> tuple[np.random.Generator, ...]:
-    """Independent generators (route, city, textures) seeded by the seed and the sequence name."""
+    """Independent generators (route, city, textures, look) seeded by the seed and the sequence name."""
     root = np.random.SeedSequence([int(seed), *sequence.encode()])
-    return tuple(np.random.default_rng(child) for child in root.spawn(3))
+    return tuple(np.random.default_rng(child) for child in root.spawn(4))
 
 
 def make_drive(*, seed: int, sequence: str, frames: int) -> Drive:
     """The drive of a sequence: the same one :func:`make_sequence` builds its city around."""
-    route_rng, _, _ = sequence_rngs(seed, sequence)
+    route_rng, *_ = sequence_rngs(seed, sequence)
     return _drive(route_rng, frames)
 
 
 def make_trajectory(*, seed: int, sequence: str, frames: int) -> np.ndarray:
     """(N, 4, 4) camera-0 poses ``T_world_cam`` of a sequence's drive (the first is the identity)."""
     return make_drive(seed=seed, sequence=sequence, frames=frames).poses_world_cam
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """The ground under a given path as local planes, one per path sample, looked up by position."""
+
+    xz: np.ndarray  # (M, 2) path samples
+    planes: np.ndarray  # (M, 3) slope_x, slope_z, y0 of the plane y = slope_x x + slope_z z + y0
+    _tree: cKDTree = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_tree", cKDTree(self.xz))
+
+    def plane_at(self, x: float, z: float) -> tuple[float, float, float]:
+        """The plane of the path sample nearest to (x, z)."""
+        slope_x, slope_z, y0 = self.planes[self._tree.query((x, z))[1]]
+        return float(slope_x), float(slope_z), float(y0)
+
+    def ground_y(self, x: float, z: float) -> float:
+        slope_x, slope_z, y0 = self.plane_at(x, z)
+        return slope_x * x + slope_z * z + y0
+
+
+def terrain_under(poses_world_cam: np.ndarray, *, camera_height_m: float, window_m: float = 12.0) -> Terrain:
+    """Local ground planes ``camera_height_m`` below a camera path, smoothed over ``window_m`` of path.
+
+    Each plane passes through the smoothed point below the camera (along its own down axis) with
+    the smoothed down axis as its normal, so the camera stays at about ``camera_height_m`` above
+    it while suspension bumps and braking pitch, which are camera motion, stay in the poses.
+    """
+    p = poses_world_cam[:, :3, 3]
+    down = poses_world_cam[:, :3, 1]  # each camera's y axis in the world
+    ground = p + camera_height_m * down
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    s, first = np.unique(s, return_index=True)  # standstills repeat a position
+    step = 0.5
+    s_grid = np.arange(0.0, s[-1] + step, step)
+    sigma = window_m / 2 / step
+
+    def smooth(values: np.ndarray) -> np.ndarray:  # (N, 3) per pose -> (M, 3) on the grid
+        grid = np.stack([np.interp(s_grid, s, values[first, k]) for k in range(values.shape[1])], axis=1)
+        return gaussian_filter1d(grid, sigma, axis=0, mode="nearest") if len(grid) > 1 else grid
+
+    g, n = smooth(ground), smooth(down)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    xz = np.stack([np.interp(s_grid, s, p[first, 0]), np.interp(s_grid, s, p[first, 2])], axis=1)
+    planes = np.stack([-n[:, 0] / n[:, 1], -n[:, 2] / n[:, 1], np.einsum("ij,ij->i", n, g) / n[:, 1]], axis=1)
+    return Terrain(xz=xz, planes=planes)

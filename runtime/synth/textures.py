@@ -16,6 +16,7 @@ OBJECT_TEXEL_M = 0.02
 MIP_LEVELS = 7
 SHADE_SUFFIX = "_shade"
 SHADE_GAIN = 0.68  # facades turned away from the sun
+SKY_BGR = (232, 212, 196)
 
 
 @dataclass(frozen=True)
@@ -157,6 +158,30 @@ def _ground_tile(rng: np.random.Generator, grid: StreetGrid) -> np.ndarray:
     return _paint(lum.astype(np.float32), material, [(200, 200, 200), (185, 195, 200), (70, 150, 110)])
 
 
+def open_ground_tile(rng: np.random.Generator, grid: StreetGrid) -> np.ndarray:
+    """Asphalt with patches, seams and wear over one (pitch_z, pitch_x) period: no street grid.
+
+    For worlds built around a given path, whose streets do not follow the tile's axes.
+    """
+    gw, gh = round(grid.pitch_x / GROUND_TEXEL_M), round(grid.pitch_z / GROUND_TEXEL_M)
+    xm = np.arange(gw, dtype=np.float32)[None, :] * GROUND_TEXEL_M
+    zm = np.arange(gh, dtype=np.float32)[:, None] * GROUND_TEXEL_M
+    grain = _noise(rng, gh, gw, [(256, 0.06), (64, 0.05), (16, 0.05), (4, 0.05), (2, 0.06), (1, 0.07)])
+    speckle = (rng.random((gh, gw), dtype=np.float32) < 0.04) * rng.uniform(-0.3, 0.3, (gh, gw)).astype(
+        np.float32
+    )
+    # Repair patches: a few slabs of slightly different asphalt, and dark tar seams.
+    patch = _noise(rng, gh, gw, [(512, 1.0), (128, 0.4)])
+    lum = rng.uniform(0.3, 0.45) + grain + speckle + 0.05 * np.sign(patch) * (np.abs(patch) > 0.8)
+    seams = np.abs(_noise(rng, gh, gw, [(128, 1.0), (32, 0.3)])) < 0.02
+    lum = np.where(seams, lum * 0.55, lum)
+    slab = rng.uniform(3.0, 6.0)
+    joints = ((xm % slab) < 0.05) | ((zm % slab) < 0.05)
+    lum = np.where(joints & (rng.random() < 0.5), lum * 0.8, lum)
+    tone = np.asarray([(200, 200, 200), (185, 195, 205), (195, 200, 190)][rng.integers(3)], np.float32)
+    return _paint(lum.astype(np.float32), np.zeros((gh, gw), np.uint8), [tone * rng.uniform(0.85, 1.15)])
+
+
 def _object_tile(rng: np.random.Generator, kind: str, w: int, h: int) -> np.ndarray:
     ym = np.arange(h, dtype=np.float32)[:, None] * OBJECT_TEXEL_M
     xm = np.arange(w, dtype=np.float32)[None, :] * OBJECT_TEXEL_M
@@ -181,9 +206,18 @@ class TextureAtlas:
     FACADES = 6
     FACADE_SIZE = 1024
 
-    def __init__(self, *, rng: np.random.Generator, grid: StreetGrid) -> None:
+    def __init__(
+        self,
+        *,
+        rng: np.random.Generator,
+        grid: StreetGrid,
+        ground: np.ndarray | None = None,
+        shade_gain: float = SHADE_GAIN,
+        facade_tint_bgr: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    ) -> None:
+        """``ground``: a (pitch_z, pitch_x) BGR tile in ground texels instead of the grid's streets."""
         pad, fs = self.PAD, self.FACADE_SIZE
-        ground = _ground_tile(rng, grid)
+        ground = _ground_tile(rng, grid) if ground is None else ground
         gh, gw = ground.shape[:2]
         self.tiles: dict[str, Tile] = {"ground": Tile(pad, pad, gw, gh, GROUND_TEXEL_M)}
         fx0 = gw + 2 * pad
@@ -213,8 +247,10 @@ class TextureAtlas:
         place(self.tiles["ground"], ground, "wrap")
         for k in range(self.FACADES):
             lit = _facade_tile(rng, fs)
+            if facade_tint_bgr != (1.0, 1.0, 1.0):
+                lit = np.clip(lit * np.asarray(facade_tint_bgr, np.float32), 0, 255).astype(np.uint8)
             place(self.tiles[f"facade{k}"], lit, "edge")
-            place(self.tiles[f"facade{k}{SHADE_SUFFIX}"], (lit * SHADE_GAIN).astype(np.uint8), "edge")
+            place(self.tiles[f"facade{k}{SHADE_SUFFIX}"], (lit * shade_gain).astype(np.uint8), "edge")
         for kind in ("pole", "van", "hedge"):
             tile = self.tiles[kind]
             place(tile, _object_tile(rng, kind, tile.width, tile.height), "edge")
