@@ -11,6 +11,8 @@ from typing import Any
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
 from deepvo.runtime.core.errors import ContractError, InputError
 
+from .augment import PhotometricAugmentation
+
 # The presets ship in the source tree beside the packages (models/presets/NAME.json).
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "models" / "presets"
 PRESET_SECTIONS = ("model", "train")
@@ -45,8 +47,11 @@ class TrainConfig:
     limit_train_batches: int | None = None
     limit_val_batches: int | None = None
     cache_dir: str | None = None
+    augment: PhotometricAugmentation = PhotometricAugmentation()  # training split only
 
     def __post_init__(self) -> None:
+        # Presets and checkpoints give a dict; the frozen config keeps the dataclass.
+        object.__setattr__(self, "augment", PhotometricAugmentation.from_value(self.augment))
         # JSON gives lists; the frozen config keeps tuples so it stays hashable and comparable.
         object.__setattr__(self, "train_seqs", tuple(str(s) for s in self.train_seqs))
         object.__setattr__(self, "val_seqs", tuple(str(s) for s in self.val_seqs))
@@ -84,6 +89,7 @@ class TrainConfig:
         out = dataclasses.asdict(self)
         out["train_seqs"] = list(self.train_seqs)
         out["val_seqs"] = list(self.val_seqs)
+        out["augment"] = self.augment.to_dict()
         return out
 
     @classmethod

@@ -22,6 +22,8 @@ from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.stream.sources import read_image
 
+from .augment import PhotometricAugmentation, augment_frames
+
 if TYPE_CHECKING:
     from .cache import FlowCache
 
@@ -83,11 +85,15 @@ class ChunkDataset(Dataset):
         width: int,
         height: int,
         cache: FlowCache | None = None,
+        augment: PhotometricAugmentation | None = None,
     ) -> None:
+        if cache is not None and augment is not None and augment.enabled:
+            raise InputError("augmented frames need their flow computed; expected no flow cache with augment")
         self.sequences = sequences
         self.chunk_frames = chunk_frames
         self.width, self.height = width, height
         self.cache = cache
+        self.augment = augment
         # (sequence index, first frame), sequence by sequence: the stream sampler relies on this order.
         self.items = [
             (s, start)
@@ -112,8 +118,12 @@ class ChunkDataset(Dataset):
             flows = [self.cache.load(a, b) for a, b in zip(paths[:-1], paths[1:])]
             item["flow"] = torch.from_numpy(np.stack(flows))  # (T, 2, H, W)
         else:
-            frames = [read_frame(p, width=self.width, height=self.height) for p in paths]
-            item["frames"] = torch.from_numpy(np.stack(frames))  # (T+1, 3, H, W)
+            frames = np.stack([read_frame(p, width=self.width, height=self.height) for p in paths])
+            if self.augment is not None and self.augment.enabled:
+                # torch's generator: seeded per epoch in the loop and per worker by the DataLoader.
+                rng = np.random.default_rng(int(torch.randint(2**62, (1,))))
+                frames = augment_frames(frames, self.augment, rng)
+            item["frames"] = torch.from_numpy(frames)  # (T+1, 3, H, W)
         return item
 
 

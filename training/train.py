@@ -288,7 +288,8 @@ def train(
                 fill_progress.update(done, pairs=computed)
 
             written = cache.fill(
-                train_seqs + val_seqs,
+                # An augmented training split computes its flow every step (training/augment.py).
+                ([] if cfg.augment.enabled else train_seqs) + val_seqs,
                 flow=model.flow,
                 device=device,
                 rank=rank,
@@ -303,17 +304,18 @@ def train(
                 log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the others were cached")
 
         # Loaders: shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful.
-        def dataset(seqs: list[SequenceData]) -> ChunkDataset:
+        def dataset(seqs: list[SequenceData], *, augment: bool = False) -> ChunkDataset:
             return ChunkDataset(
                 sequences=seqs,
                 chunk_frames=cfg.chunk_frames,
                 overlap=cfg.overlap,
                 width=model_config.width,
                 height=model_config.height,
-                cache=cache,
+                cache=None if augment else cache,
+                augment=cfg.augment if augment else None,
             )
 
-        train_set, val_set = dataset(train_seqs), dataset(val_seqs)
+        train_set, val_set = dataset(train_seqs, augment=cfg.augment.enabled), dataset(val_seqs)
         if cfg.stateful:
             val_batch = max(1, min(cfg.batch_size, len(val_set) // world_size))
             train_sampler = StreamSampler(
