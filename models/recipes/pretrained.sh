@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
+# its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
+#
+#   nice -n 10 models/recipes/pretrained.sh            # ~90 min on a 2-core CPU
+#
+# 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
+#    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames);
+#    held out for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's
+#    sequence) and 01 are never rendered.
+# 2. Train the `pretrained` preset (DIS flow at 384x128, hidden 128, photometric augmentation).
+# 3. Export to ONNX with the parity gate, then store the weights as float16 (models/recipes/fp16.py),
+#    with parity against the checkpoint recorded in the model folder.
+# Stages whose output exists are skipped, so an interrupted run continues. MAX_EPOCHS overrides the
+# preset's epoch cap (the shipped model's value is in its MODEL_CARD.md).
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+BIN=${BIN:-$ROOT/.venv/bin}
+POSES=${POSES:-$ROOT/../shared/data/kitti_gt_poses}
+WORK=${WORK:-$ROOT/build/pretrained}
+NAME=deepvo-dis-384x128
+OUT=${OUT:-$ROOT/models/pretrained/$NAME}
+SEED=15
+FRAMES=150
+DATA=$WORK/data
+EPOCH_FLAGS=()
+if [ -n "${MAX_EPOCHS:-}" ]; then EPOCH_FLAGS=(--max-epochs "$MAX_EPOCHS"); fi
+
+synth() {  # NAME TRAJECTORY START FRAMES
+  if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
+  "$BIN/vo-synth" "$DATA" --poses "$POSES/$2.txt" --start "$3" --frames "$4" --sequences "$1" \
+    --seed "$SEED" --width 384 --height 128 --randomize --quiet >/dev/null
+}
+
+echo "pretrained.sh: 1/3 rendering into $DATA" >&2
+TRAIN=()
+# Trajectory:stretches, about in proportion to each trajectory's length.
+for spec in 00:6 02:6 03:2 05:4 08:5 09:3; do
+  traj=${spec%%:*}
+  count=${spec##*:}
+  poses=$(grep -c . "$POSES/$traj.txt")
+  for k in $(seq 0 $((count - 1))); do
+    start=$(( (2 * k + 1) * (poses - FRAMES) / (2 * count) ))
+    name=$(printf "t%s_%04d" "$traj" "$start")
+    synth "$name" "$traj" "$start" "$FRAMES"
+    TRAIN+=("$name")
+  done
+done
+synth v04 04 0 271
+synth h07 07 0 500
+synth h10 10 0 500
+
+echo "pretrained.sh: 2/3 training" >&2
+if [ ! -f "$WORK/run/best.pt" ] || [ -n "${RETRAIN:-}" ]; then
+  "$BIN/vo-train" --data "$DATA" --preset pretrained --train-seqs "$(IFS=,; echo "${TRAIN[*]}")" \
+    --val-seqs v04 --cache-dir "$WORK/cache" --out "$WORK/run" "${EPOCH_FLAGS[@]}"
+fi
+
+echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
+"$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity
+"$BIN/python" "$ROOT/models/recipes/fp16.py" "$WORK/export" --checkpoint "$WORK/run/best.pt" \
+  --data "$DATA" --sequence h07 --out "$OUT"
+echo "pretrained.sh: done; score it with: $BIN/python bench/accuracy.py --model $OUT --data $DATA" >&2
