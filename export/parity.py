@@ -329,10 +329,9 @@ def _reference(model: DeepVO, frames: list[np.ndarray], *, period: int) -> _Refe
 
 
 def _provider_figures(
-    provider: str, odometer: VisualOdometer, frames: list[np.ndarray], ref: _Reference
+    provider: str, odometer: VisualOdometer, frames: list[np.ndarray], ref: _Reference, tolerances: Tolerances
 ) -> list[Figure]:
     """Every figure of one provider; NonFiniteOutput propagates from the odometer."""
-    tolerances = TOLERANCES[provider]
     onnx_flows, onnx_motions = _onnx_end_to_end(odometer, frames)
     onnx_head = _onnx_head_roll(odometer, ref.head_flows)
 
@@ -370,8 +369,13 @@ def check_parity(
     state_reset_period: int,
     camera: int,
     providers: list[str] | None = None,
+    tolerances: dict[str, Tolerances] | None = None,
 ) -> ParityReport:
-    """Compare ``model`` (PyTorch, CPU) with the export in ``model_dir`` on ``frames``, per provider."""
+    """Compare ``model`` (PyTorch, CPU) with the export in ``model_dir`` on ``frames``, per provider.
+
+    ``tolerances`` per provider default to :data:`TOLERANCES` (float32 graphs).
+    """
+    tolerances = TOLERANCES if tolerances is None else tolerances
     if len(frames) < 2:
         raise InputError(f"parity needs at least 2 frames, got {len(frames)}")
     manifest = load_manifest(model_dir)
@@ -384,7 +388,7 @@ def check_parity(
         if provider == "cuda" and odometer.providers[0] != "CUDAExecutionProvider":
             notes.append(f"cuda: onnxruntime ran on {odometer.providers[0]}")
         try:
-            figures += _provider_figures(provider, odometer, frames, ref)
+            figures += _provider_figures(provider, odometer, frames, ref, tolerances[provider])
         except NonFiniteOutput as exc:
             notes.append(f"{provider}: {exc}")
             figures.append(Figure("head output finite", provider, math.inf, 0.0, ""))

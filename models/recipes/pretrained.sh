@@ -9,7 +9,7 @@
 #    held out for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's
 #    sequence) and 01 are never rendered.
 # 2. Train the `pretrained` preset (DIS flow at 384x128, hidden 128, photometric augmentation).
-# 3. Export to ONNX with the parity gate, then store the weights as float16 (models/recipes/fp16.py),
+# 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
 #    with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, so an interrupted run continues. MAX_EPOCHS overrides the
 # preset's epoch cap (the shipped model's value is in its MODEL_CARD.md).
@@ -59,6 +59,6 @@ fi
 
 echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
 "$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity
-"$BIN/python" "$ROOT/models/recipes/fp16.py" "$WORK/export" --checkpoint "$WORK/run/best.pt" \
-  --data "$DATA" --sequence h07 --out "$OUT"
+"$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/run/best.pt" \
+  --data "$DATA" --sequence v04 --out "$OUT"
 echo "pretrained.sh: done; score it with: $BIN/python bench/accuracy.py --model $OUT --data $DATA" >&2
