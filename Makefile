@@ -10,7 +10,8 @@ STAMP := $(VENV)/.deepvo-installed
 DEMO ?= build/demo
 DATA := $(DEMO)/data
 RUN := $(DEMO)/run
-MODEL ?= models/default
+# The demo's model stays in its build folder: in models/default it would shadow the shipped model.
+MODEL ?= $(DEMO)/model
 OUT := $(DEMO)/out
 TEST_SEQ := 04
 FRAMES ?= 200
@@ -60,7 +61,7 @@ demo: $(OUT)/$(TEST_SEQ).kitti.txt
 	@echo
 	@echo "trajectory: $(OUT)/$(TEST_SEQ).csv  $(OUT)/$(TEST_SEQ).geojson  $(OUT)/$(TEST_SEQ).kitti.txt  $(OUT)/$(TEST_SEQ).tum.txt"
 	@echo "plot:       $(OUT)/$(TEST_SEQ).png   metrics: $(OUT)/$(TEST_SEQ).eval.json"
-	@echo "model:      $(MODEL) (vo-run's default; try: $(BIN)/vo-run VIDEO.mp4)"
+	@echo "model:      $(MODEL) (pass --model $(MODEL); a bare vo-run VIDEO.mp4 uses the shipped model)"
 
 clean:
-	rm -rf build $(MODEL)
+	rm -rf build

@@ -14,7 +14,7 @@ import typer
 
 from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin, parse_origin
-from ..core.paths import MODEL_ENV, checkout_model_dir, default_model_dir
+from ..core.paths import MODEL_ENV, checkout_model_dir, find_default_model, shipped_model_dir
 from ..stream.pipeline import RunStats, run_stream
 from ..stream.session import PROVIDERS, VisualOdometer, resolve_providers
 from ..stream.sources import (
@@ -43,7 +43,8 @@ COMMAND_HELP = (
 )
 MODEL_HELP = (
     f"Exported model folder (manifest.json + graphs; checked before the first frame). Default: ${MODEL_ENV} if "
-    f"set, else models/default in the checkout ({checkout_model_dir()})."
+    f"set, else models/default in the checkout ({checkout_model_dir()}) if it exists, else the shipped "
+    f"pretrained model ({shipped_model_dir()})."
 )
 OUT_HELP = (
     "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt. Default: beside "
@@ -134,16 +135,17 @@ def _check_positive(option: str, value: float | None) -> None:
         raise InputError(f"{option} must be a positive number, got {value}")
 
 
-def _model_dir(model: Path | None) -> Path:
+def _model_dir(model: Path | None) -> tuple[Path, str]:
+    """The model folder and how it was chosen: --model, $DEEPVO_MODEL, models/default or shipped."""
     if model is not None:
-        return model
-    path = default_model_dir()
+        return model, "--model"
+    path, why = find_default_model()
     if not path.is_dir():
         raise InputError(
-            f"no --model given and the default model folder {path} does not exist; pass --model DIR or set "
-            f"{MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
+            f"no --model given and the default model folder {path} ({why}) does not exist; pass --model DIR or "
+            f"set {MODEL_ENV} (export one with `vo-export RUN --out DIR`)"
         )
-    return path
+    return path, why
 
 
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
@@ -187,7 +189,7 @@ def vo_run(
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
     spec = parse_source(source)
-    model_dir = _model_dir(model)
+    model_dir, model_choice = _model_dir(model)
 
     odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads)
     config = odometer.manifest.model
@@ -206,7 +208,7 @@ def vo_run(
                 "heading": geo_origin.heading_deg,
             }
         _say(
-            f"model {model_dir} ({config.flow.backend} {config.width}x{config.height}, "
+            f"model {model_dir} [{model_choice}] ({config.flow.backend} {config.width}x{config.height}, "
             f"{', '.join(odometer.providers)}); {frames.description}"
         )
         if geo_origin is None:
