@@ -15,6 +15,15 @@ The first epoch's time is the whole estimate, so a machine that gets busier late
 Writes a JSON report and prints one markdown table per test sequence::
 
     python bench/accuracy.py --out bench/results/accuracy.json
+
+With ``--model DIR`` it trains nothing: it scores that exported model folder (the shipped pretrained
+model) through the runtime's own session class, as ``vo-run`` runs it (pure DeepVO: the head's motion
+composed every frame), on held-out sequences of ``--data`` (drives rendered along KITTI trajectories
+the model never saw) and the real KITTI 06 clip; constant velocity is the mean motion of the model's
+training drives in ``--data``::
+
+    python bench/accuracy.py --model models/pretrained/deepvo-dis-384x128 --data build/pretrained/data \
+        --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json
 """
 
 from __future__ import annotations
@@ -34,12 +43,14 @@ from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
 from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
+from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
 from deepvo.runtime.evaluation.metrics import evaluate, relative_to_first
+from deepvo.runtime.stream.sources import read_image
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
@@ -178,10 +189,110 @@ def markdown_table(name: str, info: dict[str, Any], rows: dict[str, dict[str, An
     return "\n".join(lines)
 
 
+def runtime_trajectory(model_dir: Path, seq: KittiSequence) -> np.ndarray:
+    """(N, 4, 4) poses of ``seq`` predicted by an exported model through the runtime, as vo-run runs it."""
+    from deepvo.runtime.stream.session import VisualOdometer
+
+    odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
+    config = odometer.manifest.model
+    motions = []
+    for index, path in enumerate(seq.image_paths):
+        image = read_image(path)
+        if image is None:
+            raise RuntimeError(f"{path}: unreadable image")
+        frame = preprocess_frame(image, width=config.width, height=config.height)
+        if index == 0:
+            odometer.prime(frame)
+        else:
+            motions.append(odometer.step(frame)[0])
+    return relative_to_absolute(np.stack(motions))
+
+
+def score_model(
+    *, out: Path, model: Path, data: Path, test_seqs: list[str], train_seqs: list[str], kitti_clip: Path
+) -> None:
+    """Score an exported model and the baselines on held-out sequences of ``data`` and the KITTI clip."""
+    import fnmatch
+    import json
+
+    started = time.perf_counter()
+    load_start = machine_load()
+    available = sorted(p.name for p in (data / "sequences").iterdir() if p.is_dir())
+    train = [n for n in available if any(fnmatch.fnmatch(n, pattern) for pattern in train_seqs)]
+    if not train or set(train) & set(test_seqs):
+        raise typer.BadParameter(
+            f"--train-seqs {train_seqs} match {train} in {data}; expected some, none a test one"
+        )
+    velocity = mean_motion(open_sequence(data, n).poses_world_cam for n in train)
+    tests = {
+        n: (open_sequence(data, n), "synthetic, randomised, along an unseen KITTI trajectory")
+        for n in test_seqs
+    }
+    clip_note: dict[str, Any] = {"path": str(kitti_clip)}
+    if is_sequence_dir(kitti_clip / "sequences" / KITTI_CLIP_SEQUENCE):
+        tests[KITTI_CLIP_KEY] = (open_sequence(kitti_clip, KITTI_CLIP_SEQUENCE), "real KITTI")
+        clip_note["present"] = True
+    else:
+        clip_note.update(present=False, reason=f"no KITTI sequence {KITTI_CLIP_SEQUENCE} at {kitti_clip}")
+    seconds: dict[str, float] = {}
+    per_seq, infos, tables = {}, {}, []
+    for name, (seq, source) in tests.items():
+        stage = time.perf_counter()
+        gt = seq.poses_world_cam
+        predicted = runtime_trajectory(model, seq)
+        seconds[f"predict/{name}"] = time.perf_counter() - stage
+        rows = {"deepvo": score(gt, predicted)}
+        rows.update({m: score(gt, poses) for m, poses in baseline_trajectories(velocity, len(gt)).items()})
+        gt_length = float(path_length(gt[:, :3, 3])[-1])
+        for metrics, poses in zip(
+            rows.values(), (predicted, *baseline_trajectories(velocity, len(gt)).values())
+        ):
+            metrics["distance_ratio"] = float(path_length(poses[:, :3, 3])[-1]) / gt_length
+        per_seq[name] = rows
+        infos[name] = sequence_info(seq, source=source)
+        tables.append(markdown_table(name, infos[name], {m.replace("_", " "): r for m, r in rows.items()}))
+    manifest = json.loads((model / "manifest.json").read_text())
+    report = {
+        "bench": "accuracy",
+        "command": command_line(),
+        "setup": {
+            "model": str(model),
+            "model_config": manifest["model"],
+            "mode": "pure DeepVO: the exported head's motion composed every frame (runtime VisualOdometer, CPU)",
+            "data": str(data),
+            "train_seqs": train,
+            "test_sequences": infos,
+            "kitti_clip": clip_note,
+            "constant_velocity_6": velocity.tolist(),
+            "methods": {
+                "deepvo": "the exported model through deepvo.runtime.stream.session.VisualOdometer",
+                "constant_velocity": "the mean per-frame motion of the model's training drives",
+                "zero_motion": "identity poses: a camera that never moves",
+            },
+            "metrics": "evaluate(align='none') first, then 'sim3'; distance_ratio is the predicted path "
+            "length over the true one; a null metric has its reason in null_reasons",
+        },
+        "results": per_seq,
+        "seconds": {**seconds, "total": time.perf_counter() - started},
+        "machine": machine(),
+        "load": {"start": load_start, "end": machine_load()},
+        "tables_markdown": tables,
+    }
+    write_report(out, report)
+    print("\n\n".join(tables))
+
+
 @app.command()
 @reports_errors("bench/accuracy.py")
 def command(
     out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    model: Annotated[
+        Path | None, typer.Option(help="Score this exported model folder instead of training presets.")
+    ] = None,
+    data: Annotated[
+        Path | None,
+        typer.Option(help="With --model: KITTI-layout folder holding the test and training drives."),
+    ] = None,
     presets: Annotated[
         str, typer.Option(help="Presets to train, in order; a later one runs only if the budget allows.")
     ] = "quickstart,dis",
@@ -191,7 +302,9 @@ def command(
     workdir: Annotated[
         Path, typer.Option(help="Synthetic data, flow cache and run folders.")
     ] = DEFAULT_WORKDIR,
-    train_seqs: Annotated[str, typer.Option(help="Synthetic training sequences.")] = "00,01,02",
+    train_seqs: Annotated[
+        str, typer.Option(help="Synthetic training sequences (with --model: names or patterns like 't*').")
+    ] = "00,01,02",
     val_seqs: Annotated[str, typer.Option(help="Synthetic validation sequence(s).")] = "03",
     test_seqs: Annotated[str, typer.Option(help="Held-out synthetic test sequences.")] = "04,05",
     frames: Annotated[int, typer.Option(help="Frames per synthetic sequence.")] = 200,
@@ -205,7 +318,19 @@ def command(
     ] = KITTI_CLIP,
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
 ) -> None:
-    """Train the presets on synthetic data; score them and the baselines on held-out sequences."""
+    """Train the presets on synthetic data (or take --model); score them and the baselines on held-out sequences."""
+    if model is not None:
+        if data is None:
+            raise typer.BadParameter("--model needs --data (the folder of its training and test drives)")
+        score_model(
+            out=out,
+            model=model,
+            data=data,
+            test_seqs=_names(test_seqs),
+            train_seqs=_names(train_seqs),
+            kitti_clip=kitti_clip,
+        )
+        return
     started = time.perf_counter()
     deadline = started + 60.0 * budget_min
     load_start = machine_load()
