@@ -8,7 +8,9 @@
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames);
 #    held out for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's
 #    sequence) and 01 are never rendered.
-# 2. Train the `pretrained` preset (DIS flow at 384x128, hidden 128, photometric augmentation).
+# 2. Train the `pretrained` preset (DIS flow at 384x128, hidden 128) on cached flow. The drives'
+#    looks are randomised at render time; training-time augmentation (training/augment.py) is off
+#    here, since it bypasses the flow cache and these shared 2-core machines could not afford it.
 # 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
 #    with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, so an interrupted run continues. MAX_EPOCHS overrides the
