@@ -60,7 +60,8 @@ if [ ! -f "$WORK/run/best.pt" ] || [ -n "${RETRAIN:-}" ]; then
 fi
 
 echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
-"$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity
+"$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity --data "$DATA" --sequence v04
 "$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/run/best.pt" \
   --data "$DATA" --sequence v04 --out "$OUT"
-echo "pretrained.sh: done; score it with: $BIN/python bench/accuracy.py --model $OUT --data $DATA" >&2
+echo "pretrained.sh: done; score it with:" >&2
+echo "  $BIN/python bench/accuracy.py --model $OUT --data $DATA --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json" >&2
