@@ -379,3 +379,18 @@ def test_progress_line_redraws_in_place(tmp_path):
         line.clear()
     text = (tmp_path / "tty.txt").read_bytes().decode()
     assert "\n" not in text and text.count("\r") == 4 and "frame 1" in text
+
+
+def test_without_a_model_default_the_shipped_model_runs(tmp_path, make_frames, monkeypatch):
+    from deepvo.runtime.core import paths
+
+    shipped = paths.shipped_model_dir()
+    assert (shipped / MANIFEST_FILE).is_file(), f"the shipped model is missing at {shipped}"
+    monkeypatch.delenv(paths.MODEL_ENV, raising=False)
+    monkeypatch.setattr(paths, "checkout_model_dir", lambda: tmp_path / "no-default")
+    video = write_video(tmp_path / "drive.mp4", make_frames(8, height=128, width=384))
+    prefix = tmp_path / "out"
+    result = CliRunner().invoke(app, [str(video), "--out", str(prefix), "--origin", "49.0,8.4"])
+    assert result.exit_code == 0, result.output
+    assert f"model {shipped} [shipped]" in " ".join(result.output.split())
+    check_outputs(prefix, 8, geo=True)
