@@ -8,6 +8,7 @@ parity check rolls a sequence through it, so the check covers exactly what users
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -38,6 +39,32 @@ def resolve_providers(provider: str) -> list[str]:
     return [_ORT_PROVIDERS[provider]] + ([] if provider == "cpu" else [_ORT_PROVIDERS["cpu"]])
 
 
+# One frame pair is too little work to spread over many cores: onnxruntime's per-node
+# synchronisation outgrows the gain past a handful of threads, and the rest of the machine (decode,
+# writers, other programs) needs cores too.
+MAX_DEFAULT_THREADS = 8
+
+
+def physical_cores(cpus: set[int] | None = None, *, sysfs: Path = Path("/sys/devices/system/cpu")) -> int:
+    """Physical cores among the CPUs this process may run on (SMT siblings counted once)."""
+    cpus = os.sched_getaffinity(0) if cpus is None else cpus
+    cores = set()
+    for cpu in cpus:
+        topology = sysfs / f"cpu{cpu}" / "topology"
+        try:
+            package = (topology / "physical_package_id").read_text().strip()
+            core = (topology / "core_id").read_text().strip()
+        except OSError:
+            return len(cpus)  # no topology (containers, other kernels): every CPU its own core
+        cores.add((package, core))
+    return max(1, len(cores))
+
+
+def default_threads() -> int:
+    """vo-run's onnxruntime intra-op threads: the physical cores it may use, at most MAX_DEFAULT_THREADS."""
+    return min(physical_cores(), MAX_DEFAULT_THREADS)
+
+
 class NonFiniteOutput(ContractError):
     """The head returned NaN or infinity; the state was reset and the step must be held."""
 
@@ -57,6 +84,10 @@ class GraphSession:
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
+        # Worker threads sleep as soon as a node's work is done instead of spinning for the next:
+        # on a shared machine a spinning thread holds the core the thread it waits for needs
+        # (bench/threads.py: the raft_small flow graph 1.3x faster on a busy 2-core machine).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
             self.session = ort.InferenceSession(str(path), options, providers=resolve_providers(provider))

@@ -24,6 +24,7 @@ from deepvo.runtime.core.contract import (  # noqa: E402
     GraphEntry,
     Manifest,
     flow_io_shapes,
+    graph_metadata,
     head_io_shapes,
     sha256_file,
 )
@@ -47,8 +48,9 @@ def value_info(name: str, shape: list[int]):
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
 
-def save(graph, path: Path) -> None:
+def save(graph, path: Path, metadata: dict[str, str] | None = None) -> None:
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    helper.set_model_props(model, metadata or {})
     onnx.checker.check_model(model)
     onnx.save_model(model, str(path))
 
@@ -111,7 +113,7 @@ def write_model(folder: Path, config: ModelConfig, *, state_reset_period: int = 
     if config.flow.is_raft:
         roles.append(("flow", FLOW_GRAPH_FILE, flow_graph, flow_io_shapes))
     for role, file, build, shapes in roles:
-        save(build(config), folder / file)
+        save(build(config), folder / file, graph_metadata(role, config, state_reset_period))
         inputs, outputs = shapes(config)
         graphs[role] = GraphEntry(
             file=file, sha256={file: sha256_file(folder / file)}, inputs=inputs, outputs=outputs
@@ -261,3 +263,32 @@ def test_non_finite_output_resets_the_state_and_is_reported(tmp_path):
     assert np.all(odometer.h == 0) and np.all(odometer.c == 0)
     motion = odometer.head_step(flow)
     np.testing.assert_allclose(motion, [1, 1, 1, 1, 1, 1])
+
+
+def fake_topology(root: Path, cores: dict[int, tuple[int, int]]) -> Path:
+    """A sysfs cpu folder: {cpu: (package, core)}."""
+    for cpu, (package, core) in cores.items():
+        topology = root / f"cpu{cpu}" / "topology"
+        topology.mkdir(parents=True)
+        (topology / "physical_package_id").write_text(f"{package}\n")
+        (topology / "core_id").write_text(f"{core}\n")
+    return root
+
+
+def test_physical_cores_count_smt_siblings_once(tmp_path):
+    # Two packages of two cores, each core with two hardware threads.
+    sysfs = fake_topology(tmp_path, {cpu: (cpu // 4, (cpu // 2) % 2) for cpu in range(8)})
+    assert session_module.physical_cores(set(range(8)), sysfs=sysfs) == 4
+    assert session_module.physical_cores({0, 1}, sysfs=sysfs) == 1  # siblings of one core
+    assert session_module.physical_cores({0, 2, 4}, sysfs=sysfs) == 3
+
+
+def test_physical_cores_without_topology_counts_cpus(tmp_path):
+    assert session_module.physical_cores({0, 1, 2}, sysfs=tmp_path) == 3
+
+
+def test_default_threads_are_the_physical_cores_capped(monkeypatch):
+    monkeypatch.setattr(session_module, "physical_cores", lambda: 2)
+    assert session_module.default_threads() == 2
+    monkeypatch.setattr(session_module, "physical_cores", lambda: 64)
+    assert session_module.default_threads() == session_module.MAX_DEFAULT_THREADS
