@@ -20,10 +20,10 @@ import typer
 from onnx import TensorProto, helper, numpy_helper
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, GraphEntry, load_manifest, sha256_file
+from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, load_manifest
 from deepvo.runtime.core.errors import ContractError, InputError
 
-from .exporter import EXTERNAL_DATA_THRESHOLD, _umask, staged_folder, write_manifest
+from .exporter import save_graph, staged_folder, write_manifest
 from .parity import MIN_STEPS, TF32, ParityError, check_parity, read_frames, synthetic_frames
 
 MIN_ELEMENTS = 1024  # smaller tensors (biases, shape constants) stay float32
@@ -70,29 +70,10 @@ def convert(export_dir: Path, staging: Path) -> int:
         raise InputError(f"{export_dir}: only DIS models (no flow graph) are converted, got a flow.onnx")
     graph = onnx.load(str(export_dir / HEAD_GRAPH_FILE))  # reads the external data too
     half, count = float16_weights(graph)
-    data_file = f"{HEAD_GRAPH_FILE}.data"
-    onnx.save_model(
-        half,
-        str(staging / HEAD_GRAPH_FILE),
-        save_as_external_data=True,
-        all_tensors_to_one_file=True,
-        location=data_file,
-        size_threshold=EXTERNAL_DATA_THRESHOLD,
-    )
-    onnx.checker.check_model(str(staging / HEAD_GRAPH_FILE), full_check=True)
-    files = [HEAD_GRAPH_FILE, data_file]
-    for f in files:
-        (staging / f).chmod(0o666 & ~_umask())
-    old = manifest.graphs["head"]
-    entry = GraphEntry(
-        file=old.file,
-        sha256={f: sha256_file(staging / f) for f in files},
-        inputs=old.inputs,
-        outputs=old.outputs,
-    )
+    entry, sizes = save_graph(half, staging, role="head", config=manifest.model)
     export = {
         **manifest.export,
-        "bytes": {f: (staging / f).stat().st_size for f in files},
+        "bytes": sizes,
         "weights": {
             "storage": "float16",
             "compute": "float32",
