@@ -102,7 +102,7 @@ def blocked_cache(tmp_path):
         ("missing data", "data folder does not exist"),
         ("missing sequence", "missing sequence folder"),
         ("short sequence", "shorter than one chunk"),
-        ("unknown preset", "available: dis, edge, quickstart, seed"),
+        ("unknown preset", "available: dis, edge, pretrained, quickstart, seed"),
         ("bad resolution", "multiple of 8"),
         ("unreadable weights", "unreadable"),
         ("cache not writable", "is not writable"),
