@@ -34,7 +34,7 @@ CHROMIUM_FLAGS = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", default=str(REPO / "build" / "demo" / "data" / "videos" / "04.mp4"))
-    parser.add_argument("--model", default=str(REPO / "models" / "default"))
+    parser.add_argument("--model", default=str(REPO / "build" / "demo" / "model"))  # make demo's model
     # The Makefile's demo origin and heading (KITTI 05's start, as in the seed tutorial).
     parser.add_argument("--origin", default="49.049526,8.396598")
     parser.add_argument("--heading", default="350")
@@ -50,7 +50,7 @@ def main() -> None:
         page = Path(tmp) / "run.html"
         subprocess.run(
             [vo_run, args.source, "--model", args.model, "--out", Path(tmp) / "run", "--origin", args.origin]
-            + ["--heading", args.heading, "--map", page, "--plot", args.plot_png],
+            + ["--heading", args.heading, "--map", page, "--plot", args.plot_png, "--motion", "deepvo"],
             check=True,
         )
         subprocess.run(

@@ -333,6 +333,7 @@ def make_loaders(
     procs: Processes,
 ) -> Loaders:
     """Shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful."""
+    augment = cfg.augment if cfg.augment.enabled else None  # training split only, never validation
     train_set, val_set = (
         ChunkDataset(
             sequences=seqs,
@@ -340,9 +341,10 @@ def make_loaders(
             overlap=cfg.overlap,
             width=model_config.width,
             height=model_config.height,
-            cache=cache,
+            cache=None if seq_augment else cache,
+            augment=seq_augment,
         )
-        for seqs in (train_seqs, val_seqs)
+        for seqs, seq_augment in ((train_seqs, augment), (val_seqs, None))
     )
     ranks = dict(num_replicas=procs.world_size, rank=procs.rank)
     if cfg.stateful:
@@ -524,7 +526,9 @@ def train(
         model = build_model(model_config, cfg, resume_from).to(procs.device)
         if procs.master:
             write_run_config(out_dir, model_config, cfg)
-        cache = fill_flow_cache(model, train_seqs + val_seqs, cfg, procs) if cfg.cache_dir else None
+        # An augmented training split computes its flow every step (training/augment.py): only validation is cached.
+        cached_seqs = ([] if cfg.augment.enabled else train_seqs) + val_seqs
+        cache = fill_flow_cache(model, cached_seqs, cfg, procs) if cfg.cache_dir else None
         loaders = make_loaders(
             train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
         )

@@ -305,7 +305,6 @@ BAD_INPUTS = {
     "camera index": (lambda t, m: ["97", "--model", m], "camera 97 cannot be opened"),
     "camera device": (lambda t, m: ["/dev/video97", "--model", m], "camera /dev/video97 cannot be opened"),
     "missing model": (lambda t, m: [t["video"], "--model", t["nomodel"]], "does not exist"),
-    "no default model": (lambda t, m: [t["video"]], "no --model given"),
     "incomplete model": (lambda t, m: [t["video"], "--model", t["incomplete"]], "head.onnx is missing"),
     "tampered model": (lambda t, m: [t["video"], "--model", t["tampered"]], "does not match its sha256"),
     "other manifest version": (
@@ -388,3 +387,18 @@ def test_progress_line_redraws_in_place(tmp_path):
         line.clear()
     text = (tmp_path / "tty.txt").read_bytes().decode()
     assert "\n" not in text and text.count("\r") == 4 and "frame 1" in text
+
+
+def test_without_a_model_default_the_shipped_model_runs(tmp_path, make_frames, monkeypatch, video_writer):
+    from deepvo.runtime.core import paths
+
+    shipped = paths.shipped_model_dirs()
+    assert shipped and (shipped[0] / MANIFEST_FILE).is_file(), "no shipped model in models/pretrained"
+    monkeypatch.delenv(paths.MODEL_ENV, raising=False)
+    monkeypatch.setattr(paths, "checkout_model_dir", lambda: tmp_path / "no-default")
+    video = video_writer(tmp_path / "drive.mp4", make_frames(8, height=128, width=384))
+    prefix = tmp_path / "out"
+    result = CliRunner().invoke(app, [str(video), "--out", str(prefix), "--origin", "49.0,8.4"])
+    assert result.exit_code == 0, result.output
+    assert f"model {shipped[0]} (the shipped pretrained model;" in " ".join(result.output.split())
+    check_outputs(prefix, 8, geo=True)
