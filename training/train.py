@@ -12,8 +12,6 @@ import csv
 import io
 import json
 import math
-import os
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -23,11 +21,10 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import DataLoader
 
 from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import DeepVOError, InputError
+from deepvo.runtime.core.errors import DeepVOError
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.io import atomic_write_bytes
 from deepvo.runtime.evaluation.metrics import evaluate, format_metric
@@ -35,9 +32,21 @@ from deepvo.runtime.evaluation.metrics import evaluate, format_metric
 from .cache import FlowCache, quantize_flow
 from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint
 from .config import TrainConfig, run_config_dict
-from .data import ChunkDataset, SequenceData, StreamSampler, open_sequences, read_frame
+from .data import SequenceData, open_sequences, read_frame
 from .model import DeepVO, LSTMState
 from .predict import endpoint_drift_pct, predict_motions_from_flow
+from .setup import (
+    Loaders,
+    Optimisation,
+    Processes,
+    ProgressLine,
+    build_model,
+    fill_flow_cache,
+    log,
+    make_loaders,
+    make_optimisation,
+    start_processes,
+)
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -56,55 +65,6 @@ class TrainResult:
     best_val_loss: float
     stopped_early: bool
     history: list[dict[str, float | int | str]]
-
-
-def log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
-class ProgressLine:
-    """One stderr line per phase: batches done, running loss and throughput, redrawn in place on a terminal."""
-
-    def __init__(self, label: str, *, total: int, enabled: bool) -> None:
-        self.label, self.total, self.enabled = label, total, enabled
-        self.tty = sys.stderr.isatty()
-        self.start = self.last_draw = time.perf_counter()
-        self.pairs = 0
-        self.text = ""
-
-    def update(self, done: int, *, pairs: int, loss: float | None = None) -> None:
-        self.pairs += pairs
-        now = time.perf_counter()
-        rate = self.pairs / max(now - self.start, 1e-9)
-        shown = "" if loss is None else f" loss {loss:.4f}"
-        self.text = f"{self.label} {done}/{self.total}{shown} {rate:.1f} pairs/s"
-        if self.enabled and self.tty and (now - self.last_draw > 0.2 or done == self.total):
-            print(f"\r{self.text}\033[K", end="", file=sys.stderr, flush=True)
-            self.last_draw = now
-
-    def close(self) -> None:
-        if self.enabled and self.text:
-            print(f"\r{self.text}\033[K" if self.tty else self.text, file=sys.stderr, flush=True)
-
-    def break_line(self) -> None:
-        """On a terminal, end the line being redrawn, so that an error message starts on its own line."""
-        if self.enabled and self.tty and self.text:
-            print(file=sys.stderr, flush=True)
-
-
-def resolve_device(name: str, local_rank: int) -> torch.device:
-    """``auto`` is CUDA when present; under torchrun each process takes the GPU of its local rank."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise InputError(f"unknown device {name!r}; expected auto, cpu, cuda or cuda:N") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError("device cuda requested but this torch build sees no CUDA GPU; use --device cpu")
-        device = torch.device("cuda", local_rank if device.index is None else device.index)
-    return device
 
 
 def motion_loss(
@@ -243,152 +203,6 @@ def write_metrics(path: Path, history: list[dict[str, float | int | str]]) -> No
     writer.writeheader()
     writer.writerows(history)
     atomic_write_bytes(path, buffer.getvalue().encode())
-
-
-@dataclass(frozen=True)
-class Processes:
-    """This process's place in the run: rank of world_size (0 of 1 without torchrun), device and AMP."""
-
-    ddp: bool
-    rank: int
-    world_size: int
-    device: torch.device
-    use_amp: bool
-
-    @property
-    def master(self) -> bool:
-        return self.rank == 0
-
-
-def start_processes(cfg: TrainConfig) -> Processes:
-    """torchrun sets RANK/WORLD_SIZE/LOCAL_RANK; alone, this is rank 0 of 1."""
-    ddp = "RANK" in os.environ and "WORLD_SIZE" in os.environ
-    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    if ddp and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return Processes(
-        ddp=ddp,
-        rank=int(os.environ.get("RANK", 0)),
-        world_size=int(os.environ.get("WORLD_SIZE", 1)),
-        device=device,
-        use_amp=cfg.amp and device.type == "cuda",
-    )
-
-
-def build_model(model_config: ModelConfig, cfg: TrainConfig, resume_from: Checkpoint | None) -> DeepVO:
-    """The resumed model, or a fresh one from the seed: the same on every rank ('none' RAFT weights are random)."""
-    if resume_from is None:
-        torch.manual_seed(cfg.seed)
-        return DeepVO(config=model_config)
-    if resume_from.model_config != model_config:
-        raise InputError(
-            f"--resume continues {resume_from.path} as saved; its model config "
-            f"{resume_from.model_config} differs from {model_config}"
-        )
-    return resume_from.model
-
-
-def fill_flow_cache(model: DeepVO, seqs: list[SequenceData], cfg: TrainConfig, procs: Processes) -> FlowCache:
-    """The front-end is frozen, so its output per pair is computed once for all epochs and runs."""
-    cache = FlowCache(root=cfg.cache_dir, config=model.config, flow_state=model.flow.state_dict())
-    progress = ProgressLine("flow cache", total=0, enabled=procs.master)
-
-    def on_block(done: int, total: int, computed: int) -> None:
-        progress.total = total
-        progress.update(done, pairs=computed)
-
-    written = cache.fill(
-        [seq.image_paths for seq in seqs],
-        flow=model.flow,
-        device=procs.device,
-        rank=procs.rank,
-        world_size=procs.world_size,
-        on_block=on_block,
-    )
-    progress.close()
-    written_t = torch.tensor([written], device=procs.device)
-    if dist.is_initialized():
-        dist.all_reduce(written_t)  # also the barrier: no rank trains before the cache is whole
-    if procs.master:
-        log(f"flow cache {cache.dir}: {int(written_t)} pairs computed, the others were cached")
-    return cache
-
-
-@dataclass(frozen=True)
-class Loaders:
-    train: DataLoader
-    val: DataLoader
-    train_sampler: DistributedSampler | StreamSampler
-
-
-def make_loaders(
-    train_seqs: list[SequenceData],
-    val_seqs: list[SequenceData],
-    *,
-    cfg: TrainConfig,
-    model_config: ModelConfig,
-    cache: FlowCache | None,
-    procs: Processes,
-) -> Loaders:
-    """Shuffled chunks (DistributedSampler shards them), or B parallel streams when stateful."""
-    augment = cfg.augment if cfg.augment.enabled else None  # training split only, never validation
-    train_set, val_set = (
-        ChunkDataset(
-            sequences=seqs,
-            chunk_frames=cfg.chunk_frames,
-            overlap=cfg.overlap,
-            width=model_config.width,
-            height=model_config.height,
-            cache=None if seq_augment else cache,
-            augment=seq_augment,
-        )
-        for seqs, seq_augment in ((train_seqs, augment), (val_seqs, None))
-    )
-    ranks = dict(num_replicas=procs.world_size, rank=procs.rank)
-    if cfg.stateful:
-        val_batch = max(1, min(cfg.batch_size, len(val_set) // procs.world_size))
-        train_sampler = StreamSampler(dataset=train_set, batch_size=cfg.batch_size, seed=cfg.seed, **ranks)
-        val_sampler = StreamSampler(dataset=val_set, batch_size=val_batch, shuffle=False, **ranks)
-    else:
-        val_batch = cfg.batch_size
-        train_sampler = DistributedSampler(train_set, shuffle=True, seed=cfg.seed, **ranks)
-        val_sampler = DistributedSampler(val_set, shuffle=False, **ranks)
-    loader_args = dict(num_workers=cfg.workers, pin_memory=procs.device.type == "cuda")
-    return Loaders(
-        train=DataLoader(train_set, batch_size=cfg.batch_size, sampler=train_sampler, **loader_args),
-        val=DataLoader(val_set, batch_size=val_batch, sampler=val_sampler, **loader_args),
-        train_sampler=train_sampler,
-    )
-
-
-@dataclass(frozen=True)
-class Optimisation:
-    """Only the head learns; under DDP ``head`` is its wrapper, which averages gradients across ranks."""
-
-    head: torch.nn.Module
-    optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.ReduceLROnPlateau
-    scaler: torch.amp.GradScaler
-
-    @property
-    def lr(self) -> float:
-        return self.optimizer.param_groups[0]["lr"]
-
-
-def make_optimisation(model: DeepVO, cfg: TrainConfig, procs: Processes) -> Optimisation:
-    head: torch.nn.Module = model.head
-    if procs.ddp:
-        device_ids = [procs.device.index] if procs.device.type == "cuda" else None
-        head = DistributedDataParallel(model.head, device_ids=device_ids)
-    optimizer = torch.optim.Adam(model.head.parameters(), lr=cfg.lr)
-    return Optimisation(
-        head=head,
-        optimizer=optimizer,
-        scheduler=torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, mode="min", patience=cfg.lr_patience),
-        scaler=torch.amp.GradScaler(procs.device.type, enabled=procs.use_amp),
-    )
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,8 @@ def test_every_config_field_is_a_flag_showing_the_dataclass_default():
     from deepvo.training.config import TrainConfig
 
     options = {p.name: p for p in typer.main.get_command(app).params}
-    assert {f.name for f in dataclasses.fields(TrainConfig)} <= set(options)
+    # Photometric augmentation is a nested section set in the preset (tests/training/test_augment.py).
+    assert {f.name for f in dataclasses.fields(TrainConfig)} - {"augment"} <= set(options)
     # The model flags: every ModelConfig field but the fixed 2-layer LSTM, and the front-end's settings.
     model = {f.name for f in dataclasses.fields(ModelConfig)} - {"flow", "num_layers"}
     assert model | {"backend", "raft_weights", "flow_iters", "dis_preset"} <= set(options)
