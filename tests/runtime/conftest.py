@@ -11,9 +11,12 @@ The head computes something known in closed form, so trajectories can be checked
 
 from __future__ import annotations
 
+import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -131,3 +134,31 @@ def textured_frames(
 def make_frames() -> Callable[..., list]:
     """``make_frames(count, ...)`` -> textured BGR frames (see :func:`textured_frames`)."""
     return textured_frames
+
+
+@pytest.fixture(scope="session")
+def long_folder(tmp_path_factory, make_frames) -> Path:
+    """2000 tiny frames: a run on them is still going when a test acts on it (kill, signal, second run)."""
+    folder = tmp_path_factory.mktemp("long") / "frames"
+    folder.mkdir()
+    frames = make_frames(8, height=24, width=40)
+    for k in range(2000):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), frames[k % 8])
+    return folder
+
+
+@pytest.fixture(scope="session")
+def wait_for_rows():
+    """``wait_for_rows(path, rows, process)``: block until a running vo-run has written more than ``rows`` lines."""
+
+    def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if path.exists() and path.read_text().count("\n") > rows:
+                return
+            assert process.poll() is None, process.communicate()
+            time.sleep(0.05)
+        process.kill()
+        pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
+
+    return wait_for_rows

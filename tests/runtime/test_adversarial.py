@@ -125,28 +125,6 @@ def work(tmp_path, tiny_model, make_frames, video_writer):
     return tmp_path
 
 
-@pytest.fixture(scope="module")
-def long_folder(tmp_path_factory, make_frames) -> Path:
-    """Enough tiny frames that a run is still going when a test acts on it."""
-    folder = tmp_path_factory.mktemp("long") / "frames"
-    frames = make_frames(8, height=24, width=40)
-    folder.mkdir()
-    for k in range(1500):
-        cv2.imwrite(str(folder / f"{k:06d}.png"), frames[k % 8])
-    return folder
-
-
-def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists() and path.read_text().count("\n") > rows:
-            return
-        assert process.poll() is None, process.communicate()
-        time.sleep(0.05)
-    process.kill()
-    pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
-
-
 # ---------------------------------------------------------------- vo-run: outputs
 
 
@@ -233,7 +211,9 @@ def test_pipes_dev_stdout_and_dev_null_past_the_fsync_interval(tmp_path, tiny_mo
     )
 
 
-def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(tmp_path, tiny_model, long_folder):
+def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(
+    wait_for_rows, tmp_path, tiny_model, long_folder
+):
     prefix = tmp_path / "shared"
     first = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     try:
@@ -409,7 +389,7 @@ def test_undecodable_frames_keep_their_rows_so_kitti_scores(work, make_frames):
     assert vo_eval("--gt", gt, "--pred", work / "o.kitti.txt").exit_code == 0
 
 
-def test_the_geojson_says_incomplete_after_an_interrupt(tmp_path, tiny_model, long_folder):
+def test_the_geojson_says_incomplete_after_an_interrupt(wait_for_rows, tmp_path, tiny_model, long_folder):
     prefix = tmp_path / "cut"
     process = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 30, process)
@@ -659,7 +639,7 @@ def test_an_http_stream_runs_to_its_end(tmp_path, tiny_model):
 
 
 @needs_ffmpeg
-def test_a_dropped_stream_ends_the_run_cleanly_with_complete_files(tmp_path, tiny_model):
+def test_a_dropped_stream_ends_the_run_cleanly_with_complete_files(wait_for_rows, tmp_path, tiny_model):
     port = free_port()
     server = serve_stream(100000, port)
     probe_then_connect(port, server)

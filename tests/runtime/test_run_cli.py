@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -225,29 +224,7 @@ def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
     assert len(read_kitti_poses(tmp_path / "frames.kitti.txt")) == 5
 
 
-@pytest.fixture(scope="module")
-def long_folder(tmp_path_factory, make_frames) -> Path:
-    """A folder long enough that a run is still going when the test interrupts it."""
-    folder = tmp_path_factory.mktemp("long") / "frames"
-    folder.mkdir()
-    frames = make_frames(8, height=24, width=40)
-    for k in range(2000):
-        cv2.imwrite(str(folder / f"{k:06d}.png"), frames[k % 8])
-    return folder
-
-
-def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if path.exists() and path.read_text().count("\n") > rows:
-            return
-        assert process.poll() is None, process.communicate()
-        time.sleep(0.05)
-    process.kill()
-    pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
-
-
-def test_kill_9_leaves_every_file_parseable(torch_free, tiny_model, tmp_path, long_folder):
+def test_kill_9_leaves_every_file_parseable(wait_for_rows, torch_free, tiny_model, tmp_path, long_folder):
     prefix = tmp_path / "killed"
     process = torch_free.start(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 30, process)
@@ -270,7 +247,9 @@ def test_kill_9_leaves_every_file_parseable(torch_free, tiny_model, tmp_path, lo
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_interrupt_closes_everything_cleanly(torch_free, tiny_model, tmp_path, long_folder, sig):
+def test_interrupt_closes_everything_cleanly(
+    wait_for_rows, torch_free, tiny_model, tmp_path, long_folder, sig
+):
     prefix = tmp_path / "stopped"
     process = torch_free.start(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 20, process)

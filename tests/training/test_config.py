@@ -122,7 +122,9 @@ def test_a_run_config_is_itself_a_preset(tmp_path):
 
 
 def test_unknown_preset_lists_the_available_ones():
-    with pytest.raises(InputError, match=r"unknown preset 'fast'; available: dis, edge, pretrained, quickstart, seed"):
+    with pytest.raises(
+        InputError, match=r"unknown preset 'fast'; available: dis, edge, pretrained, quickstart, seed"
+    ):
         load_preset("fast")
 
 
