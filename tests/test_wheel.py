@@ -24,7 +24,8 @@ pytest.importorskip("onnx")
 pytest.importorskip("setuptools", minversion="77")
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "README.md", "runtime", "training", "export", "models")
+SHIPPED = "deepvo-dis-384x128"  # models/pretrained/
+SOURCES = ("pyproject.toml", "README.md", "deepvo", "runtime", "training", "export", "models")
 JUNK = shutil.ignore_patterns(
     "__pycache__", "*.pyc", "*.egg-info", "default"
 )  # models/default is a local export
@@ -52,9 +53,6 @@ def wheel_env(tmp_path_factory) -> tuple[Path, Path, Path]:
             shutil.copytree(source, src / name, ignore=JUNK)
         else:
             shutil.copy2(source, src / name)
-    # A stand-in shipped model, to see that models/pretrained/** is packaged.
-    (src / "models" / "pretrained" / "probe").mkdir(parents=True)
-    (src / "models" / "pretrained" / "probe" / "manifest.json").write_text("{}")
     run(
         sys.executable,
         "-m",
@@ -90,7 +88,8 @@ def test_the_wheel_ships_presets_and_models_and_runs_outside_the_checkout(wheel_
     wheel, bin_dir, site = wheel_env
     names = zipfile.ZipFile(wheel).namelist()
     assert "deepvo/models/presets/quickstart.json" in names
-    assert "deepvo/models/pretrained/probe/manifest.json" in names
+    assert f"deepvo/models/pretrained/{SHIPPED}/manifest.json" in names
+    assert f"deepvo/models/pretrained/{SHIPPED}/head.onnx.data" in names
     assert not [n for n in names if n.startswith("deepvo/models/default/")]
 
     outside = tmp_path / "elsewhere"
@@ -116,10 +115,13 @@ def test_the_wheel_ships_presets_and_models_and_runs_outside_the_checkout(wheel_
     ]  # the packaged preset
     assert (out / "best.pt").is_file()
 
-    # The shipped model is vo-run's last resort: put the exported run where the wheel keeps pretrained models.
-    shipped = site / "deepvo" / "models" / "pretrained" / "probe"
-    shutil.rmtree(shipped)
-    run(bin_dir / "vo-export", out, "--out", shipped, cwd=outside, env=env)
+    exported = outside / "exported"
+    run(bin_dir / "vo-export", out, "--out", exported, cwd=outside, env=env)
+    done = run(bin_dir / "vo-run", data / "sequences" / "03", "--model", exported, "--out", outside / "mine",
+               cwd=outside, env=env)  # fmt: skip
+    assert f"model {exported} (--model;" in done.stderr
+    # With no --model, no $DEEPVO_MODEL and no checkout, the wheel's own shipped model runs.
     done = run(bin_dir / "vo-run", data / "sequences" / "03", "--out", outside / "traj", cwd=outside, env=env)
+    shipped = site / "deepvo" / "models" / "pretrained" / SHIPPED
     assert f"model {shipped} (the shipped pretrained model;" in done.stderr
     assert len((outside / "traj.kitti.txt").read_text().splitlines()) == 9
