@@ -20,10 +20,12 @@ Writes a JSON report and prints one markdown table per test sequence::
     python bench/accuracy.py --out bench/results/accuracy.json
 
 With ``--model DIR`` it trains nothing: it scores that exported model folder (the shipped pretrained
-model) through the runtime's own session class, as ``vo-run`` runs it (pure DeepVO: the head's motion
-composed every frame), on held-out sequences of ``--data`` (drives rendered along KITTI trajectories
-the model never saw) and the real KITTI 06 clip; constant velocity is the mean motion of the model's
-training drives in ``--data``::
+model) through the API ``vo-run`` is a loop over (deepvo.runtime.stream.track.track on each sequence
+folder, its calib.txt as the camera), in pure DeepVO mode (``--motion deepvo``: the head's motion
+composed every frame) and in the hybrid mode (``--motion hybrid``, vo-run's default, with the
+ground-plane scale and with the head's), on held-out sequences of ``--data`` (drives rendered along
+KITTI trajectories the model never saw) and the real KITTI 06 clip; constant velocity is the mean
+motion of the model's training drives in ``--data``::
 
     python bench/accuracy.py --model models/pretrained/deepvo-dis-384x128 --data build/pretrained/data \
         --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json
@@ -47,7 +49,6 @@ from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
-from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.evaluation.baselines import (
@@ -188,6 +189,7 @@ TABLE_COLUMNS = (
     ("ATE m (none)", lambda m: m["align_none"]["ate_rmse_m"], ".2f"),
     ("ATE m (sim3)", lambda m: m["align_sim3"]["ate_rmse_m"], ".2f"),
     ("sim3 scale", lambda m: m["align_sim3"]["scale"], ".3f"),
+    ("distance ratio", lambda m: m.get("distance_ratio"), ".3f"),
     ("RPE m/frame", lambda m: m["align_none"]["rpe_trans_m"], ".4f"),
     ("RPE deg/frame", lambda m: m["align_none"]["rpe_rot_deg"], ".4f"),
     ("drift %", lambda m: m["endpoint_drift_pct"], ".1f"),
@@ -223,23 +225,29 @@ def markdown_table(name: str, info: dict[str, Any], rows: dict[str, dict[str, An
     return "\n".join(lines)
 
 
-def runtime_trajectory(model_dir: Path, seq: KittiSequence) -> np.ndarray:
-    """(N, 4, 4) poses of ``seq`` predicted by an exported model through the runtime, as vo-run runs it."""
-    from deepvo.runtime.stream.session import VisualOdometer
+def runtime_trajectory(
+    model_dir: Path, seq: KittiSequence, *, motion: str, scale: str = "ground"
+) -> tuple[np.ndarray, dict[str, int]]:
+    """(N, 4, 4) poses of ``seq`` from an exported model as ``vo-run SEQUENCE --motion MOTION --scale SCALE``
+    computes them (deepvo.runtime.stream.track.track on the sequence folder, which reads its calib.txt),
+    and how many rows took each motion label."""
+    from deepvo.runtime.stream.track import track
 
-    odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
-    config = odometer.manifest.model
-    motions = []
-    for index, path in enumerate(seq.image_paths):
-        image = read_image(path)
-        if image is None:
-            raise RuntimeError(f"{path}: unreadable image")
-        frame = preprocess_frame(image, width=config.width, height=config.height)
-        if index == 0:
-            odometer.prime(frame)
-        else:
-            motions.append(odometer.step(frame)[0])
-    return relative_to_absolute(np.stack(motions))
+    folder = seq.root / "sequences" / seq.sequence
+    with track(folder, model=model_dir, provider="cpu", motion=motion, scale=scale) as poses:
+        trajectory = np.stack([pose.T_world_cam for pose in poses])
+        labels = dict(poses.stats.motions)
+    if len(trajectory) != len(seq):
+        raise RuntimeError(f"{folder}: {len(trajectory)} poses for {len(seq)} frames")
+    return trajectory, labels
+
+
+# Modes of the exported model scored by --model: (motion, scale) as vo-run's --motion and --scale.
+MODEL_MODES = {
+    "deepvo": ("deepvo", "ground"),
+    "hybrid_ground_scale": ("hybrid", "ground"),
+    "hybrid_head_scale": ("hybrid", "head"),
+}
 
 
 def score_model(
@@ -271,17 +279,20 @@ def score_model(
     seconds: dict[str, float] = {}
     per_seq, infos, tables = {}, {}, []
     for name, (seq, source) in tests.items():
-        stage = time.perf_counter()
         gt = seq.poses_world_cam
-        predicted = runtime_trajectory(model, seq)
-        seconds[f"predict/{name}"] = time.perf_counter() - stage
-        rows = {"deepvo": score(gt, predicted)}
-        rows.update({m: score(gt, poses) for m, poses in baseline_trajectories(velocity, len(gt)).items()})
         gt_length = float(path_length(gt[:, :3, 3])[-1])
-        for metrics, poses in zip(
-            rows.values(), (predicted, *baseline_trajectories(velocity, len(gt)).values())
-        ):
-            metrics["distance_ratio"] = float(path_length(poses[:, :3, 3])[-1]) / gt_length
+        rows = {}
+        trajectories = {}
+        for method, (motion, scale) in MODEL_MODES.items():
+            stage = time.perf_counter()
+            trajectories[method], labels = runtime_trajectory(model, seq, motion=motion, scale=scale)
+            seconds[f"{method}/{name}"] = time.perf_counter() - stage
+            rows[method] = {**score(gt, trajectories[method]), "motion": labels}
+        for method, poses in baseline_trajectories(velocity, len(gt)).items():
+            trajectories[method] = poses
+            rows[method] = score(gt, poses)
+        for method, poses in trajectories.items():
+            rows[method]["distance_ratio"] = float(path_length(poses[:, :3, 3])[-1]) / gt_length
         per_seq[name] = rows
         infos[name] = sequence_info(seq, source=source)
         tables.append(markdown_table(name, infos[name], {m.replace("_", " "): r for m, r in rows.items()}))
@@ -292,14 +303,20 @@ def score_model(
         "setup": {
             "model": str(model),
             "model_config": manifest["model"],
-            "mode": "pure DeepVO: the exported head's motion composed every frame (runtime VisualOdometer, CPU)",
+            "modes": {m: {"motion": mo, "scale": sc} for m, (mo, sc) in MODEL_MODES.items()},
             "data": str(data),
             "train_seqs": train,
             "test_sequences": infos,
             "kitti_clip": clip_note,
             "constant_velocity_6": velocity.tolist(),
             "methods": {
-                "deepvo": "the exported model through deepvo.runtime.stream.session.VisualOdometer",
+                "deepvo": "vo-run --motion deepvo: the exported head's motion composed every frame "
+                "(deepvo.runtime.stream.track.track on the sequence folder, CPU)",
+                "hybrid_ground_scale": "vo-run --motion hybrid --scale ground (vo-run's default): rotation and "
+                "direction from the essential matrix of the DIS flow, length from the ground plane, the "
+                "head's motion where a pair has no geometry; the sequence's calib.txt as K",
+                "hybrid_head_scale": "vo-run --motion hybrid --scale head: the same with the head's "
+                "translation norm as the length",
                 "constant_velocity": "the mean per-frame motion of the model's training drives",
                 "zero_motion": "identity poses: a camera that never moves",
             },
