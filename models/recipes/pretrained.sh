@@ -13,8 +13,9 @@
 #    here, since it bypasses the flow cache and these shared 2-core machines could not afford it.
 # 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
 #    with parity against the checkpoint recorded in the model folder.
-# Stages whose output exists are skipped, so an interrupted run continues. MAX_EPOCHS overrides the
-# preset's epoch cap (the shipped model's value is in its MODEL_CARD.md).
+# Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
+# interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 3, the shipped
+# model's: what fits about 90 minutes here; the preset's own cap is 24 with early stopping) caps it.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -26,8 +27,7 @@ OUT=${OUT:-$ROOT/models/pretrained/$NAME}
 SEED=15
 FRAMES=150
 DATA=$WORK/data
-EPOCH_FLAGS=()
-if [ -n "${MAX_EPOCHS:-}" ]; then EPOCH_FLAGS=(--max-epochs "$MAX_EPOCHS"); fi
+MAX_EPOCHS=${MAX_EPOCHS:-3}
 
 synth() {  # NAME TRAJECTORY START FRAMES
   if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
@@ -54,14 +54,20 @@ synth h07 07 0 500
 synth h10 10 0 500
 
 echo "pretrained.sh: 2/3 training" >&2
-if [ ! -f "$WORK/run/best.pt" ] || [ -n "${RETRAIN:-}" ]; then
+if [ -n "${RETRAIN:-}" ]; then rm -rf "$WORK/run"; fi
+if [ -f "$WORK/run/last.pt" ]; then  # a no-op once MAX_EPOCHS epochs are done
+  "$BIN/vo-train" --resume --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
+else
   "$BIN/vo-train" --data "$DATA" --preset pretrained --train-seqs "$(IFS=,; echo "${TRAIN[*]}")" \
-    --val-seqs v04 --cache-dir "$WORK/cache" --out "$WORK/run" "${EPOCH_FLAGS[@]}"
+    --val-seqs v04 --cache-dir "$WORK/cache" --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 fi
 
 echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
 "$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity --data "$DATA" --sequence v04
 "$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/run/best.pt" \
-  --data "$DATA" --sequence v04 --out "$OUT"
+  --data "$DATA" --sequence v04 --out "$WORK/fp16"
+# The model folder also holds the hand-written MODEL_CARD.md, so the export is copied in beside it.
+mkdir -p "$OUT"
+cp "$WORK/fp16"/* "$OUT/"
 echo "pretrained.sh: done; score it with:" >&2
 echo "  $BIN/python bench/accuracy.py --model $OUT --data $DATA --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json" >&2
