@@ -12,11 +12,14 @@ import platform
 import re
 import shlex
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -110,6 +113,73 @@ def machine_load() -> dict[str, Any]:
     except (OSError, IndexError, KeyError, ValueError):
         pass
     return load
+
+
+# A file holding the process-group id of another long job (a training run) that the timed parts of
+# a bench may stop with SIGSTOP and must resume: the team's rule for timing on the shared machine.
+PAUSE_ENV = "DEEPVO_BENCH_PAUSE_PGID_FILE"
+# No job is kept stopped longer than this in one bench, and a watchdog resumes it after the
+# longest single pause even if the bench itself is killed.
+MAX_PAUSE_S = 840.0
+
+
+class OtherWork:
+    """The stopping of another job's process group around a bench's timed parts, and its record for the JSON.
+
+    Without ``$DEEPVO_BENCH_PAUSE_PGID_FILE`` (or with no job in that file) nothing is stopped, and
+    the record says so; the load is sampled at the start and end of every timed part either way.
+    """
+
+    def __init__(self) -> None:
+        path = os.environ.get(PAUSE_ENV)
+        self.pgid: int | None = None
+        if path and Path(path).is_file():
+            text = Path(path).read_text().strip()
+            self.pgid = int(text) if text.isdigit() else None
+        self.paused_s = 0.0
+        self.parts: list[dict[str, Any]] = []
+
+    def _signal(self, sig: int) -> bool:
+        try:
+            os.killpg(self.pgid, sig)
+            return True
+        except (ProcessLookupError, PermissionError, TypeError):
+            return False
+
+    @contextmanager
+    def paused(self, label: str) -> Iterator[None]:
+        """Stop the other job (if any, and while the bench's pause budget lasts) for the block; always resume."""
+        budget = MAX_PAUSE_S - self.paused_s
+        stopped = self.pgid is not None and budget > 0 and self._signal(signal.SIGSTOP)
+        watchdog = None
+        if stopped:
+            # Resumes the job even if this process dies without running the finally below.
+            watchdog = subprocess.Popen(
+                ["sh", "-c", f"sleep {budget:.0f}; kill -CONT -- -{self.pgid}"], start_new_session=True
+            )
+            time.sleep(1.0)  # the stopped job's last time slice ends
+        start = time.perf_counter()
+        part = {"label": label, "other_job_stopped": stopped, "load_start": machine_load()}
+        try:
+            yield
+        finally:
+            seconds = time.perf_counter() - start
+            part["load_end"] = machine_load()
+            if stopped:
+                self._signal(signal.SIGCONT)
+                watchdog.kill()
+                watchdog.wait()
+                self.paused_s += seconds
+            part["seconds"] = round(seconds, 1)
+            self.parts.append(part)
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "pgid_file": os.environ.get(PAUSE_ENV),
+            "pgid": self.pgid,
+            "paused_s": round(self.paused_s, 1),
+            "timed_parts": self.parts,
+        }
 
 
 def median(values: list[float]) -> float:

@@ -25,6 +25,7 @@ from typing import Annotated
 import typer
 from common import (
     KITTI_CLIP,
+    OtherWork,
     command_line,
     export_random_model,
     int8_copy,
@@ -125,20 +126,22 @@ def command(
     thread_counts = [int(t) for t in threads.split(",")]
     cases = [(m, s, t) for m in names for s in sources for t in thread_counts]
     runs: dict[tuple[str, str, int], list] = {case: [] for case in cases}
-    for repeat in range(repeats):
-        shift = repeat * len(cases) // max(1, repeats)
-        for model, source, count in cases[shift:] + cases[:shift]:
-            prefix = workdir / "out" / f"{model}_{source}"
-            prefix.parent.mkdir(parents=True, exist_ok=True)
-            run = run_vo(
-                [str(sources[source]), "--model", str(model_dirs[model]), "--out", str(prefix)]
-                + ["--threads", str(count), "--origin", ORIGIN]
-            )
-            print(
-                f"{model:18s} {source:16s} threads {count} {run.frames:4d} frames {run.fps:6.1f} fps",
-                flush=True,
-            )
-            runs[(model, source, count)].append(run)
+    other = OtherWork()
+    with other.paused("every vo-run case"):
+        for repeat in range(repeats):
+            shift = repeat * len(cases) // max(1, repeats)
+            for model, source, count in cases[shift:] + cases[:shift]:
+                prefix = workdir / "out" / f"{model}_{source}"
+                prefix.parent.mkdir(parents=True, exist_ok=True)
+                run = run_vo(
+                    [str(sources[source]), "--model", str(model_dirs[model]), "--out", str(prefix)]
+                    + ["--threads", str(count), "--origin", ORIGIN]
+                )
+                print(
+                    f"{model:18s} {source:16s} threads {count} {run.frames:4d} frames {run.fps:6.1f} fps",
+                    flush=True,
+                )
+                runs[(model, source, count)].append(run)
 
     results = {}
     for (model, source, count), rs in runs.items():
@@ -160,6 +163,7 @@ def command(
         "command": command_line(),
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
+        "other_work": other.record(),
         "goal_fps": GOAL_FPS,
         "threads": thread_counts,
         "int8_models": sorted(INT8_MODELS & set(names)),

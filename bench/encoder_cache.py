@@ -21,7 +21,7 @@ from typing import Annotated
 import onnxruntime as ort
 import torch
 import typer
-from common import command_line, describe, machine, machine_load, median, write_report
+from common import OtherWork, command_line, describe, machine, machine_load, median, write_report
 from torch import nn
 
 from deepvo.export.graphs import FlowGraph
@@ -62,6 +62,7 @@ def command(
     height: Annotated[int, typer.Option(help="Model height.")] = 192,
 ) -> None:
     load_start = machine_load()
+    other = OtherWork()
     started = time.perf_counter()
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -85,13 +86,14 @@ def command(
                 "enc": {"image": images[0].numpy()},
             }
             times: dict[str, list[float]] = {graph: [] for graph in sessions}
-            for r in range(rounds + 1):  # round 0 warms up
-                order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]
-                for graph in order:
-                    start = time.perf_counter()
-                    sessions[graph].run(None, feeds[graph])
-                    if r:
-                        times[graph].append(time.perf_counter() - start)
+            with other.paused(name):
+                for r in range(rounds + 1):  # round 0 warms up
+                    order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]
+                    for graph in order:
+                        start = time.perf_counter()
+                        sessions[graph].run(None, feeds[graph])
+                        if r:
+                            times[graph].append(time.perf_counter() - start)
             saving = median(times["enc"]) / median(times["flow"])
             results[name] = {
                 "iters": ITERS[name],
@@ -112,6 +114,7 @@ def command(
             "command": command_line(),
             "machine": machine(),
             "load": {"start": load_start, "end": machine_load()},
+            "other_work": other.record(),
             "threads": threads,
             "resolution": [width, height],
             "goal_saving_fraction": GOAL,

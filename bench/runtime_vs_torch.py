@@ -41,6 +41,7 @@ import onnxruntime as ort
 import torch
 import typer
 from common import (
+    OtherWork,
     command_line,
     describe,
     export_random_model,
@@ -202,6 +203,7 @@ def compare(
     threads: int,
     warmup: int,
     pause_s: float,
+    other: OtherWork,
 ) -> dict:
     """Step every side over frames 0..pairs+warmup in turns; the first ``warmup`` pairs are not kept."""
     frames = np.load(frames_path, mmap_mode="r")
@@ -237,19 +239,20 @@ def compare(
     # The int8 side's difference says what quantisation moves a (random) head's output by.
     motion_diff = {name: 0.0 for name in (*torch_sides, "onnxruntime_int8")}
     try:
-        for i in range(pairs + warmup):
-            results = {}
-            for name, run in sides[i % len(sides) :] + sides[: i % len(sides)]:
-                # Idle threads of the side that just ran may still spin; let them settle before the next.
-                time.sleep(pause_s)
-                results[name] = run(i + 1)
-            for name in motion_diff:
-                diff = float(np.abs(results["onnxruntime"][0] - results[name][0]).max())
-                motion_diff[name] = max(motion_diff[name], diff)
-            if i >= warmup:
-                for name, (_, seconds) in results.items():
-                    for stage in STAGES:
-                        times[name][stage].append(seconds[stage])
+        with other.paused(f"{checkpoint_path.parent.name}/{device}"):
+            for i in range(pairs + warmup):
+                results = {}
+                for name, run in sides[i % len(sides) :] + sides[: i % len(sides)]:
+                    # Idle threads of the side that just ran may still spin; let them settle before the next.
+                    time.sleep(pause_s)
+                    results[name] = run(i + 1)
+                for name in motion_diff:
+                    diff = float(np.abs(results["onnxruntime"][0] - results[name][0]).max())
+                    motion_diff[name] = max(motion_diff[name], diff)
+                if i >= warmup:
+                    for name, (_, seconds) in results.items():
+                        for stage in STAGES:
+                            times[name][stage].append(seconds[stage])
     finally:
         for side in torch_sides.values():
             side.close()
@@ -292,6 +295,7 @@ def command(
 ) -> None:
     """Export each front-end's model and time the runtime against PyTorch on the same frames."""
     load_start = machine_load()
+    other = OtherWork()
     started = time.perf_counter()
     names = [b.strip() for b in backends.split(",") if b.strip()]
     counts = parse_pairs(pairs)
@@ -343,6 +347,7 @@ def command(
                     threads=threads,
                     warmup=warmup,
                     pause_s=pause_ms / 1000.0,
+                    other=other,
                 ),
             }
             if flow_gflop is not None and device == "cpu":
@@ -358,6 +363,7 @@ def command(
         "command": command_line(),
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
+        "other_work": other.record(),
         "threads": threads,
         "fp32_peak_gflops": FP32_PEAK_GFLOPS,
         "torch_sides": {

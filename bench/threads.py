@@ -8,11 +8,18 @@ DIS model's head (640x192, hidden 128) in three sessions each, taking turns, the
 every round: 1 thread; 2 threads spinning (onnxruntime's default); 2 threads not spinning
 (``VisualOdometer``'s default). Random weights; medians; the load is recorded.
 
+Each round runs twice, on the idle machine and on a busy one: ``--busy-procs`` processes that each
+keep a core busy (a pure-Python loop, the default priority) are resumed for the busy half and
+stopped for the idle half, so both conditions alternate within one run.
+
     python bench/threads.py --out bench/results/threads.json
 """
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,7 +28,16 @@ from typing import Annotated
 import numpy as np
 import onnxruntime as ort
 import typer
-from common import command_line, describe, export_random_model, machine, machine_load, median, write_report
+from common import (
+    OtherWork,
+    command_line,
+    describe,
+    export_random_model,
+    machine,
+    machine_load,
+    median,
+    write_report,
+)
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.contract import FLOW_INPUTS, HEAD_INPUTS
@@ -31,6 +47,27 @@ app = make_app(__doc__)
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-threads"
 # name: (threads, allow spinning)
 SESSIONS = {"1 thread": (1, True), "2 threads, spinning": (2, True), "2 threads, no spinning": (2, False)}
+
+
+CONDITIONS = ("idle", "busy")
+
+
+class BusyLoad:
+    """``count`` processes that each spin a core when resumed; stopped (no load) until then."""
+
+    def __init__(self, count: int) -> None:
+        self.processes = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+        self.set(busy=False)
+
+    def set(self, *, busy: bool) -> None:
+        for process in self.processes:
+            process.send_signal(signal.SIGCONT if busy else signal.SIGSTOP)
+        time.sleep(0.2)  # the scheduler sees the change
+
+    def close(self) -> None:
+        for process in self.processes:
+            process.kill()
+            process.wait()
 
 
 def session(path: Path, threads: int, spin: bool) -> ort.InferenceSession:
@@ -46,6 +83,7 @@ def command(
     out: Annotated[Path, typer.Option(help="JSON report to write.")],
     workdir: Annotated[Path, typer.Option(help="Exports.")] = DEFAULT_WORKDIR,
     rounds: Annotated[int, typer.Option(help="Timed rounds per graph.")] = 9,
+    busy_procs: Annotated[int, typer.Option(help="Processes that spin a core each in the busy half.")] = 2,
 ) -> None:
     load_start = machine_load()
     started = time.perf_counter()
@@ -61,21 +99,35 @@ def command(
     flow = rng.normal(0, 3, (1, 2, 192, 640)).astype(np.float32)
     graphs["dis head (hidden 128)"] = (dis_dir / "head.onnx", dict(zip(HEAD_INPUTS, (flow, state, state))))
     results = {}
-    for graph, (path, feeds) in graphs.items():
-        sessions = {name: session(path, *setting) for name, setting in SESSIONS.items()}
-        times: dict[str, list[float]] = {name: [] for name in sessions}
-        names = list(sessions)
-        for r in range(rounds + 1):  # round 0 warms up
-            for name in names[r % len(names) :] + names[: r % len(names)]:
-                time.sleep(0.02)  # the previous session's threads settle
-                start = time.perf_counter()
-                sessions[name].run(None, feeds)
-                if r:
-                    times[name].append(time.perf_counter() - start)
-        results[graph] = {name: describe(values) for name, values in times.items()}
-        print(
-            graph + ": " + ", ".join(f"{n} {1000 * median(v):.1f} ms" for n, v in times.items()), flush=True
-        )
+    other = OtherWork()
+    load = BusyLoad(busy_procs)
+    try:
+        for graph, (path, feeds) in graphs.items():
+            sessions = {name: session(path, *setting) for name, setting in SESSIONS.items()}
+            times = {c: {name: [] for name in sessions} for c in CONDITIONS}
+            names = list(sessions)
+            with other.paused(graph):
+                for r in range(rounds + 1):  # round 0 warms up
+                    for condition in CONDITIONS if r % 2 == 0 else CONDITIONS[::-1]:
+                        load.set(busy=condition == "busy")
+                        for name in names[r % len(names) :] + names[: r % len(names)]:
+                            time.sleep(0.02)  # the previous session's threads settle
+                            start = time.perf_counter()
+                            sessions[name].run(None, feeds)
+                            if r:
+                                times[condition][name].append(time.perf_counter() - start)
+                    load.set(busy=False)
+            results[graph] = {
+                c: {name: describe(values) for name, values in times[c].items()} for c in CONDITIONS
+            }
+            for c in CONDITIONS:
+                print(
+                    f"{graph} ({c}): "
+                    + ", ".join(f"{n} {1000 * median(v):.1f} ms" for n, v in times[c].items()),
+                    flush=True,
+                )
+    finally:
+        load.close()
     write_report(
         out,
         {
@@ -83,6 +135,8 @@ def command(
             "command": command_line(),
             "machine": machine(),
             "load": {"start": load_start, "end": machine_load()},
+            "other_work": other.record(),
+            "busy": f"{busy_procs} processes spinning a core each (pure Python loop, nice 0)",
             "sessions": {name: {"threads": t, "allow_spinning": s} for name, (t, s) in SESSIONS.items()},
             "seconds": time.perf_counter() - started,
             "results": results,

@@ -20,8 +20,9 @@ INSTALL_HINT = "pip install 'deepvo[export]'"
 
 COMMAND_HELP = (
     "Export RUN_DIR_OR_CHECKPOINT (a vo-train run folder, whose best.pt is used, or a checkpoint file) to "
-    "--out: flow.onnx (RAFT backends; DIS is computed by the runtime with OpenCV), head.onnx (one step with "
-    "explicit LSTM state) with their external weights, and manifest.json. The folder is written beside "
+    "--out: encoder.onnx and update.onnx (RAFT backends, split so that vo-run encodes each frame once; DIS "
+    "is computed by the runtime with OpenCV), head.onnx (one step with explicit LSTM state) with their "
+    "external weights, and manifest.json. The folder is written beside "
     "--out and renamed into place at the end, replacing an earlier export. --check-parity runs PyTorch "
     "and onnxruntime (through the runtime's own VisualOdometer) on the same frames, prints a table and "
     "exits 1 unless every figure is within its tolerance; a failed export is not written. --int8 also "

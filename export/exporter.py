@@ -33,16 +33,14 @@ import torchvision
 from deepvo.runtime.core.camera import CameraIntrinsics, read_calibration
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import (
-    FLOW_GRAPH_FILE,
-    HEAD_GRAPH_FILE,
+    GRAPH_FILES,
     MANIFEST_FILE,
     MANIFEST_FORMAT,
     GraphEntry,
     Manifest,
     fallback_intrinsics,
-    flow_io_shapes,
     graph_metadata,
-    head_io_shapes,
+    io_shapes,
     sha256_file,
 )
 from deepvo.runtime.core.errors import ContractError, InputError
@@ -53,7 +51,6 @@ from .graphs import example_inputs, graph_modules
 from .limits import DEFAULT_OPSET, check_opset
 
 EXPORTER = "torch.onnx.export(dynamo=False)"
-GRAPH_FILES = {"flow": FLOW_GRAPH_FILE, "head": HEAD_GRAPH_FILE}
 # Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
 # the small shape constants stay inline where onnx tools can read them.
 EXTERNAL_DATA_THRESHOLD = 1024
@@ -86,10 +83,10 @@ def graph_io(model: onnx.ModelProto) -> tuple[dict[str, list[int]], dict[str, li
 
 
 def export_graph(
-    role: str, model: DeepVO, folder: Path, *, opset: int, state_reset_period: int
+    role: str, model: DeepVO, folder: Path, *, opset: int, state_reset_period: int, split_flow: bool = True
 ) -> tuple[GraphEntry, dict[str, int]]:
     """Trace one graph into ``folder``; -> its manifest entry and {file: bytes}."""
-    module, input_names, output_names = graph_modules(model)[role]
+    module, input_names, output_names = graph_modules(model, split_flow=split_flow)[role]
     file = GRAPH_FILES[role]
     raw_dir = Path(tempfile.mkdtemp(prefix=f".{role}-trace-", dir=folder))
     try:
@@ -142,7 +139,7 @@ def save_graph(
     # The path form: the checker then reads the external data and checks it too.
     onnx.checker.check_model(str(folder / file), full_check=True)
     inputs, outputs = graph_io(graph)
-    expected = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
+    expected = io_shapes(role, config)
     if (inputs, outputs) != expected:
         raise ContractError(f"exported {file} has I/O {inputs} -> {outputs}, the contract expects {expected}")
     files = [file] + ([data_file] if (folder / data_file).is_file() else [])
@@ -164,11 +161,14 @@ def export_model(
     opset: int = DEFAULT_OPSET,
     source: dict[str, Any] | None = None,
     intrinsics: CameraIntrinsics | None = None,
+    split_flow: bool = True,
 ) -> Manifest:
     """Write the graphs and ``manifest.json`` of ``model`` into the existing folder ``folder``.
 
     ``source`` (e.g. the checkpoint path and epoch) is recorded in the manifest's export info;
     ``intrinsics`` is the training camera at the model's resolution (default: the contract's fallback).
+    A RAFT model's flow is written as the encoder and update graphs, or with ``split_flow=False`` as
+    the one flow graph of earlier exports (for comparisons: it encodes every frame twice).
     """
     folder = Path(folder)
     check_opset(opset)
@@ -176,10 +176,10 @@ def export_model(
     graphs: dict[str, GraphEntry] = {}
     seconds: dict[str, float] = {}
     sizes: dict[str, int] = {}
-    for role in graph_modules(model):
+    for role in graph_modules(model, split_flow=split_flow):
         start = time.perf_counter()
         graphs[role], files = export_graph(
-            role, model, folder, opset=opset, state_reset_period=state_reset_period
+            role, model, folder, opset=opset, state_reset_period=state_reset_period, split_flow=split_flow
         )
         seconds[role] = round(time.perf_counter() - start, 3)
         sizes.update(files)

@@ -67,7 +67,9 @@ def convert(export_dir: Path, staging: Path) -> int:
     """
     manifest = load_manifest(export_dir)
     if manifest.has_flow_graph:
-        raise InputError(f"{export_dir}: only DIS models (no flow graph) are converted, got a flow.onnx")
+        raise InputError(
+            f"{export_dir}: only DIS models (no flow graph) are converted, got flow graphs {sorted(r for r in manifest.graphs if r != 'head')}"
+        )
     graph = onnx.load(str(export_dir / HEAD_GRAPH_FILE))  # reads the external data too
     half, count = float16_weights(graph)
     entry, sizes = save_graph(half, staging, role="head", config=manifest.model)

@@ -146,23 +146,17 @@ def write_model_folder(
 ):
     """A model folder: each role's files (the graph file first) written and hashed, and its manifest.
 
-    ``files`` maps a role ("head", "flow") to {file name: content}; the contents may be real ONNX
+    ``files`` maps a role ("head", "flow", "encoder", "update") to {file name: content}; the contents may be real ONNX
     graphs or stand-in bytes (load_manifest checks hashes, not graphs). Returns the Manifest.
     """
-    from deepvo.runtime.core.contract import (
-        MANIFEST_FILE,
-        GraphEntry,
-        Manifest,
-        flow_io_shapes,
-        head_io_shapes,
-    )
+    from deepvo.runtime.core.contract import MANIFEST_FILE, GraphEntry, Manifest, io_shapes
 
     folder.mkdir(parents=True, exist_ok=True)
     graphs = {}
     for role, contents in files.items():
         for name, content in contents.items():
             (folder / name).write_bytes(content)
-        inputs, outputs = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
+        inputs, outputs = io_shapes(role, config)
         graphs[role] = GraphEntry(
             file=next(iter(contents)),
             sha256={name: hashlib.sha256(content).hexdigest() for name, content in contents.items()},

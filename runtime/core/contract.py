@@ -1,8 +1,9 @@
 """The model contract: graph I/O names and the manifest that export writes and the runtime checks.
 
 An exported model is a folder holding ``manifest.json``, ``head.onnx`` (with its external-data
-file) and, for RAFT backends, ``flow.onnx``. DIS-backed models have no flow graph: the runtime
-computes DIS with OpenCV using the settings recorded in the manifest.
+file) and, for RAFT backends, ``encoder.onnx`` and ``update.onnx`` (the flow split so that each
+frame is encoded once) or, as exports before the split wrote, ``flow.onnx``. DIS-backed models have
+no flow graph: the runtime computes DIS with OpenCV using the settings recorded in the manifest.
 
 The runtime trusts nothing in the folder: every manifest field is checked by type and range, every
 file a graph references (its external data included, read from the graph itself) must carry a
@@ -20,7 +21,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from .camera import KITTI_INTRINSICS, CameraIntrinsics
-from .config import ModelConfig
+from .config import RAFT_MULTIPLE, ModelConfig
 from .errors import ContractError, InputError
 from .onnx_scan import GraphScan, scan_graph
 
@@ -29,11 +30,24 @@ MANIFEST_FORMAT = "deepvo-onnx"
 MANIFEST_VERSION = 1
 
 FLOW_GRAPH_FILE = "flow.onnx"
+ENCODER_GRAPH_FILE = "encoder.onnx"
+UPDATE_GRAPH_FILE = "update.onnx"
 HEAD_GRAPH_FILE = "head.onnx"
 
 # Flow graph: two preprocessed frames (1, 3, H, W) in [-1, 1] -> flow (1, 2, H, W) in pixels.
 FLOW_INPUTS = ("image1", "image2")
 FLOW_OUTPUTS = ("flow",)
+# RAFT's flow split in two, so that a stream encodes each frame once instead of twice (issue 12).
+# Encoder graph: one preprocessed frame (1, 3, H, W) -> its feature-encoder output ``features``
+# and its context-encoder output ``context`` (before RAFT splits it into hidden state and
+# context), both at 1/8 of the frame. Update graph: the previous frame's features and context and
+# the current frame's features -> flow (1, 2, H, W) from the previous frame to the current one.
+ENCODER_INPUTS = ("image",)
+ENCODER_OUTPUTS = ("features", "context")
+UPDATE_INPUTS = ("features1", "features2", "context1")
+UPDATE_OUTPUTS = ("flow",)
+# Channels of (features, context) per RAFT backend (torchvision's encoders), at 1/RAFT_MULTIPLE.
+RAFT_ENCODER_CHANNELS = {"raft_small": (128, 160), "raft_large": (256, 256)}
 # Head graph: one step with explicit LSTM state, each state tensor (layers, 1, hidden).
 HEAD_INPUTS = ("flow", "h", "c")
 HEAD_OUTPUTS = ("angles", "translations", "h_out", "c_out")
@@ -54,7 +68,15 @@ PRECISIONS = ("fp32", "int8")
 # The opsets the exporter writes and the runtime promises to run.
 MIN_OPSET, MAX_OPSET = 17, 20
 MAX_CAMERA = 3  # KITTI's image_0 .. image_3
-GRAPH_ROLES = ("flow", "head")
+GRAPH_ROLES = ("flow", "encoder", "update", "head")
+GRAPH_FILES = {
+    "flow": FLOW_GRAPH_FILE,
+    "encoder": ENCODER_GRAPH_FILE,
+    "update": UPDATE_GRAPH_FILE,
+    "head": HEAD_GRAPH_FILE,
+}
+# The graphs that compute a RAFT model's flow: one flow graph, or the split encoder and update.
+RAFT_FLOW_GRAPHS = (("flow",), ("encoder", "update"))
 GRAPH_ENTRY_FIELDS = ("file", "sha256", "inputs", "outputs")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -109,12 +131,43 @@ def flow_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str,
     return {"image1": image, "image2": image}, {"flow": [1, 2, config.height, config.width]}
 
 
+def _raft_feature_shapes(config: ModelConfig) -> tuple[list[int], list[int]]:
+    """(features, context) shapes of one frame's RAFT encoders."""
+    features, context = RAFT_ENCODER_CHANNELS[config.flow.backend]
+    grid = [config.height // RAFT_MULTIPLE, config.width // RAFT_MULTIPLE]
+    return [1, features, *grid], [1, context, *grid]
+
+
+def encoder_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Expected (inputs, outputs) shapes of the split RAFT's encoder graph."""
+    features, context = _raft_feature_shapes(config)
+    return {"image": [1, 3, config.height, config.width]}, {"features": features, "context": context}
+
+
+def update_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Expected (inputs, outputs) shapes of the split RAFT's update graph."""
+    features, context = _raft_feature_shapes(config)
+    inputs = {"features1": features, "features2": features, "context1": context}
+    return inputs, {"flow": [1, 2, config.height, config.width]}
+
+
 def head_io_shapes(config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
     """Expected (inputs, outputs) shapes of the head graph."""
     state = [config.num_layers, 1, config.hidden_size]
     inputs = {"flow": [1, 2, config.height, config.width], "h": state, "c": state}
     outputs = {"angles": [1, 3], "translations": [1, 3], "h_out": state, "c_out": state}
     return inputs, outputs
+
+
+def io_shapes(role: str, config: ModelConfig) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Expected (inputs, outputs) shapes of the graph of ``role``."""
+    shapes = {
+        "flow": flow_io_shapes,
+        "encoder": encoder_io_shapes,
+        "update": update_io_shapes,
+        "head": head_io_shapes,
+    }
+    return shapes[role](config)
 
 
 def graph_metadata(
@@ -178,7 +231,13 @@ class Manifest:
 
     @property
     def has_flow_graph(self) -> bool:
-        return "flow" in self.graphs
+        """The flow comes from ONNX graphs (RAFT, whole or split), not from OpenCV's DIS."""
+        return any(role in self.graphs for role in ("flow", "encoder", "update"))
+
+    @property
+    def split_flow(self) -> bool:
+        """RAFT as an encoder graph run once per frame and an update graph run once per pair."""
+        return "encoder" in self.graphs
 
     def precision_of(self, role: str) -> str:
         return self.precision.get(role, "fp32")
@@ -239,9 +298,16 @@ class Manifest:
         _require(source, "export", export, dict, "an object")
         if "head" not in graphs:
             raise ContractError(f"{source}: expected a 'head' graph, got {sorted(graphs)}")
-        if model.flow.is_raft != ("flow" in graphs):
+        flow_graphs = tuple(role for role in GRAPH_ROLES if role in graphs and role != "head")
+        if model.flow.is_raft and flow_graphs not in RAFT_FLOW_GRAPHS:
+            expected = " or ".join(" + ".join(g) for g in RAFT_FLOW_GRAPHS)
             raise ContractError(
-                f"{source}: backend {model.flow.backend} expects {'a' if model.flow.is_raft else 'no'} flow graph, "
+                f"{source}: backend {model.flow.backend} expects the flow graphs {expected} beside the head, "
+                f"got graphs {sorted(graphs)}"
+            )
+        if not model.flow.is_raft and flow_graphs:
+            raise ContractError(
+                f"{source}: backend {model.flow.backend} expects no flow graph (the runtime runs OpenCV), "
                 f"got graphs {sorted(graphs)}"
             )
         precision, quantization = _check_precision(data, graphs, source=source)
@@ -276,7 +342,7 @@ class Manifest:
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
-        return flow_io_shapes(self.model) if role == "flow" else head_io_shapes(self.model)
+        return io_shapes(role, self.model)
 
 
 def _check_precision(

@@ -1,8 +1,9 @@
 """onnxruntime sessions for an exported model, checked against the contract, and the rolling step.
 
 ``VisualOdometer`` is the one place that turns consecutive preprocessed frames into relative
-motions: flow (ONNX graph or DIS, as the manifest says), one head step with the LSTM state fed
-back, and the state reset the model was trained with. vo-run streams through it, and vo-export's
+motions: flow (ONNX graphs or DIS, as the manifest says), one head step with the LSTM state fed
+back, and the state reset the model was trained with. A split RAFT export encodes each frame once
+(encoder graph) and keeps the previous frame's encodings for the next pair (update graph). vo-run streams through it, and vo-export's
 parity check rolls a sequence through it, so the check covers exactly what users run.
 """
 
@@ -15,7 +16,15 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from ..core.contract import FLOW_INPUTS, HEAD_INPUTS, Manifest, load_manifest, state_reset_due
+from ..core.contract import (
+    ENCODER_INPUTS,
+    FLOW_INPUTS,
+    HEAD_INPUTS,
+    UPDATE_INPUTS,
+    Manifest,
+    load_manifest,
+    state_reset_due,
+)
 from ..core.errors import ContractError, InputError
 from .flow_dis import DisFlow
 
@@ -122,8 +131,13 @@ class VisualOdometer:
         config = self.manifest.model
         self.width, self.height = config.width, config.height
         self.flow_session: GraphSession | None = None
+        self.encoder_session: GraphSession | None = None
+        self.update_session: GraphSession | None = None
         self.dis: DisFlow | None = None
-        if self.manifest.has_flow_graph:
+        if self.manifest.split_flow:
+            self.encoder_session = self._session("encoder", provider, threads)
+            self.update_session = self._session("update", provider, threads)
+        elif self.manifest.has_flow_graph:
             self.flow_session = self._session("flow", provider, threads)
         else:
             self.dis = DisFlow(preset=config.flow.dis_preset)
@@ -154,7 +168,7 @@ class VisualOdometer:
         self.h = np.zeros(self._state_shape, np.float32)
         self.c = np.zeros(self._state_shape, np.float32)
         self.steps_since_reset = 0
-        self._prev: np.ndarray | None = None
+        self._prev: np.ndarray | tuple[np.ndarray, ...] | None = None
 
     def reset_state(self) -> None:
         """Zero the LSTM state but keep the previous frame, so the next step still has a pair."""
@@ -166,16 +180,22 @@ class VisualOdometer:
         """Take the first frame of a stream (or a new previous frame after a skipped one)."""
         self._prev = self._flow_input(frame_chw)
 
-    def _flow_input(self, frame_chw: np.ndarray) -> np.ndarray:
-        # DIS works on gray; computing it here means each frame is converted once, not once per pair.
+    def _flow_input(self, frame_chw: np.ndarray):
+        # What each frame contributes to both of its pairs, computed once: DIS's gray image, or the
+        # split RAFT's (features, context); the whole-RAFT graph takes the frame itself.
         if self.dis is not None:
             return self.dis.gray(frame_chw)
+        if self.encoder_session is not None:
+            return tuple(self.encoder_session.run(dict(zip(ENCODER_INPUTS, (frame_chw[None],)))))
         return frame_chw[None]  # (1, 3, H, W)
 
-    def flow(self, prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+    def flow(self, prev, curr) -> np.ndarray:
         """Flow between two flow inputs (from ``_flow_input``) -> (1, 2, H, W) float32."""
         if self.dis is not None:
             return self.dis.flow_gray(prev, curr)[None]
+        if self.update_session is not None:
+            (features1, context1), (features2, _) = prev, curr
+            return self.update_session.run(dict(zip(UPDATE_INPUTS, (features1, features2, context1))))[0]
         return self.flow_session.run(dict(zip(FLOW_INPUTS, (prev, curr))))[0]
 
     def head_step(self, flow: np.ndarray) -> np.ndarray:

@@ -66,7 +66,7 @@ def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, k
         run, "--out", run / "onnx", "--check-parity", "--data", kitti_clip, "--sequence", "00"
     )
     assert code == 0, output
-    assert "exported flow graph in" in output and "exported head graph in" in output
+    assert all(f"exported {role} graph in" in output for role in ("encoder", "update", "head"))
     assert "parity: passed" in output and output.strip().endswith(f"wrote {run / 'onnx'}")
     manifest = load_manifest(run / "onnx")
     assert manifest.parity["passed"] is True and len(manifest.parity["figures"]) == 7
@@ -74,7 +74,7 @@ def test_raft_run_exports_and_passes_parity_on_a_kitti_folder(raft_checkpoint, k
     assert manifest.export["source"]["checkpoint"] == str((run / "best.pt").resolve())
     assert sorted(p.name for p in run.iterdir()) == ["best.pt", "onnx"]
     odometer = VisualOdometer(model_dir=run / "onnx", provider="cpu")
-    assert odometer.flow_session is not None
+    assert odometer.encoder_session is not None and odometer.update_session is not None
 
 
 @pytest.mark.slow

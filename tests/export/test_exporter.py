@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from deepvo.export.exporter import EXPORTER, export_model, staged_folder  # noqa: E402
+from deepvo.export.exporter import EXPORTER, EXTERNAL_DATA_THRESHOLD, export_model, staged_folder  # noqa: E402
 from deepvo.export.graphs import graph_modules  # noqa: E402
 from deepvo.export.limits import DEFAULT_OPSET, check_opset  # noqa: E402
 from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
@@ -31,47 +31,70 @@ from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 
 
-def test_raft_export_has_both_graphs_with_external_data(raft_export, tiny_raft_config):
+def test_raft_export_has_its_split_flow_and_head_graphs_with_external_data(raft_export, tiny_raft_config):
     manifest = load_manifest(raft_export)
     assert manifest.model == tiny_raft_config and manifest.opset == DEFAULT_OPSET
     assert manifest.state_reset_period == 4 and manifest.camera == 0
-    assert sorted(manifest.graphs) == ["flow", "head"]
+    assert sorted(manifest.graphs) == ["encoder", "head", "update"] and manifest.split_flow
     for role, entry in manifest.graphs.items():
         assert sorted(entry.sha256) == [f"{role}.onnx", f"{role}.onnx.data"]
         for name, digest in entry.sha256.items():
             assert sha256_file(raft_export / name) == digest
             assert manifest.export["bytes"][name] == (raft_export / name).stat().st_size
-        # The weights live in the data file, not the graph.
-        assert (raft_export / f"{role}.onnx.data").stat().st_size > 10 * (
-            raft_export / entry.file
-        ).stat().st_size
+        # The weights live in the data file, not the graph: no tensor above the threshold is inline.
+        graph = onnx.load(str(raft_export / entry.file), load_external_data=False)
+        inline = [t.name for t in graph.graph.initializer if len(t.raw_data) > EXTERNAL_DATA_THRESHOLD]
+        assert inline == [] and (raft_export / f"{role}.onnx.data").stat().st_size > 0
         onnx.checker.check_model(str(raft_export / entry.file), full_check=True)
     assert manifest.export["exporter"] == EXPORTER
-    assert set(manifest.export["seconds"]) == {"flow", "head"}
+    assert set(manifest.export["seconds"]) == {"encoder", "update", "head"}
     assert {"torch", "torchvision", "onnx", "onnxruntime"} <= set(manifest.versions)
     assert manifest.versions["torch"] == torch.__version__
 
 
 def test_only_the_folder_is_left_behind(raft_export):
     assert sorted(p.name for p in raft_export.iterdir()) == sorted(
-        ["flow.onnx", "flow.onnx.data", "head.onnx", "head.onnx.data", MANIFEST_FILE]
+        [f"{role}.onnx{ext}" for role in ("encoder", "update", "head") for ext in ("", ".data")]
+        + [MANIFEST_FILE]
     )
 
 
 def test_dis_export_has_no_flow_graph(dis_export, tiny_dis_config):
     manifest = load_manifest(dis_export)
     assert list(manifest.graphs) == ["head"] and manifest.model == tiny_dis_config
-    assert not (dis_export / "flow.onnx").exists()
+    assert sorted(p.name for p in dis_export.iterdir()) == ["head.onnx", "head.onnx.data", MANIFEST_FILE]
 
 
 def test_each_graph_describes_itself(raft_export, tiny_raft_config):
-    for role in ("flow", "head"):
+    for role in ("encoder", "update", "head"):
         graph = onnx.load(str(raft_export / f"{role}.onnx"), load_external_data=False)
         props = {p.key: p.value for p in graph.metadata_props}
         assert props[META_FORMAT] == "deepvo-onnx" and props[META_VERSION] == "1"
         assert props[META_ROLE] == role and props[META_STATE_RESET] == "4"
         assert ModelConfig.from_dict(json.loads(props[META_MODEL_CONFIG])) == tiny_raft_config
         assert {o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")} == {DEFAULT_OPSET}
+
+
+@pytest.mark.slow
+def test_an_unsplit_export_gives_the_split_exports_flow(raft_export, raft_checkpoint, raft_frames, tmp_path):
+    from deepvo.runtime.stream.session import VisualOdometer
+
+    checkpoint = load_checkpoint(raft_checkpoint)
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    export_model(
+        checkpoint.model, whole, camera=0, state_reset_period=checkpoint.state_reset_period, split_flow=False
+    )
+    assert sorted(load_manifest(whole).graphs) == ["flow", "head"]
+    odometers = [VisualOdometer(model_dir=d, provider="cpu") for d in (whole, raft_export)]
+    flows = []
+    for odometer in odometers:
+        odometer.prime(raft_frames[0])
+        flows.append([odometer.step(frame)[1] for frame in raft_frames[1:4]])
+    assert odometers[0].flow_session is not None and odometers[1].encoder_session is not None
+    for whole_flow, split_flow in zip(*flows):
+        assert float(np.abs(whole_flow).mean()) > 1e-3  # random weights still give a nonzero flow
+        np.testing.assert_allclose(split_flow, whole_flow, atol=1e-4)
 
 
 def test_head_graph_computes_the_head_step(raft_export, raft_checkpoint, tiny_raft_config):

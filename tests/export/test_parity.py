@@ -138,8 +138,9 @@ def test_head_weight_scaled_by_one_percent_fails(dis_checkpoint, dis_export, dis
 
 
 @pytest.mark.slow
-def test_flow_weight_scaled_by_one_percent_fails(raft_checkpoint, raft_export, raft_frames, tmp_path):
-    broken = edited_copy(raft_export, tmp_path / "onnx", "flow", scaled)
+@pytest.mark.parametrize("role", ["encoder", "update"])
+def test_flow_weight_scaled_by_one_percent_fails(raft_checkpoint, raft_export, raft_frames, tmp_path, role):
+    broken = edited_copy(raft_export, tmp_path / "onnx", role, scaled)
     report = run(raft_checkpoint, broken, raft_frames[:6])  # flow figures are per pair: a few pairs suffice
     assert {"flow max |diff|", "flow mean EPE"} <= failed_names(report)
 

@@ -11,14 +11,17 @@ import pytest
 
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
 from deepvo.runtime.core.contract import (
+    ENCODER_GRAPH_FILE,
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
+    UPDATE_GRAPH_FILE,
     GraphEntry,
     Manifest,
     flow_io_shapes,
     graph_metadata,
     head_io_shapes,
+    io_shapes,
     load_manifest,
     sha256_file,
 )
@@ -55,14 +58,23 @@ def stand_in_graph(path: Path, role: str, config: ModelConfig, *, metadata: dict
     )
 
 
-def write_folder(folder: Path, config: ModelConfig) -> Manifest:
-    """A model folder with stand-in graphs (see :func:`stand_in_graph`) and its manifest."""
+def write_folder(folder: Path, config: ModelConfig, *, split: bool = False) -> Manifest:
+    """A model folder with stand-in graphs (see :func:`stand_in_graph`) and its manifest.
+
+    A RAFT model gets the one flow graph, or with ``split`` the encoder and update graphs.
+    """
     folder.mkdir(parents=True, exist_ok=True)
-    roles = {"head": HEAD_GRAPH_FILE} | ({"flow": FLOW_GRAPH_FILE} if config.flow.is_raft else {})
+    roles = {"head": HEAD_GRAPH_FILE}
+    if config.flow.is_raft:
+        roles |= (
+            {"encoder": ENCODER_GRAPH_FILE, "update": UPDATE_GRAPH_FILE}
+            if split
+            else {"flow": FLOW_GRAPH_FILE}
+        )
     graphs = {}
     for role, file in roles.items():
         stand_in_graph(folder / file, role, config)
-        inputs, outputs = (flow_io_shapes if role == "flow" else head_io_shapes)(config)
+        inputs, outputs = io_shapes(role, config)
         digests = {name: sha256_file(folder / name) for name in (file, f"{file}.data")}
         graphs[role] = GraphEntry(file=file, sha256=digests, inputs=inputs, outputs=outputs)
     manifest = Manifest(
@@ -90,6 +102,17 @@ def test_io_shapes_follow_the_config():
         {"image1": [1, 3, 128, 384], "image2": [1, 3, 128, 384]},
         {"flow": [1, 2, 128, 384]},
     )
+    # raft_small's encoders: 128 feature and 96 + 64 context channels at 1/8 of 384x128.
+    assert io_shapes("encoder", RAFT) == (
+        {"image": [1, 3, 128, 384]},
+        {"features": [1, 128, 16, 48], "context": [1, 160, 16, 48]},
+    )
+    assert io_shapes("update", RAFT) == (
+        {"features1": [1, 128, 16, 48], "features2": [1, 128, 16, 48], "context1": [1, 160, 16, 48]},
+        {"flow": [1, 2, 128, 384]},
+    )
+    large = replace(RAFT, flow=FlowConfig(backend="raft_large", iters=2))
+    assert io_shapes("encoder", large)[1] == {"features": [1, 256, 16, 48], "context": [1, 256, 16, 48]}
     inputs, outputs = head_io_shapes(RAFT)
     assert inputs == {"flow": [1, 2, 128, 384], "h": [2, 1, 16], "c": [2, 1, 16]}
     assert outputs == {"angles": [1, 3], "translations": [1, 3], "h_out": [2, 1, 16], "c_out": [2, 1, 16]}
@@ -100,12 +123,15 @@ def test_sha256_file_matches_the_standard_test_vector(tmp_path):
     assert sha256_file(tmp_path / "abc") == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
 
 
-@pytest.mark.parametrize("config", [RAFT, DIS], ids=["raft", "dis"])
-def test_written_folder_loads_back_equal(tmp_path, config):
-    written = write_folder(tmp_path / "model", config)
+@pytest.mark.parametrize(
+    ("config", "split"), [(RAFT, False), (RAFT, True), (DIS, False)], ids=["raft", "raft-split", "dis"]
+)
+def test_written_folder_loads_back_equal(tmp_path, config, split):
+    written = write_folder(tmp_path / "model", config, split=split)
     loaded = load_manifest(tmp_path / "model")
     assert loaded == written
     assert loaded.has_flow_graph == config.flow.is_raft
+    assert loaded.split_flow == split
     assert json.loads(json.dumps(loaded.to_dict())) == written.to_dict()
 
 
@@ -148,7 +174,39 @@ def test_malformed_manifests(tmp_path, edit, message):
 def test_raft_model_without_its_flow_graph(tmp_path):
     write_folder(tmp_path, RAFT)
     edit_manifest(tmp_path, lambda d: d["graphs"].pop("flow"))
-    with pytest.raises(ContractError, match="raft_small expects a flow graph, got graphs \\['head'\\]"):
+    with pytest.raises(
+        ContractError,
+        match="raft_small expects the flow graphs flow or encoder \\+ update beside the head, got graphs \\['head'\\]",
+    ):
+        load_manifest(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("drop", "add"),
+    [(["update"], []), (["encoder"], []), ([], ["flow"])],
+    ids=["no-update", "no-encoder", "both-forms"],
+)
+def test_split_raft_needs_exactly_one_form_of_its_flow(tmp_path, drop, add):
+    write_folder(tmp_path / "whole", RAFT)
+    write_folder(tmp_path / "split", RAFT, split=True)
+    whole = json.loads((tmp_path / "whole" / MANIFEST_FILE).read_text())["graphs"]
+
+    def edit(data):
+        for role in drop:
+            data["graphs"].pop(role)
+        for role in add:
+            data["graphs"][role] = whole[role]
+
+    edit_manifest(tmp_path / "split", edit)
+    with pytest.raises(ContractError, match="raft_small expects the flow graphs flow or encoder \\+ update"):
+        load_manifest(tmp_path / "split")
+
+
+def test_split_graph_io_must_match_the_backends_encoders(tmp_path):
+    write_folder(tmp_path, RAFT, split=True)
+    # raft_large's 256 feature channels in a raft_small model: a graph from another backend.
+    edit_manifest(tmp_path, lambda d: d["graphs"]["update"]["inputs"]["features1"].__setitem__(1, 256))
+    with pytest.raises(ContractError, match="update graph I/O .* does not match the model config"):
         load_manifest(tmp_path)
 
 
@@ -160,7 +218,7 @@ def test_dis_model_with_a_flow_graph(tmp_path):
         data["graphs"]["flow"] = json.loads((tmp_path / "raft" / MANIFEST_FILE).read_text())["graphs"]["flow"]
 
     edit_manifest(tmp_path / "dis", add_flow)
-    with pytest.raises(ContractError, match="dis expects no flow graph"):
+    with pytest.raises(ContractError, match="dis expects no flow graph \\(the runtime runs OpenCV\\)"):
         load_manifest(tmp_path / "dis")
 
 

@@ -1,8 +1,8 @@
 """onnxruntime sessions against the contract, provider choice, and the odometer's rolling state.
 
 The graphs are built with the onnx helper API (no torch): a flow graph whose flow is
-``image2[:, :2] - image1[:, :2]`` and a head whose outputs expose its state, so every expected
-value is known in closed form.
+``image2[:, :2] - image1[:, :2]``, a split RAFT whose flow is the difference of the two frames'
+means, and a head whose outputs expose its state, so every expected value is known in closed form.
 """
 
 from __future__ import annotations
@@ -17,11 +17,14 @@ from onnx import TensorProto, helper  # noqa: E402
 
 from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.runtime.core.contract import (  # noqa: E402
+    ENCODER_GRAPH_FILE,
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
+    UPDATE_GRAPH_FILE,
     flow_io_shapes,
     graph_metadata,
     head_io_shapes,
+    io_shapes,
 )
 from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
 from deepvo.runtime.stream import session as session_module  # noqa: E402
@@ -73,6 +76,57 @@ def flow_graph(config: ModelConfig):
     )
 
 
+def encoder_graph(config: ModelConfig):
+    """features = mean(image) and context = 2 mean(image), each filled into its contract shape."""
+    inputs, outputs = io_shapes("encoder", config)
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["mean"], keepdims=0),
+        helper.make_node("Expand", ["mean", "features_shape"], ["features"]),
+        helper.make_node("Mul", ["mean", "two_f"], ["double"]),
+        helper.make_node("Expand", ["double", "context_shape"], ["context"]),
+    ]
+    constants = [
+        helper.make_tensor("two_f", TensorProto.FLOAT, [], [2.0]),
+        ints("features_shape", outputs["features"]),
+        ints("context_shape", outputs["context"]),
+    ]
+    return helper.make_graph(
+        nodes,
+        "encoder",
+        [value_info(n, s) for n, s in inputs.items()],
+        [value_info(n, s) for n, s in outputs.items()],
+        constants,
+    )
+
+
+def update_graph(config: ModelConfig):
+    """flow = mean(features2) - mean(context1) / 2: the current frame's mean less the previous frame's."""
+    inputs, outputs = io_shapes("update", config)
+    nodes = [
+        helper.make_node("ReduceMean", ["features2"], ["current"], keepdims=0),
+        helper.make_node("ReduceMean", ["context1"], ["previous2"], keepdims=0),
+        helper.make_node("Mul", ["previous2", "half_f"], ["previous"]),
+        helper.make_node("Sub", ["current", "previous"], ["difference"]),
+        # features1 is an input the graph must read; it contributes 0 * its mean.
+        helper.make_node("ReduceMean", ["features1"], ["features1_mean"], keepdims=0),
+        helper.make_node("Mul", ["features1_mean", "zero_f"], ["features1_zero"]),
+        helper.make_node("Add", ["difference", "features1_zero"], ["with_features1"]),
+        helper.make_node("Expand", ["with_features1", "flow_shape"], ["flow"]),
+    ]
+    constants = [
+        helper.make_tensor("half_f", TensorProto.FLOAT, [], [0.5]),
+        helper.make_tensor("zero_f", TensorProto.FLOAT, [], [0.0]),
+        ints("flow_shape", outputs["flow"]),
+    ]
+    return helper.make_graph(
+        nodes,
+        "update",
+        [value_info(n, s) for n, s in inputs.items()],
+        [value_info(n, s) for n, s in outputs.items()],
+        constants,
+    )
+
+
 def head_graph(config: ModelConfig):
     """h_out = h + 1 (steps since the last reset), c_out = c + mean(flow); angles and translations
     are the first three entries of layer 0 of h_out and c_out."""
@@ -106,7 +160,7 @@ def head_graph(config: ModelConfig):
 def write_model(model_folder_writer):
     """``write_model(folder, config, *, state_reset_period=0)``: the closed-form head, and flow graph for RAFT."""
 
-    def write(folder: Path, config: ModelConfig, *, state_reset_period: int = 0) -> Path:
+    def write(folder: Path, config: ModelConfig, *, state_reset_period: int = 0, split: bool = False) -> Path:
         files = {
             "head": {
                 HEAD_GRAPH_FILE: checked(
@@ -114,7 +168,13 @@ def write_model(model_folder_writer):
                 )
             }
         }
-        if config.flow.is_raft:
+        if config.flow.is_raft and split:
+            for role, file, graph in (
+                ("encoder", ENCODER_GRAPH_FILE, encoder_graph),
+                ("update", UPDATE_GRAPH_FILE, update_graph),
+            ):
+                files[role] = {file: checked(graph(config), graph_metadata(role, config, state_reset_period))}
+        elif config.flow.is_raft:
             metadata = graph_metadata("flow", config, state_reset_period)
             files["flow"] = {FLOW_GRAPH_FILE: checked(flow_graph(config), metadata)}
         model_folder_writer(folder, config=config, files=files, state_reset_period=state_reset_period)
@@ -204,6 +264,26 @@ def test_odometer_runs_the_flow_graph_and_feeds_the_state_back(write_model, tmp_
     assert odometer.steps_since_reset == 3
     # Each step records where its time went, for vo-run's latency report.
     assert set(odometer.last_step_s) == {"flow", "head"} and all(v > 0 for v in odometer.last_step_s.values())
+
+
+def test_split_raft_encodes_each_frame_once_and_pairs_it_with_the_previous(write_model, tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, RAFT, split=True), provider="cpu")
+    assert odometer.flow_session is None and odometer.dis is None
+    encoded = []
+    run = odometer.encoder_session.run
+    odometer.encoder_session.run = lambda feeds: encoded.append(feeds["image"]) or run(feeds)
+    sequence = frames(RAFT, 4, seed=3)
+    odometer.prime(sequence[0])
+    for prev, curr in zip(sequence, sequence[1:]):
+        motion, flow = odometer.step(curr)
+        # The previous frame's context and the current frame's features: flow = mean(curr) - mean(prev).
+        expected = float(np.mean(curr, dtype=np.float64) - np.mean(prev, dtype=np.float64))
+        assert flow.shape == (1, 2, RAFT.height, RAFT.width)
+        np.testing.assert_allclose(flow, expected, atol=1e-6)
+        assert abs(expected) > 1e-4  # the frames differ, so a swapped pair would show
+    assert len(encoded) == len(sequence)  # once per frame, not twice per pair
+    for frame, fed in zip(sequence, encoded):
+        np.testing.assert_array_equal(fed[0], frame)
 
 
 def test_step_needs_a_primed_frame(write_model, tmp_path):
