@@ -115,6 +115,38 @@ def machine_load() -> dict[str, Any]:
     return load
 
 
+def _proc_stats() -> dict[int, tuple[str, int, int]]:
+    """{pid: (command name, parent pid, user + system clock ticks so far)} of every readable process."""
+    stats = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2 :].split()
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        stats[int(stat.parent.name)] = (name, int(fields[1]), int(fields[11]) + int(fields[12]))
+    return stats
+
+
+def busy_processes(*, window_s: float = 1.0, top: int = 4) -> list[dict[str, Any]]:
+    """The processes that used the most CPU over ``window_s``, this bench and its workers excluded."""
+    before = _proc_stats()
+    time.sleep(window_s)
+    after = _proc_stats()
+    mine, frontier = {os.getpid()}, {os.getpid()}
+    while frontier:
+        frontier = {pid for pid, (_, parent, _) in after.items() if parent in frontier} - mine
+        mine |= frontier
+    hz = os.sysconf("SC_CLK_TCK")
+    usage = [
+        {"pid": pid, "name": name, "cpu_pct": round(100 * (ticks - before[pid][2]) / hz / window_s)}
+        for pid, (name, _, ticks) in after.items()
+        if pid in before and pid not in mine and ticks > before[pid][2]
+    ]
+    return sorted(usage, key=lambda u: -u["cpu_pct"])[:top]
+
+
 # A file holding the process-group id of another long job (a training run) that the timed parts of
 # a bench may stop with SIGSTOP and must resume: the team's rule for timing on the shared machine.
 PAUSE_ENV = "DEEPVO_BENCH_PAUSE_PGID_FILE"
@@ -159,7 +191,12 @@ class OtherWork:
             )
             time.sleep(1.0)  # the stopped job's last time slice ends
         start = time.perf_counter()
-        part = {"label": label, "other_job_stopped": stopped, "load_start": machine_load()}
+        part = {
+            "label": label,
+            "other_job_stopped": stopped,
+            "load_start": machine_load(),
+            "busy_processes_start": busy_processes(),
+        }
         try:
             yield
         finally:

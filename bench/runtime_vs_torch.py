@@ -30,6 +30,7 @@ from __future__ import annotations
 import gc
 import multiprocessing
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -53,6 +54,7 @@ from common import (
     write_report,
 )
 
+from deepvo.export.exporter import export_model
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.contract import state_reset_due
 from deepvo.runtime.core.errors import InputError
@@ -70,6 +72,9 @@ DEFAULT_PAIRS = "raft_small=10,raft_large=6,dis=40"
 STAGES = ("total", "flow", "head")
 # The runtime's sides: the export as vo-export writes it, and the same with ``--int8``'s head.
 ORT_SIDES = ("onnxruntime", "onnxruntime_int8")
+# For RAFT also the unsplit flow graph of earlier exports (``export_model(split_flow=False)``, fp32
+# head), which encodes every frame twice: the split's gain, measured in the same turns.
+UNSPLIT_SIDE = "onnxruntime_unsplit"
 # This CPU's float32 peak on 2 cores (AVX-512, 2 FMA units, at the all-core clock), for the
 # time over FLOP-bound ratio of the flow graphs.
 FP32_PEAK_GFLOPS = 333.0
@@ -197,6 +202,7 @@ def compare(
     checkpoint_path: Path,
     export_dir: Path,
     int8_dir: Path,
+    unsplit_dir: Path | None,
     frames_path: Path,
     pairs: int,
     device: str,
@@ -207,9 +213,12 @@ def compare(
 ) -> dict:
     """Step every side over frames 0..pairs+warmup in turns; the first ``warmup`` pairs are not kept."""
     frames = np.load(frames_path, mmap_mode="r")
+    folders = dict(zip(ORT_SIDES, (export_dir, int8_dir))) | (
+        {UNSPLIT_SIDE: unsplit_dir} if unsplit_dir else {}
+    )
     odometers = {
         name: VisualOdometer(model_dir=folder, provider=device, threads=threads)
-        for name, folder in zip(ORT_SIDES, (export_dir, int8_dir))
+        for name, folder in folders.items()
     }
     for odometer in odometers.values():
         odometer.prime(np.array(frames[0]))
@@ -237,7 +246,7 @@ def compare(
     sides += [(name, side.step) for name, side in torch_sides.items()]
     times = {name: {s: [] for s in STAGES} for name, _ in sides}
     # The int8 side's difference says what quantisation moves a (random) head's output by.
-    motion_diff = {name: 0.0 for name in (*torch_sides, "onnxruntime_int8")}
+    motion_diff = {name: 0.0 for name in (*torch_sides, *list(odometers)[1:])}
     try:
         with other.paused(f"{checkpoint_path.parent.name}/{device}"):
             for i in range(pairs + warmup):
@@ -267,6 +276,13 @@ def compare(
         entry[name] = {f"{stage}_s": describe(values) for stage, values in stages.items()}
         entry[name]["fps"] = 1.0 / median(stages["total"])
     # fps: the runtime's over PyTorch's; per stage: PyTorch's median time over the runtime's.
+    if unsplit_dir:
+        # The encoder cache's gain: the unsplit graph's time over the split one's, as the median of
+        # the per-pair ratios (a slow stretch of the shared machine hits both sides of a pair).
+        entry["split_speedup"] = {
+            stage: median([u / v for u, v in zip(times[UNSPLIT_SIDE][stage], times["onnxruntime"][stage])])
+            for stage in ("total", "flow")
+        }
     for ort_side, key in zip(ORT_SIDES, ("ratio_ort_over_torch", "ratio_ort_int8_over_torch")):
         entry[key] = {
             name: {
@@ -324,7 +340,25 @@ def command(
         int8_dir = int8_copy(
             export_dir, workdir / name / "export_int8", flows=calibration_flows, source="bench frames"
         )
-        flow_gflop = graph_gflop(export_dir / "flow.onnx") if config.flow.is_raft else None
+        unsplit_dir = None
+        if config.flow.is_raft:
+            unsplit_dir = workdir / name / "export_unsplit"
+            shutil.rmtree(unsplit_dir, ignore_errors=True)
+            unsplit_dir.mkdir(parents=True)
+            export_model(
+                checkpoint.model,
+                unsplit_dir,
+                camera=checkpoint.camera,
+                state_reset_period=checkpoint.state_reset_period,
+                split_flow=False,
+            )
+        # The FLOP of one pair's flow in the split graphs: one frame's encoders and the update.
+        flow_gflop = (
+            sum(graph_gflop(export_dir / f"{role}.onnx") for role in ("encoder", "update"))
+            if config.flow.is_raft
+            else None
+        )
+        unsplit_gflop = graph_gflop(unsplit_dir / "flow.onnx") if unsplit_dir else None
         checkpoint_path = checkpoint.path
         del checkpoint  # the workers load their own copy; this process only runs the runtime
         gc.collect()
@@ -341,6 +375,7 @@ def command(
                     checkpoint_path=checkpoint_path,
                     export_dir=export_dir,
                     int8_dir=int8_dir,
+                    unsplit_dir=unsplit_dir,
                     frames_path=frames_path,
                     pairs=counts[name],
                     device=device,
@@ -357,6 +392,10 @@ def command(
                 results[key]["flow_time_over_bound"] = (
                     results[key]["onnxruntime"]["flow_s"]["median"] / bound_s
                 )
+                results[key]["unsplit_flow_graph_gflop"] = unsplit_gflop
+                results[key]["unsplit_flow_time_over_bound"] = results[key][UNSPLIT_SIDE]["flow_s"][
+                    "median"
+                ] / (unsplit_gflop / FP32_PEAK_GFLOPS)
 
     report = {
         "bench": "runtime_vs_torch",
@@ -389,6 +428,13 @@ def command(
             f"{r['torch_passive']['fps']:7.2f}  {ratio['torch']['fps']:5.2f}/{ratio['torch_passive']['fps']:<5.2f}  "
             f"{ratio8['torch']['fps']:5.2f}/{ratio8['torch_passive']['fps']:<5.2f}  {flow:>26s}  {head:>31s}"
         )
+    for key, r in results.items():
+        if "split_speedup" in r:
+            print(
+                f"{key}: split graphs {r['split_speedup']['total']:.3f}x the unsplit graph's step rate "
+                f"({r[UNSPLIT_SIDE]['fps']:.2f} fps unsplit); flow time over its fp32 bound "
+                f"{r['flow_time_over_bound']:.2f} split, {r['unsplit_flow_time_over_bound']:.2f} unsplit"
+            )
     print("fps per side; ratio: ORT fps over torch fps (default OpenMP wait policy / PASSIVE)")
 
 

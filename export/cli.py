@@ -28,8 +28,9 @@ COMMAND_HELP = (
     "exits 1 unless every figure is within its tolerance; a failed export is not written. --int8 also "
     "quantises the head (static QDQ convolutions calibrated on flow fields of --data frames after the parity "
     "frames, or of a second synthetic drive, and dynamic int8 LSTM) and refuses it, exit 1, unless its "
-    "trajectory stays within the int8 gate of the float32 model's: positions within 2 % of the path length "
-    "and angles within 5e-3 rad per step."
+    "trajectory stays within the int8 gate of the float32 model's over 100 rolled steps: positions within "
+    "2 % of the path length, angles within 5e-3 rad per step, the path length within 2 % and the rotation drift "
+    "small enough to keep a 1000-step run within 2 % of its path."
 )
 
 
@@ -105,6 +106,7 @@ def vo_export(
         write_manifest,
     )
     from .parity import ParityError, check_int8_gate, check_parity, read_frames, reset_text, synthetic_frames
+    from .quantize import INT8_GATE
 
     check_opset(opset)
     if not check_only:
@@ -117,19 +119,22 @@ def vo_export(
         f"{reset_text(checkpoint.state_reset_period)}"
     )
 
-    # Frames first: bad --data should fail before minutes of export, not after. The int8 head is
-    # calibrated on frames the gate does not see: the ones after the parity frames, or another drive.
+    # Frames first: bad --data should fail before minutes of export, not after. The int8 gate rolls
+    # more steps than parity (a long run's drift), and the int8 head is calibrated on frames the gate
+    # does not see: the ones after the gate's frames, or another drive.
+    gating = int8 or (check_only and "int8" in load_manifest(out, verify_hashes=False).precision.values())
+    rolled = max(steps, INT8_GATE.steps) if gating else steps
     calibration_frames, calibration_source = [], ""
     if not parity_wanted:
         frames, frames_source = [], ""
     elif data is not None:
-        count = steps + 1 + (calibration_pairs + 1 if int8 else 0)
+        count = rolled + 1 + (calibration_pairs + 1 if int8 else 0)
         frames = read_frames(data, sequence, camera=checkpoint.camera, count=count, config=config)
-        frames, calibration_frames = frames[: steps + 1], frames[steps + 1 :]
+        frames, calibration_frames = frames[: rolled + 1], frames[rolled + 1 :]
         frames_source = f"{data} sequence {sequence} camera {checkpoint.camera}"
-        calibration_source = f"{frames_source}, frames {steps + 1} to {count - 1}"
+        calibration_source = f"{frames_source}, frames {rolled + 1} to {count - 1}"
     else:
-        frames = synthetic_frames(count=steps + 1, config=config, camera=checkpoint.camera)
+        frames = synthetic_frames(count=rolled + 1, config=config, camera=checkpoint.camera)
         frames_source = "synthetic drive (deepvo.runtime.synth)"
         if int8:
             calibration_frames = synthetic_frames(
@@ -143,7 +148,7 @@ def vo_export(
         report = check_parity(
             checkpoint.model,
             model_dir,
-            frames=frames,
+            frames=frames[: steps + 1],
             frames_source=frames_source,
             state_reset_period=checkpoint.state_reset_period,
             camera=checkpoint.camera,
@@ -185,8 +190,7 @@ def vo_export(
         return report
 
     if check_only:
-        quantised = "int8" in load_manifest(out, verify_hashes=False).precision.values()
-        report = int8_gate(out) if quantised else parity(out)
+        report = int8_gate(out) if gating else parity(out)
         if not report.passed:
             raise failed(report, f"the export in {out} does not match {checkpoint.path}")
         return

@@ -24,7 +24,8 @@ from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, load_manifest
 from deepvo.runtime.core.errors import ContractError, InputError
 
 from .exporter import save_graph, staged_folder, write_manifest
-from .parity import MIN_STEPS, TF32, ParityError, check_parity, read_frames, synthetic_frames
+from .limits import MIN_STEPS
+from .parity import TF32, ParityError, check_parity, read_frames, synthetic_frames
 
 MIN_ELEMENTS = 1024  # smaller tensors (biases, shape constants) stay float32
 FLOAT16_MAX = float(np.finfo(np.float16).max)

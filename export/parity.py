@@ -27,7 +27,7 @@ import torch
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.contract import load_manifest
 from deepvo.runtime.core.errors import ContractError, InputError
-from deepvo.runtime.core.geometry import path_length, relative_to_absolute
+from deepvo.runtime.core.geometry import path_length, relative_to_absolute, rotation_angle
 from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
@@ -35,8 +35,6 @@ from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow
-
-from .limits import MIN_STEPS
 
 # Head steps run past the first state reset, so the reset itself is compared, not only the roll.
 STEPS_AFTER_RESET = 5
@@ -420,15 +418,16 @@ def check_int8_gate(
     from .quantize import INT8_GATE
 
     gate = gate or INT8_GATE
-    if len(frames) - 1 < MIN_STEPS:
-        raise InputError(f"the int8 gate needs at least {MIN_STEPS + 1} frames, got {len(frames)}")
+    if len(frames) - 1 < gate.steps:
+        raise InputError(f"the int8 gate needs at least {gate.steps + 1} frames, got {len(frames)}")
     manifest = load_manifest(model_dir)
     check_model_matches(model, manifest, state_reset_period=state_reset_period, camera=camera)
     flows = torch_flows(model.eval(), frames)
     motions = predict_motions_from_flow(
         model.head, (torch.from_numpy(f) for f in flows), state_reset_period=state_reset_period
     )
-    positions = relative_to_absolute(motions)[:, :3, 3]  # (steps + 1, 3)
+    poses = relative_to_absolute(motions)  # (steps + 1, 4, 4)
+    positions = poses[:, :3, 3]
     path_m = float(path_length(positions)[-1])
     odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
     notes: list[str] = []
@@ -438,9 +437,14 @@ def check_int8_gate(
         notes.append(f"cpu: {exc}")
         figures = [Figure("head output finite", "cpu", math.inf, 0.0, "")]
     else:
-        int8_positions = relative_to_absolute(int8_motions)[:, :3, 3]
+        int8_poses = relative_to_absolute(int8_motions)
+        int8_positions = int8_poses[:, :3, 3]
         position_difference = float(np.max(np.linalg.norm(int8_positions - positions, axis=1)))
         angle_difference = _max_abs(int8_motions[:, :3], motions[:, :3])
+        distance_bias = abs(float(path_length(int8_positions)[-1]) / path_m - 1.0) if path_m > 0 else math.inf
+        steps = len(motions)
+        end_rotation = poses[-1, :3, :3].T @ int8_poses[-1, :3, :3]  # R_fp32_int8 after the last step
+        rotation_drift = float(rotation_angle(end_rotation)) / steps
         figures = [
             Figure(
                 f"int8 position max |diff| (<= {100 * gate.position_fraction:g} % of the {path_m:.3g} m path)",
@@ -450,6 +454,21 @@ def check_int8_gate(
                 "m",
             ),
             Figure("int8 angles max |diff| per step", "cpu", angle_difference, gate.angle_rad, "rad"),
+            Figure(
+                "int8 path length |ratio - 1| (a distance bias, the same at any length)",
+                "cpu",
+                distance_bias,
+                gate.position_fraction,
+                "",
+            ),
+            Figure(
+                f"int8 rotation drift per step (<= {100 * gate.position_fraction:g} % of the path "
+                f"at {gate.horizon_steps} steps)",
+                "cpu",
+                rotation_drift,
+                gate.rotation_drift_rad_per_step,
+                "rad",
+            ),
         ]
     return ParityReport(
         figures=tuple(figures),

@@ -1,16 +1,19 @@
-"""vo-export --int8: the head graph in int8, calibrated on real flow fields, with its own accuracy gate.
+"""vo-export --int8: the head graph's convolutions in int8, calibrated on real flow fields, with its own accuracy gate.
 
-The head's cost is its convolutions and the LSTM's input matrix (feature_size x 4 hidden). Both
-have int8 kernels in onnxruntime that use AVX-512 VNNI and AMX where the CPU has them:
+The head's cost is its convolutions (bench/dis_fps.py profile: about 95 % of the float32 head's
+kernel time at 640x192, hidden 128). They have int8 kernels in onnxruntime that use AVX-512 VNNI
+and AMX where the CPU has them:
 
 * convolutions 2 to 5: static QDQ, weights signed 8-bit per output channel, activations unsigned
   8-bit per tensor with MinMax ranges from the calibration flows. Conv 1 stays float32: its
   input is the flow itself (pixels, signed, long-tailed), which 8 bits represent badly, and it is
   a small share of the work. ``quantize_dynamic`` on convolutions (ConvInteger) measured slower
   than float32 (0.38x, issue 12), so they are never quantised dynamically.
-* the LSTM and any MatMul: dynamic int8 (weights int8, activations quantised per call). The two
-  hidden -> 3 output layers are Gemm nodes, which onnxruntime's dynamic quantiser has no integer
-  kernel for; they stay float32 and cost nothing.
+* the LSTM and the two hidden -> 3 output layers stay float32. Dynamic int8 on the LSTM (issue 12's
+  first recipe) made the trained shipped model's heading drift from the float32 model's by about
+  4e-4 rad every step, systematically (8 % of the path over a 500-step held-out drive, the gate's
+  rotation-drift figure 10x over its limit), for about 15 % of the head's time; with the LSTM in
+  float32 the drift was 8e-6 rad per step.
 
 int8 cannot meet the float32 parity tolerances (the outputs move by a few per cent of their
 magnitude), so the int8 graph has its own gate, on the trajectory it produces (``INT8_GATE``).
@@ -34,7 +37,6 @@ from onnxruntime.quantization import (
     CalibrationMethod,
     QuantFormat,
     QuantType,
-    quantize_dynamic,
     quantize_static,
 )
 
@@ -44,8 +46,8 @@ from deepvo.runtime.core.errors import ContractError
 from .exporter import GRAPH_FILES, save_graph, write_manifest
 
 METHOD = (
-    "static QDQ on conv 2-5 (per-channel s8 weights, u8 activations, MinMax calibration; conv 1 fp32) "
-    "+ dynamic int8 on the LSTM and MatMul nodes (onnxruntime.quantization)"
+    "static QDQ on conv 2-5 (per-channel s8 weights, u8 activations, MinMax calibration; conv 1, the LSTM "
+    "and the output layers fp32) (onnxruntime.quantization)"
 )
 
 
@@ -53,15 +55,29 @@ METHOD = (
 class Int8Gate:
     """How far the int8 model's trajectory may move from the float32 model's on the gate frames.
 
-    Over at least ``parity.MIN_STEPS`` steps end to end (the runtime's own session, state fed back
-    and reset as trained): every integrated position within ``position_fraction`` of the float32
-    path length, and every step's angles within ``angle_rad``. At 2 % a 1 km drive may drift 20 m
-    further than the float32 model does: about the float32 model's own error on KITTI, so int8 at
-    most doubles it; 5e-3 rad (0.29 deg) per step is a tenth of a typical KITTI step's turn at speed.
+    End to end over at least ``steps`` steps (the runtime's own session, state fed back and reset
+    as trained): every integrated position within ``position_fraction`` of the float32 path length,
+    and every step's angles within ``angle_rad``. At 2 % a 1 km drive may drift 20 m further than
+    the float32 model does: about the float32 model's own error on KITTI, so int8 at most doubles
+    it; 5e-3 rad (0.29 deg) per step is a tenth of a typical KITTI step's turn at speed.
+
+    A roll of a hundred steps does not bound a long run by itself: a small systematic error grows
+    with the length. Two more figures bound it at ``horizon_steps``. A distance bias (int8 steps
+    a fixed fraction longer or shorter) keeps its fraction at every length, so the int8 path may
+    differ from the float32 one by at most ``position_fraction``. A heading bias of r rad per step
+    moves the end of an n-step path sideways by about r n / 2 of its length, so the rotation the
+    int8 model has drifted from the float32 one by the end of the roll, per step, may be at most
+    ``2 position_fraction / horizon_steps``.
     """
 
     position_fraction: float = 0.02
     angle_rad: float = 5e-3
+    steps: int = 100
+    horizon_steps: int = 1000
+
+    @property
+    def rotation_drift_rad_per_step(self) -> float:
+        return 2.0 * self.position_fraction / self.horizon_steps
 
 
 INT8_GATE = Int8Gate()
@@ -122,7 +138,7 @@ def quantize_head(
             convs = conv_nodes(fp32)
             if len(convs) < 2:
                 raise ContractError(f"{source}: expected the head's conv encoder, found Conv nodes {convs}")
-            static = work / "static.onnx"
+            static = work / "int8.onnx"
             quantize_static(
                 fp32,
                 static,
@@ -136,15 +152,7 @@ def quantize_head(
                 calibrate_method=CalibrationMethod.MinMax,
                 use_external_data_format=True,
             )
-            dynamic = work / "int8.onnx"
-            quantize_dynamic(
-                static,
-                dynamic,
-                op_types_to_quantize=["LSTM", "MatMul", "Gemm"],
-                weight_type=QuantType.QInt8,
-                use_external_data_format=True,
-            )
-            graph = onnx.load(str(dynamic))
+            graph = onnx.load(str(static))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     props = {p.key: p.value for p in fp32.metadata_props}

@@ -24,10 +24,18 @@ def vo_export(*args) -> tuple[int, str]:
     return result.exit_code, result.output
 
 
+# A random head quantises far worse than a trained one (its heading drifts ~1e-4 rad per step
+# against the trained shipped model's 8e-6, bench/results/int8_accuracy.json), so the tests of the
+# int8 plumbing gate it with a short horizon; the real gate's figures are tested on their own below.
+LENIENT_GATE = quantize.Int8Gate(horizon_steps=quantize.INT8_GATE.steps)
+
+
 @pytest.fixture(scope="module")
 def int8_export(dis_checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "onnx"
-    code, output = vo_export(dis_checkpoint, "--out", out, "--int8", "--calibration-pairs", "6")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(quantize, "INT8_GATE", LENIENT_GATE)
+        code, output = vo_export(dis_checkpoint, "--out", out, "--int8", "--calibration-pairs", "6")
     assert code == 0, output
     return out, output
 
@@ -44,18 +52,20 @@ def test_int8_export_passes_parity_then_its_gate(int8_export):
         "source": "synthetic drive (deepvo.runtime.synth, seed 1), 7 frames",
         "flow_fields": 6,
     }
-    assert head["gate"]["passed"] and {f["unit"] for f in head["gate"]["figures"]} == {"m", "rad"}
+    assert head["gate"]["passed"] and [f["unit"] for f in head["gate"]["figures"]] == ["m", "rad", "", "rad"]
+    assert head["gate"]["head_steps"] == quantize.INT8_GATE.steps
     assert manifest.parity["passed"]  # the float32 report is kept beside the int8 one
     data = json.loads((out / MANIFEST_FILE).read_text())
     assert data["precision"] == {"head": "int8"}
 
 
-def test_int8_head_quantises_conv_2_to_5_and_the_lstm(int8_export, dis_export):
+def test_int8_head_quantises_conv_2_to_5_and_keeps_the_lstm_float(int8_export, dis_export):
     out, _ = int8_export
     graph = onnx.load(str(out / "head.onnx"))
     nodes = graph.graph.node
     ops = [n.op_type for n in nodes]
-    assert "DynamicQuantizeLSTM" in ops and "LSTM" not in ops
+    # The LSTM stays float32: dynamic int8 on it made a trained head's heading drift (quantize.py).
+    assert ops.count("LSTM") == 2 and not any("Dynamic" in op or "Integer" in op for op in ops)
     produced_by = {output: n for n in nodes for output in n.output}
     convs = [n for n in nodes if n.op_type == "Conv"]
     assert len(convs) == 5
@@ -65,8 +75,13 @@ def test_int8_head_quantises_conv_2_to_5_and_the_lstm(int8_export, dis_export):
     for conv in convs[1:]:
         assert [produced_by[name].op_type for name in conv.input[:2]] == ["DequantizeLinear"] * 2
     assert {p.key: p.value for p in graph.metadata_props}[META_PRECISION] == "int8"
-    # int8 weights take a quarter of the float32 bytes, conv 1 and the small output layers aside.
-    assert (out / "head.onnx.data").stat().st_size < 0.4 * (dis_export / "head.onnx.data").stat().st_size
+    # Conv 2-5's weights are stored in 8 bits: the data file shrinks by at least 70 % of their float32 bytes.
+    fp32 = onnx.load(str(dis_export / "head.onnx"))
+    conv_bytes = sum(
+        4 * int(np.prod(t.dims)) for t in fp32.graph.initializer if t.name in {c.input[1] for c in convs[1:]}
+    )
+    saved = (dis_export / "head.onnx.data").stat().st_size - (out / "head.onnx.data").stat().st_size
+    assert saved > 0.7 * conv_bytes
 
 
 def test_runtime_runs_the_int8_export_without_flags(int8_export, dis_export, dis_frames):
@@ -80,8 +95,12 @@ def test_runtime_runs_the_int8_export_without_flags(int8_export, dis_export, dis
     assert 0 < difference.max() < 0.05 * np.abs(motions["fp32"]).max()
 
 
-def test_check_only_gates_an_int8_export_with_the_int8_gate(dis_checkpoint, int8_export):
+def test_check_only_gates_an_int8_export_with_the_int8_gate(dis_checkpoint, int8_export, monkeypatch):
     out, _ = int8_export
+    code, output = vo_export(dis_checkpoint, "--out", out, "--check-only")
+    # The real gate: the random head's heading drift would leave a 1000-step run > 2 % off its path.
+    assert code == 1 and "int8 rotation drift per step" in output.strip().splitlines()[-1], output
+    monkeypatch.setattr(quantize, "INT8_GATE", LENIENT_GATE)
     code, output = vo_export(dis_checkpoint, "--out", out, "--check-only")
     assert code == 0, output
     assert "int8 gate: passed" in output and "parity: passed" not in output
@@ -102,18 +121,20 @@ def test_an_int8_head_that_misses_the_gate_is_refused(dis_checkpoint, dis_export
 
 
 def test_calibration_frames_follow_the_parity_frames_in_data(dis_checkpoint, kitti_clip, tmp_path):
-    # The clip has 21 frames: exactly the 20 parity pairs, none left to calibrate on.
+    # The clip has 21 frames: the 20 parity pairs, short of the gate's 100 rolled steps and the
+    # 24 calibration pairs after them.
     code, output = vo_export(
         dis_checkpoint, "--out", tmp_path / "onnx", "--int8", "--data", kitti_clip, "--sequence", "00"
     )
-    assert code == 1 and "parity needs 46 frames, the sequence has 21" in output, output
+    count = quantize.INT8_GATE.steps + 1 + 25
+    assert code == 1 and f"parity needs {count} frames, the sequence has 21" in output, output
 
 
 def test_the_int8_gate_needs_a_rolled_sequence(dis_checkpoint, int8_export, dis_frames):
     from deepvo.training.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(dis_checkpoint)
-    with pytest.raises(parity.InputError, match="needs at least 21 frames"):
+    with pytest.raises(parity.InputError, match=f"needs at least {quantize.INT8_GATE.steps + 1} frames"):
         parity.check_int8_gate(
             checkpoint.model,
             int8_export[0],
@@ -122,6 +143,60 @@ def test_the_int8_gate_needs_a_rolled_sequence(dis_checkpoint, int8_export, dis_
             state_reset_period=checkpoint.state_reset_period,
             camera=checkpoint.camera,
         )
+
+
+def edited_output_copy(model_dir, dest, output: str, op: str, value: list[float]):
+    """A copy of an export whose head applies ``op`` (Add or Mul) with ``value`` to its ``output`` (1, 3)."""
+    from onnx import helper, numpy_helper
+
+    from deepvo.runtime.core.contract import sha256_file
+
+    shutil.copytree(model_dir, dest)
+    graph = onnx.load(str(dest / "head.onnx"))
+    producer = next(node for node in graph.graph.node if output in node.output)
+    producer.output[list(producer.output).index(output)] = f"{output}_raw"
+    graph.graph.initializer.append(numpy_helper.from_array(np.array([value], np.float32), f"{output}_edit"))
+    graph.graph.node.append(helper.make_node(op, [f"{output}_raw", f"{output}_edit"], [output]))
+    (dest / "head.onnx.data").unlink()
+    onnx.save_model(graph, str(dest / "head.onnx"), save_as_external_data=True, location="head.onnx.data")
+    manifest = json.loads((dest / MANIFEST_FILE).read_text())
+    entry = manifest["graphs"]["head"]
+    entry["sha256"] = {file: sha256_file(dest / file) for file in entry["sha256"]}
+    (dest / MANIFEST_FILE).write_text(json.dumps(manifest))
+    return dest
+
+
+def test_the_gate_catches_a_small_bias_that_grows_over_a_long_run(dis_checkpoint, dis_export, tmp_path):
+    """A heading or distance bias that the per-step angle figure lets through still fails the gate."""
+    from deepvo.training.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(dis_checkpoint)
+    gate = quantize.INT8_GATE
+    frames = parity.synthetic_frames(count=gate.steps + 1, config=checkpoint.model_config)
+
+    def figures(folder):
+        report = parity.check_int8_gate(
+            checkpoint.model,
+            folder,
+            frames=frames,
+            frames_source="test",
+            state_reset_period=checkpoint.state_reset_period,
+            camera=checkpoint.camera,
+        )
+        return {f.name.split(" (")[0]: f for f in report.figures}
+
+    honest = figures(dis_export)
+    assert all(f.passed for f in honest.values()) and honest["int8 rotation drift per step"].value < 1e-6
+    # A yaw bias of 10x the drift limit per step: far inside the 5e-3 rad allowed per step.
+    bias = 10 * gate.rotation_drift_rad_per_step
+    yaw = figures(edited_output_copy(dis_export, tmp_path / "yaw", "angles", "Add", [bias, 0.0, 0.0]))
+    assert yaw["int8 angles max |diff| per step"].passed
+    assert not yaw["int8 rotation drift per step"].passed
+    # Every step 3 % longer: a distance bias that no per-step angle shows.
+    longer = figures(edited_output_copy(dis_export, tmp_path / "t", "translations", "Mul", [1.03] * 3))
+    assert longer["int8 angles max |diff| per step"].passed
+    assert not longer["int8 path length |ratio - 1|"].passed
+    assert longer["int8 path length |ratio - 1|"].value == pytest.approx(0.03, rel=1e-3)
 
 
 def test_bad_calibration_options(dis_checkpoint, tmp_path):
