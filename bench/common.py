@@ -234,12 +234,15 @@ def describe(values: list[float]) -> dict[str, Any]:
     }
 
 
-def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chunk_frames: int = 5):
+def export_random_model(
+    config: ModelConfig, folder: Path, *, seed: int = 0, chunk_frames: int = 5, split_flow: bool = True
+):
     """A seeded random DeepVO saved as a checkpoint in ``folder`` and exported to ``folder/export``.
 
     Returns (the checkpoint as loaded back, the export folder): the PyTorch side and the runtime
     side of a comparison then come from the same file. Timings do not depend on weight values, so
     random RAFT weights ('none') stand in for the pretrained ones that cannot be downloaded here.
+    ``split_flow=False`` writes RAFT as the one flow graph instead of the encoder and update graphs.
     """
     import torch
 
@@ -264,6 +267,7 @@ def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chu
         camera=checkpoint.camera,
         state_reset_period=checkpoint.state_reset_period,
         source={"checkpoint": str(path), "bench": "random weights"},
+        split_flow=split_flow,
     )
     return checkpoint, export_dir
 

@@ -3,7 +3,7 @@
 onnxruntime's intra-op worker threads spin after each parallel node before they sleep (session
 config ``session.intra_op.allow_spinning``), as libgomp's do under its default wait policy. On a
 machine whose cores other work also wants, a spinning thread holds a core the thread it waits for
-needs. This times the raft_small flow graph (640x192, 6 iterations, as vo-export writes it) and the
+needs. This times the raft_small flow graph (640x192, 6 iterations, the one flow graph of an unsplit export) and the
 DIS model's head (640x192, hidden 128) in three sessions each, taking turns, the order rotating
 every round: 1 thread; 2 threads spinning (onnxruntime's default); 2 threads not spinning
 (``VisualOdometer``'s default). Random weights; medians; the load is recorded.
@@ -90,7 +90,8 @@ def command(
     rng = np.random.default_rng(0)
     graphs = {}
     raft = build_model_config(load_preset("edge")["model"], {"width": 640, "height": 192, "weights": "none"})
-    _, raft_dir = export_random_model(raft, workdir / "raft_small")
+    # The one flow graph: a pair's whole flow in one session, as the recorded results before the split.
+    _, raft_dir = export_random_model(raft, workdir / "raft_small", split_flow=False)
     images = [rng.uniform(-1, 1, (1, 3, 192, 640)).astype(np.float32) for _ in FLOW_INPUTS]
     graphs["raft_small flow"] = (raft_dir / "flow.onnx", dict(zip(FLOW_INPUTS, images)))
     dis = build_model_config(load_preset("dis")["model"], {"width": 640, "height": 192})
