@@ -39,7 +39,7 @@ COMMAND_HELP = (
     "and TUM files while it runs. Poses are T_world_cam in the frame-0 camera frame (x right, y down, z forward, "
     "metres); frame 0 is the identity. CSV columns: frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion (+ "
     "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES; motion "
-    "says how each pose was obtained (start, head, essential, static, held, skipped). Every source frame gets a "
+    "says how each pose was obtained (start, head, essential, rotation, static, held, skipped). Every source frame gets a "
     "row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model output ('held'). Rows "
     "are written whole every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files; "
     "a full disk stops the run with every file cut back to its last complete row. A second run writing the same "

@@ -11,7 +11,9 @@ Two motions have no essential matrix and are detected first:
 
 * standstill: the flow is tiny everywhere, so the motion is zero (RANSAC would fit noise);
 * too little parallax: once the rotation is taken out, the points barely move, so the
-  translation direction is noise (pure rotation, or a very slow car far from everything).
+  translation direction is noise (pure rotation, or a car at walking pace or standing). The
+  rotation is still well defined: it is fit alone (``x2 ~ R x1`` for every point, Kabsch on the
+  bearing vectors) and returned with a zero translation.
 
 The degenerate cases and too few RANSAC inliers are reported in ``status``; the caller picks
 another motion for them.
@@ -46,8 +48,10 @@ class EpipolarConfig:
     static_flow_px: float = 0.25
     min_inliers: int = 40
     min_inlier_ratio: float = 0.25
-    # Median rotation-compensated flow of the inliers below this: translation direction is noise.
+    # Rotation-compensated flow of the inliers (this percentile of it) below this: translation
+    # direction is noise.
     min_parallax_px: float = 0.3
+    parallax_percentile: float = 80.0
     # A rotation this large between two frames is no car's: the essential matrix of an almost
     # static pair decomposes into the twisted (180 degree) solution, which cheirality cannot tell.
     max_rotation_deg: float = 20.0
@@ -55,7 +59,7 @@ class EpipolarConfig:
 
 @dataclass(frozen=True)
 class TwoViewMotion:
-    """One frame pair's geometry; R and t are meaningful for ``status == 'essential'`` only."""
+    """One frame pair's geometry: R and t for ``'essential'``, R alone (a pure-rotation fit) for ``'low_parallax'``."""
 
     status: str
     R_prev_curr: np.ndarray  # (3, 3) rotation of the current camera in the previous camera's frame
@@ -105,9 +109,34 @@ def _rotated(x: np.ndarray, R: np.ndarray) -> np.ndarray:
     return h[:, :2] / h[:, 2:3]
 
 
-def _degenerate(status: str, points: int, inliers: int = 0, parallax_px: float = 0.0) -> TwoViewMotion:
+def _degenerate(
+    status: str, points: int, inliers: int = 0, parallax_px: float = 0.0, R_prev_curr: np.ndarray | None = None
+) -> TwoViewMotion:
     empty = np.zeros((0, 2))
-    return TwoViewMotion(status, np.eye(3), np.zeros(3), empty, empty, inliers, points, parallax_px)
+    R = np.eye(3) if R_prev_curr is None else R_prev_curr
+    return TwoViewMotion(status, R, np.zeros(3), empty, empty, inliers, points, parallax_px)
+
+
+def _bearings(x: np.ndarray) -> np.ndarray:
+    h = np.column_stack([x, np.ones(len(x))])
+    return h / np.linalg.norm(h, axis=1, keepdims=True)
+
+
+def rotation_only(x1: np.ndarray, x2: np.ndarray, *, outlier_factor: float = 3.0) -> np.ndarray:
+    """``R_prev_curr`` of a camera that only turned: Kabsch on the (N, 2) normalised pairs' bearings.
+
+    Points that moved more than ``outlier_factor`` times the median residual (a passing car, a
+    bad flow vector) are dropped and the fit repeated once.
+    """
+    b1, b2 = _bearings(x1), _bearings(x2)
+    keep = np.ones(len(b1), dtype=bool)
+    for _ in range(2):
+        u, _, vt = np.linalg.svd(b1[keep].T @ b2[keep])  # H = sum b1 b2^T
+        d = np.sign(np.linalg.det(vt.T @ u.T))
+        R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T  # b2 ~ R b1, i.e. X_curr = R X_prev
+        residual = np.linalg.norm(b2 - b1 @ R.T, axis=1)
+        keep = residual <= outlier_factor * max(float(np.median(residual)), 1e-9)
+    return R.T
 
 
 def estimate_two_view(
@@ -150,12 +179,16 @@ def estimate_two_view(
     subset = np.flatnonzero(keep)[:: max(1, inliers // config.cheirality_points)]
     _, R, t, _ = cv2.recoverPose(E[:3], x1[subset], x2[subset], np.eye(3))
     if np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))) > config.max_rotation_deg:
-        return _degenerate("low_parallax", n, inliers)
+        return _degenerate("low_parallax", n, inliers, R_prev_curr=rotation_only(x1, x2))
     x1_in, x2_in = x1[keep], x2[keep]
     # Parallax: what is left of the flow once the rotation is removed (x1 rotated into frame 2).
-    parallax_px = float(np.median(np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1)))
+    # Of the nearer part of the scene: a sky or far hills filling half the frame move by nothing
+    # once the rotation is out, however fast the car goes.
+    parallax_px = float(
+        np.percentile(np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1), config.parallax_percentile)
+    )
     if parallax_px < config.min_parallax_px:
-        return _degenerate("low_parallax", n, inliers, parallax_px)
+        return _degenerate("low_parallax", n, inliers, parallax_px, R_prev_curr=rotation_only(x1, x2))
     t = t.ravel()
     R_prev_curr = R.T
     t_prev_curr = -R.T @ (t / np.linalg.norm(t))

@@ -7,13 +7,13 @@ from the camera, ``d`` the camera's height over the road in baselines), so the b
 by least squares; it is accepted only if its normal is near the camera's down (y) axis and the
 points sit below the camera, so a wall or a van is not taken for the road.
 
-Scale changes slowly (it is the distance driven per frame), so :class:`ScaleFilter` gives the
-median of the last accepted measurements and rejects a new one far from it.
+Scale changes slowly (it is the distance driven per frame), so :class:`ScaleFilter`, a small Kalman
+filter on speed and its change, smooths the measurements and gates out the wild ones.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -61,32 +61,52 @@ class GroundPlane:
     candidates: int
 
 
-def refine_tracks(
-    gray1: np.ndarray, gray2: np.ndarray, p1: np.ndarray, p2: np.ndarray, *, config: GroundConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Re-track (N, 2) pixel pairs with pyramidal Lucas-Kanade started from ``p2``; keep the consistent ones.
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(height: int, width: int) -> np.ndarray:
+    """(height, width, 2) float32 pixel coordinates (x, y), cached: it is rebuilt for no frame."""
+    v, u = np.indices((height, width), dtype=np.float32)
+    grid = np.stack([u, v], axis=-1)
+    grid.flags.writeable = False
+    return grid
 
-    Dense DIS flow is smoothed over weakly textured road and comes out short there, which makes
-    the road look farther and the scale small. Lucas-Kanade on a small window, started from the
-    dense flow, follows the road's own texture; tracking back from the result and requiring it to
-    land on the start (forward-backward check) drops the pixels whose texture cannot say.
+
+def track_road(
+    gray1: np.ndarray, gray2: np.ndarray, p1: np.ndarray, flow_xy: np.ndarray, *, top: int, config: GroundConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track (N, 2) pixels of ``gray1`` into ``gray2`` by Lucas-Kanade on ``gray2`` warped back by a dense flow.
+
+    ``flow_xy`` (H - top, W, 2) is the dense flow of the rows from ``top`` down, in ``gray1``'s
+    pixels. A road patch does not just shift between frames, it stretches (the nearer rows move
+    more), and Lucas-Kanade's shift-only window then reads the road's motion short: on synthetic
+    drives with exact flow the plane came out 5 % far with an 11-pixel window (3 % with 7). Warping
+    ``gray2`` by the dense flow first takes the stretch out, so the window only measures what the
+    dense flow got wrong, a small and nearly uniform shift. Dense DIS flow is smoothed over weakly
+    textured road and comes out short there; the window follows the road's own texture. Tracking
+    back from the result and requiring it to land on the start (forward-backward check) drops the
+    pixels whose texture cannot say.
     """
     if len(p1) == 0:
-        return p1, p2
-    start = p1.astype(np.float32)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01)
+        return p1, p1.copy()
+    band1 = np.ascontiguousarray(gray1[top:])
+    maps = flow_xy + _pixel_grid(*band1.shape)  # (h, w, 2): where each pixel of band1 went in gray2
+    warped = cv2.remap(gray2[top:], maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    start = (p1 - np.array([0.0, top])).astype(np.float32)
     lk = {
         "winSize": (config.lk_window_px, config.lk_window_px),
         "maxLevel": config.lk_levels,
-        "criteria": criteria,
+        "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01),
         "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
         "minEigThreshold": config.lk_min_eig,
     }
-    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(gray1, gray2, start, p2.astype(np.float32), **lk)
-    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray2, gray1, forward, start.copy(), **lk)
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(band1, warped, start, start.copy(), **lk)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(warped, band1, forward, start.copy(), **lk)
     keep = (ok_f.ravel() > 0) & (ok_b.ravel() > 0)
     keep &= np.linalg.norm(back - start, axis=1) < config.max_fb_error_px
-    return p1[keep], forward[keep].astype(np.float64)
+    forward = forward[keep]
+    # warped(q) = gray2(q + flow(q)): the point's position in gray2 is q plus the flow there.
+    flow_at = cv2.remap(flow_xy, forward[:, None, 0], forward[:, None, 1], cv2.INTER_LINEAR)[:, 0]
+    p2 = forward.astype(np.float64) + flow_at + np.array([0.0, top])
+    return p1[keep], p2
 
 
 def triangulate_depths(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -162,66 +182,84 @@ def ground_candidates(
 
 
 class ScaleFilter:
-    """Causal robust filter of metres per frame: a Theil-Sen line through the last ``window`` frames.
+    """Causal robust filter of metres per frame: a Kalman filter on speed and its change, with gating.
 
-    Speed changes slowly but steadily (braking, pulling away), so a plain median of recent values
-    lags a whole half window behind it. The Theil-Sen line (median of the pairwise slopes, then the
-    median intercept) follows a steady change without lag and still ignores almost a third of its
-    points being wild. A measurement more than ``max_jump`` (a fraction) away from the line's
-    value is held back; held-back values that keep coming and agree with each other,
-    ``window // 2`` of them within the window, are a real change rather than outliers and
-    replace the window.
-    Frames without a measurement advance time but add nothing.
+    The state is the speed (metres per frame) and its change per frame, so a steady braking or
+    pulling away is followed without the half-window lag of a running median, and through a gap
+    (a van covering the road) the estimate carries on with the last change and a growing
+    uncertainty. Measurements have a relative error (``noise``: the plane's distance is relative
+    to the scene); one further than ``gate`` standard deviations from the prediction is held back,
+    and held-back values that keep coming and agree with each other (``window // 2`` of them within
+    ``window`` frames, within ``agree`` of their median) are a real change rather than outliers and
+    restart the filter there. The process noise (``q_speed``, ``q_accel``, per frame) allows what
+    cars do at 10 Hz: a braking of 3 m/s^2 that sets in within half a second changes the change of
+    speed by 0.006 m/frame^2 per frame (on a synthetic drive, half that made the filter trail a
+    braking car by 8 %). A stop is not a gap: the caller resets the filter when the car stands.
     """
 
-    def __init__(self, *, window: int = 9, max_jump: float = 0.5) -> None:
-        self.window, self.max_jump = window, max_jump
-        self._frame = 0
-        self._points: deque[tuple[int, float]] = deque()  # (frame, value), frames within the window
-        self._held: list[tuple[int, float]] = []
-
-    def _predict(self) -> float | None:
-        if not self._points:
-            return None
-        frames = np.array([f for f, _ in self._points], dtype=np.float64)
-        values = np.array([v for _, v in self._points])
-        if len(values) < 3:
-            return float(np.median(values))
-        i, j = np.triu_indices(len(values), k=1)
-        slope = float(np.median((values[j] - values[i]) / (frames[j] - frames[i])))
-        value = float(np.median(values + slope * (self._frame - frames)))
-        # Never extrapolate below a fraction of what was measured (a line may run through zero).
-        return max(value, 0.5 * float(np.min(values)))
+    def __init__(
+        self,
+        *,
+        noise: float = 0.08,
+        q_speed: float = 0.005,
+        q_accel: float = 0.006,
+        gate: float = 3.0,
+        window: int = 9,
+        agree: float = 0.2,
+    ) -> None:
+        self.noise, self.q_speed, self.q_accel, self.gate = noise, q_speed, q_accel, gate
+        self.window, self.agree = window, agree
+        self.reset()
 
     @property
     def value(self) -> float | None:
-        return self._predict()
+        """The current estimate of metres per frame (0 once braking has ended), or None before the first measurement."""
+        return None if self._x is None else float(self._x[0])
+
+    def _start(self, measurement: float) -> None:
+        self._x = np.array([measurement, 0.0])  # (speed, change of speed per frame)
+        self._P = np.diag([(self.noise * measurement) ** 2, (0.02 * measurement) ** 2])
 
     def update(self, measurement: float | None) -> float | None:
         """Take this frame's measurement (None: none) and return the filtered scale for this frame."""
         self._frame += 1
-        oldest = self._frame - self.window
-        while self._points and self._points[0][0] <= oldest:
-            self._points.popleft()
-        self._held = [(f, v) for f, v in self._held if f > oldest]
-        if measurement is not None and np.isfinite(measurement) and measurement > 0:
-            current = self._predict()
-            if current is None or abs(measurement - current) <= self.max_jump * current:
-                self._points.append((self._frame, float(measurement)))
-                self._held.clear()
-            else:
-                self._held.append((self._frame, float(measurement)))
+        if self._x is not None:
+            F = np.array([[1.0, 1.0], [0.0, 1.0]])
+            self._x = F @ self._x
+            self._P = F @ self._P @ F.T + np.diag([self.q_speed**2, self.q_accel**2])
+            if self._x[0] < 0:  # braking ends at a standstill, not in reverse
+                self._x = np.zeros(2)
+        self._held = [(f, v) for f, v in self._held if f > self._frame - self.window]
+        if measurement is None or not np.isfinite(measurement) or measurement <= 0:
+            return self.value
+        if self._x is None:
+            self._start(float(measurement))
+            return self.value
+        measurement = float(measurement)
+        innovation = measurement - self._x[0]
+        if innovation**2 <= self.gate**2 * self._variance(measurement):
+            gain = self._P[:, 0] / self._variance(measurement)
+            self._x = self._x + gain * innovation
+            self._P = self._P - np.outer(gain, self._P[0, :])
+            self._held.clear()
+            return self.value
+        self._held.append((self._frame, measurement))
         needed = max(1, self.window // 2)
         if len(self._held) >= needed:
             # The new level is what most held-back values agree on; a stray among them stays out.
             level = float(np.median([v for _, v in self._held]))
-            agree = [(f, v) for f, v in self._held if abs(v - level) <= self.max_jump * level]
+            agree = [v for _, v in self._held if abs(v - level) <= self.agree * level]
             if len(agree) >= needed:
-                self._points = deque(agree)
-                self._held = []
-        return self._predict()
+                self._start(float(np.median(agree)))
+                self._held.clear()
+        return self.value
+
+    def _variance(self, measurement: float) -> float:
+        """Variance of a measurement's innovation; its error is relative to the true value, between the two."""
+        return float(self._P[0, 0] + (self.noise * max(float(self._x[0]), measurement)) ** 2)
 
     def reset(self) -> None:
         self._frame = 0
-        self._points.clear()
-        self._held.clear()
+        self._x: np.ndarray | None = None
+        self._P: np.ndarray | None = None
+        self._held: list[tuple[int, float]] = []

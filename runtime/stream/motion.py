@@ -7,15 +7,21 @@ Modes (``vo-run --motion``):
   already got (:mod:`deepvo.runtime.core.epipolar`), the translation's length from the scale
   source (``--scale``): ``ground`` (camera height over the road plane, :mod:`deepvo.runtime.core.scale`)
   or ``head`` (the head's translation norm), both through the same temporal filter. Until the
-  ground has given a scale the head's norm stands in. A standstill is zero motion; a pair
-  without usable geometry (too few inliers, too little parallax) takes the head's motion.
+  ground has given a scale the head's norm stands in (for a few frames after a stop: nothing,
+  the car has barely moved). A standstill is zero motion; a pair with too little parallax (a car at walking pace or
+  standing, or only turning) keeps the rotation, fit alone, and does not move; a pair with too few
+  inliers takes the head's motion. On a synthetic drive along KITTI 07 with a 60-frame stop, the
+  head's motion in those frames (what the hybrid did before) made the 190 m path 11 % too long.
 
 The road is re-tracked on the source frame, not the model's: at 384x128 the asphalt's texture is
 averaged away and both DIS and Lucas-Kanade under-estimate its motion (the road then looks
 farther and the scale comes out short), while the source frame, capped at ``TRACKING_MAX_WIDTH``,
-still has it. The essential matrix itself needs no more than the model-resolution flow.
+still has it. The tracking runs on the current frame warped back by the dense flow
+(:func:`~deepvo.runtime.core.scale.track_road`), so the road's stretch between frames does not
+shorten it. The essential matrix itself needs no more than the model-resolution flow.
 
-Each motion comes with its label, the CSV's ``motion`` column: ``essential``, ``static`` or ``head``.
+Each motion comes with its label, the CSV's ``motion`` column: ``essential``, ``rotation``, ``static``
+or ``head``.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from ..core.scale import (
     ScaleFilter,
     fit_ground_plane,
     ground_candidates,
-    refine_tracks,
+    track_road,
 )
 from .flow_dis import gray_u8
 
@@ -41,6 +47,8 @@ MOTION_MODES = ("deepvo", "hybrid")
 # Wider source frames are shrunk to this width for tracking the road: more costs time, not accuracy.
 TRACKING_MAX_WIDTH = 1280
 SCALE_SOURCES = ("ground", "head")
+# After a standstill, at most this many frames move by nothing while the ground has no scale yet.
+STOP_HOLD_FRAMES = 9
 
 
 class MotionEstimator:
@@ -76,6 +84,8 @@ class MotionEstimator:
         self.camera: CameraIntrinsics | None = None  # K at the model's resolution
         self.tracking_camera: CameraIntrinsics | None = None  # K of the image the road is tracked on
         self._prev_gray: np.ndarray | None = None
+        # Frames since a standstill without a measured scale (None: a scale was measured since).
+        self._since_stop: int | None = None
 
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
@@ -115,6 +125,7 @@ class MotionEstimator:
         """A new stream: forget the previous frame and the scale history."""
         self.filter.reset()
         self._prev_gray = None
+        self._since_stop = None
 
     def prime(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
         """Take the first (or, after a gap, the new previous) preprocessed frame and its source image."""
@@ -144,8 +155,15 @@ class MotionEstimator:
         flow_2hw = flow[0]
         pair = estimate_two_view(flow_2hw, self.camera, self.epipolar)
         head_norm = float(np.linalg.norm(head_motion[3:]))
+        if pair.status in ("static", "low_parallax"):
+            # The car stands (or crawls): the speeds before the stop say nothing about those after it.
+            # Only where the road has given a scale before is "no scale yet" the car pulling away.
+            self._since_stop = 0 if self.filter.value is not None or self._since_stop is not None else None
+            self.filter.reset()
         if pair.status == "static":
             return np.zeros(6), "static"
+        if pair.status == "low_parallax":
+            return np.concatenate([matrix_to_euler(pair.R_prev_curr), np.zeros(3)]), "rotation"
         if not pair.ok:
             self.filter.update(head_norm if self.scale_source == "head" else None)
             return head_motion, "head"
@@ -154,7 +172,16 @@ class MotionEstimator:
         else:
             scale = self.filter.update(head_norm)
         if scale is None:
-            scale = head_norm
+            # No measurement yet. Pulling away from a stop, where the road has too little parallax
+            # to measure, the car has barely moved: for a few frames that is zero. Otherwise (the
+            # start, or a road the ground plane cannot be fit on, such as smooth highway asphalt),
+            # the head's norm is the only metric scale there is.
+            if self._since_stop is not None and self._since_stop < STOP_HOLD_FRAMES:
+                scale, self._since_stop = 0.0, self._since_stop + 1
+            else:
+                scale = head_norm
+        else:
+            self._since_stop = None
         motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
         return motion, "essential"
 
@@ -162,7 +189,7 @@ class MotionEstimator:
         """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
         config = self.ground
         step = grid_step(config.step_px, width=self.width, height=self.height)
-        p1, p2 = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
+        p1, _ = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
         low = normalise(p1, self.camera)[:, 1] > config.min_y_norm
         tracking = (
             self.tracking_camera
@@ -173,9 +200,15 @@ class MotionEstimator:
         sx, sy = tracking.width / self.width, tracking.height / self.height
         to_tracking = np.array([sx, sy])
         offset = 0.5 * (to_tracking - 1.0)
-        p1, p2 = refine_tracks(
-            gray1, gray2, p1[low] * to_tracking + offset, p2[low] * to_tracking + offset, config=config
-        )
+        p1 = p1[low] * to_tracking + offset
+        if len(p1) == 0:
+            return None
+        # The dense flow in tracking pixels (resized as the frame was, so it lines up with the
+        # points), from the row where the road candidates' windows can start.
+        top = int(np.clip(np.floor(p1[:, 1].min()) - config.lk_window_px, 0, tracking.height - 1))
+        flow_xy = cv2.resize(flow_2hw.transpose(1, 2, 0), (tracking.width, tracking.height))[top:]
+        flow_xy *= np.array([sx, sy], np.float32)  # model pixels -> tracking pixels
+        p1, p2 = track_road(gray1, gray2, p1, flow_xy, top=top, config=config)
         R = pair.R_prev_curr.T  # X_curr = R X_prev + t
         t = -R @ pair.t_prev_curr_unit
         X = ground_candidates(

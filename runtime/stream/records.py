@@ -14,6 +14,8 @@ MOTIONS = {
     "head": "the DeepVO head's motion composed onto the previous pose",
     "essential": "rotation and direction from the essential matrix of the flow, with the metric scale "
     "(--motion hybrid)",
+    "rotation": "too little parallax for a direction (a car at walking pace or standing, or only turning): "
+    "the rotation fit alone, no translation (--motion hybrid)",
     "static": "a standstill (the flow is tiny everywhere): zero motion (--motion hybrid)",
     "held": "the head's output was not finite: the previous pose is held",
     "skipped": "the frame could not be decoded or used: the previous pose is held (identity before the start)",

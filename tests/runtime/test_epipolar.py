@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.core.epipolar import estimate_two_view
+from deepvo.runtime.core.epipolar import estimate_two_view, normalise, rotation_only
 from deepvo.runtime.core.geometry import euler_to_matrix, invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
@@ -71,6 +71,19 @@ def test_pure_rotation_is_low_parallax_not_a_direction():
     R = euler_to_matrix(np.array([0.03, 0.005, 0.0]))
     pair = estimate_two_view(scene_flow(camera, R, np.zeros(3)), camera)
     assert pair.status == "low_parallax"
+    assert rotation_angle(pair.R_prev_curr.T @ R) < 1e-4  # the rotation alone is still exact
+    assert not pair.t_prev_curr_unit.any()
+
+
+def test_rotation_only_ignores_a_moving_object():
+    camera = KITTI_INTRINSICS.scaled(width=WIDTH, height=HEIGHT)
+    R = euler_to_matrix(np.array([-0.02, 0.01, 0.003]))
+    flow = scene_flow(camera, R, np.zeros(3))
+    flow[:, 40:90, 150:230] += np.array([6.0, -1.0], np.float32)[:, None, None]  # a passing van
+    v, u = np.mgrid[4:HEIGHT - 4:10, 4:WIDTH - 4:10]
+    p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    p2 = p1 + flow[:, v, u].reshape(2, -1).T
+    assert rotation_angle(rotation_only(normalise(p1, camera), normalise(p2, camera)).T @ R) < 1e-4
 
 
 def test_squashed_16_9_frame_keeps_its_geometry():

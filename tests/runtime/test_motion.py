@@ -7,6 +7,7 @@ import pytest
 
 from deepvo.runtime.core.camera import KITTI_INTRINSICS, IntrinsicsSpec
 from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geometry import euler_to_matrix, matrix_to_euler
 from deepvo.runtime.stream.motion import MotionEstimator
 
 HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
@@ -40,6 +41,24 @@ def test_standstill_is_zero_motion_and_noise_falls_back_to_the_head():
     out, label = motion.estimate(frame(2), noise, HEAD)  # no camera motion explains random flow
     assert label == "head"
     np.testing.assert_array_equal(out, HEAD)
+
+
+def test_too_little_parallax_keeps_the_rotation_and_does_not_move():
+    # A car that only turns (or stands and turns): the flow is that of a rotation, for every depth.
+    motion = estimator()
+    camera = K.scaled(width=192, height=64)
+    R_prev_curr = euler_to_matrix(np.array([0.02, -0.004, 0.001]))
+    v, u = np.mgrid[0:64, 0:192].astype(np.float64)
+    rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1)
+    turned = rays @ R_prev_curr  # X_curr = R_prev_curr^T X_prev, row vectors
+    flow = np.stack(
+        [camera.fx * turned[..., 0] / turned[..., 2] + camera.cx - u, camera.fy * turned[..., 1] / turned[..., 2] + camera.cy - v]
+    )[None].astype(np.float32)
+    motion.prime(frame())
+    out, label = motion.estimate(frame(1), flow, HEAD)
+    assert label == "rotation"
+    np.testing.assert_allclose(out[:3], matrix_to_euler(R_prev_curr), atol=1e-4)
+    assert not out[3:].any()
 
 
 def test_options_are_checked():

@@ -123,7 +123,12 @@ def test_dash_video_torch_free_all_four_outputs(torch_free, shared_data, tiny_mo
     doc = json.loads((tmp_path / "dash.geojson").read_text())
     props = doc["features"][0]["properties"]
     assert props["source"] == str(shared_data / DASH) and props["model"] == str(tiny_model)
-    assert props["heading"] == 350.0 and props["distance_m"] == pytest.approx(14.0)
+    # Smooth highway asphalt gives the ground plane nothing to fit, so the head's 1 m per frame is
+    # the scale; a pair with too little parallax for a direction turns on the spot.
+    labels = [row["motion"] for row in csv.DictReader((tmp_path / "dash.csv").open())]
+    moving = sum(label in ("essential", "head") for label in labels)
+    assert moving >= 10 and set(labels[1:]) <= {"essential", "head", "rotation"}
+    assert props["heading"] == 350.0 and props["distance_m"] == pytest.approx(float(moving), rel=1e-4)
     lon, lat = doc["features"][0]["geometry"]["coordinates"][0]
     assert (lat, lon) == pytest.approx((49.049526, 8.396598))
     for stage in ("decode", "flow", "head"):
@@ -173,7 +178,7 @@ def test_motion_modes_label_every_row_and_deepvo_is_the_head(tiny_model, tmp_pat
     assert "warning: no camera intrinsics given" in hybrid.output
     assert "geometry" in hybrid.output and "rows by motion: start 1" in hybrid.output
     labels = [r["motion"] for r in read_csv(tmp_path / "h.csv")]
-    assert labels[0] == "start" and set(labels[1:]) <= {"essential", "static", "head"}
+    assert labels[0] == "start" and set(labels[1:]) <= {"essential", "rotation", "static", "head"}
 
 
 def test_kitti_sequence_uses_times_txt(shared_data, tiny_model, tmp_path):

@@ -29,7 +29,7 @@ def test_plane_fit_finds_the_road_among_a_wall():
 
 
 def test_scale_filter_rejects_outliers_and_follows_a_real_change():
-    scale = ScaleFilter(window=9, max_jump=0.5)
+    scale = ScaleFilter()
     for value in [1.0, 1.02, 0.98, 1.01, 0.99]:
         scale.update(value)
     assert scale.update(3.0) == pytest.approx(1.0, abs=0.02)  # one wild measurement does nothing
@@ -42,8 +42,30 @@ def test_scale_filter_rejects_outliers_and_follows_a_real_change():
 def test_scale_filter_follows_steady_braking_without_lag():
     scale = ScaleFilter(window=9)
     speeds = np.linspace(1.4, 0.4, 30)  # metres per frame, braking steadily
-    filtered = [scale.update(v) for v in speeds]
-    np.testing.assert_allclose(filtered[10:], speeds[10:], rtol=1e-6)  # a median would trail by 4 frames
+    filtered = np.array([scale.update(v) for v in speeds])
+    # A median of the last 9 would trail by 4 frames: 0.14 m per frame, 10-35 % here.
+    np.testing.assert_allclose(filtered[10:], speeds[10:], rtol=0.02)
+
+
+def test_scale_filter_is_not_thrown_by_a_noisy_start_or_a_gap():
+    # Cruising at 1.2 m per frame, measured with 10 % noise, none on every 5th frame and none
+    # through an 8-frame stretch (a van covering the road), over ten noise draws: a line through
+    # the first few points, or one carried on through the gap, runs off with the noise (the
+    # Theil-Sen filter this replaced: errors up to 75 %, no value at all at the end of the gap).
+    rms = []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        scale = ScaleFilter()
+        filtered = []
+        for k in range(60):
+            missing = k % 5 == 4 or 20 <= k < 28
+            filtered.append(scale.update(None if missing else 1.2 * (1 + 0.1 * rng.standard_normal())))
+        assert all(value is not None for value in filtered)
+        error = np.abs(np.array(filtered) / 1.2 - 1)
+        assert error.max() < 0.25
+        assert error[20:28].max() < 0.2
+        rms.append(np.sqrt(np.mean(error**2)))
+    assert np.mean(rms) < 0.075  # below the measurements' 10 %
 
 
 @pytest.fixture(scope="module")
