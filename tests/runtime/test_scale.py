@@ -10,7 +10,7 @@ from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.geometry import invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import ScaleFilter, fit_ground_plane
+from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, track_road
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.synth import generate_dataset
@@ -73,6 +73,28 @@ def drive(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth-drive")
     generate_dataset(out, sequences=["14"], frames=40, seed=8, width=1241, height=376)
     return out
+
+
+def test_road_tracking_recovers_the_exact_flow_from_a_short_prior(tmp_path):
+    # Exact flow of a synthetic drive at KITTI's size (a pair once the car is moving); the prior is
+    # that flow 15 % short, as DIS reads weakly textured road. Tracking on the frame warped back by
+    # the prior recovers the true motion of the road's pixels, not the prior's.
+    generate_dataset(tmp_path, sequences=["03"], frames=12, seed=2, width=1241, height=376, flow=True)
+    sequence = open_sequence(tmp_path, "03")
+    gray = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in sequence.image_paths[10:12]]
+    exact = np.load(tmp_path / "sequences" / "03" / "flow_0" / "000010.npy").transpose(1, 2, 0)  # (H, W, 2)
+    top = 200
+    v, u = np.mgrid[top + 12 : 370 : 16, 12 : 1230 : 16]
+    p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    p1 = p1[np.isfinite(exact[p1[:, 1].astype(int), p1[:, 0].astype(int)]).all(axis=1)]
+    prior = np.nan_to_num(0.85 * exact[top:])
+    p1_kept, p2 = track_road(gray[0], gray[1], p1, prior, top=top, config=GroundConfig())
+    assert len(p1_kept) > 0.4 * len(p1)
+    true = exact[p1_kept[:, 1].astype(int), p1_kept[:, 0].astype(int)]
+    assert np.median(np.linalg.norm(true, axis=1)) > 5  # pixels: the prior is off by more than 0.75
+    ratio = np.einsum("ij,ij->i", p2 - p1_kept, true) / np.einsum("ij,ij->i", true, true)
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.01)  # the prior alone: 0.85
+    assert np.median(np.linalg.norm(p2 - p1_kept - true, axis=1)) < 0.6
 
 
 def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
