@@ -34,7 +34,10 @@ class GroundConfig:
     step_px: int = 8
     border_px: int = 6
     lk_window_px: int = 11
-    lk_levels: int = 0
+    # One pyramid level doubles Lucas-Kanade's reach: DIS's short road flow leaves residuals of up
+    # to ~10 tracking pixels at the bottom of a KITTI-sized frame, more than an 11-pixel window
+    # converges from at full resolution.
+    lk_levels: int = 1
     # Lucas-Kanade's minimum eigenvalue of the window's gradient matrix (per pixel, OpenCV's
     # normalisation): windows of flatter texture than this are not tracked.
     lk_min_eig: float = 1e-4

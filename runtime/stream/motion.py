@@ -203,11 +203,13 @@ class MotionEstimator:
         p1 = p1[low] * to_tracking + offset
         if len(p1) == 0:
             return None
-        # The dense flow in tracking pixels (resized as the frame was, so it lines up with the
-        # points), from the row where the road candidates' windows can start.
-        top = int(np.clip(np.floor(p1[:, 1].min()) - config.lk_window_px, 0, tracking.height - 1))
-        flow_xy = cv2.resize(flow_2hw.transpose(1, 2, 0), (tracking.width, tracking.height))[top:]
-        flow_xy *= np.array([sx, sy], np.float32)  # model pixels -> tracking pixels
+        # The dense flow in tracking pixels, for the rows the road candidates' windows can reach.
+        # It is only the warp's prior (the points' motion is the warp plus what Lucas-Kanade finds
+        # on top), so the band's rows need not line up with the frame's to a fraction of a pixel.
+        top_model = max(0, int(np.floor((p1[:, 1].min() - config.lk_window_px) / sy)))
+        top = min(int(round(top_model * sy)), tracking.height - 1)
+        band = np.ascontiguousarray(flow_2hw[:, top_model:].transpose(1, 2, 0))
+        flow_xy = cv2.resize(band, (tracking.width, tracking.height - top)) * np.array([sx, sy], np.float32)
         p1, p2 = track_road(gray1, gray2, p1, flow_xy, top=top, config=config)
         R = pair.R_prev_curr.T  # X_curr = R X_prev + t
         t = -R @ pair.t_prev_curr_unit
