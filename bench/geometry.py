@@ -1,9 +1,13 @@
 """Geometry bench: vo-run's hybrid motion on the real KITTI 06 clip, as a folder and as an mp4, and its cost.
 
-For each model size (DIS at 384x128 and 640x192; random-weight heads, since the hybrid's geometry
-uses the head only where a pair has no usable geometry), runs the real ``vo-run`` CLI on the clip
-folder with default settings (which read the sequence's calib.txt) and with each motion mode, then
-on an mp4 made from the same frames (``cv2.VideoWriter``, 'mp4v', 10 fps) with ``--calib``. Every
+At 384x128 it is vo-run's defaults exactly: no ``--model``, so the shipped pretrained model, whose
+head the hybrid uses only until the road has given a scale (the first pair) and where a pair has
+no usable geometry. At 640x192, for comparison, a random-weight DIS head of that size. Each runs
+the real ``vo-run`` CLI on the clip folder (which reads the sequence's calib.txt), with the ground
+and the head scale, then on mp4s made from the same frames (``cv2.VideoWriter`` 'mp4v', and
+ffmpeg's H.264 at crf 18 where ffmpeg is installed), 10 fps, with ``--calib``. Two randomised
+synthetic drives at KITTI's size along held-out KITTI trajectories (one with a stop) run with
+vo-run's defaults too, told each drive's camera height (drawn per drive, 1.57-1.73 m). Every
 trajectory is scored with ``vo-eval``'s metrics, unaligned, against the clip's ground truth; the
 distance ratio is the predicted path length over the true one. The geometry stage is timed twice:
 vo-run's own latency line, and ``MotionEstimator.estimate`` alone over the clip's pairs, the two
@@ -24,7 +28,16 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import typer
-from common import KITTI_CLIP, command_line, export_random_model, machine, machine_load, run_vo, write_report
+from common import (
+    KITTI_CLIP,
+    SHARED_DATA,
+    command_line,
+    export_random_model,
+    machine,
+    machine_load,
+    run_vo,
+    write_report,
+)
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
@@ -36,16 +49,59 @@ from deepvo.runtime.core.preprocess import preprocess_frame
 from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.synth import generate_dataset, make_path_sequence
 
 app = make_app(__doc__)
 SIZES = ((384, 128), (640, 192))
+DEFAULT_SIZE = (384, 128)  # the shipped model's
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "deepvo-bench-geometry"
-# The head is random here, so deepvo mode and the head scale say nothing about a trained model;
-# the head scale is run to show what a head that has learnt nothing gives the hybrid.
 RUNS = {
     "hybrid (default: ground scale)": [],
-    "hybrid, head scale (random head)": ["--scale", "head"],
+    "hybrid, head scale": ["--scale", "head"],
 }
+
+
+# Randomised synthetic drives at KITTI's size along held-out KITTI trajectories (never 06 or 01):
+# name -> (trajectory, first pose, frames). 07 from pose 550 brakes to a 60-frame stop and pulls away.
+SYNTHETIC = {"s07": ("07", 550, 300), "s10": ("10", 200, 300)}
+SYNTH_SEED = 3
+
+
+def synthetic_drives(workdir: Path) -> dict[str, Any]:
+    """vo-run's defaults on the SYNTHETIC drives, told each drive's true camera height; scored unaligned."""
+    results: dict[str, Any] = {}
+    data = workdir / "synthetic"
+    for name, (trajectory, start, frames) in SYNTHETIC.items():
+        poses = read_kitti_poses(SHARED_DATA / "kitti_gt_poses" / f"{trajectory}.txt")[start : start + frames]
+        if not (data / "sequences" / name / "image_0" / f"{frames - 1:06d}.png").is_file():
+            generate_dataset(
+                data,
+                sequences=[name],
+                frames=frames,
+                seed=SYNTH_SEED,
+                width=1241,
+                height=376,
+                path_poses=poses,
+                randomize=True,
+            )
+        height_m = make_path_sequence(seed=SYNTH_SEED, sequence=name, poses_world_cam=poses).camera_height_m
+        prefix = workdir / "out" / f"synthetic-{name}"
+        run = run_vo(
+            [str(data / "sequences" / name), "--camera-height", f"{height_m:.4f}", "--out", str(prefix)]
+        )
+        pred = read_kitti_poses(f"{prefix}.kitti.txt")
+        result = evaluate(poses, pred, align="none")
+        motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
+        results[name] = {
+            "trajectory": f"KITTI {trajectory} poses {start}-{start + frames - 1}",
+            "camera_height_m": height_m,
+            "argv": run.argv,
+            **score(poses, pred),
+            "t_rel_pct": result.t_rel_pct,
+            "r_rel_deg_per_100m": result.r_rel_deg_per_100m,
+            "motion": motion,
+        }
+    return results
 
 
 def score(gt: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
@@ -145,11 +201,17 @@ def command(
     ]
     lines.append("|---|---|---|---:|---:|---:|---:|---:|")
     for w, h in SIZES:
-        config = ModelConfig(
-            width=w, height=h, flow=FlowConfig(backend="dis", dis_preset="medium"), hidden_size=128
-        )
-        _, model = export_random_model(config, workdir / f"model{w}x{h}")
-        runs: dict[str, Any] = {}
+        if (w, h) == DEFAULT_SIZE:
+            model_args: list[str] = []  # vo-run's own choice: the shipped model
+        else:
+            config = ModelConfig(
+                width=w, height=h, flow=FlowConfig(backend="dis", dis_preset="medium"), hidden_size=128
+            )
+            _, model = export_random_model(config, workdir / f"model{w}x{h}")
+            model_args = ["--model", str(model)]
+        runs: dict[str, Any] = {
+            "model": "shipped (vo-run's default)" if not model_args else "random-weight DIS head"
+        }
         calib = ["--calib", str(seq_dir / "calib.txt")]
         cases = [(name, "folder", str(seq_dir), args) for name, args in RUNS.items()]
         cases += [
@@ -157,9 +219,9 @@ def command(
         ]
         for name, kind, source, args in cases:
             prefix = workdir / "out" / f"{w}x{h}-{len(runs)}"
-            run = run_vo([source, "--model", str(model), "--out", str(prefix), *args])
+            run = run_vo([source, *model_args, "--out", str(prefix), *args])
             metrics = score(gt, read_kitti_poses(f"{prefix}.kitti.txt"))
-            motion = next((line for line in run.stderr.splitlines() if "vo-run: motion:" in line), "")
+            motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
             runs[name] = {
                 "argv": run.argv,
                 **metrics,
@@ -177,6 +239,12 @@ def command(
             kind: runs[f"hybrid (default), {kind} with --calib"]["ate_m"] / folder_ate for kind in videos
         }
         results[f"{w}x{h}"] = runs
+    synthetic = synthetic_drives(workdir)
+    for name, r in synthetic.items():
+        lines.append(
+            f"| default | synthetic {name} ({r['trajectory']}) | hybrid (default) | {r['ate_m']:.2f} | "
+            f"{r['rpe_m_per_frame']:.3f} | {r['rpe_deg_per_frame']:.3f} | {r['distance_ratio']:.3f} | |"
+        )
     timing = time_geometry(seq_dir, list(sequence.image_paths))
     report = {
         "bench": "geometry",
@@ -185,11 +253,13 @@ def command(
             "clip": str(seq_dir),
             "frames": len(sequence),
             "length_m": float(path_length(gt[:, :3, 3])[-1]),
-            "models": "random-weight DIS heads (hidden 128): the head is only the hybrid's fallback",
+            "models": "384x128: vo-run's default (the shipped model); 640x192: a random-weight DIS head "
+            "(hidden 128). The head is the hybrid's stand-in before the first road scale and its fallback",
             "metrics": "evaluate(align='none'); distance_ratio = predicted / true path length",
             "acceptance": "ATE <= 1.5 m, RPE rot <= 0.15 deg/frame, distance within 7 %; mp4 ATE within 20 %",
         },
         "results": results,
+        "synthetic": synthetic,
         "geometry_timing_ms": timing,
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},

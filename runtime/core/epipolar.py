@@ -110,7 +110,11 @@ def _rotated(x: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 def _degenerate(
-    status: str, points: int, inliers: int = 0, parallax_px: float = 0.0, R_prev_curr: np.ndarray | None = None
+    status: str,
+    points: int,
+    inliers: int = 0,
+    parallax_px: float = 0.0,
+    R_prev_curr: np.ndarray | None = None,
 ) -> TwoViewMotion:
     empty = np.zeros((0, 2))
     R = np.eye(3) if R_prev_curr is None else R_prev_curr
@@ -185,7 +189,9 @@ def estimate_two_view(
     # Of the nearer part of the scene: a sky or far hills filling half the frame move by nothing
     # once the rotation is out, however fast the car goes.
     parallax_px = float(
-        np.percentile(np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1), config.parallax_percentile)
+        np.percentile(
+            np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1), config.parallax_percentile
+        )
     )
     if parallax_px < config.min_parallax_px:
         return _degenerate("low_parallax", n, inliers, parallax_px, R_prev_curr=rotation_only(x1, x2))

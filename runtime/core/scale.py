@@ -74,7 +74,13 @@ def _pixel_grid(height: int, width: int) -> np.ndarray:
 
 
 def track_road(
-    gray1: np.ndarray, gray2: np.ndarray, p1: np.ndarray, flow_xy: np.ndarray, *, top: int, config: GroundConfig
+    gray1: np.ndarray,
+    gray2: np.ndarray,
+    p1: np.ndarray,
+    flow_xy: np.ndarray,
+    *,
+    top: int,
+    config: GroundConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Track (N, 2) pixels of ``gray1`` into ``gray2`` by Lucas-Kanade on ``gray2`` warped back by a dense flow.
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .route import VIEW_RANGE_M, StreetGrid, Terrain, _drive, sequence_rngs
+from .route import CAMERA_HEIGHT_M, VIEW_RANGE_M, StreetGrid, Terrain, _drive, sequence_rngs
 from .textures import SHADE_SUFFIX, SKY_BGR, TextureAtlas
 
 CLEARANCE_M = 1.8  # nothing stands closer than this to the driven centreline
@@ -211,6 +211,7 @@ class SyntheticSequence:
     poses_world_cam: np.ndarray  # (N, 4, 4) camera 0
     times_s: np.ndarray
     speeds_mps: np.ndarray
+    camera_height_m: float  # camera 0 over the road, what vo-run --camera-height should be told
 
 
 def make_sequence(*, seed: int, sequence: str, frames: int) -> SyntheticSequence:
@@ -220,4 +221,4 @@ def make_sequence(*, seed: int, sequence: str, frames: int) -> SyntheticSequence
     atlas = TextureAtlas(rng=texture_rng, grid=drive.grid)
     walls = _build_city(city_rng, drive.grid, drive.path_xz, atlas)
     scene = Scene(grid=drive.grid, walls=walls, atlas=atlas, T_scene_world=drive.T_scene_world)
-    return SyntheticSequence(scene, drive.poses_world_cam, drive.times_s, drive.speeds_mps)
+    return SyntheticSequence(scene, drive.poses_world_cam, drive.times_s, drive.speeds_mps, CAMERA_HEIGHT_M)

@@ -325,4 +325,4 @@ def make_path_sequence(*, seed: int, sequence: str, poses_world_cam: np.ndarray)
     times = np.arange(len(poses)) / FRAME_RATE_HZ
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) * FRAME_RATE_HZ
     speeds = np.concatenate([steps[:1], steps]) if len(steps) else np.zeros(1)
-    return SyntheticSequence(scene, poses, times, speeds)
+    return SyntheticSequence(scene, poses, times, speeds, style.camera_height_m)

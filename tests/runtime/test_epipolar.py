@@ -80,7 +80,7 @@ def test_rotation_only_ignores_a_moving_object():
     R = euler_to_matrix(np.array([-0.02, 0.01, 0.003]))
     flow = scene_flow(camera, R, np.zeros(3))
     flow[:, 40:90, 150:230] += np.array([6.0, -1.0], np.float32)[:, None, None]  # a passing van
-    v, u = np.mgrid[4:HEIGHT - 4:10, 4:WIDTH - 4:10]
+    v, u = np.mgrid[4 : HEIGHT - 4 : 10, 4 : WIDTH - 4 : 10]
     p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
     p2 = p1 + flow[:, v, u].reshape(2, -1).T
     assert rotation_angle(rotation_only(normalise(p1, camera), normalise(p2, camera)).T @ R) < 1e-4

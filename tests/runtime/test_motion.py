@@ -52,7 +52,10 @@ def test_too_little_parallax_keeps_the_rotation_and_does_not_move():
     rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1)
     turned = rays @ R_prev_curr  # X_curr = R_prev_curr^T X_prev, row vectors
     flow = np.stack(
-        [camera.fx * turned[..., 0] / turned[..., 2] + camera.cx - u, camera.fy * turned[..., 1] / turned[..., 2] + camera.cy - v]
+        [
+            camera.fx * turned[..., 0] / turned[..., 2] + camera.cx - u,
+            camera.fy * turned[..., 1] / turned[..., 2] + camera.cy - v,
+        ]
     )[None].astype(np.float32)
     motion.prime(frame())
     out, label = motion.estimate(frame(1), flow, HEAD)

@@ -84,7 +84,7 @@ def test_road_tracking_recovers_the_exact_flow_from_a_short_prior(tmp_path):
     gray = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in sequence.image_paths[10:12]]
     exact = np.load(tmp_path / "sequences" / "03" / "flow_0" / "000010.npy").transpose(1, 2, 0)  # (H, W, 2)
     top = 200
-    v, u = np.mgrid[top + 12 : 370 : 16, 12 : 1230 : 16]
+    v, u = np.mgrid[top + 12 : 370 : 16, 12:1230:16]
     p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
     p1 = p1[np.isfinite(exact[p1[:, 1].astype(int), p1[:, 0].astype(int)]).all(axis=1)]
     prior = np.nan_to_num(0.85 * exact[top:])
