@@ -8,10 +8,11 @@ Modes (``vo-run --motion``):
   source (``--scale``): ``ground`` (camera height over the road plane, :mod:`deepvo.runtime.core.scale`)
   or ``head`` (the head's translation norm), both through the same temporal filter. Until the
   ground has given a scale the head's norm stands in (for a few frames after a stop: nothing,
-  the car has barely moved). A standstill is zero motion; a pair with too little parallax (a car at walking pace or
-  standing, or only turning) keeps the rotation, fit alone, and does not move; a pair with too few
-  inliers takes the head's motion. On a synthetic drive along KITTI 07 with a 60-frame stop, the
-  head's motion in those frames (what the hybrid did before) made the 190 m path 11 % too long.
+  the car has barely moved). A standstill is zero motion; a pair with too little parallax (a car
+  at walking pace or standing, or only turning) keeps the rotation, fit alone, and does not move;
+  a pair with too few inliers takes the head's motion. On a synthetic drive along KITTI 07 with a
+  60-frame stop, the head's motion in those frames (what the hybrid did before) made the 190 m
+  path 11 % too long.
 
 The road is re-tracked on the source frame, not the model's: at 384x128 the asphalt's texture is
 averaged away and both DIS and Lucas-Kanade under-estimate its motion (the road then looks
