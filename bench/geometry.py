@@ -18,6 +18,7 @@ resolutions alternating pair by pair (medians). The clip is a test: nothing here
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import tempfile
@@ -185,7 +186,21 @@ def command(
     out: Annotated[Path, typer.Option(help="JSON report to write.")],
     kitti_clip: Annotated[Path, typer.Option(help="KITTI layout folder with sequence 06.")] = KITTI_CLIP,
     workdir: Annotated[Path, typer.Option(help="Models, videos and outputs.")] = DEFAULT_WORKDIR,
+    timing_only: Annotated[
+        bool,
+        typer.Option(help="Re-time the geometry stage alone into --out's existing report (a quiet moment)."),
+    ] = False,
 ) -> None:
+    if timing_only:
+        report = json.loads(out.read_text())
+        load = machine_load()
+        report["geometry_timing_ms"] = time_geometry(
+            kitti_clip / "sequences" / "06", list(open_sequence(kitti_clip, "06").image_paths)
+        )
+        report["geometry_timing_load"] = {"start": load, "end": machine_load(), "command": command_line()}
+        write_report(out, report)
+        print({size: f"{t['median_ms']:.2f} ms median" for size, t in report["geometry_timing_ms"].items()})
+        return
     load_start = machine_load()
     seq_dir = kitti_clip / "sequences" / "06"
     sequence = open_sequence(kitti_clip, "06")
