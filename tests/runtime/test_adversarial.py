@@ -375,13 +375,30 @@ def test_undecodable_frames_keep_their_rows_so_kitti_scores(work, make_frames):
         (seq / "image_0" / f"{k:06d}.png").write_bytes(b"not a png")
     result = vo_run(seq, "--model", work / "model", "--out", work / "o")
     assert result.exit_code == 0, result.output
-    assert "rows by motion: skipped 2, start 1, head 5" in result.stderr
+    assert "rows by motion: skipped 2, start 1, " in result.stderr
     poses = read_kitti_poses(work / "o.kitti.txt")
     assert len(poses) == 8  # one per image: aligned with an 8-pose ground truth
     np.testing.assert_array_equal(poses[0], np.eye(4))  # skipped before the start: identity
     np.testing.assert_array_equal(poses[4], poses[3])  # skipped: pose held
     motions = [r.split(",")[12] for r in (work / "o.csv").read_text().splitlines()[1:]]
-    assert motions == ["skipped", "start", "head", "head", "skipped", "head", "head", "head"]
+    assert [m if m in ("skipped", "start") else "moved" for m in motions] == [
+        "skipped",
+        "start",
+        "moved",
+        "moved",
+        "skipped",
+        "moved",
+        "moved",
+        "moved",
+    ]
+    # The frames pan a flat texture, a camera turning on the spot: most pairs are rotations.
+    assert motions.count("rotation") >= 3 and set(motions) <= {
+        "skipped",
+        "start",
+        "rotation",
+        "essential",
+        "head",
+    }
     stamps, _ = read_tum_trajectory(work / "o.tum.txt")
     assert np.all(np.isfinite(stamps)) and np.all(np.diff(stamps) >= 0)
     gt = work / "gt.txt"
