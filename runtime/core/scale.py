@@ -97,7 +97,7 @@ def track_road(
     if len(p1) == 0:
         return p1, p1.copy()
     band1 = np.ascontiguousarray(gray1[top:])
-    maps = flow_xy + _pixel_grid(*band1.shape)  # (h, w, 2): where each pixel of band1 went in gray2
+    maps = flow_xy + _pixel_grid(*band1.shape)  # (h, w, 2): where each pixel of band1 is in gray2[top:]
     warped = cv2.remap(gray2[top:], maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     start = (p1 - np.array([0.0, top])).astype(np.float32)
     lk = {
@@ -112,10 +112,9 @@ def track_road(
     keep = (ok_f.ravel() > 0) & (ok_b.ravel() > 0)
     keep &= np.linalg.norm(back - start, axis=1) < config.max_fb_error_px
     forward = forward[keep]
-    # warped(q) = gray2(q + flow(q)): the point's position in gray2 is q plus the flow there.
-    flow_at = cv2.remap(flow_xy, forward[:, None, 0], forward[:, None, 1], cv2.INTER_LINEAR)[:, 0]
-    p2 = forward.astype(np.float64) + flow_at + np.array([0.0, top])
-    return p1[keep], p2
+    # warped(q) = gray2(maps(q)): the point's position in gray2 is where maps sends q.
+    p2 = cv2.remap(maps, forward[:, None, 0], forward[:, None, 1], cv2.INTER_LINEAR)[:, 0]
+    return p1[keep], p2.astype(np.float64) + np.array([0.0, top])
 
 
 def triangulate_depths(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -210,7 +210,8 @@ class MotionEstimator:
         top_model = max(0, int(np.floor((p1[:, 1].min() - config.lk_window_px) / sy)))
         top = min(int(round(top_model * sy)), tracking.height - 1)
         band = np.ascontiguousarray(flow_2hw[:, top_model:].transpose(1, 2, 0))
-        flow_xy = cv2.resize(band, (tracking.width, tracking.height - top)) * np.array([sx, sy], np.float32)
+        flow_xy = cv2.resize(band, (tracking.width, tracking.height - top))
+        flow_xy *= np.array([sx, sy], np.float32)  # model pixels -> tracking pixels
         p1, p2 = track_road(gray1, gray2, p1, flow_xy, top=top, config=config)
         R = pair.R_prev_curr.T  # X_curr = R X_prev + t
         t = -R @ pair.t_prev_curr_unit
