@@ -459,7 +459,7 @@ MANIFEST_EDITS = {
     ),
     "unknown role": (
         lambda d: d["graphs"].update(depth=d["graphs"]["head"]),
-        "graph 'depth' is not one of flow, head",
+        "graph 'depth' is not one of flow, encoder, update, head",
     ),
     "preprocessing": (
         lambda d: d["preprocessing"].update(color="BGR"),
