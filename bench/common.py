@@ -12,11 +12,14 @@ import platform
 import re
 import shlex
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -112,6 +115,110 @@ def machine_load() -> dict[str, Any]:
     return load
 
 
+def _proc_stats() -> dict[int, tuple[str, int, int]]:
+    """{pid: (command name, parent pid, user + system clock ticks so far)} of every readable process."""
+    stats = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2 :].split()
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        stats[int(stat.parent.name)] = (name, int(fields[1]), int(fields[11]) + int(fields[12]))
+    return stats
+
+
+def busy_processes(*, window_s: float = 1.0, top: int = 4) -> list[dict[str, Any]]:
+    """The processes that used the most CPU over ``window_s``, this bench and its workers excluded."""
+    before = _proc_stats()
+    time.sleep(window_s)
+    after = _proc_stats()
+    mine, frontier = {os.getpid()}, {os.getpid()}
+    while frontier:
+        frontier = {pid for pid, (_, parent, _) in after.items() if parent in frontier} - mine
+        mine |= frontier
+    hz = os.sysconf("SC_CLK_TCK")
+    usage = [
+        {"pid": pid, "name": name, "cpu_pct": round(100 * (ticks - before[pid][2]) / hz / window_s)}
+        for pid, (name, _, ticks) in after.items()
+        if pid in before and pid not in mine and ticks > before[pid][2]
+    ]
+    return sorted(usage, key=lambda u: -u["cpu_pct"])[:top]
+
+
+# A file holding the process-group id of another long job (a training run) that the timed parts of
+# a bench may stop with SIGSTOP and must resume: the team's rule for timing on the shared machine.
+PAUSE_ENV = "DEEPVO_BENCH_PAUSE_PGID_FILE"
+# No job is kept stopped longer than this in one bench, and a watchdog resumes it after the
+# longest single pause even if the bench itself is killed.
+MAX_PAUSE_S = 840.0
+
+
+class OtherWork:
+    """The stopping of another job's process group around a bench's timed parts, and its record for the JSON.
+
+    Without ``$DEEPVO_BENCH_PAUSE_PGID_FILE`` (or with no job in that file) nothing is stopped, and
+    the record says so; the load is sampled at the start and end of every timed part either way.
+    """
+
+    def __init__(self) -> None:
+        path = os.environ.get(PAUSE_ENV)
+        self.pgid: int | None = None
+        if path and Path(path).is_file():
+            text = Path(path).read_text().strip()
+            self.pgid = int(text) if text.isdigit() else None
+        self.paused_s = 0.0
+        self.parts: list[dict[str, Any]] = []
+
+    def _signal(self, sig: int) -> bool:
+        try:
+            os.killpg(self.pgid, sig)
+            return True
+        except (ProcessLookupError, PermissionError, TypeError):
+            return False
+
+    @contextmanager
+    def paused(self, label: str) -> Iterator[None]:
+        """Stop the other job (if any, and while the bench's pause budget lasts) for the block; always resume."""
+        budget = MAX_PAUSE_S - self.paused_s
+        stopped = self.pgid is not None and budget > 0 and self._signal(signal.SIGSTOP)
+        watchdog = None
+        if stopped:
+            # Resumes the job even if this process dies without running the finally below.
+            watchdog = subprocess.Popen(
+                ["sh", "-c", f"sleep {budget:.0f}; kill -CONT -- -{self.pgid}"], start_new_session=True
+            )
+            time.sleep(1.0)  # the stopped job's last time slice ends
+        start = time.perf_counter()
+        part = {
+            "label": label,
+            "other_job_stopped": stopped,
+            "load_start": machine_load(),
+            "busy_processes_start": busy_processes(),
+        }
+        try:
+            yield
+        finally:
+            seconds = time.perf_counter() - start
+            part["load_end"] = machine_load()
+            if stopped:
+                self._signal(signal.SIGCONT)
+                watchdog.kill()
+                watchdog.wait()
+                self.paused_s += seconds
+            part["seconds"] = round(seconds, 1)
+            self.parts.append(part)
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "pgid_file": os.environ.get(PAUSE_ENV),
+            "pgid": self.pgid,
+            "paused_s": round(self.paused_s, 1),
+            "timed_parts": self.parts,
+        }
+
+
 def median(values: list[float]) -> float:
     return float(statistics.median(values)) if values else float("nan")
 
@@ -127,12 +234,15 @@ def describe(values: list[float]) -> dict[str, Any]:
     }
 
 
-def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chunk_frames: int = 5):
+def export_random_model(
+    config: ModelConfig, folder: Path, *, seed: int = 0, chunk_frames: int = 5, split_flow: bool = True
+):
     """A seeded random DeepVO saved as a checkpoint in ``folder`` and exported to ``folder/export``.
 
     Returns (the checkpoint as loaded back, the export folder): the PyTorch side and the runtime
     side of a comparison then come from the same file. Timings do not depend on weight values, so
     random RAFT weights ('none') stand in for the pretrained ones that cannot be downloaded here.
+    ``split_flow=False`` writes RAFT as the one flow graph instead of the encoder and update graphs.
     """
     import torch
 
@@ -157,6 +267,7 @@ def export_random_model(config: ModelConfig, folder: Path, *, seed: int = 0, chu
         camera=checkpoint.camera,
         state_reset_period=checkpoint.state_reset_period,
         source={"checkpoint": str(path), "bench": "random weights"},
+        split_flow=split_flow,
     )
     return checkpoint, export_dir
 

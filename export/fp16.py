@@ -24,7 +24,8 @@ from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, load_manifest
 from deepvo.runtime.core.errors import ContractError, InputError
 
 from .exporter import save_graph, staged_folder, write_manifest
-from .parity import MIN_STEPS, TF32, ParityError, check_parity, read_frames, synthetic_frames
+from .limits import MIN_STEPS
+from .parity import TF32, ParityError, check_parity, read_frames, synthetic_frames
 
 MIN_ELEMENTS = 1024  # smaller tensors (biases, shape constants) stay float32
 FLOAT16_MAX = float(np.finfo(np.float16).max)
@@ -67,7 +68,9 @@ def convert(export_dir: Path, staging: Path) -> int:
     """
     manifest = load_manifest(export_dir)
     if manifest.has_flow_graph:
-        raise InputError(f"{export_dir}: only DIS models (no flow graph) are converted, got a flow.onnx")
+        raise InputError(
+            f"{export_dir}: only DIS models (no flow graph) are converted, got flow graphs {sorted(r for r in manifest.graphs if r != 'head')}"
+        )
     graph = onnx.load(str(export_dir / HEAD_GRAPH_FILE))  # reads the external data too
     half, count = float16_weights(graph)
     entry, sizes = save_graph(half, staging, role="head", config=manifest.model)
