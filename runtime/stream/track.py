@@ -9,7 +9,7 @@
 :func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
 pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
 Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.records.PoseRecord`,
-one per source frame (``motion`` says how its pose came about: start, head, held or skipped),
+one per source frame (``motion`` says how its pose came about: one of ``records.MOTIONS``),
 computed only when pulled, in constant memory. ``motion="hybrid"`` (the default, as in vo-run)
 takes each pair's rotation and direction from the essential matrix of the flow and its length from
 the ground plane (or the head); ``motion="deepvo"`` composes the head's motions alone.
