@@ -245,8 +245,9 @@ class ScaleFilter:
             return self.value
         measurement = float(measurement)
         innovation = measurement - self._x[0]
-        if innovation**2 <= self.gate**2 * self._variance(measurement):
-            gain = self._P[:, 0] / self._variance(measurement)
+        variance = self._variance(measurement)
+        if innovation**2 <= self.gate**2 * variance:
+            gain = self._P[:, 0] / variance
             self._x = self._x + gain * innovation
             self._P = self._P - np.outer(gain, self._P[0, :])
             self._held.clear()

@@ -159,7 +159,8 @@ class MotionEstimator:
         if pair.status in ("static", "low_parallax"):
             # The car stands (or crawls): the speeds before the stop say nothing about those after it.
             # Only where the road has given a scale before is "no scale yet" the car pulling away.
-            self._since_stop = 0 if self.filter.value is not None or self._since_stop is not None else None
+            if self.filter.value is not None or self._since_stop is not None:
+                self._since_stop = 0
             self.filter.reset()
         if pair.status == "static":
             return np.zeros(6), "static"
