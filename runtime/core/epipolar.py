@@ -21,6 +21,7 @@ another motion for them.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -42,8 +43,9 @@ class EpipolarConfig:
     ransac_threshold_px: float = 0.5
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 200
-    # recoverPose triangulates every point it is given four times; a few hundred settle cheirality.
-    cheirality_points: int = 100
+    # recoverPose triangulates every point it is given four times (an SVD each) only to pick one
+    # of E's four decompositions; R and t are E's either way, and 30 inliers settle the choice.
+    cheirality_points: int = 30
     # 95th percentile of the flow magnitude below this: the camera stands still.
     static_flow_px: float = 0.25
     min_inliers: int = 40
@@ -75,16 +77,25 @@ class TwoViewMotion:
         return self.status == "essential"
 
 
+@functools.lru_cache(maxsize=16)
+def grid_pixels(*, width: int, height: int, step_px: int, border_px: int) -> np.ndarray:
+    """(N, 2) integer pixels (x, y) of a regular grid inside a ``width`` x ``height`` frame, cached."""
+    v, u = np.mgrid[border_px : height - border_px : step_px, border_px : width - border_px : step_px]
+    pixels = np.stack([u.ravel(), v.ravel()], axis=1)
+    pixels.flags.writeable = False
+    return pixels
+
+
 def grid_correspondences(
     flow_2hw: np.ndarray, *, step_px: int, border_px: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """(2, H, W) flow -> pixel pairs (N, 2) ``p1``, ``p2 = p1 + flow`` on a regular grid (finite flow only)."""
     _, height, width = flow_2hw.shape
-    v, u = np.mgrid[border_px : height - border_px : step_px, border_px : width - border_px : step_px]
-    d = flow_2hw[:, v, u].reshape(2, -1).T  # (N, 2) [dx, dy]
-    p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    grid = grid_pixels(width=width, height=height, step_px=step_px, border_px=border_px)
+    d = flow_2hw[:, grid[:, 1], grid[:, 0]].T  # (N, 2) [dx, dy]
     keep = np.all(np.isfinite(d), axis=1)
-    return p1[keep], p1[keep] + d[keep]
+    p1 = grid[keep].astype(np.float64)
+    return p1, p1 + d[keep]
 
 
 REFERENCE_PIXELS = 384 * 128  # the frame size the grid steps are given for
@@ -98,9 +109,17 @@ def grid_step(step_px: int, *, width: int, height: int) -> int:
 
 def normalise(points_px: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
     """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 p`` (z = 1)."""
-    return np.stack(
-        [(points_px[:, 0] - camera.cx) / camera.fx, (points_px[:, 1] - camera.cy) / camera.fy], axis=1
-    )
+    return (points_px - np.array([camera.cx, camera.cy])) / np.array([camera.fx, camera.fy])
+
+
+def percentile(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (linear interpolation) by partial sorting: a tenth of its cost on a few hundred values."""
+    n = len(values)
+    position = q / 100.0 * (n - 1)
+    low = int(np.floor(position))
+    high = min(low + 1, n - 1)
+    part = np.partition(values, (low, high))
+    return float(part[low] + (position - low) * (part[high] - part[low]))
 
 
 def _rotated(x: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -157,7 +176,7 @@ def estimate_two_view(
     if n < config.min_inliers:
         return _degenerate("few_inliers", n)
     magnitude = np.linalg.norm(p2 - p1, axis=1)
-    if np.percentile(magnitude, 95) < config.static_flow_px:
+    if percentile(magnitude, 95) < config.static_flow_px:
         return _degenerate("static", n)
     x1, x2 = normalise(p1, camera), normalise(p2, camera)
     # RANSAC measures in normalised units; one pixel is 1/f of them (geometric mean for non-square pixels).
@@ -188,10 +207,8 @@ def estimate_two_view(
     # Parallax: what is left of the flow once the rotation is removed (x1 rotated into frame 2).
     # Of the nearer part of the scene: a sky or far hills filling half the frame move by nothing
     # once the rotation is out, however fast the car goes.
-    parallax_px = float(
-        np.percentile(
-            np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1), config.parallax_percentile
-        )
+    parallax_px = percentile(
+        np.linalg.norm((x2_in - _rotated(x1_in, R)) * focal, axis=1), config.parallax_percentile
     )
     if parallax_px < config.min_parallax_px:
         return _degenerate("low_parallax", n, inliers, parallax_px, R_prev_curr=rotation_only(x1, x2))

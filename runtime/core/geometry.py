@@ -81,9 +81,15 @@ def euler_to_matrix(angles_ypr: np.ndarray) -> np.ndarray:
 
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotations -> (..., 3) intrinsic 'YXZ' angles [yaw, pitch, roll] in radians."""
+    # Closed form of R = Ry(yaw) Rx(pitch) Rz(roll), scipy's convention: its Rotation costs ~0.4 ms
+    # a call, a tenth of the geometry stage's budget for one frame pair.
     R = np.asarray(R, dtype=np.float64)
-    flat = R.reshape(-1, 3, 3)
-    return Rotation.from_matrix(flat).as_euler(EULER_ORDER).reshape(R.shape[:-2] + (3,))
+    cos_pitch = np.hypot(R[..., 1, 0], R[..., 1, 1])
+    pitch = np.arctan2(-R[..., 1, 2], cos_pitch)
+    locked = cos_pitch < 1e-9  # pitch of +-90 degrees: only yaw +- roll is defined; roll is set to 0
+    yaw = np.where(locked, np.arctan2(-R[..., 2, 0], R[..., 0, 0]), np.arctan2(R[..., 0, 2], R[..., 2, 2]))
+    roll = np.where(locked, 0.0, np.arctan2(R[..., 1, 0], R[..., 1, 1]))
+    return np.stack([yaw, pitch, roll], axis=-1)
 
 
 def pose_to_vec6(T_prev_curr: np.ndarray) -> np.ndarray:

@@ -46,7 +46,9 @@ class GroundConfig:
     # Rotation-compensated flow a point needs (tracking pixels): less than this and its depth is noise.
     min_parallax_px: float = 1.0
     min_points: int = 20
-    ransac_hypotheses: int = 150
+    # With 150 the plane that wins depended on the draw (the real KITTI clip's ATE moved 0.42-1.08 m
+    # over four seeds); 500 cost 0.15 ms more and narrowed that to 0.56-0.86 m.
+    ransac_hypotheses: int = 500
     # Inlier band around a plane, as a fraction of the plane's distance (0.05 of 1.65 m: 8 cm).
     inlier_band: float = 0.05
     max_normal_angle_deg: float = 10.0
@@ -64,41 +66,33 @@ class GroundPlane:
     candidates: int
 
 
-@functools.lru_cache(maxsize=4)
-def _pixel_grid(height: int, width: int) -> np.ndarray:
-    """(height, width, 2) float32 pixel coordinates (x, y), cached: it is rebuilt for no frame."""
-    v, u = np.indices((height, width), dtype=np.float32)
-    grid = np.stack([u, v], axis=-1)
-    grid.flags.writeable = False
-    return grid
-
-
 def track_road(
     gray1: np.ndarray,
     gray2: np.ndarray,
     p1: np.ndarray,
-    flow_xy: np.ndarray,
+    warp_xy: np.ndarray,
     *,
     top: int,
     config: GroundConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Track (N, 2) pixels of ``gray1`` into ``gray2`` by Lucas-Kanade on ``gray2`` warped back by a dense flow.
 
-    ``flow_xy`` (H - top, W, 2) is the dense flow of the rows from ``top`` down, in ``gray1``'s
-    pixels. A road patch does not just shift between frames, it stretches (the nearer rows move
-    more), and Lucas-Kanade's shift-only window then reads the road's motion short: on synthetic
-    drives with exact flow the plane came out 5 % far with an 11-pixel window (3 % with 7). Warping
-    ``gray2`` by the dense flow first takes the stretch out, so the window only measures what the
-    dense flow got wrong, a small and nearly uniform shift. Dense DIS flow is smoothed over weakly
-    textured road and comes out short there; the window follows the road's own texture. Tracking
-    back from the result and requiring it to land on the start (forward-backward check) drops the
-    pixels whose texture cannot say.
+    ``warp_xy`` (H - top, W, 2) float32 says where each pixel of ``gray1[top:]`` lies in
+    ``gray2[top:]`` by the dense flow (``x + flow``, ``y + flow`` in the band's pixels). A road
+    patch does not just shift between frames, it stretches (the nearer rows move more), and
+    Lucas-Kanade's shift-only window then reads the road's motion short: on synthetic drives with
+    exact flow the plane came out 5 % far with an 11-pixel window (3 % with 7). Warping ``gray2``
+    by the dense flow first takes the stretch out, so the window only measures what the dense flow
+    got wrong, a small and nearly uniform shift. Dense DIS flow is smoothed over weakly textured
+    road and comes out short there; the window follows the road's own texture. Tracking back from
+    the result and requiring it to land on the start (forward-backward check) drops the pixels
+    whose texture cannot say. The result is read off ``warp_xy`` itself, so a warp that is off by a
+    smooth shift (a coarse prior) costs nothing but Lucas-Kanade's reach.
     """
     if len(p1) == 0:
         return p1, p1.copy()
-    band1 = np.ascontiguousarray(gray1[top:])
-    maps = flow_xy + _pixel_grid(*band1.shape)  # (h, w, 2): where each pixel of band1 is in gray2[top:]
-    warped = cv2.remap(gray2[top:], maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    band1 = gray1[top:]
+    warped = cv2.remap(gray2[top:], warp_xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     start = (p1 - np.array([0.0, top])).astype(np.float32)
     lk = {
         "winSize": (config.lk_window_px, config.lk_window_px),
@@ -108,42 +102,62 @@ def track_road(
         "minEigThreshold": config.lk_min_eig,
     }
     forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(band1, warped, start, start.copy(), **lk)
-    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(warped, band1, forward, start.copy(), **lk)
+    # Back from the result, starting at the start: a consistent track needs no pyramid to get there.
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(warped, band1, forward, start.copy(), **{**lk, "maxLevel": 0})
     keep = (ok_f.ravel() > 0) & (ok_b.ravel() > 0)
     keep &= np.linalg.norm(back - start, axis=1) < config.max_fb_error_px
     forward = forward[keep]
-    # warped(q) = gray2(maps(q)): the point's position in gray2 is where maps sends q.
-    p2 = cv2.remap(maps, forward[:, None, 0], forward[:, None, 1], cv2.INTER_LINEAR)[:, 0]
+    # warped(q) = gray2(warp(q)): the point's position in gray2 is where the warp sends q.
+    p2 = cv2.remap(warp_xy, forward[:, None, 0], forward[:, None, 1], cv2.INTER_LINEAR)[:, 0]
     return p1[keep], p2.astype(np.float64) + np.array([0.0, top])
+
+
+def flow_to_warp(flow_xy: np.ndarray) -> np.ndarray:
+    """(h, w, 2) dense flow in pixels -> float32 warp ``(x + dx, y + dy)`` for :func:`track_road`."""
+    v, u = np.indices(flow_xy.shape[:2], dtype=np.float32)
+    return (flow_xy + np.stack([u, v], axis=-1)).astype(np.float32)
 
 
 def triangulate_depths(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Depth ``z1`` of each normalised pair with ``X2 = R X1 + t``, least squares in frame 2's rays."""
     h1 = np.column_stack([x1, np.ones(len(x1))])
     h2 = np.column_stack([x2, np.ones(len(x2))])
-    a = np.cross(h2, h1 @ R.T)  # z1 * a + b = 0 where b = x2 x t
-    b = np.cross(h2, t)
+    a = _cross(h2, h1 @ R.T)  # z1 * a + b = 0 where b = x2 x t
+    b = _cross(h2, np.broadcast_to(t, h2.shape))
     return -np.einsum("ij,ij->i", a, b) / np.maximum(np.einsum("ij,ij->i", a, a), 1e-18)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays; np.cross's generality costs more than the product here."""
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    return np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
 def _plane_through(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(k, 3, 3) point triples -> (k, 3) unit normals oriented down (+y) and (k,) distances."""
-    normal = np.cross(points[:, 1] - points[:, 0], points[:, 2] - points[:, 0])
+    normal = _cross(points[:, 1] - points[:, 0], points[:, 2] - points[:, 0])
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     normal = normal / np.maximum(length, 1e-12)
     normal *= np.where(normal[:, 1:2] < 0, -1.0, 1.0)
     return normal, np.einsum("ij,ij->i", normal, points[:, 0])
 
 
-def fit_ground_plane(
-    X: np.ndarray, config: GroundConfig = GroundConfig(), rng: np.random.Generator | None = None
-) -> GroundPlane | None:
+@functools.lru_cache(maxsize=8)
+def _hypothesis_draws(seed: int, hypotheses: int) -> np.ndarray:
+    """(hypotheses, 3) uniform draws in [0, 1), the same every frame: a fresh generator costs 0.2 ms."""
+    draws = np.random.default_rng(seed).random((hypotheses, 3))
+    draws.flags.writeable = False
+    return draws
+
+
+def fit_ground_plane(X: np.ndarray, config: GroundConfig = GroundConfig()) -> GroundPlane | None:
     """Robust road plane through (N, 3) points in the camera frame, or None if none is credible."""
     n = len(X)
     if n < config.min_points:
         return None
-    rng = rng if rng is not None else np.random.default_rng(config.seed)
-    triples = X[rng.integers(0, n, (config.ransac_hypotheses, 3))]  # (k, 3, 3)
+    picks = (_hypothesis_draws(config.seed, config.ransac_hypotheses) * n).astype(np.intp)  # in [0, n)
+    triples = X[picks]  # (k, 3, 3)
     normals, distances = _plane_through(triples)
     cos_max = np.cos(np.radians(config.max_normal_angle_deg))
     credible = (normals[:, 1] > cos_max) & (distances > 0)
@@ -159,7 +173,8 @@ def fit_ground_plane(
         if inlier.sum() < 3:
             return None
         centre = X[inlier].mean(axis=0)
-        normal = np.linalg.svd(X[inlier] - centre, full_matrices=False)[2][2]
+        spread = X[inlier] - centre
+        normal = np.linalg.eigh(spread.T @ spread)[1][:, 0]  # the direction of least spread
         normal = normal if normal[1] > 0 else -normal
         distance = float(normal @ centre)
     inliers = int((np.abs(X @ normal - distance) < config.inlier_band * distance).sum())

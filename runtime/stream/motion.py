@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from ..core.camera import CameraIntrinsics, IntrinsicsSpec
-from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_correspondences, grid_step, normalise
+from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_pixels, grid_step, normalise
 from ..core.errors import InputError
 from ..core.geometry import matrix_to_euler
 from ..core.scale import (
@@ -87,6 +87,9 @@ class MotionEstimator:
         self._prev_gray: np.ndarray | None = None
         # Frames since a standstill without a measured scale (None: a scale was measured since).
         self._since_stop: int | None = None
+        self._road_grid = np.zeros((0, 2), np.intp)  # model pixels that may be road (set_source_size)
+        self._warp_buffer: np.ndarray | None = None  # the road tracking's warp map, reused
+        self._model_pixels = np.indices((height, width), dtype=np.float32)  # (2, H, W): row, column
 
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
@@ -104,6 +107,12 @@ class MotionEstimator:
         self.tracking_camera = self.source_camera.scaled(
             width=max(1, round(width * shrink)), height=max(1, round(height * shrink))
         )
+        # The model pixels that may be road (low in the image): the same grid for every pair.
+        step = grid_step(self.ground.step_px, width=self.width, height=self.height)
+        grid = grid_pixels(
+            width=self.width, height=self.height, step_px=step, border_px=self.ground.border_px
+        )
+        self._road_grid = grid[normalise(grid.astype(np.float64), self.camera)[:, 1] > self.ground.min_y_norm]
 
     def _tracking_gray(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
         """The uint8 gray image the road is tracked on: the source frame (capped), else the model's."""
@@ -187,12 +196,13 @@ class MotionEstimator:
         motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
         return motion, "essential"
 
-    def _ground_scale(self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray, pair) -> float | None:
-        """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
+    def _track_road(
+        self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, CameraIntrinsics] | None:
+        """Road pixels of the previous frame and where they went, (N, 2) each in tracking pixels, and K for them."""
         config = self.ground
-        step = grid_step(config.step_px, width=self.width, height=self.height)
-        p1, _ = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
-        low = normalise(p1, self.camera)[:, 1] > config.min_y_norm
+        grid = self._road_grid
+        p1 = grid[np.all(np.isfinite(flow_2hw[:, grid[:, 1], grid[:, 0]]), axis=0)].astype(np.float64)
         tracking = (
             self.tracking_camera
             if gray1.shape == (self.tracking_camera.height, self.tracking_camera.width)
@@ -202,18 +212,35 @@ class MotionEstimator:
         sx, sy = tracking.width / self.width, tracking.height / self.height
         to_tracking = np.array([sx, sy])
         offset = 0.5 * (to_tracking - 1.0)
-        p1 = p1[low] * to_tracking + offset
+        p1 = p1 * to_tracking + offset
         if len(p1) == 0:
             return None
-        # The dense flow in tracking pixels, for the rows the road candidates' windows can reach.
-        # It is only the warp's prior (the points' motion is the warp plus what Lucas-Kanade finds
-        # on top), so the band's rows need not line up with the frame's to a fraction of a pixel.
+        # Where the dense flow sends each tracking pixel of the rows the road candidates' windows
+        # can reach. It is only the warp's prior (the points' motion is read off the warp where
+        # Lucas-Kanade lands, see track_road), so it is built at the model's resolution and
+        # resized once; the band's rows need not line up with the frame's to a fraction of a pixel.
         top_model = max(0, int(np.floor((p1[:, 1].min() - config.lk_window_px) / sy)))
         top = min(int(round(top_model * sy)), tracking.height - 1)
-        band = np.ascontiguousarray(flow_2hw[:, top_model:].transpose(1, 2, 0))
-        flow_xy = cv2.resize(band, (tracking.width, tracking.height - top))
-        flow_xy *= np.array([sx, sy], np.float32)  # model pixels -> tracking pixels
-        p1, p2 = track_road(gray1, gray2, p1, flow_xy, top=top, config=config)
+        v, u = self._model_pixels[:, top_model:]  # (H - top_model, W) each
+        warp_model = np.empty(u.shape + (2,), np.float32)
+        warp_model[..., 0] = (u + flow_2hw[0, top_model:] + 0.5) * sx - 0.5
+        warp_model[..., 1] = (v + flow_2hw[1, top_model:] + 0.5) * sy - (0.5 + top)
+        size = (tracking.width, tracking.height - top)
+        # A buffer kept from frame to frame: a fresh megabyte each frame costs more in page faults
+        # (about 1 ms here) than the resize itself.
+        if self._warp_buffer is None or self._warp_buffer.shape != (size[1], size[0], 2):
+            self._warp_buffer = np.empty((size[1], size[0], 2), np.float32)
+        warp_xy = cv2.resize(warp_model, size, dst=self._warp_buffer)
+        p1, p2 = track_road(gray1, gray2, p1, warp_xy, top=top, config=config)
+        return p1, p2, tracking
+
+    def _ground_scale(self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray, pair) -> float | None:
+        """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
+        tracks = self._track_road(gray1, gray2, flow_2hw)
+        if tracks is None:
+            return None
+        p1, p2, tracking = tracks
+        config = self.ground
         R = pair.R_prev_curr.T  # X_curr = R X_prev + t
         t = -R @ pair.t_prev_curr_unit
         X = ground_candidates(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.core.epipolar import estimate_two_view, normalise, rotation_only
+from deepvo.runtime.core.epipolar import estimate_two_view, normalise, percentile, rotation_only
 from deepvo.runtime.core.geometry import euler_to_matrix, invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
@@ -57,6 +57,13 @@ def scene_flow(camera: CameraIntrinsics, R_prev_curr: np.ndarray, t_prev_curr: n
     u2 = camera.fx * X_curr[..., 0] / X_curr[..., 2] + camera.cx
     v2 = camera.fy * X_curr[..., 1] / X_curr[..., 2] + camera.cy
     return np.stack([u2 - u, v2 - v]).astype(np.float32)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 456])
+def test_percentile_is_numpys(n):
+    values = np.random.default_rng(n).exponential(size=n)
+    for q in (0.0, 12.5, 50.0, 80.0, 95.0, 100.0):
+        assert percentile(values, q) == pytest.approx(np.percentile(values, q), rel=1e-12, abs=1e-15)
 
 
 def test_standstill_is_static():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from deepvo.runtime.core import geometry as g
 from deepvo.runtime.core.errors import InputError
@@ -37,6 +38,18 @@ def test_intrinsic_yxz_order():
     Rz = g.euler_to_matrix(np.array([0, 0, roll]))
     np.testing.assert_allclose(R, Ry @ Rx @ Rz, atol=1e-12)
     np.testing.assert_allclose(g.matrix_to_euler(R), [yaw, pitch, roll], atol=1e-12)
+
+
+def test_matrix_to_euler_matches_scipy_and_survives_gimbal_lock():
+    # The closed form must be scipy's intrinsic 'YXZ' exactly, so old trajectories still read the same.
+    R = Rotation.random(500, random_state=4).as_matrix()
+    np.testing.assert_allclose(g.matrix_to_euler(R), Rotation.from_matrix(R).as_euler("YXZ"), atol=1e-12)
+    assert g.matrix_to_euler(R).shape == (500, 3)
+    for pitch in (np.pi / 2, -np.pi / 2):  # only yaw +- roll is defined there; the angles must rebuild R
+        locked = g.euler_to_matrix(np.array([0.3, pitch, 0.2]))
+        angles = g.matrix_to_euler(locked)
+        assert angles[2] == 0.0
+        np.testing.assert_allclose(g.euler_to_matrix(angles), locked, atol=1e-12)
 
 
 def test_relative_motion_is_in_previous_camera_frame():

@@ -10,7 +10,7 @@ from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.geometry import invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, track_road
+from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, flow_to_warp, track_road
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.synth import generate_dataset
@@ -88,7 +88,7 @@ def test_road_tracking_recovers_the_exact_flow_from_a_short_prior(tmp_path):
     p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
     p1 = p1[np.isfinite(exact[p1[:, 1].astype(int), p1[:, 0].astype(int)]).all(axis=1)]
     prior = np.nan_to_num(0.85 * exact[top:])
-    p1_kept, p2 = track_road(gray[0], gray[1], p1, prior, top=top, config=GroundConfig())
+    p1_kept, p2 = track_road(gray[0], gray[1], p1, flow_to_warp(prior), top=top, config=GroundConfig())
     assert len(p1_kept) > 0.4 * len(p1)
     true = exact[p1_kept[:, 1].astype(int), p1_kept[:, 0].astype(int)]
     assert np.median(np.linalg.norm(true, axis=1)) > 5  # pixels: the prior is off by more than 0.75
