@@ -43,13 +43,16 @@ from common import (
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.geometry import path_length
+from deepvo.runtime.core.geometry import path_length, relative_to_absolute
 from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.core.paths import find_model
 from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.core.scale import GroundConfig
 from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.stream.session import VisualOdometer
 from deepvo.runtime.synth import generate_dataset, make_path_sequence
 
 app = make_app(__doc__)
@@ -102,6 +105,22 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
             "r_rel_deg_per_100m": result.r_rel_deg_per_100m,
             "motion": motion,
         }
+        # The same drive as a dashcam would store it: H.264, run with the drive's calib.
+        video = write_h264(data / "sequences" / name, workdir / f"synthetic-{name}-h264.mp4")
+        if video is not None:
+            seq = data / "sequences" / name
+            run = run_vo(
+                [str(video), "--calib", str(seq / "calib.txt"), "--camera-height", f"{height_m:.4f}"]
+                + ["--out", f"{prefix}-h264"]
+            )
+            pred = read_kitti_poses(f"{prefix}-h264.kitti.txt")
+            mp4 = {
+                "argv": run.argv,
+                **score(poses, pred),
+                "t_rel_pct": evaluate(poses, pred, align="none").t_rel_pct,
+            }
+            mp4["ate_over_folder_ate"] = mp4["ate_m"] / results[name]["ate_m"]
+            results[name]["h264"] = mp4
     return results
 
 
@@ -130,6 +149,9 @@ def write_h264(seq_dir: Path, out: Path) -> Path | None:
             "10",
             "-i",
             str(seq_dir / "image_0" / "%06d.png"),
+            # yuv420p needs an even size: an odd last column or row is cropped (K is unchanged by it).
+            "-vf",
+            "crop=trunc(iw/2)*2:trunc(ih/2)*2:0:0",
             "-c:v",
             "libx264",
             "-crf",
@@ -178,6 +200,64 @@ def time_geometry(seq_dir: Path, paths: list[Path]) -> dict[str, Any]:
         size: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)), "pairs": len(t)}
         for size, (_, _, _, t) in state.items()
     }
+
+
+PLANE_SEEDS = range(5)
+
+
+def decoded_frames(source: Path) -> list[np.ndarray]:
+    """Every frame of an image folder (sorted) or a video, as vo-run decodes them."""
+    if source.is_dir():
+        return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted(source.glob("*.png"))]
+    capture = cv2.VideoCapture(str(source))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            return frames
+        frames.append(frame)
+
+
+def plane_seed_spread(seq_dir: Path, gt: np.ndarray, sources: dict[str, Path]) -> dict[str, Any]:
+    """ATE of vo-run's default motion on each source under several seeds of the road plane's RANSAC.
+
+    The same steps as vo-run's pipeline (shipped model, DIS flow, MotionEstimator with the
+    sequence's calib), only the plane fit's draw changes: how far one 51-frame clip's ATE moves
+    by chance, so that a folder-versus-mp4 ratio can be read against it.
+    """
+    spec = read_calibration(seq_dir / "calib.txt", camera=0)
+    odometer = VisualOdometer(model_dir=find_model(None).path)
+    width, height = odometer.width, odometer.height
+    spread: dict[str, Any] = {}
+    for name, source in sources.items():
+        images = decoded_frames(source)
+        chws = [preprocess_frame(im, width=width, height=height) for im in images]
+        odometer.reset()
+        odometer.prime(chws[0])
+        steps = [odometer.step(chw) for chw in chws[1:]]  # (head motion, flow) per pair
+        ates = []
+        for seed in PLANE_SEEDS:
+            estimator = MotionEstimator(
+                intrinsics=spec, width=width, height=height, ground=GroundConfig(seed=seed)
+            )
+            estimator.set_source_size(width=images[0].shape[1], height=images[0].shape[0])
+            estimator.prime(chws[0], images[0])
+            motions = [
+                estimator.estimate(chw, flow, head, image)[0]
+                for chw, image, (head, flow) in zip(chws[1:], images[1:], steps)
+            ]
+            ates.append(score(gt, relative_to_absolute(np.array(motions)))["ate_m"])
+        spread[name] = {
+            "seeds": list(PLANE_SEEDS),
+            "ate_m": ates,
+            "mean_m": float(np.mean(ates)),
+            "min_m": float(np.min(ates)),
+            "max_m": float(np.max(ates)),
+        }
+    folder = spread["folder"]["mean_m"]
+    for entry in spread.values():
+        entry["mean_over_folder_mean"] = entry["mean_m"] / folder
+    return spread
 
 
 @app.command()
@@ -256,9 +336,21 @@ def command(
         results[f"{w}x{h}"] = runs
     synthetic = synthetic_drives(workdir)
     for name, r in synthetic.items():
+        for kind, entry in (("folder", r), ("H.264 mp4", r.get("h264"))):
+            if entry is None:
+                continue
+            lines.append(
+                f"| default | synthetic {name} ({r['trajectory']}), {kind} | hybrid (default) | "
+                f"{entry['ate_m']:.2f} | {entry['rpe_m_per_frame']:.3f} | {entry['rpe_deg_per_frame']:.3f} | "
+                f"{entry['distance_ratio']:.3f} | |"
+            )
+    seeds = plane_seed_spread(
+        seq_dir, gt, {"folder": seq_dir / "image_0", **{kind: Path(v) for kind, v in videos.items()}}
+    )
+    for name, entry in seeds.items():
         lines.append(
-            f"| default | synthetic {name} ({r['trajectory']}) | hybrid (default) | {r['ate_m']:.2f} | "
-            f"{r['rpe_m_per_frame']:.3f} | {r['rpe_deg_per_frame']:.3f} | {r['distance_ratio']:.3f} | |"
+            f"| 384x128 | {name}, plane seeds {PLANE_SEEDS.start}-{PLANE_SEEDS.stop - 1} | hybrid (default) | "
+            f"{entry['mean_m']:.2f} ({entry['min_m']:.2f}-{entry['max_m']:.2f}) | | | | |"
         )
     timing = time_geometry(seq_dir, list(sequence.image_paths))
     report = {
@@ -275,6 +367,7 @@ def command(
         },
         "results": results,
         "synthetic": synthetic,
+        "plane_seed_spread": seeds,
         "geometry_timing_ms": timing,
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
