@@ -44,7 +44,8 @@ class EpipolarConfig:
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 200
     # recoverPose triangulates every point it is given four times (an SVD each) only to pick one
-    # of E's four decompositions; R and t are E's either way, and 30 inliers settle the choice.
+    # of E's four decompositions; R and t are E's either way, and a few dozen inliers settle the
+    # choice: an even stride through the inliers keeps at least this many (30-59).
     cheirality_points: int = 30
     # 95th percentile of the flow magnitude below this: the camera stands still.
     static_flow_px: float = 0.25

@@ -81,8 +81,9 @@ def euler_to_matrix(angles_ypr: np.ndarray) -> np.ndarray:
 
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotations -> (..., 3) intrinsic 'YXZ' angles [yaw, pitch, roll] in radians."""
-    # Closed form of R = Ry(yaw) Rx(pitch) Rz(roll), scipy's convention: its Rotation costs ~0.4 ms
-    # a call, a tenth of the geometry stage's budget for one frame pair.
+    # Closed form of R = Ry(yaw) Rx(pitch) Rz(roll), scipy's convention for EULER_ORDER 'YXZ': its
+    # Rotation costs ~0.4 ms a call, a tenth of the geometry stage's budget for one frame pair.
+    # Unlike scipy it reads R as given, without projecting it onto a rotation first.
     R = np.asarray(R, dtype=np.float64)
     cos_pitch = np.hypot(R[..., 1, 0], R[..., 1, 1])
     pitch = np.arctan2(-R[..., 1, 2], cos_pitch)

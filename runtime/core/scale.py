@@ -112,12 +112,6 @@ def track_road(
     return p1[keep], p2.astype(np.float64) + np.array([0.0, top])
 
 
-def flow_to_warp(flow_xy: np.ndarray) -> np.ndarray:
-    """(h, w, 2) dense flow in pixels -> float32 warp ``(x + dx, y + dy)`` for :func:`track_road`."""
-    v, u = np.indices(flow_xy.shape[:2], dtype=np.float32)
-    return (flow_xy + np.stack([u, v], axis=-1)).astype(np.float32)
-
-
 def triangulate_depths(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Depth ``z1`` of each normalised pair with ``X2 = R X1 + t``, least squares in frame 2's rays."""
     h1 = np.column_stack([x1, np.ones(len(x1))])

@@ -10,10 +10,16 @@ from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.geometry import invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, flow_to_warp, track_road
+from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, track_road
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.synth import generate_dataset
+
+
+def flow_to_warp(flow_xy: np.ndarray) -> np.ndarray:
+    """(h, w, 2) dense flow in pixels -> float32 warp ``(x + dx, y + dy)`` for ``track_road``."""
+    v, u = np.indices(flow_xy.shape[:2], dtype=np.float32)
+    return (flow_xy + np.stack([u, v], axis=-1)).astype(np.float32)
 
 
 def test_plane_fit_finds_the_road_among_a_wall():
