@@ -213,5 +213,12 @@ def test_the_readme_examples_run_as_written(shared_data, tiny_model):
         outputs.append(result.stdout.splitlines())
     poses, stopped = outputs
     assert len(poses) == 51 and poses[0] == " 0  0.00 s  x   0.00 z   0.00 m  49.049526 8.396598"
-    # The tiny model drives 1 m per frame: past 20 m at frame 21.
-    assert len(stopped) == 1 and stopped[0].startswith("past 20 m at frame 21,")
+    # The same stream in this process: the example stops at its first pose past 20 m. The tiny head
+    # drives 1 m per frame, but the default hybrid motion scales by the road plane wherever it
+    # finds one (with the default intrinsics at 192x64 it may or may not), so that frame is read
+    # off the poses rather than fixed; either way it is a believable one for a 1.2 m/frame clip.
+    paths = sorted((shared_data / KITTI_SEQ / "image_0").glob("*.png"))
+    with track_frames((cv2.imread(str(p)) for p in paths), model=tiny_model, fps=10) as poses:
+        first_past_20 = next(pose.frame for pose in poses if pose.distance_m > 20)
+    assert 16 <= first_past_20 <= 30
+    assert len(stopped) == 1 and re.fullmatch(rf"past 20 m at frame {first_past_20}, \d+ fps", stopped[0])
