@@ -53,6 +53,7 @@ from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.stream.sources import open_source, parse_source
 from deepvo.runtime.synth import generate_dataset, make_path_sequence
 
 app = make_app(__doc__)
@@ -206,16 +207,9 @@ PLANE_SEEDS = range(5)
 
 
 def decoded_frames(source: Path) -> list[np.ndarray]:
-    """Every frame of an image folder (sorted) or a video, as vo-run decodes them."""
-    if source.is_dir():
-        return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted(source.glob("*.png"))]
-    capture = cv2.VideoCapture(str(source))
-    frames = []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            return frames
-        frames.append(frame)
+    """Every frame of an image folder or a video, decoded by vo-run's own source."""
+    with open_source(parse_source(str(source))) as frames:
+        return [frame.image for frame in frames]
 
 
 def plane_seed_spread(seq_dir: Path, gt: np.ndarray, sources: dict[str, Path]) -> dict[str, Any]:

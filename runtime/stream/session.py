@@ -3,8 +3,9 @@
 ``VisualOdometer`` is the one place that turns consecutive preprocessed frames into relative
 motions: flow (ONNX graphs or DIS, as the manifest says), one head step with the LSTM state fed
 back, and the state reset the model was trained with. A split RAFT export encodes each frame once
-(encoder graph) and keeps the previous frame's encodings for the next pair (update graph). vo-run streams through it, and vo-export's
-parity check rolls a sequence through it, so the check covers exactly what users run.
+(encoder graph) and keeps the previous frame's encodings for the next pair (update graph). vo-run
+streams through it, and vo-export's parity check rolls a sequence through it, so the check covers
+exactly what users run.
 """
 
 from __future__ import annotations

@@ -58,6 +58,13 @@ def ints(name: str, values: list[int]):
     return helper.make_tensor(name, TensorProto.INT64, [len(values)], values)
 
 
+def graph(name: str, nodes: list, inputs: dict, outputs: dict, constants: list):
+    """A float graph with the given {name: shape} inputs and outputs."""
+    inputs_info = [value_info(n, s) for n, s in inputs.items()]
+    outputs_info = [value_info(n, s) for n, s in outputs.items()]
+    return helper.make_graph(nodes, name, inputs_info, outputs_info, constants)
+
+
 def flow_graph(config: ModelConfig):
     """flow = image2[:, :2] - image1[:, :2]."""
     inputs, outputs = flow_io_shapes(config)
@@ -67,13 +74,7 @@ def flow_graph(config: ModelConfig):
         helper.make_node("Sub", ["b", "a"], ["flow"]),
     ]
     constants = [ints("zero", [0]), ints("two", [2]), ints("one", [1])]
-    return helper.make_graph(
-        nodes,
-        "flow",
-        [value_info(n, s) for n, s in inputs.items()],
-        [value_info(n, s) for n, s in outputs.items()],
-        constants,
-    )
+    return graph("flow", nodes, inputs, outputs, constants)
 
 
 def encoder_graph(config: ModelConfig):
@@ -90,13 +91,7 @@ def encoder_graph(config: ModelConfig):
         ints("features_shape", outputs["features"]),
         ints("context_shape", outputs["context"]),
     ]
-    return helper.make_graph(
-        nodes,
-        "encoder",
-        [value_info(n, s) for n, s in inputs.items()],
-        [value_info(n, s) for n, s in outputs.items()],
-        constants,
-    )
+    return graph("encoder", nodes, inputs, outputs, constants)
 
 
 def update_graph(config: ModelConfig):
@@ -118,13 +113,7 @@ def update_graph(config: ModelConfig):
         helper.make_tensor("zero_f", TensorProto.FLOAT, [], [0.0]),
         ints("flow_shape", outputs["flow"]),
     ]
-    return helper.make_graph(
-        nodes,
-        "update",
-        [value_info(n, s) for n, s in inputs.items()],
-        [value_info(n, s) for n, s in outputs.items()],
-        constants,
-    )
+    return graph("update", nodes, inputs, outputs, constants)
 
 
 def head_graph(config: ModelConfig):
@@ -147,13 +136,7 @@ def head_graph(config: ModelConfig):
         ints("starts", [0, 0]),
         ints("ends", [1, 3]),
     ]
-    return helper.make_graph(
-        nodes,
-        "head",
-        [value_info(n, s) for n, s in inputs.items()],
-        [value_info(n, s) for n, s in outputs.items()],
-        constants,
-    )
+    return graph("head", nodes, inputs, outputs, constants)
 
 
 @pytest.fixture
