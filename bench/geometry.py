@@ -78,7 +78,8 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
     data = workdir / "synthetic"
     for name, (trajectory, start, frames) in SYNTHETIC.items():
         poses = read_kitti_poses(SHARED_DATA / "kitti_gt_poses" / f"{trajectory}.txt")[start : start + frames]
-        if not (data / "sequences" / name / "image_0" / f"{frames - 1:06d}.png").is_file():
+        seq = data / "sequences" / name
+        if not (seq / "image_0" / f"{frames - 1:06d}.png").is_file():
             generate_dataset(
                 data,
                 sequences=[name],
@@ -91,9 +92,7 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
             )
         height_m = make_path_sequence(seed=SYNTH_SEED, sequence=name, poses_world_cam=poses).camera_height_m
         prefix = workdir / "out" / f"synthetic-{name}"
-        run = run_vo(
-            [str(data / "sequences" / name), "--camera-height", f"{height_m:.4f}", "--out", str(prefix)]
-        )
+        run = run_vo([str(seq), "--camera-height", f"{height_m:.4f}", "--out", str(prefix)])
         pred = read_kitti_poses(f"{prefix}.kitti.txt")
         result = evaluate(poses, pred, align="none")
         motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
@@ -107,9 +106,8 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
             "motion": motion,
         }
         # The same drive as a dashcam would store it: H.264, run with the drive's calib.
-        video = write_h264(data / "sequences" / name, workdir / f"synthetic-{name}-h264.mp4")
+        video = write_h264(seq, workdir / f"synthetic-{name}-h264.mp4")
         if video is not None:
-            seq = data / "sequences" / name
             run = run_vo(
                 [str(video), "--calib", str(seq / "calib.txt"), "--camera-height", f"{height_m:.4f}"]
                 + ["--out", f"{prefix}-h264"]
