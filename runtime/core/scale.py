@@ -3,10 +3,9 @@
 Two-view geometry gives the translation's direction only. Triangulated with a unit baseline,
 the road below the horizon is a plane ``n . X = d`` (``n`` the unit normal pointing down, away
 from the camera, ``d`` the camera's height over the road in baselines), so the baseline is
-``camera_height_m / d`` metres. The plane is found by RANSAC over triangulated inliers, its
-best-voted hypotheses refit by least squares until their inliers settle; it is accepted only if
-its normal is near the camera's down (y) axis and the points sit below the camera, so a wall or a
-van is not taken for the road.
+``camera_height_m / d`` metres. The plane is found by RANSAC over triangulated inliers and refit
+by least squares; it is accepted only if its normal is near the camera's down (y) axis and the
+points sit below the camera, so a wall or a van is not taken for the road.
 
 Scale changes slowly (it is the distance driven per frame), so :class:`ScaleFilter`, a small Kalman
 filter on speed and its change, smooths the measurements and gates out the wild ones.
@@ -48,17 +47,8 @@ class GroundConfig:
     min_parallax_px: float = 1.0
     min_points: int = 20
     # With 150 the plane that wins depended on the draw (the real KITTI clip's ATE moved 0.42-1.08 m
-    # over four seeds, with two refits of the winner); 500 cost 0.15 ms more and narrowed that to
-    # 0.56-0.86 m.
+    # over four seeds); 500 cost 0.15 ms more and narrowed that to 0.56-0.86 m.
     ransac_hypotheses: int = 500
-    # The best-voted hypotheses are each refit on their inliers until the inliers stop changing, and
-    # the refit with most inliers is the plane. Road points scatter by about 4-5 % of the plane's
-    # distance (synthetic drives and the KITTI clip alike), about the inlier band, so two refits of
-    # the single best hypothesis stopped wherever its draw had put the band: on a synthetic KITTI-07
-    # drive that was 1.7 % short, with ATE 3.66-3.88 m over five seeds. Refit to convergence from 4
-    # starts it is 0.6 % short, at 3.30-3.47 m; 8 or 16 starts measured the same at more cost.
-    refine_starts: int = 4
-    refine_iterations: int = 10
     # Inlier band around a plane, as a fraction of the plane's distance (0.05 of 1.65 m: 8 cm).
     inlier_band: float = 0.05
     max_normal_angle_deg: float = 10.0
@@ -170,61 +160,21 @@ def fit_ground_plane(X: np.ndarray, config: GroundConfig = GroundConfig()) -> Gr
     normals, distances = normals[credible], distances[credible]
     residual = np.abs(X @ normals.T - distances)  # (N, k)
     votes = (residual < config.inlier_band * distances).sum(axis=0)
-    best: tuple[tuple[int, float], np.ndarray, float] | None = None
-    settled: dict[bytes, tuple[tuple[int, float], np.ndarray, float] | None] = {}
-    for start in np.argsort(-votes, kind="stable")[: config.refine_starts]:
-        refined = _refine_plane(X, normals[start], float(distances[start]), config, settled)
-        if refined is not None and (best is None or refined[0] > best[0]):
-            best = refined
-    if best is None:
-        return None
-    (inliers, _), normal, distance = best
+    best = int(np.argmax(votes))
+    normal, distance = normals[best], distances[best]
+    for _ in range(2):  # least-squares refit on the inliers of the current plane
+        inlier = np.abs(X @ normal - distance) < config.inlier_band * distance
+        if inlier.sum() < 3:
+            return None
+        centre = X[inlier].mean(axis=0)
+        spread = X[inlier] - centre
+        normal = np.linalg.eigh(spread.T @ spread)[1][:, 0]  # the direction of least spread
+        normal = normal if normal[1] > 0 else -normal
+        distance = float(normal @ centre)
+    inliers = int((np.abs(X @ normal - distance) < config.inlier_band * distance).sum())
     if normal[1] < cos_max or distance <= 0 or inliers < max(config.min_points, config.min_inlier_ratio * n):
         return None
     return GroundPlane(normal, distance, inliers, n)
-
-
-def _refine_plane(
-    X: np.ndarray,
-    normal: np.ndarray,
-    distance: float,
-    config: GroundConfig,
-    settled: dict[bytes, tuple[tuple[int, float], np.ndarray, float] | None],
-) -> tuple[tuple[int, float], np.ndarray, float] | None:
-    """Least-squares refits of a plane on its own inliers until they stop changing: ``(rank, normal, distance)``.
-
-    The rank orders settled planes: most inliers first, then the tighter fit (the band-truncated
-    residual sum). None if too few inliers remain. ``settled`` maps each inlier set met so far
-    (packed bits) to where its refits ended: the starts mostly share their inliers, and a refit
-    that meets a known set ends where that one did.
-    """
-    path: list[bytes] = []
-    result = None
-    for _ in range(config.refine_iterations + 1):
-        residual = np.abs(X @ normal - distance)
-        band = config.inlier_band * distance
-        inlier = residual < band
-        key = np.packbits(inlier).tobytes()
-        if key in settled:
-            result = settled[key]
-            break
-        count = int(np.count_nonzero(inlier))
-        if key in path or len(path) == config.refine_iterations:  # settled (or out of refits)
-            result = ((count, -float(np.minimum(residual, band).sum())), normal, distance)
-            break
-        path.append(key)
-        if count < 3:
-            break
-        points = X[inlier]
-        centre = points.sum(axis=0) / count
-        spread = points - centre
-        # The direction of least spread; OpenCV's 3x3 solver costs an eighth of numpy's call here.
-        normal = cv2.eigen(spread.T @ spread)[2][2]  # eigenvalues descending, vectors as rows
-        normal = normal if normal[1] > 0 else -normal
-        distance = float(normal @ centre)
-    for key in path:
-        settled[key] = result
-    return result
 
 
 def ground_candidates(

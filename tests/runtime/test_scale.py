@@ -34,31 +34,6 @@ def test_plane_fit_finds_the_road_among_a_wall():
     assert fit_ground_plane(wall) is None  # a vertical plane is never the road
 
 
-@pytest.mark.parametrize("draw", range(4))
-def test_plane_fit_settles_on_its_own_inliers(draw):
-    # Road points as triangulation leaves them: scattered along their rays by 4.5 % (about the
-    # inlier band, as on real roads), with clutter above the road. Whatever the RANSAC draw, the
-    # plane returned is the least-squares plane of its own inliers; two refits of the best draw
-    # (the fit this replaced) stopped short of that in 13 of these 20 cases.
-    rng = np.random.default_rng(draw)
-    road = np.column_stack([rng.uniform(-4, 4, 100), np.full(100, 1.65), rng.uniform(4, 14, 100)])
-    road *= 1 + rng.normal(0, 0.045, (100, 1))
-    clutter = np.column_stack([rng.uniform(-4, 4, 25), rng.uniform(0.3, 1.5, 25), rng.uniform(4, 14, 25)])
-    X = np.vstack([road, clutter])
-    config = GroundConfig()
-    for seed in range(5):
-        plane = fit_ground_plane(X, GroundConfig(seed=seed))
-        assert plane is not None
-        inlier = np.abs(X @ plane.normal - plane.distance) < config.inlier_band * plane.distance
-        assert plane.inliers == inlier.sum()
-        centre = X[inlier].mean(axis=0)
-        normal = np.linalg.svd(X[inlier] - centre)[2][2]
-        normal *= np.sign(normal[1])
-        np.testing.assert_allclose(plane.normal, normal, atol=1e-9)
-        assert plane.distance == pytest.approx(normal @ centre, abs=1e-9)
-        assert plane.distance == pytest.approx(1.65, rel=0.07)
-
-
 def test_scale_filter_rejects_outliers_and_follows_a_real_change():
     scale = ScaleFilter()
     for value in [1.0, 1.02, 0.98, 1.01, 0.99]:
