@@ -72,6 +72,8 @@ def machine() -> dict[str, Any]:
 
     info: dict[str, Any] = {
         "cpu": cpu_model(),
+        # A virtual CPU's model name can be as bare as "AMD EPYC": family and model tell its generation.
+        "cpu_family_model": [_cpuinfo_field("cpu family"), _cpuinfo_field("model")],
         "cpu_flags": cpu_flags(),
         "nproc": len(os.sched_getaffinity(0)),
         "cpu_count": os.cpu_count(),

@@ -18,6 +18,7 @@ resolutions alternating pair by pair (medians). The clip is a test: nothing here
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -40,6 +41,7 @@ from common import (
     write_report,
 )
 
+from deepvo.runtime import synth
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
@@ -72,6 +74,23 @@ SYNTHETIC = {"s07": ("07", 550, 300), "s10": ("10", 200, 300)}
 SYNTH_SEED = 3
 
 
+def render_key(name: str) -> dict[str, Any]:
+    """What a SYNTHETIC drive's frames depend on: its request and the renderer's source code."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(synth.__file__).parent.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    trajectory, start, frames = SYNTHETIC[name]
+    return {
+        "trajectory": trajectory,
+        "start": start,
+        "frames": frames,
+        "seed": SYNTH_SEED,
+        "size": [1241, 376],
+        "randomize": True,
+        "synth_sha256": digest.hexdigest(),
+    }
+
+
 def synthetic_drives(workdir: Path) -> dict[str, Any]:
     """vo-run's defaults on the SYNTHETIC drives, told each drive's true camera height; scored unaligned."""
     results: dict[str, Any] = {}
@@ -79,7 +98,11 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
     for name, (trajectory, start, frames) in SYNTHETIC.items():
         poses = read_kitti_poses(SHARED_DATA / "kitti_gt_poses" / f"{trajectory}.txt")[start : start + frames]
         seq = data / "sequences" / name
-        if not (seq / "image_0" / f"{frames - 1:06d}.png").is_file():
+        key = render_key(name)
+        stamp = seq / "render.json"
+        # A drive rendered by other renderer code is rendered again: reusing one by its file names
+        # alone once put an older render's figures into a recorded report.
+        if not (stamp.is_file() and json.loads(stamp.read_text()) == key):
             generate_dataset(
                 data,
                 sequences=[name],
@@ -90,6 +113,7 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
                 path_poses=poses,
                 randomize=True,
             )
+            stamp.write_text(json.dumps(key, sort_keys=True))
         height_m = make_path_sequence(seed=SYNTH_SEED, sequence=name, poses_world_cam=poses).camera_height_m
         prefix = workdir / "out" / f"synthetic-{name}"
         run = run_vo([str(seq), "--camera-height", f"{height_m:.4f}", "--out", str(prefix)])
@@ -98,6 +122,7 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
         motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
         results[name] = {
             "trajectory": f"KITTI {trajectory} poses {start}-{start + frames - 1}",
+            "render": key,
             "camera_height_m": height_m,
             "argv": run.argv,
             **score(poses, pred),
