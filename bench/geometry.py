@@ -72,6 +72,7 @@ RUNS = {
 # name -> (trajectory, first pose, frames). 07 from pose 550 brakes to a 60-frame stop and pulls away.
 SYNTHETIC = {"s07": ("07", 550, 300), "s10": ("10", 200, 300)}
 SYNTH_SEED = 3
+SYNTH_SIZE = (1241, 376)  # KITTI's camera 0
 
 
 def render_key(name: str) -> dict[str, Any]:
@@ -85,7 +86,7 @@ def render_key(name: str) -> dict[str, Any]:
         "start": start,
         "frames": frames,
         "seed": SYNTH_SEED,
-        "size": [1241, 376],
+        "size": list(SYNTH_SIZE),
         "randomize": True,
         "synth_sha256": digest.hexdigest(),
     }
@@ -108,8 +109,8 @@ def synthetic_drives(workdir: Path) -> dict[str, Any]:
                 sequences=[name],
                 frames=frames,
                 seed=SYNTH_SEED,
-                width=1241,
-                height=376,
+                width=SYNTH_SIZE[0],
+                height=SYNTH_SIZE[1],
                 path_poses=poses,
                 randomize=True,
             )
