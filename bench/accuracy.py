@@ -83,8 +83,14 @@ def _names(value: str) -> list[str]:
 
 def score(gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray) -> dict[str, Any]:
     """Per-frame motion errors and the trajectory metrics, unaligned and sim3, of two (N, 4, 4) trajectories."""
-    error = absolute_to_relative(pred_poses_world_cam) - absolute_to_relative(gt_poses_world_cam)  # (N-1, 6)
+    motion_gt = absolute_to_relative(gt_poses_world_cam)  # (N-1, 6): yaw, pitch, roll, tx, ty, tz
+    motion_pred = absolute_to_relative(pred_poses_world_cam)
+    error = motion_pred - motion_gt
+    yaw_energy = float(motion_gt[:, 0] @ motion_gt[:, 0])
     report: dict[str, Any] = {
+        # Least-squares slope of the predicted per-frame yaw on the true one: 1 follows every turn
+        # in full, 0 none of them (zero motion); a low gain is a head that has not learnt to turn.
+        "yaw_gain": float(motion_pred[:, 0] @ motion_gt[:, 0]) / yaw_energy if yaw_energy > 0 else None,
         "loss": float(
             TrainConfig.angle_weight * np.mean(error[:, :3] ** 2)
             + TrainConfig.translation_weight * np.mean(error[:, 3:] ** 2)
@@ -196,6 +202,7 @@ TABLE_COLUMNS = (
     ("loss", lambda m: m["loss"], ".4f"),
     ("rot rmse deg/frame", lambda m: m["rot_rmse_deg_per_frame"], ".3f"),
     ("trans rmse m/frame", lambda m: m["trans_rmse_m_per_frame"], ".4f"),
+    ("yaw gain", lambda m: m.get("yaw_gain"), ".2f"),
 )
 
 
@@ -321,7 +328,8 @@ def score_model(
                 "zero_motion": "identity poses: a camera that never moves",
             },
             "metrics": "evaluate(align='none') first, then 'sim3'; distance_ratio is the predicted path "
-            "length over the true one; a null metric has its reason in null_reasons",
+            "length over the true one; yaw_gain the least-squares slope of the predicted per-frame yaw "
+            "on the true one; a null metric has its reason in null_reasons",
         },
         "results": per_seq,
         "seconds": {**seconds, "total": time.perf_counter() - started},
