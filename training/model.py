@@ -102,14 +102,17 @@ def build_flow(config: FlowConfig, *, load_weights: bool = True) -> FlowFrontEnd
 
 
 class DeepVOHead(nn.Module):
-    """The seed's head: conv encoder per flow field, a 2-layer LSTM over time, angle and translation heads."""
+    """The seed's head: conv encoder per flow field (optionally batch-normalised), a 2-layer LSTM, angle and translation heads."""
 
     def __init__(self, *, config: ModelConfig) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         in_channels = 2
         for out_channels, kernel, stride, padding in CONV_LAYERS:
-            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding), nn.ReLU(inplace=True)]
+            layers.append(nn.Conv2d(in_channels, out_channels, kernel, stride, padding))
+            if config.conv_norm == "batch":
+                layers.append(nn.BatchNorm2d(out_channels))
+            layers.append(nn.ReLU(inplace=True))
             in_channels = out_channels
         self.encoder = nn.Sequential(*layers)
         self.lstm = nn.LSTM(config.feature_size, config.hidden_size, config.num_layers, batch_first=True)

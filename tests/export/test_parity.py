@@ -137,6 +137,43 @@ def test_head_weight_scaled_by_one_percent_fails(dis_checkpoint, dis_export, dis
     assert "FAIL" in report.table() and report.table().endswith("parity: FAILED")
 
 
+def trained_batch_norm(model) -> None:
+    """Give every BatchNorm of the head statistics and an affine map far from their identity init."""
+    generator = torch.Generator().manual_seed(1)
+    for layer in model.head.encoder:
+        if isinstance(layer, torch.nn.BatchNorm2d):
+            n = layer.num_features
+            layer.running_mean.copy_(torch.randn(n, generator=generator))
+            layer.running_var.copy_(torch.rand(n, generator=generator) * 4 + 0.1)
+            layer.weight.data.copy_(torch.rand(n, generator=generator) + 0.5)
+            layer.bias.data.copy_(0.1 * torch.randn(n, generator=generator))
+
+
+@pytest.mark.slow
+def test_batch_normalised_head_exports_its_statistics(
+    tiny_dis_config, dis_frames, tmp_path, checkpoint_factory
+):
+    from deepvo.training.checkpoint import save_checkpoint
+    from deepvo.training.config import TrainConfig
+
+    def saved(model, name: str) -> Path:
+        return save_checkpoint(
+            tmp_path / name, model=model, train_config=TrainConfig(chunk_frames=5), epoch=2
+        )
+
+    config = replace(tiny_dis_config, conv_norm="batch")
+    model = load_checkpoint(checkpoint_factory(tmp_path / "fresh.pt", config, seed=0)).model
+    trained_batch_norm(model)
+    checkpoint = saved(model, "best.pt")
+    (tmp_path / "onnx").mkdir()
+    export_model(model, tmp_path / "onnx", camera=0, state_reset_period=4)
+    report = run(checkpoint, tmp_path / "onnx", dis_frames)
+    assert report.passed, report.table()
+    # The statistics are in the graph: a checkpoint with one running variance 2 % larger disagrees.
+    model.head.encoder[1].running_var.mul_(1.02)
+    assert not run(saved(model, "moved.pt"), tmp_path / "onnx", dis_frames).passed
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("role", ["encoder", "update"])
 def test_flow_weight_scaled_by_one_percent_fails(raft_checkpoint, raft_export, raft_frames, tmp_path, role):

@@ -20,6 +20,13 @@ def test_dict_round_trip():
     assert ModelConfig.from_dict(config.to_dict()) == config
 
 
+def test_a_config_saved_before_conv_norm_reads_as_the_seed_stack():
+    data = ModelConfig(conv_norm="batch").to_dict()
+    assert ModelConfig.from_dict(data).conv_norm == "batch"
+    del data["conv_norm"]
+    assert ModelConfig.from_dict(data).conv_norm == "none"
+
+
 def test_from_dict_rejects_foreign_keys():
     data = ModelConfig().to_dict() | {"colour": "red"}
     with pytest.raises(ContractError, match="does not match ModelConfig"):
@@ -33,6 +40,7 @@ def test_from_dict_rejects_foreign_keys():
         ({"height": 64}, "at least 128"),
         ({"hidden_size": 0}, "hidden_size"),
         ({"dropout": 1.0}, "dropout"),
+        ({"conv_norm": "layer"}, "unknown conv_norm 'layer'; expected one of none, batch"),
     ],
 )
 def test_invalid_model_configs(kwargs, message):

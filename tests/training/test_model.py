@@ -34,6 +34,25 @@ def test_head_is_the_seed_stack_with_the_lstm_input_from_the_resolution(dis_conf
     assert ModelConfig().feature_size == 30720  # the seed's 640x192
 
 
+def test_batch_norm_sits_between_each_conv_and_its_relu(dis_config):
+    seed = [type(m).__name__ for m in DeepVO(config=dis_config()).head.encoder]
+    assert seed == ["Conv2d", "ReLU"] * 5
+    normed = [type(m).__name__ for m in DeepVO(config=dis_config(conv_norm="batch")).head.encoder]
+    assert normed == ["Conv2d", "BatchNorm2d", "ReLU"] * 5
+
+
+def test_batch_norm_keeps_the_lstm_input_scale_whatever_the_flow_scale(dis_config):
+    # The seed's stack passes the flow's scale on to the LSTM's gates; training grew it into
+    # saturation. Normalised, a flow 100x larger gives the same features while training.
+    torch.manual_seed(0)
+    flow = torch.randn(4, 2, 64, 192)
+    for norm, expect_same in (("none", False), ("batch", True)):
+        encoder = DeepVO(config=dis_config(conv_norm=norm)).head.encoder.train()
+        with torch.no_grad():
+            small, large = encoder(flow), encoder(100 * flow)
+        assert torch.allclose(small, large, rtol=1e-3, atol=1e-4) == expect_same, norm
+
+
 def test_raft_rejects_a_resolution_it_cannot_take():
     flow = FlowConfig(backend="raft_small", weights="none")
     with pytest.raises(InputError, match="multiple of 8"):
