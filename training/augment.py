@@ -1,4 +1,4 @@
-"""Training-time photometric augmentation: brightness, contrast, gamma and sensor noise.
+"""Training-time augmentation: brightness, contrast, gamma and sensor noise, and left-right mirroring.
 
 One draw of brightness, contrast and gamma applies to every frame of a chunk alike, so the two
 frames of each pair differ only as a real camera's consecutive frames do (noise is drawn per
@@ -6,6 +6,11 @@ frame, as a sensor's is). It changes the frames, so the flow of an augmented pai
 from them: a training split that is augmented reads frames and runs the flow front-end every step
 and bypasses the flow cache, which then holds only the validation pairs (never augmented).
 Torch-free: it works on the (T, 3, H, W) float32 frames in [-1, 1] that training reads.
+
+Mirroring works on cached flow too: the flow of mirrored frames is the mirrored flow with its x
+component negated, and the motion of a mirrored camera (x -> -x) has its yaw, roll and x
+translation negated, exactly, for a principal point on the image's centre line (KITTI's is 1 % of
+the width off it). It shows every turn both ways, so the head cannot learn a turning bias.
 """
 
 from __future__ import annotations
@@ -54,6 +59,27 @@ class PhotometricAugmentation:
             raise ContractError(
                 f"augment settings {sorted(value)} do not match {[f.name for f in fields(cls)]} ({exc})"
             ) from None
+
+
+# [yaw, pitch, roll, tx, ty, tz] of T_prev_curr seen in a mirror: S R S and S t with S = diag(-1, 1, 1).
+MIRROR_MOTION_SIGNS = np.array([-1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+
+
+def mirror_motions(motions_6: np.ndarray) -> np.ndarray:
+    """(T, 6) motions [yaw, pitch, roll, tx, ty, tz] -> those of the left-right mirrored camera."""
+    return (motions_6 * MIRROR_MOTION_SIGNS).astype(motions_6.dtype)
+
+
+def mirror_flow(flow: np.ndarray) -> np.ndarray:
+    """(T, 2, H, W) flow -> the flow of the mirrored frames: columns reversed, x component negated."""
+    out = flow[..., ::-1].copy()
+    out[:, 0] *= -1
+    return out
+
+
+def mirror_frames(frames: np.ndarray) -> np.ndarray:
+    """(T, C, H, W) frames -> mirrored left-right."""
+    return frames[..., ::-1].copy()
 
 
 def augment_frames(

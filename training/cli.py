@@ -36,6 +36,7 @@ MODEL_FLAGS: dict[str, tuple[type, str, str]] = {
     "dis_preset": (FlowConfig, "dis_preset", "DIS preset: ultrafast, fast or medium."),
     "hidden_size": (ModelConfig, "hidden_size", "LSTM hidden size."),
     "dropout": (ModelConfig, "dropout", "Dropout after the LSTM."),
+    "conv_norm": (ModelConfig, "conv_norm", "Conv stack normalisation: none (the seed's) or batch."),
 }
 TRAIN_HELP = {
     "data": "KITTI odometry folder (sequences/XX, poses/XX.txt).",
@@ -59,6 +60,7 @@ TRAIN_HELP = {
     "limit_train_batches": "Train batches per epoch at most.",
     "limit_val_batches": "Validation batches per epoch at most.",
     "cache_dir": "Flow cache folder (float16 flow per frame pair).",
+    "mirror": "Probability a training chunk is mirrored left-right (flow and motion alike).",
 }
 TRAIN_FLAGS = {name: (TrainConfig, name, text) for name, text in TRAIN_HELP.items()}
 

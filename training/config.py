@@ -59,6 +59,7 @@ class TrainConfig:
     limit_val_batches: int | None = None
     cache_dir: str | None = None
     augment: PhotometricAugmentation = PhotometricAugmentation()  # training split only
+    mirror: float = 0.0  # probability a training chunk is mirrored left-right (training/augment.py)
 
     def __post_init__(self) -> None:
         # Presets and checkpoints give a dict; the frozen config keeps the dataclass.
@@ -83,6 +84,12 @@ class TrainConfig:
         for name in ("limit_train_batches", "limit_val_batches"):
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), low=1)
+        check_real("mirror", self.mirror, low=0.0, high=1.0)
+        if self.stateful and self.mirror > 0:
+            # Chunks are mirrored one by one: a carried state would cross from a mirrored chunk to a plain one.
+            raise InputError(
+                f"stateful training cannot mirror chunks one by one; expected mirror 0, got {self.mirror}"
+            )
         check_int("seed", self.seed, low=0, high=MAX_SEED)
         # No upper bound on the rate: too large a one shows as a non-finite loss, which stops the run.
         check_real("lr", self.lr, low=0.0, low_open=True)

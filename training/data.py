@@ -22,7 +22,7 @@ from deepvo.runtime.core.io import read_image
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
 
-from .augment import PhotometricAugmentation, augment_frames
+from .augment import PhotometricAugmentation, augment_frames, mirror_flow, mirror_frames, mirror_motions
 
 
 def read_frame(path: str | Path, *, width: int, height: int) -> np.ndarray:
@@ -91,6 +91,7 @@ class ChunkDataset(Dataset):
         height: int,
         cache: PairFlows | None = None,
         augment: PhotometricAugmentation | None = None,
+        mirror: float = 0.0,
     ) -> None:
         if cache is not None and augment is not None and augment.enabled:
             raise InputError("augmented frames need their flow computed; expected no flow cache with augment")
@@ -99,6 +100,7 @@ class ChunkDataset(Dataset):
         self.width, self.height = width, height
         self.cache = cache
         self.augment = augment
+        self.mirror = mirror
         # (sequence index, first frame), sequence by sequence: the stream sampler relies on this order.
         self.items = [
             (s, start)
@@ -113,22 +115,24 @@ class ChunkDataset(Dataset):
         s, start = self.items[index]
         seq = self.sequences[s]
         stop = start + self.chunk_frames
+        # torch's generator: seeded per epoch in the loop and per worker by the DataLoader.
+        mirrored = self.mirror > 0 and float(torch.rand(())) < self.mirror
+        targets = seq.motions_6[start : stop - 1]  # (T, 6)
         item: dict[str, torch.Tensor | int] = {
             "sequence": s,
             "start": start,
-            "targets": torch.from_numpy(seq.motions_6[start : stop - 1]),  # (T, 6)
+            "targets": torch.from_numpy(mirror_motions(targets) if mirrored else targets),
         }
         paths = seq.image_paths[start:stop]
         if self.cache is not None:
-            flows = [self.cache.load(a, b) for a, b in zip(paths[:-1], paths[1:])]
-            item["flow"] = torch.from_numpy(np.stack(flows))  # (T, 2, H, W)
+            flows = np.stack([self.cache.load(a, b) for a, b in zip(paths[:-1], paths[1:])])  # (T, 2, H, W)
+            item["flow"] = torch.from_numpy(mirror_flow(flows) if mirrored else flows)
         else:
             frames = np.stack([read_frame(p, width=self.width, height=self.height) for p in paths])
             if self.augment is not None and self.augment.enabled:
-                # torch's generator: seeded per epoch in the loop and per worker by the DataLoader.
                 rng = np.random.default_rng(int(torch.randint(2**62, (1,))))
                 frames = augment_frames(frames, self.augment, rng)
-            item["frames"] = torch.from_numpy(frames)  # (T+1, 3, H, W)
+            item["frames"] = torch.from_numpy(mirror_frames(frames) if mirrored else frames)  # (T+1, 3, H, W)
         return item
 
 

@@ -172,8 +172,9 @@ def make_loaders(
             height=model_config.height,
             cache=None if seq_augment else cache,
             augment=seq_augment,
+            mirror=mirror,
         )
-        for seqs, seq_augment in ((train_seqs, augment), (val_seqs, None))
+        for seqs, seq_augment, mirror in ((train_seqs, augment, cfg.mirror), (val_seqs, None, 0.0))
     )
     ranks = dict(num_replicas=procs.world_size, rank=procs.rank)
     if cfg.stateful:

@@ -99,3 +99,87 @@ def test_augmented_training_bypasses_the_cache_and_validation_stays_plain(
             cache=object(),
             augment=cfg.augment,
         )
+
+
+def test_mirrored_motion_is_the_motion_seen_in_a_mirror():
+    from deepvo.runtime.core.geometry import pose_to_vec6, vec6_to_pose
+    from deepvo.training.augment import mirror_motions
+
+    rng = np.random.default_rng(4)
+    motions = np.concatenate([rng.uniform(-0.3, 0.3, (20, 3)), rng.uniform(-2, 2, (20, 3))], axis=1)
+    S = np.diag([-1.0, 1.0, 1.0, 1.0])  # x -> -x
+    np.testing.assert_allclose(
+        mirror_motions(motions), pose_to_vec6(S @ vec6_to_pose(motions) @ S), atol=1e-12
+    )
+
+
+def _plane_flow(motion_6: np.ndarray, *, width: int, height: int, focal: float, depth: float) -> np.ndarray:
+    """(2, H, W) exact flow, prev to curr, of a fronto-parallel plane for a camera moving by T_prev_curr."""
+    from deepvo.runtime.core.geometry import vec6_to_pose
+
+    T_prev_curr = vec6_to_pose(motion_6)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    cx, cy = (width - 1) / 2, (height - 1) / 2  # on the centre line, where mirroring is exact
+    X_prev = np.stack([(u - cx) / focal * depth, (v - cy) / focal * depth, np.full_like(u, depth)], -1)
+    R, t = T_prev_curr[:3, :3], T_prev_curr[:3, 3]
+    X_curr = (X_prev - t) @ R  # R^T (X - t), row vectors
+    u2 = focal * X_curr[..., 0] / X_curr[..., 2] + cx
+    v2 = focal * X_curr[..., 1] / X_curr[..., 2] + cy
+    return np.stack([u2 - u, v2 - v])
+
+
+def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
+    from deepvo.training.augment import mirror_flow, mirror_motions
+
+    motion = np.array([0.03, -0.01, 0.02, 0.3, -0.05, 1.2])  # turning, pitching, rolling, forward and right
+    size = dict(width=96, height=32, focal=60.0, depth=15.0)
+    flow = _plane_flow(motion, **size)[None]  # (1, 2, H, W)
+    mirrored = _plane_flow(mirror_motions(motion[None])[0], **size)[None]
+    assert np.abs(flow - mirrored).max() > 1.0  # the mirror is not a no-op on this motion
+    np.testing.assert_allclose(mirror_flow(flow), mirrored, atol=1e-9)
+
+
+def test_mirroring_flips_a_training_chunk_with_its_targets_only_where_asked(synth_data, train_config):
+    from deepvo.training.data import ChunkDataset, open_sequences
+
+    class Flows:  # a stand-in cache: a distinct flow field per pair
+        def load(self, a, b):
+            rng = np.random.default_rng(int(a.stem))
+            return rng.normal(0, 3, (2, 64, 192)).astype(np.float32)
+
+    seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
+    common = dict(sequences=seqs, chunk_frames=5, overlap=1, width=192, height=64)
+    for cache, key in ((None, "frames"), (Flows(), "flow")):
+        plain = ChunkDataset(**common, cache=cache)[1]
+        flipped = ChunkDataset(**common, cache=cache, mirror=1.0)[1]
+        np.testing.assert_array_equal(
+            flipped["targets"].numpy(), plain["targets"].numpy() * [-1, 1, -1, -1, 1, 1]
+        )
+        expected = plain[key].numpy()[..., ::-1].copy()
+        if key == "flow":
+            expected[:, 0] *= -1
+        np.testing.assert_array_equal(flipped[key].numpy(), expected)
+    assert train_config(mirror=0.5).mirror == 0.5
+    with pytest.raises(InputError, match="mirror must be a finite number in \\[0, 1\\]"):
+        train_config(mirror=1.5)
+    with pytest.raises(InputError, match="stateful training cannot mirror"):
+        train_config(mirror=0.5, stateful=True)
+
+
+def test_mirrored_training_is_saved_and_leaves_validation_plain(
+    tmp_path, dis_config, train_config, synth_data
+):
+    import torch
+
+    from deepvo.training.data import open_sequences
+    from deepvo.training.setup import Processes, make_loaders
+    from deepvo.training.train import train
+
+    cfg = train_config(mirror=0.5, max_epochs=1, cache_dir=str(tmp_path / "cache"))
+    train(dis_config(), cfg, out_dir=tmp_path / "run")
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["train"]["mirror"] == 0.5
+    seqs = open_sequences(synth_data, ["00"], camera=0, chunk_frames=5)
+    procs = Processes(ddp=False, rank=0, world_size=1, device=torch.device("cpu"), use_amp=False)
+    loaders = make_loaders(seqs, seqs, cfg=cfg, model_config=dis_config(), cache=None, procs=procs)
+    assert (loaders.train.dataset.mirror, loaders.val.dataset.mirror) == (0.5, 0.0)
