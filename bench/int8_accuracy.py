@@ -70,6 +70,12 @@ def checkpoint_from_export(export_dir: Path, path: Path) -> Path:
     manifest = load_manifest(export_dir)
     if manifest.has_flow_graph:
         raise InputError(f"{export_dir}: only DIS exports (a head graph alone) are converted")
+    if manifest.model.conv_norm != "none":
+        # The exporter folded its BatchNorms into the convs, under names that no longer say which.
+        raise InputError(
+            f"{export_dir}: a head with conv_norm {manifest.model.conv_norm!r} is not converted; "
+            "give its vo-train run folder (models/recipes/pretrained.sh makes the shipped model's)"
+        )
     graph = onnx.load(str(export_dir / manifest.graphs["head"].file))
     values = {t.name: numpy_helper.to_array(t).astype(np.float32) for t in graph.graph.initializer}
     # float16-stored weights reach their node through a Cast named NAME.cast: NAME.float16 -> NAME.
