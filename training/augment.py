@@ -72,7 +72,7 @@ def mirror_motions(motions_6: np.ndarray) -> np.ndarray:
 
 def mirror_flow(flow: np.ndarray) -> np.ndarray:
     """(T, 2, H, W) flow -> the flow of the mirrored frames: columns reversed, x component negated."""
-    out = flow[..., ::-1].copy()
+    out = mirror_frames(flow)
     out[:, 0] *= -1
     return out
 

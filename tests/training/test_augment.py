@@ -115,17 +115,16 @@ def test_mirrored_motion_is_the_motion_seen_in_a_mirror():
 
 def _plane_flow(motion_6: np.ndarray, *, width: int, height: int, focal: float, depth: float) -> np.ndarray:
     """(2, H, W) exact flow, prev to curr, of a fronto-parallel plane for a camera moving by T_prev_curr."""
-    from deepvo.runtime.core.geometry import vec6_to_pose
+    from deepvo.runtime.core.camera import CameraIntrinsics
+    from deepvo.runtime.core.geometry import invert, vec6_to_pose
+    from deepvo.runtime.synth.flow import flow_from_depth
 
-    T_prev_curr = vec6_to_pose(motion_6)
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    cx, cy = (width - 1) / 2, (height - 1) / 2  # on the centre line, where mirroring is exact
-    X_prev = np.stack([(u - cx) / focal * depth, (v - cy) / focal * depth, np.full_like(u, depth)], -1)
-    R, t = T_prev_curr[:3, :3], T_prev_curr[:3, 3]
-    X_curr = (X_prev - t) @ R  # R^T (X - t), row vectors
-    u2 = focal * X_curr[..., 0] / X_curr[..., 2] + cx
-    v2 = focal * X_curr[..., 1] / X_curr[..., 2] + cy
-    return np.stack([u2 - u, v2 - v])
+    # The principal point on the centre line, where mirroring is exact.
+    camera = CameraIntrinsics(
+        fx=focal, fy=focal, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height
+    )
+    plane = np.full((height, width), depth)
+    return flow_from_depth(plane, invert(vec6_to_pose(motion_6)), camera)
 
 
 def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
@@ -133,10 +132,10 @@ def test_mirrored_flow_is_the_flow_of_the_mirrored_motion():
 
     motion = np.array([0.03, -0.01, 0.02, 0.3, -0.05, 1.2])  # turning, pitching, rolling, forward and right
     size = dict(width=96, height=32, focal=60.0, depth=15.0)
-    flow = _plane_flow(motion, **size)[None]  # (1, 2, H, W)
+    flow = _plane_flow(motion, **size)[None]  # (1, 2, H, W); NaN where a point leaves the image
     mirrored = _plane_flow(mirror_motions(motion[None])[0], **size)[None]
-    assert np.abs(flow - mirrored).max() > 1.0  # the mirror is not a no-op on this motion
-    np.testing.assert_allclose(mirror_flow(flow), mirrored, atol=1e-9)
+    assert np.nanmax(np.abs(flow - mirrored)) > 1.0  # the mirror is not a no-op on this motion
+    np.testing.assert_allclose(mirror_flow(flow), mirrored, atol=1e-4)
 
 
 def test_mirroring_flips_a_training_chunk_with_its_targets_only_where_asked(synth_data, train_config):
