@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+import queue
+import threading
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 
 import numpy as np
+
+# Frames a file source decodes ahead of the one being processed. Decoding releases the GIL, so it
+# overlaps the previous frame's flow, head and geometry (vo-run at 640x192 on a 2-core machine:
+# 33 -> 40 fps from a PNG folder); two frames bound the memory at any resolution.
+READ_AHEAD_FRAMES = 2
 
 
 @dataclass(frozen=True)
@@ -49,3 +56,90 @@ def skipped_frames(
     first = last_time_s if math.isfinite(last_time_s) else time_s
     for k, index in enumerate(range(position - failures, position), start=1):
         yield Frame(index, first + (time_s - first) * k / (failures + 1), None, problem.format(index))
+
+
+class _Failure:
+    """An exception raised by the producer, carried through the queue to be raised at the consumer."""
+
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+
+_END = object()
+
+
+class ReadAhead:
+    """A frame generator run on its own thread, at most ``depth`` frames ahead of its consumer.
+
+    Iterating yields the generator's frames in order, and an exception it raises comes out where
+    it happened, after the frames before it. ``stop()`` (also run when the consumer stops
+    iterating) ends the thread and closes the generator before it returns, so the caller may then
+    release what the generator reads from.
+    """
+
+    def __init__(self, frames: Generator[Frame, None, None], *, depth: int = READ_AHEAD_FRAMES, name: str) -> None:
+        if depth < 1:
+            raise ValueError(f"depth must be at least 1 frame, got {depth}")
+        self._frames = frames
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._produce, name=name, daemon=True)
+        self._started = False
+
+    def _produce(self) -> None:
+        try:
+            for frame in self._frames:
+                self._queue.put(frame)
+                if self._stop.is_set():
+                    return
+            self._queue.put(_END)
+        except BaseException as exc:  # handed to the consumer, which raises it
+            self._queue.put(_Failure(exc))
+        finally:
+            self._frames.close()
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self._started:
+            raise RuntimeError("a ReadAhead is iterated once")
+        self._started = True
+        self._thread.start()
+        try:
+            while (item := self._queue.get()) is not _END:
+                if isinstance(item, _Failure):
+                    raise item.error
+                yield item
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """End the producer thread and close its generator; a no-op once done."""
+        self._stop.set()
+        if not self._started or not self._thread.is_alive():
+            return
+        # A producer blocked on a full queue: one free slot lets its put return and it sees the stop.
+        try:
+            while True:
+                self._queue.get_nowait()
+        except queue.Empty:
+            pass
+        self._thread.join()
+
+
+class ReadAheadSource(FrameSource):
+    """A file source whose frames (``_frames()``) are decoded on a thread, ahead of the consumer."""
+
+    _ahead: ReadAhead | None = None
+
+    def _frames(self) -> Generator[Frame, None, None]:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self._ahead is not None:
+            self._ahead.stop()
+        self._ahead = ReadAhead(self._frames(), name=f"deepvo-{self.kind}-reader")
+        return iter(self._ahead)
+
+    def close(self) -> None:
+        """Stop decoding ahead; subclasses then release their file."""
+        if self._ahead is not None:
+            self._ahead.stop()

@@ -19,6 +19,9 @@ Timestamps (``time_s``, seconds):
 * image folders and globs: the frame index, i.e. ``index / fps`` with ``fps = 1``;
 * with ``fps`` given: ``index / fps`` for every source, overriding its own clock.
 
+File sources (video files, folders, globs, KITTI sequences) are decoded on a reader thread, up to
+``READ_AHEAD_FRAMES`` frames ahead of the frame being processed, so decoding overlaps the model.
+
 Live sources (cameras, streams) are read as fast as they deliver. By default every frame is
 processed, so a model slower than the camera falls behind (DeepVO's steps are learned at the
 training frame rate, and skipping frames changes what a step sees). With ``realtime``, a reader
@@ -31,7 +34,7 @@ from __future__ import annotations
 import glob
 import math
 import re
-from collections.abc import Iterable, Iterator, Sized
+from collections.abc import Generator, Iterable, Iterator, Sized
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +44,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.io import read_image
 from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
-from .frames import Frame, FrameSource, skipped_frames
+from .frames import Frame, FrameSource, ReadAheadSource, skipped_frames
 from .live import CameraSource, StreamSource
 
 SOURCE_KINDS = ("camera", "stream", "video", "images", "kitti", "glob")
@@ -127,7 +130,7 @@ def parse_source(text: str) -> SourceSpec:
     raise InputError(f"source {text} does not exist; expected {SOURCE_HELP}")
 
 
-class ImageSequenceSource(FrameSource):
+class ImageSequenceSource(ReadAheadSource):
     """Image files in a given order, with optional per-frame timestamps (KITTI's times.txt)."""
 
     def __init__(
@@ -148,7 +151,7 @@ class ImageSequenceSource(FrameSource):
         self.frame_count = len(paths)
         self.description = f"{description}: {len(paths)} images"
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _frames(self) -> Generator[Frame, None, None]:
         for index, path in enumerate(self.paths):
             if self.fps:
                 time_s = index / self.fps
@@ -160,7 +163,7 @@ class ImageSequenceSource(FrameSource):
             )
 
 
-class VideoSource(FrameSource):
+class VideoSource(ReadAheadSource):
     """A video file decoded by OpenCV (FFmpeg); audio tracks are ignored."""
 
     kind = "video"
@@ -206,7 +209,7 @@ class VideoSource(FrameSource):
             return last_time_s + step
         return 0.0 if not math.isfinite(time_s) else time_s
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _frames(self) -> Generator[Frame, None, None]:
         # position: the frame the last read returned; the frames before the first good one failed.
         position = failures = self._first_position
         last_time_s = -math.inf
@@ -235,6 +238,7 @@ class VideoSource(FrameSource):
         self.missing_at_end = failures
 
     def close(self) -> None:
+        super().close()  # the reader thread is done with the capture before it is released
         self.capture.release()
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.stream.frames import Frame, ReadAhead
 from deepvo.runtime.stream.live import CameraSource
 from deepvo.runtime.stream.sources import (
     ImageSequenceSource,
@@ -220,3 +222,56 @@ def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkey
         assert times == [0.0, 2 / fps, 3 / fps]
     assert source.stopped and capture.released
     assert not capture.script  # every scripted read was consumed before giving up
+
+
+def numbered_frames(count: int, *, produced: list[int], fail_at: int | None = None, closed: list[bool]):
+    """Frames 0..count-1 recording how far the producer got; raises InputError at ``fail_at``."""
+    try:
+        for index in range(count):
+            if index == fail_at:
+                raise InputError(f"frame {index} is broken")
+            produced.append(index)
+            yield Frame(index, float(index), np.full((2, 2), index, np.uint8))
+    finally:
+        closed.append(True)
+
+
+def test_read_ahead_keeps_order_and_stays_within_its_depth():
+    produced, closed = [], []
+    ahead = ReadAhead(numbered_frames(50, produced=produced, closed=closed), depth=2, name="test-reader")
+    seen = []
+    for frame in ahead:
+        time.sleep(0.002)  # a slow consumer: the producer must wait, not run away
+        # The frame in hand, the two queued, and the one the producer holds waiting for a slot.
+        assert len(produced) - len(seen) <= 4
+        seen.append(frame.index)
+    assert seen == list(range(50)) and closed == [True]
+
+
+def test_read_ahead_raises_the_producers_error_after_the_frames_before_it():
+    produced, closed = [], []
+    seen = []
+    with pytest.raises(InputError, match="frame 3 is broken"):
+        for frame in ReadAhead(numbered_frames(10, produced=produced, fail_at=3, closed=closed), name="t"):
+            seen.append(frame.index)
+    assert seen == [0, 1, 2] and closed == [True]
+
+
+def test_read_ahead_stopped_early_ends_its_thread_and_closes_the_generator():
+    produced, closed = [], []
+    ahead = ReadAhead(numbered_frames(1000, produced=produced, closed=closed), depth=2, name="t")
+    frames = iter(ahead)
+    assert next(frames).index == 0
+    time.sleep(0.05)  # the producer fills the queue and blocks
+    ahead.stop()
+    assert not ahead._thread.is_alive() and closed == [True] and len(produced) <= 5
+
+
+def test_video_source_closed_mid_stream_joins_its_reader_before_releasing(video_writer, tmp_path, make_frames):
+    video = video_writer(tmp_path / "v.avi", make_frames(30), fourcc="MJPG")
+    source = VideoSource(path=video)
+    frames = iter(source)
+    first = [next(frames).index for _ in range(3)]
+    reader = source._ahead._thread
+    source.close()
+    assert first == [0, 1, 2] and not reader.is_alive() and not source.capture.isOpened()
