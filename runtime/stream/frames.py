@@ -77,7 +77,9 @@ class ReadAhead:
     release what the generator reads from.
     """
 
-    def __init__(self, frames: Generator[Frame, None, None], *, depth: int = READ_AHEAD_FRAMES, name: str) -> None:
+    def __init__(
+        self, frames: Generator[Frame, None, None], *, depth: int = READ_AHEAD_FRAMES, name: str
+    ) -> None:
         if depth < 1:
             raise ValueError(f"depth must be at least 1 frame, got {depth}")
         self._frames = frames

@@ -267,7 +267,9 @@ def test_read_ahead_stopped_early_ends_its_thread_and_closes_the_generator():
     assert not ahead._thread.is_alive() and closed == [True] and len(produced) <= 5
 
 
-def test_video_source_closed_mid_stream_joins_its_reader_before_releasing(video_writer, tmp_path, make_frames):
+def test_video_source_closed_mid_stream_joins_its_reader_before_releasing(
+    video_writer, tmp_path, make_frames
+):
     video = video_writer(tmp_path / "v.avi", make_frames(30), fourcc="MJPG")
     source = VideoSource(path=video)
     frames = iter(source)
