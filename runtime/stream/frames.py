@@ -11,8 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 # Frames a file source decodes ahead of the one being processed. Decoding releases the GIL, so it
-# overlaps the previous frame's flow, head and geometry (vo-run at 640x192 on a 2-core machine:
-# 33 -> 40 fps from a PNG folder); two frames bound the memory at any resolution.
+# overlaps the previous frame's flow, head and geometry: vo-run's fps on the KITTI 06 clip's PNGs
+# at 640x192 (int8 head, 2-core EPYC) rose 1.12x, the median of 10 alternating pairs. Two frames
+# bound the memory at any resolution.
 READ_AHEAD_FRAMES = 2
 
 
