@@ -9,13 +9,16 @@ exported raft_small graph's kernel time (issue 12).
 The lookup needs no general sampler: the (2r+1)^2 points around a centroid are integer offsets of
 it, so they share one fractional part per level. Every point then interpolates between the same
 (2r+2)^2 integers around ``floor(centroid)``. The levels are zero-padded and laid end to end once
-per frame pair, so one ``GatherElements`` per iteration fetches every level's window and one
-bilinear blend weights them all. Zero padding and the clamped window start reproduce
+per frame pair, by one matmul with the pooled and padded second feature map (``build_pyramid``), so
+one ``GatherElements`` per iteration fetches every level's window and one bilinear blend weights
+them all. Zero padding and the clamped window start reproduce
 ``grid_sample(padding_mode="zeros", align_corners=True)`` for centroids inside, on or beyond the
 border. (A NaN centroid, which torchvision turns into NaN features, has no index to gather.)
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -27,29 +30,54 @@ class GatherCorrBlock(CorrBlock):
     """``CorrBlock`` whose ``index_pyramid`` gathers windows instead of calling ``grid_sample``; same outputs."""
 
     def build_pyramid(self, fmap1: Tensor, fmap2: Tensor) -> None:
-        """torchvision's pyramid, then every level zero-padded, transposed and laid end to end in one row per pixel."""
-        super().build_pyramid(fmap1, fmap2)
+        """torchvision's pyramid, every level zero-padded, transposed and laid end to end in one row per pixel.
+
+        torchvision averages the (h*w, H, W) correlation volume over 2x2 cells of fmap2's pixels for
+        each coarser level. Correlation is linear in fmap2, so that is the correlation with fmap2
+        averaged over the same cells (equal up to float rounding), and zero-padded fmap2 pixels
+        correlate to exactly zero. So one matmul with fmap2 pooled, padded and transposed (maps of
+        the features' size) writes the whole padded, x-major pyramid; building it from the volume
+        took Pad, Transpose and Concat nodes of the volume's size, about 28 ms of the raft_small
+        update graph's 126 ms at 640x192 on onnxruntime's CPU kernels.
+        """
+        if fmap1.shape != fmap2.shape:
+            raise ValueError(
+                f"expected feature maps of one shape, got {tuple(fmap1.shape)} and {tuple(fmap2.shape)}"
+            )
+        min_size = 2 * 2 ** (self.num_levels - 1)  # the coarsest level keeps at least 2 pixels a side
+        if min(fmap1.shape[-2:]) < min_size:
+            raise ValueError(
+                f"expected feature maps of at least {min_size}x{min_size} for {self.num_levels} "
+                f"pyramid levels, got {tuple(fmap1.shape[-2:])}"
+            )
+        batch_size, channels, h, w = fmap1.shape
         r = self.radius
         # The window runs from floor(x) - r to floor(x) + r + 1 and its start is clamped to
         # [-(r + 2), size + r] (a window wholly outside holds only zeros either way), so a pad of
         # 2r + 2 on each side keeps every gathered index inside its padded level.
         pad = 2 * r + 2
         side = 2 * r + 2  # the window: one more than the 2r + 1 offsets, for the bilinear neighbours
-        levels, low, high, stride, base, window = [], [], [], [], [], []
+        keys, low, high, stride, base, window = [], [], [], [], [], []
         offset = 0
-        for level in self.corr_pyramid:  # (N, 1, H_l, W_l)
+        level = fmap2
+        for k in range(self.num_levels):
+            if k:
+                level = F.avg_pool2d(level, kernel_size=2, stride=2)  # torchvision's pooling of the volume
             level_h, level_w = level.shape[-2:]
             padded_h = level_h + 2 * pad
             # Columns outer, so a window comes out x-major, the order of torchvision's offsets.
-            levels.append(F.pad(level[:, 0], (pad,) * 4).transpose(1, 2).flatten(1))  # (N, W_p * H_p)
+            keys.append(F.pad(level, (pad,) * 4).transpose(2, 3).flatten(2))  # (B, C, W_p * H_p)
             low.append([-(r + 2), -(r + 2)])
             high.append([level_w + r, level_h + r])
             stride.append([padded_h, 1])
             # Flat index of the clamped window start (x0, y0): offset + (x0 - r + pad) * H_p + (y0 - r + pad).
             base.append(offset + (pad - r) * padded_h + (pad - r))
             window.append([i * padded_h + j for i in range(side) for j in range(side)])
-            offset += levels[-1].shape[1]
-        self.flat_pyramid = torch.cat(levels, 1)  # (N, sum of W_p * H_p)
+            offset += keys[-1].shape[2]
+        queries = fmap1.flatten(2).transpose(1, 2)  # (B, h * w, C)
+        corr = torch.matmul(queries, torch.cat(keys, 2))  # (B, h * w, sum of W_p * H_p)
+        # torchvision's scaling, after the product as there.
+        self.flat_pyramid = (corr / math.sqrt(channels)).flatten(0, 1)  # (N = B * h * w, sum of W_p * H_p)
         device = fmap1.device
         self.level_scale = torch.tensor([0.5**k for k in range(self.num_levels)], device=device)[:, None]
         self.start_low = torch.tensor(low, dtype=torch.float32, device=device)  # (L, 2)
