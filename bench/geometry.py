@@ -11,7 +11,9 @@ vo-run's defaults too, told each drive's camera height (drawn per drive, 1.57-1.
 trajectory is scored with ``vo-eval``'s metrics, unaligned, against the clip's ground truth; the
 distance ratio is the predicted path length over the true one. The geometry stage is timed twice:
 vo-run's own latency line, and ``MotionEstimator.estimate`` alone over the clip's pairs, the two
-resolutions alternating pair by pair (medians). The clip is a test: nothing here tunes anything::
+resolutions alternating pair by pair (medians). With ``$DEEPVO_BENCH_PAUSE_PGID_FILE`` another
+job is stopped while the vo-run cases and that timing run (bench/README.md). The clip is a test:
+nothing here tunes anything::
 
     python bench/geometry.py --out bench/results/geometry.json
 """
@@ -33,6 +35,7 @@ import typer
 from common import (
     KITTI_CLIP,
     SHARED_DATA,
+    OtherWork,
     command_line,
     export_random_model,
     machine,
@@ -289,13 +292,21 @@ def command(
         typer.Option(help="Re-time the geometry stage alone into --out's existing report (a quiet moment)."),
     ] = False,
 ) -> None:
+    other = OtherWork()
     if timing_only:
         report = json.loads(out.read_text())
         load = machine_load()
-        report["geometry_timing_ms"] = time_geometry(
-            kitti_clip / "sequences" / "06", list(open_sequence(kitti_clip, "06").image_paths)
-        )
-        report["geometry_timing_load"] = {"start": load, "end": machine_load(), "command": command_line()}
+        with other.paused("geometry stage alone"):
+            report["geometry_timing_ms"] = time_geometry(
+                kitti_clip / "sequences" / "06", list(open_sequence(kitti_clip, "06").image_paths)
+            )
+        report["geometry_timing_load"] = {
+            "start": load,
+            "end": machine_load(),
+            "command": command_line(),
+            "machine": machine(),
+            "other_work": other.record(),
+        }
         write_report(out, report)
         print({size: f"{t['median_ms']:.2f} ms median" for size, t in report["geometry_timing_ms"].items()})
         return
@@ -330,23 +341,24 @@ def command(
         cases += [
             (f"hybrid (default), {kind} with --calib", kind, str(v), calib) for kind, v in videos.items()
         ]
-        for name, kind, source, args in cases:
-            prefix = workdir / "out" / f"{w}x{h}-{len(runs)}"
-            run = run_vo([source, *model_args, "--out", str(prefix), *args])
-            metrics = score(gt, read_kitti_poses(f"{prefix}.kitti.txt"))
-            motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
-            runs[name] = {
-                "argv": run.argv,
-                **metrics,
-                "stage_ms": run.stage_ms,
-                "fps": run.fps,
-                "motion": motion,
-            }
-            lines.append(
-                f"| {w}x{h} | {kind} | {name} | {metrics['ate_m']:.2f} | {metrics['rpe_m_per_frame']:.3f} | "
-                f"{metrics['rpe_deg_per_frame']:.3f} | {metrics['distance_ratio']:.3f} | "
-                f"{run.stage_ms.get('geometry', 0.0):.1f} |"
-            )
+        with other.paused(f"vo-run cases at {w}x{h}"):
+            for name, kind, source, args in cases:
+                prefix = workdir / "out" / f"{w}x{h}-{len(runs)}"
+                run = run_vo([source, *model_args, "--out", str(prefix), *args])
+                metrics = score(gt, read_kitti_poses(f"{prefix}.kitti.txt"))
+                motion = next((line for line in run.stderr.splitlines() if "rows by motion:" in line), "")
+                runs[name] = {
+                    "argv": run.argv,
+                    **metrics,
+                    "stage_ms": run.stage_ms,
+                    "fps": run.fps,
+                    "motion": motion,
+                }
+                lines.append(
+                    f"| {w}x{h} | {kind} | {name} | {metrics['ate_m']:.2f} | {metrics['rpe_m_per_frame']:.3f} | "
+                    f"{metrics['rpe_deg_per_frame']:.3f} | {metrics['distance_ratio']:.3f} | "
+                    f"{run.stage_ms.get('geometry', 0.0):.1f} |"
+                )
         folder_ate = runs["hybrid (default: ground scale)"]["ate_m"]
         runs["mp4_ate_over_folder_ate"] = {
             kind: runs[f"hybrid (default), {kind} with --calib"]["ate_m"] / folder_ate for kind in videos
@@ -370,7 +382,8 @@ def command(
             f"| 384x128 | {name}, plane seeds {PLANE_SEEDS.start}-{PLANE_SEEDS.stop - 1} | hybrid (default) | "
             f"{entry['mean_m']:.2f} ({entry['min_m']:.2f}-{entry['max_m']:.2f}) | | | | |"
         )
-    timing = time_geometry(seq_dir, list(sequence.image_paths))
+    with other.paused("geometry stage alone"):
+        timing = time_geometry(seq_dir, list(sequence.image_paths))
     report = {
         "bench": "geometry",
         "command": command_line(),
@@ -389,6 +402,7 @@ def command(
         "geometry_timing_ms": timing,
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
+        "other_work": other.record(),
         "table_markdown": "\n".join(lines),
     }
     write_report(out, report)
