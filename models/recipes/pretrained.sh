@@ -5,11 +5,14 @@
 #   nice -n 10 models/recipes/pretrained.sh            # ~70 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
-#    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames);
-#    held out for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's
-#    sequence) and 01 are never rendered.
+#    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
+#    nearly straight) and the 200 frames of 02 and of 09 that turn most (02 from 2401, 09 from 927:
+#    the largest summed |yaw| among windows 30 frames clear of every training stretch); held out
+#    for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's sequence)
+#    and 01 are never rendered.
 # 2. Train the `pretrained` preset (DIS flow at 384x128, a batch-normalised conv stack, hidden 128,
-#    batch 2) on cached flow. The drives' looks are randomised at render time; training-time
+#    batch 2, half the training chunks mirrored left-right) on cached flow. The drives' looks are
+#    randomised at render time; training-time
 #    photometric augmentation (training/augment.py) is off here, since it bypasses the flow cache
 #    and these shared 2-core machines could not afford it.
 # 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
@@ -52,6 +55,8 @@ for spec in 00:6 02:6 03:2 05:4 08:5 09:3; do
   done
 done
 synth v04 04 0 271
+synth v02_2401 02 2401 200
+synth v09_0927 09 927 200
 synth h07 07 0 500
 synth h10 10 0 500
 
@@ -61,7 +66,7 @@ if [ -f "$WORK/run/last.pt" ]; then  # a no-op once MAX_EPOCHS epochs are done
   "$BIN/vo-train" --resume --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 else
   "$BIN/vo-train" --data "$DATA" --preset pretrained --train-seqs "$(IFS=,; echo "${TRAIN[*]}")" \
-    --val-seqs v04 --cache-dir "$WORK/cache" --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
+    --val-seqs v04,v02_2401,v09_0927 --cache-dir "$WORK/cache" --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 fi
 
 echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
