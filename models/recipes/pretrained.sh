@@ -2,7 +2,7 @@
 # Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
 # its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
 #
-#   nice -n 10 models/recipes/pretrained.sh            # ~70 min on the 2-core CPU that trained it
+#   nice -n 10 models/recipes/pretrained.sh            # ~60 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
@@ -19,7 +19,7 @@
 #    with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
 # interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 16, the shipped
-# model's; the preset's own cap is 24 with early stopping) caps it: 3-6 min an epoch on the machine
+# model's; the preset's own cap is 24 with early stopping) caps it: about 3.5 min an epoch on the machine
 # that trained the shipped model, 12-16 min on the slower machines of earlier runs.
 set -euo pipefail
 
