@@ -193,6 +193,18 @@ def write_h264(seq_dir: Path, out: Path) -> Path | None:
     return out
 
 
+def video_record(path: Path) -> dict[str, Any]:
+    """What an mp4's figures depend on beyond the frames: its bytes, and ffmpeg's version for H.264."""
+    record: dict[str, Any] = {
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "bytes": path.stat().st_size,
+    }
+    if shutil.which("ffmpeg") is not None:
+        version = subprocess.run(["ffmpeg", "-version"], capture_output=True, text=True, check=False).stdout
+        record["ffmpeg"] = version.splitlines()[0] if version else None
+    return record
+
+
 def write_mp4(paths: list[Path], out: Path) -> Path:
     """The frames as an OpenCV 'mp4v' mp4 (even size, as the codec needs: the odd column is cut, K unchanged)."""
     first = cv2.imread(str(paths[0]))
@@ -395,6 +407,8 @@ def command(
             "(hidden 128). The head is the hybrid's stand-in before the first road scale and its fallback",
             "metrics": "evaluate(align='none'); distance_ratio = predicted / true path length",
             "acceptance": "ATE <= 1.5 m, RPE rot <= 0.15 deg/frame, distance within 7 %; mp4 ATE within 20 %",
+            # The encoders' output differs between machines and versions, and the mp4 rows with it.
+            "videos": {kind: video_record(Path(v)) for kind, v in videos.items()},
         },
         "results": results,
         "synthetic": synthetic,
