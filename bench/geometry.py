@@ -194,7 +194,7 @@ def write_h264(seq_dir: Path, out: Path) -> Path | None:
 
 
 def video_record(path: Path) -> dict[str, Any]:
-    """What an mp4's figures depend on beyond the frames: its bytes, and ffmpeg's version for H.264."""
+    """What an mp4's figures depend on beyond the frames: its bytes' hash and size, and the installed ffmpeg's version (the H.264 encoder; OpenCV writes mp4v itself)."""
     record: dict[str, Any] = {
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "bytes": path.stat().st_size,

@@ -50,7 +50,7 @@ class GatherCorrBlock(CorrBlock):
                 f"expected feature maps of at least {min_size}x{min_size} for {self.num_levels} "
                 f"pyramid levels, got {tuple(fmap1.shape[-2:])}"
             )
-        batch_size, channels, h, w = fmap1.shape
+        channels = fmap1.shape[1]
         r = self.radius
         # The window runs from floor(x) - r to floor(x) + r + 1 and its start is clamped to
         # [-(r + 2), size + r] (a window wholly outside holds only zeros either way), so a pad of

@@ -59,13 +59,6 @@ def skipped_frames(
         yield Frame(index, first + (time_s - first) * k / (failures + 1), None, problem.format(index))
 
 
-class _Failure:
-    """An exception raised by the producer, carried through the queue to be raised at the consumer."""
-
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
-
-
 _END = object()
 
 
@@ -87,7 +80,6 @@ class ReadAhead:
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._produce, name=name, daemon=True)
-        self._started = False
 
     def _produce(self) -> None:
         try:
@@ -96,20 +88,17 @@ class ReadAhead:
                 if self._stop.is_set():
                     return
             self._queue.put(_END)
-        except BaseException as exc:  # handed to the consumer, which raises it
-            self._queue.put(_Failure(exc))
+        except BaseException as exc:  # queued after the frames before it; the consumer raises it
+            self._queue.put(exc)
         finally:
             self._frames.close()
 
     def __iter__(self) -> Iterator[Frame]:
-        if self._started:
-            raise RuntimeError("a ReadAhead is iterated once")
-        self._started = True
-        self._thread.start()
+        self._thread.start()  # a second iteration raises here: a thread starts once
         try:
             while (item := self._queue.get()) is not _END:
-                if isinstance(item, _Failure):
-                    raise item.error
+                if isinstance(item, BaseException):
+                    raise item
                 yield item
         finally:
             self.stop()
@@ -117,7 +106,7 @@ class ReadAhead:
     def stop(self) -> None:
         """End the producer thread and close its generator; a no-op once done."""
         self._stop.set()
-        if not self._started or not self._thread.is_alive():
+        if not self._thread.is_alive():  # not started, or done
             return
         # A producer blocked on a full queue: one free slot lets its put return and it sees the stop.
         try:
