@@ -53,10 +53,14 @@ class GatherCorrBlock(CorrBlock):
         channels = fmap1.shape[1]
         r = self.radius
         # The window runs from floor(x) - r to floor(x) + r + 1 and its start is clamped to
-        # [-(r + 2), size + r] (a window wholly outside holds only zeros either way), so a pad of
-        # 2r + 2 on each side keeps every gathered index inside its padded level.
-        pad = 2 * r + 2
-        side = 2 * r + 2  # the window: one more than the 2r + 1 offsets, for the bilinear neighbours
+        # [-(r + 2), size + r] (a window wholly outside holds only zeros either way), so it reaches
+        # up to 2r + 2 pixels beyond each border, and every pixel it reads there must be zero.
+        pad = side = 2 * r + 2  # side: one more than the 2r + 1 offsets, for the bilinear neighbours
+        # Columns outer, so a window comes out x-major, the order of torchvision's offsets. Each
+        # column gets zeros above it only: a window reading below a column reads the top of the
+        # next one. Only level 0 gets zero columns on its left: a coarser level's window reaching
+        # left reads the zero columns on the right of the finer level before it, which are longer.
+        # A last run of zeros lets the coarsest level's last column read below itself.
         keys, low, high, stride, base, window = [], [], [], [], [], []
         offset = 0
         level = fmap2
@@ -64,16 +68,18 @@ class GatherCorrBlock(CorrBlock):
             if k:
                 level = F.avg_pool2d(level, kernel_size=2, stride=2)  # torchvision's pooling of the volume
             level_h, level_w = level.shape[-2:]
-            padded_h = level_h + 2 * pad
-            # Columns outer, so a window comes out x-major, the order of torchvision's offsets.
-            keys.append(F.pad(level, (pad,) * 4).transpose(2, 3).flatten(2))  # (B, C, W_p * H_p)
+            left = pad if k == 0 else 0
+            column = level_h + pad
+            keys.append(F.pad(level, (left, pad, pad, 0)).transpose(2, 3).flatten(2))  # (B, C, W_p * column)
             low.append([-(r + 2), -(r + 2)])
             high.append([level_w + r, level_h + r])
-            stride.append([padded_h, 1])
-            # Flat index of the clamped window start (x0, y0): offset + (x0 - r + pad) * H_p + (y0 - r + pad).
-            base.append(offset + (pad - r) * padded_h + (pad - r))
-            window.append([i * padded_h + j for i in range(side) for j in range(side)])
+            stride.append([column, 1])
+            # Flat index of the clamped window start (x0, y0): the level's column 0, then (x0 - r)
+            # columns and (y0 - r) rows below its zeros.
+            base.append(offset + left * column - r * column + (pad - r))
+            window.append([i * column + j for i in range(side) for j in range(side)])
             offset += keys[-1].shape[2]
+        keys.append(fmap2.new_zeros(fmap2.shape[0], channels, pad))
         queries = fmap1.flatten(2).transpose(1, 2)  # (B, h * w, C)
         corr = torch.matmul(queries, torch.cat(keys, 2))  # (B, h * w, sum of W_p * H_p)
         # torchvision's scaling, after the product as there.
