@@ -61,6 +61,7 @@ TRAIN_HELP = {
     "limit_val_batches": "Validation batches per epoch at most.",
     "cache_dir": "Flow cache folder (float16 flow per frame pair).",
     "mirror": "Probability a training chunk is mirrored left-right (flow and motion alike).",
+    "best_metric": "Which epoch best.pt keeps: lowest val_loss or val_t_rel (the validation drives' mean t_rel).",
 }
 TRAIN_FLAGS = {name: (TrainConfig, name, text) for name, text in TRAIN_HELP.items()}
 
@@ -146,7 +147,7 @@ def vo_train(
         how = "early stop" if result.stopped_early else "done"
         print(
             f"vo-train: {how} after {result.epochs} epoch{'s' * (result.epochs != 1)}, "
-            f"best val loss {result.best_val_loss:.4f}; {out / 'best.pt'}",
+            f"best {train_config.best_metric} {result.best_value:.4g} (epoch {result.best_epoch}); {out / 'best.pt'}",
             file=sys.stderr,
         )
 

@@ -31,6 +31,9 @@ MAX_BATCH_SIZE = 65_536
 MAX_WORKERS = 256
 MAX_EPOCHS = 1_000_000
 MAX_SEED = 2**32 - 1  # the per-epoch seeds derived from it stay within torch's 64-bit range
+# The validation figures best.pt can be chosen by (lower is better): the loss, or the mean KITTI
+# t_rel of the validation drives run as the runtime runs them (drives of over 100 m).
+BEST_METRICS = ("val_loss", "val_t_rel")
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,7 @@ class TrainConfig:
     cache_dir: str | None = None
     augment: PhotometricAugmentation = PhotometricAugmentation()  # training split only
     mirror: float = 0.0  # probability a training chunk is mirrored left-right (training/augment.py)
+    best_metric: str = "val_loss"  # which epoch best.pt keeps (early stopping follows the loss)
 
     def __post_init__(self) -> None:
         # Presets and checkpoints give a dict; the frozen config keeps the dataclass.
@@ -89,6 +93,10 @@ class TrainConfig:
             # Chunks are mirrored one by one: a carried state would cross from a mirrored chunk to a plain one.
             raise InputError(
                 f"stateful training cannot mirror chunks one by one; expected mirror 0, got {self.mirror}"
+            )
+        if self.best_metric not in BEST_METRICS:
+            raise InputError(
+                f"best_metric: expected one of {', '.join(BEST_METRICS)}, got {self.best_metric!r}"
             )
         check_int("seed", self.seed, low=0, high=MAX_SEED)
         # No upper bound on the rate: too large a one shows as a non-finite loss, which stops the run.

@@ -3,7 +3,8 @@
 One epoch: chunks of frames (or their cached flow) -> frozen flow -> head -> weighted MSE on the
 relative motions; then the validation loss, and each validation sequence run as the runtime runs
 it (state reset every ``state_reset_period`` steps) and integrated into a trajectory against the
-ground truth. Adam, ReduceLROnPlateau and early stopping on the validation loss.
+ground truth. Adam, ReduceLROnPlateau and early stopping on the validation loss; best.pt is the
+epoch best by ``best_metric``: the validation loss, or the validation drives' mean t_rel.
 """
 
 from __future__ import annotations
@@ -24,13 +25,13 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import DeepVOError
+from deepvo.runtime.core.errors import DeepVOError, InputError
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.io import atomic_write_bytes
 from deepvo.runtime.evaluation.metrics import evaluate, format_metric
 
 from .cache import FlowCache, quantize_flow
-from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint
+from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint, save_checkpoint
 from .config import TrainConfig, run_config_dict
 from .data import SequenceData, open_sequences, read_frame
 from .model import DeepVO, LSTMState
@@ -50,6 +51,8 @@ from .setup import (
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
+# metrics.csv's column of each best_metric.
+METRIC_COLUMNS = {"val_loss": "val_loss", "val_t_rel": "val_t_rel_pct"}
 
 
 class TrainingDiverged(DeepVOError):
@@ -62,7 +65,8 @@ class TrainResult:
 
     out_dir: Path
     epochs: int
-    best_val_loss: float
+    best_value: float  # of the run's best_metric
+    best_epoch: int
     stopped_early: bool
     history: list[dict[str, float | int | str]]
 
@@ -205,37 +209,54 @@ def write_metrics(path: Path, history: list[dict[str, float | int | str]]) -> No
     atomic_write_bytes(path, buffer.getvalue().encode())
 
 
+def metric_value(row: dict[str, float | int | str], best_metric: str) -> float:
+    """A metrics.csv row's figure of ``best_metric``; a missing one (a non-finite trajectory) never wins."""
+    value = row[METRIC_COLUMNS[best_metric]]
+    return math.inf if value == "" else float(value)
+
+
 @dataclass(frozen=True)
 class Progress:
-    """Where the run stands after ``epoch`` whole epochs: what early stopping and resume need."""
+    """Where the run stands after ``epoch`` whole epochs: what early stopping, best.pt and resume need."""
 
     epoch: int = 0
-    best_val: float = math.inf
-    bad_epochs: int = 0
+    best_loss: float = math.inf
+    bad_epochs: int = 0  # since the validation loss last improved: early stopping
+    best_value: float = math.inf  # of the run's best_metric
+    best_epoch: int = 0  # the 1-based epoch best.pt holds, 0 before any had a finite figure
     history: tuple[dict[str, float | int | str], ...] = field(default_factory=tuple)
 
-    def after(self, val_loss: float, row: dict[str, float | int | str]) -> Progress:
-        improved = val_loss < self.best_val
+    def after(self, row: dict[str, float | int | str], best_metric: str) -> Progress:
+        loss, value = metric_value(row, "val_loss"), metric_value(row, best_metric)
+        improved, best = loss < self.best_loss, value < self.best_value
         return Progress(
             epoch=self.epoch + 1,
-            best_val=val_loss if improved else self.best_val,
+            best_loss=loss if improved else self.best_loss,
             bad_epochs=0 if improved else self.bad_epochs + 1,
+            best_value=value if best else self.best_value,
+            best_epoch=self.epoch + 1 if best else self.best_epoch,
             history=(*self.history, row),
         )
 
+    @classmethod
+    def replay(cls, history: list[dict[str, float | int | str]], best_metric: str) -> Progress:
+        """The progress a run with this history had, judged by ``best_metric``."""
+        progress = cls()
+        for row in history:
+            progress = progress.after(row, best_metric)
+        return progress
+
     def extra(self, opt: Optimisation, *, interrupted: bool) -> dict:
         """The checkpoint's ``extra``: everything resume restores beyond the weights and optimiser."""
-        return {
-            "best_val_loss": self.best_val,
-            "bad_epochs": self.bad_epochs,
-            "history": list(self.history),
-            "scaler": opt.scaler.state_dict(),
-            "interrupted": interrupted,
-        }
+        return {"history": list(self.history), "scaler": opt.scaler.state_dict(), "interrupted": interrupted}
 
 
 def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs: Processes) -> Progress:
-    """Optimiser, scheduler, scaler and progress as a checkpoint left them."""
+    """Optimiser, scheduler, scaler and progress as a checkpoint left them.
+
+    The best epoch and the patience count are replayed from the history, so a resumed run may
+    change its ``best_metric``.
+    """
     opt.optimizer.load_state_dict(resume_from.optimizer_state)
     opt.scheduler.load_state_dict(resume_from.scheduler_state)
     # A resumed run may change settings such as the patience; those flags win over the saved ones.
@@ -248,7 +269,41 @@ def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs:
         opt.scaler.load_state_dict(extra["scaler"])
     if procs.master:
         log(f"resuming {resume_from.path} after epoch {resume_from.epoch}")
-    return Progress(resume_from.epoch, extra["best_val_loss"], extra["bad_epochs"], tuple(extra["history"]))
+    return Progress.replay(extra["history"], cfg.best_metric)
+
+
+def keep_best(
+    out_dir: Path, progress: Progress, resume_from: Checkpoint, model: DeepVO, cfg: TrainConfig
+) -> None:
+    """Make sure best.pt holds the best epoch by ``cfg.best_metric`` when a run resumes.
+
+    A resume that changes the metric can move the best epoch: to the resumed one, whose weights
+    last.pt holds, or to an earlier one, whose weights were not kept unless best.pt has them.
+    """
+    best_epoch, path = progress.best_epoch, out_dir / BEST_FILE
+    held = load_checkpoint(path).epoch if path.is_file() else None
+    if best_epoch in (0, held):
+        return
+    if best_epoch == resume_from.epoch and not resume_from.extra["interrupted"]:
+        save_checkpoint(path, model=model, train_config=cfg, epoch=best_epoch, extra=resume_from.extra)
+        log(f"{path} is now epoch {best_epoch}, the best by {cfg.best_metric}")
+        return
+    raise InputError(
+        f"by {cfg.best_metric} the best epoch is {best_epoch}, but {path} holds epoch {held} and "
+        f"epoch {best_epoch}'s weights were not kept; start a new run to select by {cfg.best_metric}"
+    )
+
+
+def check_best_metric(cfg: TrainConfig, val_seqs: list[SequenceData]) -> None:
+    """A t_rel to select by needs every validation drive to hold a KITTI segment (over 100 m)."""
+    if cfg.best_metric != "val_t_rel":
+        return
+    short = [s.name for s in val_seqs if evaluate(s.poses_world_cam, s.poses_world_cam).t_rel_pct is None]
+    if short:
+        raise InputError(
+            f"best_metric val_t_rel needs validation drives of over 100 m; {', '.join(short)} "
+            "are shorter (choose val_loss, or longer drives)"
+        )
 
 
 def one_epoch(
@@ -337,6 +392,7 @@ def train(
             open_sequences(cfg.data, names, camera=cfg.camera, chunk_frames=cfg.chunk_frames)
             for names in (cfg.train_seqs, cfg.val_seqs)
         )
+        check_best_metric(cfg, val_seqs)
         model = build_model(model_config, cfg, resume_from).to(procs.device)
         if procs.master:
             write_run_config(out_dir, model_config, cfg)
@@ -348,7 +404,11 @@ def train(
         )
         opt = make_optimisation(model, cfg, procs)
         progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
-        stopped_early = False
+        if resume_from is not None and procs.master:
+            keep_best(out_dir, progress, resume_from, model, cfg)
+            if cfg != resume_from.train_config:  # the new settings hold even if no epoch runs
+                save_last(out_dir, model, cfg, opt, progress, interrupted=resume_from.extra["interrupted"])
+        stopped_early = progress.bad_epochs >= cfg.early_stop_patience
         try:
             while progress.epoch < cfg.max_epochs and not stopped_early:
                 started = time.perf_counter()
@@ -361,7 +421,7 @@ def train(
                 )  # fmt: skip
                 stopped_early = progress.bad_epochs >= cfg.early_stop_patience
             if stopped_early and procs.master:
-                log(f"early stop: no val improvement in {progress.bad_epochs} epochs")
+                log(f"early stop: no val loss improvement in {progress.bad_epochs} epochs")
         except KeyboardInterrupt:
             if procs.master:
                 # Weights mid-epoch, counted as the last whole epoch: --resume redoes the interrupted one.
@@ -377,7 +437,8 @@ def train(
         return TrainResult(
             out_dir=out_dir,
             epochs=progress.epoch,
-            best_val_loss=progress.best_val,
+            best_value=progress.best_value,
+            best_epoch=progress.best_epoch,
             stopped_early=stopped_early,
             history=list(progress.history),
         )
@@ -400,7 +461,7 @@ def record_epoch(
     procs: Processes,
 ) -> Progress:
     """The progress after an epoch; rank 0 also scores the validation trajectories and writes last.pt,
-    best.pt (when the val loss improved), metrics.csv and a log line."""
+    best.pt (when the best metric improved), metrics.csv and a log line."""
     train_loss, val_loss = losses
     scores = {}
     if procs.master:
@@ -410,11 +471,12 @@ def record_epoch(
         progress.epoch, train_loss=train_loss, val_loss=val_loss, scores=scores, lr=opt.lr,
         seconds=time.perf_counter() - started,
     )  # fmt: skip
-    progress = progress.after(val_loss, row)
+    # Every rank stops on the same (all-reduced) loss; only rank 0 scores trajectories and writes best.pt.
+    progress = progress.after(row, cfg.best_metric)
     if not procs.master:
         return progress
     save_last(out_dir, model, cfg, opt, progress)
-    if progress.bad_epochs == 0:
+    if progress.best_epoch == progress.epoch:
         extra = progress.extra(opt, interrupted=False)
         save_checkpoint(out_dir / BEST_FILE, model=model, train_config=cfg, epoch=progress.epoch, extra=extra)
     write_metrics(out_dir / METRICS_FILE, list(progress.history))

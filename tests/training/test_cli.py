@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -127,6 +128,8 @@ def blocked_cache(tmp_path):
         ("unreadable weights", "unreadable"),
         ("cache not writable", "is not writable"),
         ("nothing to resume", "does not exist"),
+        ("unknown best metric", "best_metric: expected one of val_loss, val_t_rel, got 'val_ate'"),
+        ("short drives for t_rel", "val_t_rel needs validation drives of over 100 m; 01 are shorter"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_1(
@@ -143,6 +146,8 @@ def test_bad_input_is_one_line_and_exit_1(
                                "--height", "128"],
         "cache not writable": [*data, *TINY_DIS, "--cache-dir", blocked_cache],
         "nothing to resume": ["--resume"],
+        "unknown best metric": [*data, *TINY_DIS, "--best-metric", "val_ate"],
+        "short drives for t_rel": [*data, *TINY_DIS, "--best-metric", "val_t_rel"],
     }[case]  # fmt: skip
     result = run_cli(*args, *QUICK, "--out", tmp_path / "run")
     assert result.exit_code == 1
@@ -170,3 +175,25 @@ def test_torchrun_ddp_on_cpu_with_two_processes(tmp_path, synth_data):
     assert len(list(cache.rglob("*.flow"))) == 24  # both ranks filled their share of one cache
     assert load_checkpoint(out / "last.pt").epoch == 1
     assert len((out / "metrics.csv").read_text().splitlines()) == 2
+
+
+@pytest.mark.slow
+def test_torchrun_ddp_picks_best_pt_by_the_validation_t_rel_rank_0_scores(tmp_path):
+    from deepvo.runtime.synth import generate_dataset
+
+    data, out = tmp_path / "data", tmp_path / "run"
+    generate_dataset(data, sequences=["00", "05"], frames=130, seed=0, width=192, height=64)  # ~120 m each
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+        "-m", "deepvo.training.cli", "--data", data, "--train-seqs", "00", "--val-seqs", "05", *TINY_DIS,
+        *QUICK, "--max-epochs", "3", "--limit-train-batches", "2", "--best-metric", "val_t_rel", "--out", out,
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(c) for c in command], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    with open(out / "metrics.csv") as f:
+        t_rel = [float(row["val_t_rel_pct"]) for row in csv.DictReader(f)]
+    assert len(t_rel) == 3 and len(set(t_rel)) > 1
+    # Rank 0 scores the drive and writes best.pt: the epoch of the lowest t_rel.
+    assert load_checkpoint(out / "best.pt").epoch == 1 + t_rel.index(min(t_rel))
+    assert f"best val_t_rel {min(t_rel):.4g} (epoch" in done.stderr

@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 
 import numpy as np  # noqa: E402
 
+from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.runtime.core.geometry import relative_to_absolute  # noqa: E402
 from deepvo.training import train as train_module  # noqa: E402
 from deepvo.training.cache import FlowCache  # noqa: E402
@@ -211,29 +212,104 @@ def test_cache_fill_covers_every_pair_once(tmp_path, dis_config, synth_data):
     )
 
 
-@pytest.mark.slow
-def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatch, dis_config, train_config):
-    # The real loop trains; only the validation losses are scripted: best at epoch 2, then 2 worse ones.
-    val_losses = iter([3.0, 2.0, 2.5, 2.1, 9.0, 9.0])
+def scripted_scores(monkeypatch, t_rel_pcts):
+    """Validation trajectories whose mean t_rel follows the script, one value per epoch."""
+    values = iter(t_rel_pcts)
+
+    def scores(model, sequences, **kwargs):
+        t_rel = next(values)
+        return {s.name: {"drift_pct": 2 * t_rel, "t_rel_pct": t_rel, "ate_rmse_m": 1.0} for s in sequences}
+
+    monkeypatch.setattr(train_module, "validate_trajectories", scores)
+    # The 13-frame drives hold no 100 m segment: the scores above stand in for long ones.
+    monkeypatch.setattr(train_module, "check_best_metric", lambda cfg, seqs: None)
+
+
+def scripted_losses(monkeypatch, val_losses):
+    losses = iter(val_losses)
     real_run_epoch = train_module.run_epoch
 
     def scripted_val(**kwargs):
         loss = real_run_epoch(**kwargs)
-        return next(val_losses) if kwargs["label"].endswith("val") else loss
+        return next(losses) if kwargs["label"].endswith("val") else loss
 
     monkeypatch.setattr(train_module, "run_epoch", scripted_val)
+
+
+@pytest.mark.slow
+def test_early_stopping_fires_and_best_pt_is_the_best_epoch(tmp_path, monkeypatch, dis_config, train_config):
+    # The real loop trains; only the validation losses are scripted: best at epoch 2, then 2 worse ones.
+    scripted_losses(monkeypatch, [3.0, 2.0, 2.5, 2.1, 9.0, 9.0])
     config = train_config(max_epochs=6, early_stop_patience=2, lr_patience=10)
     result = train(dis_config(), config, out_dir=tmp_path / "run")
 
-    assert result.stopped_early and result.epochs == 4 and result.best_val_loss == 2.0
+    assert result.stopped_early and result.epochs == 4
+    assert (result.best_value, result.best_epoch) == (2.0, 2)
     assert [float(r["val_loss"]) for r in read_metrics(tmp_path / "run")] == [3.0, 2.0, 2.5, 2.1]
     best, last = (load_checkpoint(tmp_path / "run" / name) for name in ("best.pt", "last.pt"))
     assert (best.epoch, last.epoch) == (2, 4)
-    assert best.extra["best_val_loss"] == 2.0 and last.extra["bad_epochs"] == 2
     changed = [
         n for n, t in best.model.state_dict().items() if not torch.equal(t, last.model.state_dict()[n])
     ]
     assert changed  # best.pt holds epoch 2's weights, not the last ones
+
+
+@pytest.mark.slow
+def test_best_metric_val_t_rel_picks_best_pt_while_the_loss_stops_the_run(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    # The loss is best at epoch 2 and stops the run 2 epochs later; t_rel is best at epoch 3.
+    scripted_losses(monkeypatch, [3.0, 2.0, 2.5, 2.6, 9.0])
+    scripted_scores(monkeypatch, [30.0, 20.0, 10.0, 11.0, 12.0])
+    config = train_config(max_epochs=5, early_stop_patience=2, lr_patience=10, best_metric="val_t_rel")
+    result = train(dis_config(), config, out_dir=tmp_path / "run")
+
+    assert result.stopped_early and result.epochs == 4
+    assert (result.best_value, result.best_epoch) == (10.0, 3)
+    assert load_checkpoint(tmp_path / "run" / "best.pt").epoch == 3
+
+
+@pytest.mark.slow
+def test_resume_with_another_best_metric_moves_best_pt_or_refuses(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    # By the loss epoch 1 is best; by t_rel epoch 3, the last one, whose weights last.pt holds.
+    scripted_losses(monkeypatch, [1.0, 2.0, 3.0, 1.5, 1.5])
+    scripted_scores(monkeypatch, [30.0, 20.0, 10.0, 9.0, 8.0])
+    run = tmp_path / "run"
+    train(dis_config(), train_config(max_epochs=3, lr_patience=10), out_dir=run)
+    assert load_checkpoint(run / "best.pt").epoch == 1
+
+    last = load_checkpoint(run / "last.pt")
+    result = train(
+        dis_config(), train_config(max_epochs=3, best_metric="val_t_rel"), out_dir=run, resume_from=last
+    )
+    assert (result.epochs, result.best_epoch, result.best_value) == (3, 3, 10.0)
+    best = load_checkpoint(run / "best.pt")
+    assert best.epoch == 3
+    assert_same_weights(best.model, last.model)
+    assert load_checkpoint(run / "last.pt").train_config.best_metric == "val_t_rel"  # though no epoch ran
+
+    # Back to the loss after two more epochs: its best (epoch 1) is gone from best.pt, now epoch 3.
+    longer = train(
+        dis_config(), train_config(max_epochs=5, best_metric="val_t_rel"), out_dir=run, resume_from=last
+    )
+    assert longer.best_epoch == 5
+    with pytest.raises(InputError, match="best epoch is 1, but .* holds epoch 5"):
+        train(
+            dis_config(),
+            train_config(max_epochs=6),
+            out_dir=run,
+            resume_from=load_checkpoint(run / "last.pt"),
+        )
+
+
+def test_best_metric_val_t_rel_refuses_validation_drives_without_a_100_m_segment(
+    tmp_path, dis_config, train_config
+):
+    with pytest.raises(InputError, match="over 100 m; 01 are shorter"):
+        train(dis_config(), train_config(best_metric="val_t_rel"), out_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.slow
