@@ -2,7 +2,7 @@
 # Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
 # its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
 #
-#   nice -n 10 models/recipes/pretrained.sh            # ~60 min on the 2-core CPU that trained it
+#   nice -n 10 models/recipes/pretrained.sh            # ~75 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
@@ -11,16 +11,18 @@
 #    for bench/accuracy.py 07 and 10 (500 frames each). KITTI 06 (the real test clip's sequence)
 #    and 01 are never rendered.
 # 2. Train the `pretrained` preset (DIS flow at 384x128, a batch-normalised conv stack, hidden 128,
-#    batch 2, half the training chunks mirrored left-right) on cached flow. The drives' looks are
+#    batch 2, half the training chunks mirrored left-right, best.pt the epoch of the lowest mean
+#    validation t_rel) on cached flow. The drives' looks are
 #    randomised at render time; training-time
 #    photometric augmentation (training/augment.py) is off here, since it bypasses the flow cache
 #    and these shared 2-core machines could not afford it.
 # 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
 #    with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
-# interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 16, the shipped
-# model's; the preset's own cap is 24 with early stopping) caps it: about 3.5 min an epoch on the machine
-# that trained the shipped model, 12-16 min on the slower machines of earlier runs.
+# interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 24, the preset's
+# cap; early stopping on the validation loss ended the shipped model's run after epoch 20) caps it:
+# about 3.5 min an epoch on the machine that trained the shipped model, 12-16 min on the slower
+# machines of earlier runs.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -32,7 +34,7 @@ OUT=${OUT:-$ROOT/models/pretrained/$NAME}
 SEED=15
 FRAMES=150
 DATA=$WORK/data
-MAX_EPOCHS=${MAX_EPOCHS:-16}
+MAX_EPOCHS=${MAX_EPOCHS:-24}
 
 synth() {  # NAME TRAJECTORY START FRAMES
   if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
@@ -62,7 +64,7 @@ synth h10 10 0 500
 
 echo "pretrained.sh: 2/3 training" >&2
 if [ -n "${RETRAIN:-}" ]; then rm -rf "$WORK/run"; fi
-if [ -f "$WORK/run/last.pt" ]; then  # a no-op once MAX_EPOCHS epochs are done
+if [ -f "$WORK/run/last.pt" ]; then  # a no-op once MAX_EPOCHS epochs are done or the run stopped early
   "$BIN/vo-train" --resume --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 else
   "$BIN/vo-train" --data "$DATA" --preset pretrained --train-seqs "$(IFS=,; echo "${TRAIN[*]}")" \
