@@ -394,8 +394,6 @@ def train(
         )
         check_best_metric(cfg, val_seqs)
         model = build_model(model_config, cfg, resume_from).to(procs.device)
-        if procs.master:
-            write_run_config(out_dir, model_config, cfg)
         # An augmented training split computes its flow every step (training/augment.py): only validation is cached.
         cached_seqs = ([] if cfg.augment.enabled else train_seqs) + val_seqs
         cache = fill_flow_cache(model, cached_seqs, cfg, procs) if cfg.cache_dir else None
@@ -408,6 +406,8 @@ def train(
             keep_best(out_dir, progress, resume_from, model, cfg)
             if cfg != resume_from.train_config:  # the new settings hold even if no epoch runs
                 save_last(out_dir, model, cfg, opt, progress, interrupted=resume_from.extra["interrupted"])
+        if procs.master:  # after keep_best, which may refuse the new settings
+            write_run_config(out_dir, model_config, cfg)
         stopped_early = progress.bad_epochs >= cfg.early_stop_patience
         try:
             while progress.epoch < cfg.max_epochs and not stopped_early:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
@@ -302,6 +303,7 @@ def test_resume_with_another_best_metric_moves_best_pt_or_refuses(
             out_dir=run,
             resume_from=load_checkpoint(run / "last.pt"),
         )
+    assert json.loads((run / "config.json").read_text())["train"]["best_metric"] == "val_t_rel"  # unchanged
 
 
 def test_best_metric_val_t_rel_refuses_validation_drives_without_a_100_m_segment(
