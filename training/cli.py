@@ -145,9 +145,13 @@ def vo_train(
         raise typer.Exit(130) from None
     if int(os.environ.get("RANK", 0)) == 0:  # under torchrun, one summary for all ranks
         how = "early stop" if result.stopped_early else "done"
+        best = (
+            f"best {train_config.best_metric} {result.best_value:.4g} (epoch {result.best_epoch}); {out / 'best.pt'}"
+            if result.best_epoch
+            else f"no epoch had a finite {train_config.best_metric}, so there is no {out / 'best.pt'}"
+        )
         print(
-            f"vo-train: {how} after {result.epochs} epoch{'s' * (result.epochs != 1)}, "
-            f"best {train_config.best_metric} {result.best_value:.4g} (epoch {result.best_epoch}); {out / 'best.pt'}",
+            f"vo-train: {how} after {result.epochs} epoch{'s' * (result.epochs != 1)}, {best}",
             file=sys.stderr,
         )
 

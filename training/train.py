@@ -273,24 +273,35 @@ def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs:
 
 
 def keep_best(
-    out_dir: Path, progress: Progress, resume_from: Checkpoint, model: DeepVO, cfg: TrainConfig
+    out_dir: Path,
+    progress: Progress,
+    resume_from: Checkpoint,
+    model: DeepVO,
+    cfg: TrainConfig,
+    *,
+    write: bool,
 ) -> None:
-    """Make sure best.pt holds the best epoch by ``cfg.best_metric`` when a run resumes.
+    """Make sure best.pt holds the best epoch by ``cfg.best_metric`` when a resume changes that metric.
 
-    A resume that changes the metric can move the best epoch: to the resumed one, whose weights
-    last.pt holds, or to an earlier one, whose weights were not kept unless best.pt has them.
+    The new metric can move the best epoch: to the resumed one, whose weights last.pt holds (rank 0
+    ``write``s them to best.pt), or to an earlier one, whose weights were not kept unless best.pt
+    has them. Every rank decides alike, so a refusal stops them all.
     """
+    if cfg.best_metric == resume_from.train_config.best_metric:
+        return  # best.pt was chosen by this metric as the run went
     best_epoch, path = progress.best_epoch, out_dir / BEST_FILE
     held = load_checkpoint(path).epoch if path.is_file() else None
     if best_epoch in (0, held):
         return
     if best_epoch == resume_from.epoch and not resume_from.extra["interrupted"]:
-        save_checkpoint(path, model=model, train_config=cfg, epoch=best_epoch, extra=resume_from.extra)
-        log(f"{path} is now epoch {best_epoch}, the best by {cfg.best_metric}")
+        if write:
+            save_checkpoint(path, model=model, train_config=cfg, epoch=best_epoch, extra=resume_from.extra)
+            log(f"{path} is now epoch {best_epoch}, the best by {cfg.best_metric}")
         return
+    holds = f"{path} holds epoch {held}" if held is not None else f"there is no {path}"
     raise InputError(
-        f"by {cfg.best_metric} the best epoch is {best_epoch}, but {path} holds epoch {held} and "
-        f"epoch {best_epoch}'s weights were not kept; start a new run to select by {cfg.best_metric}"
+        f"by {cfg.best_metric} the best epoch is {best_epoch}, but {holds} and epoch {best_epoch}'s "
+        f"weights were not kept; start a new run to select by {cfg.best_metric}"
     )
 
 
@@ -402,9 +413,11 @@ def train(
         )
         opt = make_optimisation(model, cfg, procs)
         progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
-        if resume_from is not None and procs.master:
-            keep_best(out_dir, progress, resume_from, model, cfg)
-            if cfg != resume_from.train_config:  # the new settings hold even if no epoch runs
+        if resume_from is not None:
+            keep_best(out_dir, progress, resume_from, model, cfg, write=procs.master)
+            if (
+                procs.master and cfg != resume_from.train_config
+            ):  # the new settings hold even if no epoch runs
                 save_last(out_dir, model, cfg, opt, progress, interrupted=resume_from.extra["interrupted"])
         if procs.master:  # after keep_best, which may refuse the new settings
             write_run_config(out_dir, model_config, cfg)

@@ -192,8 +192,10 @@ def test_torchrun_ddp_picks_best_pt_by_the_validation_t_rel_rank_0_scores(tmp_pa
     done = subprocess.run([str(c) for c in command], capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     with open(out / "metrics.csv") as f:
-        t_rel = [float(row["val_t_rel_pct"]) for row in csv.DictReader(f)]
-    assert len(t_rel) == 3 and len(set(t_rel)) > 1
-    # Rank 0 scores the drive and writes best.pt: the epoch of the lowest t_rel.
+        rows = list(csv.DictReader(f))
+    t_rel, loss = ([float(row[key]) for row in rows] for key in ("val_t_rel_pct", "val_loss"))
+    assert len(t_rel) == 3
+    # Rank 0 scores the drive and writes best.pt: the epoch of the lowest t_rel, not of the lowest loss.
+    assert t_rel.index(min(t_rel)) != loss.index(min(loss)), (t_rel, loss)
     assert load_checkpoint(out / "best.pt").epoch == 1 + t_rel.index(min(t_rel))
     assert f"best val_t_rel {min(t_rel):.4g} (epoch" in done.stderr

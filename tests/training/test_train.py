@@ -303,7 +303,26 @@ def test_resume_with_another_best_metric_moves_best_pt_or_refuses(
             out_dir=run,
             resume_from=load_checkpoint(run / "last.pt"),
         )
-    assert json.loads((run / "config.json").read_text())["train"]["best_metric"] == "val_t_rel"  # unchanged
+    # The refused resume left the run as it was.
+    assert json.loads((run / "config.json").read_text())["train"]["best_metric"] == "val_t_rel"
+    kept = load_checkpoint(run / "last.pt")
+    assert (kept.epoch, kept.train_config.best_metric) == (5, "val_t_rel")
+
+
+@pytest.mark.slow
+def test_resume_by_the_same_metric_keeps_best_pt_though_the_history_disagrees(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    # An interrupt between writing best.pt and returning the epoch's progress can leave best.pt one
+    # epoch ahead of last.pt's history; the same metric chose best.pt as the run went, so it stays.
+    scripted_losses(monkeypatch, [1.0, 2.0])
+    run = tmp_path / "run"
+    train(dis_config(), train_config(max_epochs=2), out_dir=run)
+    (run / "best.pt").write_bytes((run / "last.pt").read_bytes())  # best.pt: epoch 2; the history says 1
+    result = train(
+        dis_config(), train_config(max_epochs=2), out_dir=run, resume_from=load_checkpoint(run / "last.pt")
+    )
+    assert load_checkpoint(run / "best.pt").epoch == 2
 
 
 def test_best_metric_val_t_rel_refuses_validation_drives_without_a_100_m_segment(
