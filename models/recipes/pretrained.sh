@@ -2,7 +2,7 @@
 # Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
 # its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
 #
-#   nice -n 10 models/recipes/pretrained.sh            # ~75 min on the 2-core CPU that trained it
+#   nice -n 10 models/recipes/pretrained.sh            # ~95 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
@@ -16,13 +16,16 @@
 #    randomised at render time; training-time
 #    photometric augmentation (training/augment.py) is off here, since it bypasses the flow cache
 #    and these shared 2-core machines could not afford it.
-# 3. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
+# 3. Continue the run for six epochs at 5e-5 with the angles' loss weight at 300 instead of 100
+#    (rotation is what drifts), early stopping out of reach; best.pt stays the epoch of the lowest
+#    validation t_rel over the whole run.
+# 4. Export to ONNX with the parity gate, then store the weights as float16 (export/fp16.py),
 #    with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
 # interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 24, the preset's
-# cap; early stopping on the validation loss ended the shipped model's run after epoch 20) caps it:
-# about 3.5 min an epoch on the machine that trained the shipped model, 12-16 min on the slower
-# machines of earlier runs.
+# cap; early stopping on the validation loss ended the shipped model's run after epoch 20) caps
+# stage 2, FINE_EPOCHS (default 26) stage 3: about 3.5 min an epoch on the machine that trained the
+# shipped model, 12-16 min on the slower machines of earlier runs.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -35,6 +38,7 @@ SEED=15
 FRAMES=150
 DATA=$WORK/data
 MAX_EPOCHS=${MAX_EPOCHS:-24}
+FINE_EPOCHS=${FINE_EPOCHS:-26}
 
 synth() {  # NAME TRAJECTORY START FRAMES
   if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
@@ -62,16 +66,22 @@ synth v09_0927 09 927 200
 synth h07 07 0 500
 synth h10 10 0 500
 
-echo "pretrained.sh: 2/3 training" >&2
+echo "pretrained.sh: 2/4 training" >&2
 if [ -n "${RETRAIN:-}" ]; then rm -rf "$WORK/run"; fi
-if [ -f "$WORK/run/last.pt" ]; then  # a no-op once MAX_EPOCHS epochs are done or the run stopped early
+# A no-op once MAX_EPOCHS epochs are done or the run stopped early; a run interrupted in stage 3
+# goes on here with the settings its last.pt holds, stage 3's.
+if [ -f "$WORK/run/last.pt" ]; then
   "$BIN/vo-train" --resume --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 else
   "$BIN/vo-train" --data "$DATA" --preset pretrained --train-seqs "$(IFS=,; echo "${TRAIN[*]}")" \
     --val-seqs v04,v02_2401,v09_0927 --cache-dir "$WORK/cache" --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 fi
 
-echo "pretrained.sh: 3/3 export and float16 weights into $OUT" >&2
+echo "pretrained.sh: 3/4 fine-tuning" >&2
+"$BIN/vo-train" --resume --out "$WORK/run" --lr 5e-5 --lr-patience 3 --early-stop-patience 12 \
+  --angle-weight 300 --max-epochs "$FINE_EPOCHS"
+
+echo "pretrained.sh: 4/4 export and float16 weights into $OUT" >&2
 "$BIN/vo-export" "$WORK/run" --out "$WORK/export" --check-parity --data "$DATA" --sequence v04
 "$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/run/best.pt" \
   --data "$DATA" --sequence v04 --out "$WORK/fp16"
