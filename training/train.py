@@ -415,13 +415,14 @@ def train(
         progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
         if resume_from is not None:
             keep_best(out_dir, progress, resume_from, model, cfg, write=procs.master)
-            if (
-                procs.master and cfg != resume_from.train_config
-            ):  # the new settings hold even if no epoch runs
-                save_last(out_dir, model, cfg, opt, progress, interrupted=resume_from.extra["interrupted"])
         if procs.master:  # after keep_best, which may refuse the new settings
             write_run_config(out_dir, model_config, cfg)
         stopped_early = progress.bad_epochs >= cfg.early_stop_patience
+        done = stopped_early or progress.epoch >= cfg.max_epochs
+        if resume_from is not None and procs.master and done and cfg != resume_from.train_config:
+            # No epoch will store a resume's new settings (a new best_metric, say), so last.pt takes
+            # them now; an epoch that runs stores them when it ends, finite.
+            save_last(out_dir, model, cfg, opt, progress, interrupted=resume_from.extra["interrupted"])
         try:
             while progress.epoch < cfg.max_epochs and not stopped_early:
                 started = time.perf_counter()

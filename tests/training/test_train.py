@@ -319,9 +319,7 @@ def test_resume_by_the_same_metric_keeps_best_pt_though_the_history_disagrees(
     run = tmp_path / "run"
     train(dis_config(), train_config(max_epochs=2), out_dir=run)
     (run / "best.pt").write_bytes((run / "last.pt").read_bytes())  # best.pt: epoch 2; the history says 1
-    result = train(
-        dis_config(), train_config(max_epochs=2), out_dir=run, resume_from=load_checkpoint(run / "last.pt")
-    )
+    train(dis_config(), train_config(max_epochs=2), out_dir=run, resume_from=load_checkpoint(run / "last.pt"))
     assert load_checkpoint(run / "best.pt").epoch == 2
 
 
