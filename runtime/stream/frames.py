@@ -123,7 +123,8 @@ class ReadAheadSource(FrameSource):
     _ahead: ReadAhead | None = None
 
     def _frames(self) -> Generator[Frame, None, None]:
-        raise NotImplementedError
+        """The frames in order, decoded on the reader thread; each file source defines its own."""
+        raise TypeError(f"{type(self).__name__} defines no frames to read")
 
     def __iter__(self) -> Iterator[Frame]:
         if self._ahead is not None:
