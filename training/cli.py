@@ -37,6 +37,11 @@ MODEL_FLAGS: dict[str, tuple[type, str, str]] = {
     "hidden_size": (ModelConfig, "hidden_size", "LSTM hidden size."),
     "dropout": (ModelConfig, "dropout", "Dropout after the LSTM."),
     "conv_norm": (ModelConfig, "conv_norm", "Conv stack normalisation: none (the seed's) or batch."),
+    "feature_norm": (
+        ModelConfig,
+        "feature_norm",
+        "LSTM input: none, or standardize (the conv features' mean and deviation over the training flows).",
+    ),
 }
 TRAIN_HELP = {
     "data": "KITTI odometry folder (sequences/XX, poses/XX.txt).",
@@ -62,6 +67,8 @@ TRAIN_HELP = {
     "cache_dir": "Flow cache folder (float16 flow per frame pair).",
     "mirror": "Probability a training chunk is mirrored left-right (flow and motion alike).",
     "best_metric": "Which epoch best.pt keeps: lowest val_loss or val_t_rel (the validation drives' mean t_rel).",
+    "init_from": "Checkpoint whose conv encoder starts a new run (same size, flow and conv_norm); the rest starts fresh.",
+    "freeze_encoder": "Keep the conv encoder as it starts; train the LSTM and output layers only.",
 }
 TRAIN_FLAGS = {name: (TrainConfig, name, text) for name, text in TRAIN_HELP.items()}
 

@@ -64,6 +64,8 @@ class TrainConfig:
     augment: PhotometricAugmentation = PhotometricAugmentation()  # training split only
     mirror: float = 0.0  # probability a training chunk is mirrored left-right (training/augment.py)
     best_metric: str = "val_loss"  # which epoch best.pt keeps (early stopping follows the loss)
+    init_from: str | None = None  # a checkpoint whose conv encoder starts the run; the rest starts fresh
+    freeze_encoder: bool = False  # train only the LSTM and the output layers on the encoder's features
 
     def __post_init__(self) -> None:
         # Presets and checkpoints give a dict; the frozen config keeps the dataclass.
@@ -97,6 +99,15 @@ class TrainConfig:
         if self.best_metric not in BEST_METRICS:
             raise InputError(
                 f"best_metric: expected one of {', '.join(BEST_METRICS)}, got {self.best_metric!r}"
+            )
+        if self.init_from is not None and (not isinstance(self.init_from, str) or not self.init_from):
+            raise InputError(f"init_from: expected a checkpoint path, got {self.init_from!r}")
+        if not isinstance(self.freeze_encoder, bool):
+            raise InputError(f"freeze_encoder: expected true or false, got {self.freeze_encoder!r}")
+        if self.freeze_encoder and self.init_from is None:
+            # A frozen random conv stack would stay random.
+            raise InputError(
+                "freeze_encoder keeps the encoder a run starts with; give init_from a trained checkpoint"
             )
         check_int("seed", self.seed, low=0, high=MAX_SEED)
         # No upper bound on the rate: too large a one shows as a non-finite loss, which stops the run.

@@ -121,6 +121,7 @@ class ChunkDataset(Dataset):
         item: dict[str, torch.Tensor | int] = {
             "sequence": s,
             "start": start,
+            "mirrored": mirrored,
             "targets": torch.from_numpy(mirror_motions(targets) if mirrored else targets),
         }
         paths = seq.image_paths[start:stop]

@@ -115,18 +115,29 @@ class DeepVOHead(nn.Module):
             layers.append(nn.ReLU(inplace=True))
             in_channels = out_channels
         self.encoder = nn.Sequential(*layers)
+        self.standardize = config.feature_norm == "standardize"
+        if self.standardize:
+            # Set once from the training flows (training/refit.py), then fixed like the weights.
+            self.register_buffer("feature_mean", torch.zeros(config.feature_size))
+            self.register_buffer("feature_scale", torch.ones(config.feature_size))
         self.lstm = nn.LSTM(config.feature_size, config.hidden_size, config.num_layers, batch_first=True)
         self.dropout = nn.Dropout(config.dropout)
         self.angles = nn.Linear(config.hidden_size, 3)
         self.translations = nn.Linear(config.hidden_size, 3)
 
     def forward(
-        self, flow: torch.Tensor, state: LSTMState | None = None
+        self, flow: torch.Tensor, state: LSTMState | None = None, *, features: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, LSTMState]:
-        """(B, T, 2, H, W) flow -> angles (B, T, 3), translations (B, T, 3), (h, c) each (layers, B, hidden)."""
+        """(B, T, 2, H, W) flow -> angles (B, T, 3), translations (B, T, 3), (h, c) each (layers, B, hidden).
+
+        ``features`` (B, T, feature_size), the encoder's output for this flow, skips the encoder.
+        """
         B, T = flow.shape[:2]
-        x = self.encoder(flow.flatten(0, 1))  # (B*T, 1024, h, w)
-        x = x.reshape(B, T, -1)  # (B, T, feature_size)
+        if features is None:
+            features = self.encoder(flow.flatten(0, 1))  # (B*T, 1024, h, w)
+        x = features.reshape(B, T, -1)  # (B, T, feature_size)
+        if self.standardize:
+            x = (x - self.feature_mean) * self.feature_scale
         x, state = self.lstm(x, state)  # (B, T, hidden)
         x = self.dropout(x)
         return self.angles(x), self.translations(x), state

@@ -23,6 +23,7 @@ from .checkpoint import Checkpoint
 from .config import TrainConfig
 from .data import ChunkDataset, SequenceData, StreamSampler
 from .model import DeepVO
+from .refit import load_encoder
 
 
 def log(message: str) -> None:
@@ -107,10 +108,16 @@ def start_processes(cfg: TrainConfig) -> Processes:
 
 
 def build_model(model_config: ModelConfig, cfg: TrainConfig, resume_from: Checkpoint | None) -> DeepVO:
-    """The resumed model, or a fresh one from the seed: the same on every rank ('none' RAFT weights are random)."""
+    """The resumed model, or a fresh one from the seed (with init_from's encoder): the same on every rank.
+
+    ('none' RAFT weights are random, from the same seed.)
+    """
     if resume_from is None:
         torch.manual_seed(cfg.seed)
-        return DeepVO(config=model_config)
+        model = DeepVO(config=model_config)
+        if cfg.init_from is not None:
+            load_encoder(model, cfg.init_from)
+        return model
     if resume_from.model_config != model_config:
         raise InputError(
             f"--resume continues {resume_from.path} as saved; its model config "
@@ -208,6 +215,9 @@ class Optimisation:
 
 
 def make_optimisation(model: DeepVO, cfg: TrainConfig, procs: Processes) -> Optimisation:
+    if cfg.freeze_encoder:
+        # Adam skips weights without a gradient, so its state keeps one layout whichever is frozen.
+        model.head.encoder.requires_grad_(False)
     head: torch.nn.Module = model.head
     if procs.ddp:
         device_ids = [procs.device.index] if procs.device.type == "cuda" else None

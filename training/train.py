@@ -37,6 +37,7 @@ from .data import SequenceData, open_sequences, read_frame
 from .model import DeepVO, LSTMState
 from .predict import endpoint_drift_pct, predict_motions_from_flow
 from .progress import Progress, check_best_metric, keep_best
+from .refit import FeatureMemo, measure_feature_stats, set_feature_stats
 from .setup import (
     Loaders,
     Optimisation,
@@ -108,10 +109,16 @@ def run_epoch(
     scaler: torch.amp.GradScaler | None = None,
     use_amp: bool = False,
     show: bool = True,
+    memo: FeatureMemo | None = None,
 ) -> float:
-    """One pass over ``loader``; trains when given an optimizer. Returns the mean loss over all ranks."""
+    """One pass over ``loader``; trains when given an optimizer. Returns the mean loss over all ranks.
+
+    With ``memo`` (a frozen encoder) each cached chunk's features are computed once, in its first epoch.
+    """
     training = optimizer is not None
     model.train(training)
+    if config.freeze_encoder:
+        model.head.encoder.eval()  # its batch norms keep the statistics the features were measured with
     n_batches = len(loader) if limit is None else min(len(loader), limit)
     progress = ProgressLine(label, total=n_batches, enabled=show)
     totals = torch.zeros(2, dtype=torch.float64, device=device)  # (loss x chunks, chunks)
@@ -127,8 +134,9 @@ def run_epoch(
         ids = (batch["sequence"], batch["start"])
         if config.stateful:
             state = carry_state(state, previous, ids, steps=targets.shape[1])
+        features = memo.lookup(batch, flow) if memo is not None and "flow" in batch else None
         with torch.set_grad_enabled(training), torch.autocast(device.type, enabled=use_amp):
-            angles, translations, new_state = head(flow, state)  # (B, T, 3) each
+            angles, translations, new_state = head(flow, state, features=features)  # (B, T, 3) each
             loss = motion_loss(angles.float(), translations.float(), targets, config)
         if not torch.isfinite(loss):
             # Before the step: the weights stay those of the last finite batch.
@@ -230,7 +238,14 @@ def restore(resume_from: Checkpoint, opt: Optimisation, cfg: TrainConfig, procs:
 
 
 def one_epoch(
-    epoch: int, *, model: DeepVO, loaders: Loaders, opt: Optimisation, cfg: TrainConfig, procs: Processes
+    epoch: int,
+    *,
+    model: DeepVO,
+    loaders: Loaders,
+    opt: Optimisation,
+    cfg: TrainConfig,
+    procs: Processes,
+    memos: dict[str, FeatureMemo] | None = None,
 ) -> tuple[float, float]:
     """Train on every training batch, then the validation loss; returns (train loss, val loss)."""
     # Randomness (dropout) is a function of seed, epoch and rank: a resumed run draws what the
@@ -246,10 +261,16 @@ def one_epoch(
         limit=cfg.limit_train_batches,
         optimizer=opt.optimizer,
         scaler=opt.scaler,
+        memo=None if memos is None else memos["train"],
         **shared,
     )
     val_loss = run_epoch(
-        head=model.head, loader=loaders.val, label=f"{tag} val", limit=cfg.limit_val_batches, **shared
+        head=model.head,
+        loader=loaders.val,
+        label=f"{tag} val",
+        limit=cfg.limit_val_batches,
+        memo=None if memos is None else memos["val"],
+        **shared,
     )
     opt.scheduler.step(val_loss)
     return train_loss, val_loss
@@ -320,10 +341,19 @@ def train(
         # An augmented training split computes its flow every step (training/augment.py): only validation is cached.
         cached_seqs = ([] if cfg.augment.enabled else train_seqs) + val_seqs
         cache = fill_flow_cache(model, cached_seqs, cfg, procs) if cfg.cache_dir else None
+        if resume_from is None and model.head.standardize:
+            train_cache = None if cfg.augment.enabled else cache  # augmented runs cache validation only
+            flows = (sequence_flows(model, seq, cache=train_cache, device=procs.device) for seq in train_seqs)
+            set_feature_stats(model, *measure_feature_stats(model, flows, mirror=cfg.mirror > 0))
         loaders = make_loaders(
             train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
         )
         opt = make_optimisation(model, cfg, procs)
+        memos = (
+            {split: FeatureMemo(model.head.encoder) for split in ("train", "val")}
+            if cfg.freeze_encoder
+            else None
+        )
         progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
         if resume_from is not None:
             keep_best(out_dir, progress, resume_from, model, cfg, write=procs.master)
@@ -339,7 +369,7 @@ def train(
             while progress.epoch < cfg.max_epochs and not stopped_early:
                 started = time.perf_counter()
                 losses = one_epoch(
-                    progress.epoch, model=model, loaders=loaders, opt=opt, cfg=cfg, procs=procs
+                    progress.epoch, model=model, loaders=loaders, opt=opt, cfg=cfg, procs=procs, memos=memos
                 )
                 progress = record_epoch(
                     out_dir, progress, losses=losses, started=started, model=model, val_seqs=val_seqs,

@@ -15,6 +15,7 @@ DIS_PRESETS = ("ultrafast", "fast", "medium")
 # "none" is the seed's stack; "batch" puts a BatchNorm between each conv and its ReLU, which keeps the
 # features (and so the LSTM's gate pre-activations) near unit scale, where the seed's grew into saturation.
 CONV_NORMS = ("none", "batch")
+FEATURE_NORMS = ("none", "standardize")
 
 # The seed's conv stack: (out_channels, kernel, stride, padding) per layer, ReLU after each.
 CONV_LAYERS = ((64, 5, 2, 2), (128, 5, 2, 2), (256, 5, 2, 2), (512, 3, 2, 1), (1024, 3, 4, 1))
@@ -109,12 +110,19 @@ class ModelConfig:
     num_layers: int = 2
     dropout: float = 0.5
     conv_norm: str = "none"
+    # "standardize": the LSTM reads the conv features less their mean, over their standard deviation,
+    # both measured on the training flows by the encoder a run starts from (training/refit.py).
+    feature_norm: str = "none"
 
     def __post_init__(self) -> None:
         for name, value in (("width", self.width), ("height", self.height)):
             check_int(name, value, low=1, high=MAX_SIZE)
         if self.conv_norm not in CONV_NORMS:
             raise InputError(f"unknown conv_norm {self.conv_norm!r}; expected one of {', '.join(CONV_NORMS)}")
+        if self.feature_norm not in FEATURE_NORMS:
+            raise InputError(
+                f"unknown feature_norm {self.feature_norm!r}; expected one of {', '.join(FEATURE_NORMS)}"
+            )
         check_int("hidden_size", self.hidden_size, low=1, high=MAX_HIDDEN_SIZE)
         check_int("num_layers", self.num_layers, low=1, high=MAX_LAYERS)
         check_real("dropout", self.dropout, low=0.0, high=1.0, high_open=True)

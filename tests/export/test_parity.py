@@ -175,6 +175,34 @@ def test_batch_normalised_head_exports_its_statistics(
 
 
 @pytest.mark.slow
+def test_standardising_head_exports_its_feature_statistics(
+    tiny_dis_config, dis_frames, tmp_path, checkpoint_factory
+):
+    from deepvo.training.checkpoint import save_checkpoint
+    from deepvo.training.config import TrainConfig
+
+    def saved(model, name: str) -> Path:
+        return save_checkpoint(
+            tmp_path / name, model=model, train_config=TrainConfig(chunk_frames=5), epoch=2
+        )
+
+    config = replace(tiny_dis_config, feature_norm="standardize")
+    model = load_checkpoint(checkpoint_factory(tmp_path / "fresh.pt", config, seed=0)).model
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # statistics far from the identity, as a trained encoder's are
+        model.head.feature_mean.uniform_(0.0, 0.5, generator=generator)
+        model.head.feature_scale.uniform_(1.0, 20.0, generator=generator)
+    checkpoint = saved(model, "best.pt")
+    (tmp_path / "onnx").mkdir()
+    export_model(model, tmp_path / "onnx", camera=0, state_reset_period=4)
+    report = run(checkpoint, tmp_path / "onnx", dis_frames)
+    assert report.passed, report.table()
+    # The statistics are in the graph: a checkpoint with its feature scales 2 % larger disagrees.
+    model.head.feature_scale.mul_(1.02)
+    assert not run(saved(model, "moved.pt"), tmp_path / "onnx", dis_frames).passed
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("role", ["encoder", "update"])
 def test_flow_weight_scaled_by_one_percent_fails(raft_checkpoint, raft_export, raft_frames, tmp_path, role):
     broken = edited_copy(raft_export, tmp_path / "onnx", role, scaled)

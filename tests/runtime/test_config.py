@@ -27,6 +27,13 @@ def test_a_config_saved_before_conv_norm_reads_as_the_seed_stack():
     assert ModelConfig.from_dict(data).conv_norm == "none"
 
 
+def test_a_config_saved_before_feature_norm_reads_as_raw_lstm_input():
+    data = ModelConfig(feature_norm="standardize").to_dict()
+    assert ModelConfig.from_dict(data).feature_norm == "standardize"
+    del data["feature_norm"]
+    assert ModelConfig.from_dict(data).feature_norm == "none"
+
+
 def test_from_dict_rejects_foreign_keys():
     data = ModelConfig().to_dict() | {"colour": "red"}
     with pytest.raises(ContractError, match="does not match ModelConfig"):
@@ -41,6 +48,7 @@ def test_from_dict_rejects_foreign_keys():
         ({"hidden_size": 0}, "hidden_size"),
         ({"dropout": 1.0}, "dropout"),
         ({"conv_norm": "layer"}, "unknown conv_norm 'layer'; expected one of none, batch"),
+        ({"feature_norm": "batch"}, "unknown feature_norm 'batch'; expected one of none, standardize"),
     ],
 )
 def test_invalid_model_configs(kwargs, message):

@@ -58,6 +58,9 @@ def test_state_reset_period_is_one_chunk_or_never():
         {"max_epochs": 1.5},
         {"seed": -1},
         {"lr": "0.001"},
+        {"init_from": ""},
+        {"init_from": 3},
+        {"freeze_encoder": "yes"},
     ],
 )
 def test_bad_settings_are_input_errors(settings):
@@ -65,8 +68,22 @@ def test_bad_settings_are_input_errors(settings):
         TrainConfig(**settings)
 
 
+def test_a_frozen_encoder_needs_a_trained_one_to_start_from():
+    with pytest.raises(InputError, match="give init_from a trained checkpoint"):
+        TrainConfig(freeze_encoder=True)
+    assert TrainConfig(freeze_encoder=True, init_from="run/best.pt").freeze_encoder
+
+
 def test_round_trip_through_a_dict_and_json():
-    config = TrainConfig(data="/d", train_seqs=("01",), stateful=True, limit_val_batches=3, cache_dir="/c")
+    config = TrainConfig(
+        data="/d",
+        train_seqs=("01",),
+        stateful=True,
+        limit_val_batches=3,
+        cache_dir="/c",
+        init_from="/r/best.pt",
+        freeze_encoder=True,
+    )
     assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     with pytest.raises(ContractError):
         TrainConfig.from_dict({**config.to_dict(), "unknown": 1})

@@ -53,6 +53,23 @@ def test_batch_norm_keeps_the_lstm_input_scale_whatever_the_flow_scale(dis_confi
         assert torch.allclose(small, large, rtol=1e-3, atol=1e-4) == expect_same, norm
 
 
+def test_a_standardising_head_feeds_the_lstm_its_features_less_the_mean_over_the_deviation(dis_config):
+    torch.manual_seed(0)
+    head = DeepVO(config=dis_config(feature_norm="standardize")).head.eval()
+    plain = DeepVO(config=dis_config()).head.eval()
+    # The seed's head has no statistics, so checkpoints saved before the option still load.
+    assert set(head.state_dict()) - set(plain.state_dict()) == {"feature_mean", "feature_scale"}
+    with torch.no_grad():
+        head.feature_mean.normal_()
+        head.feature_scale.uniform_(0.5, 2.0)
+        flow = torch.randn(2, 3, 2, 64, 192)
+        angles, translations, _ = head(flow)
+        features = head.encoder(flow.flatten(0, 1)).reshape(2, 3, -1)  # (B, T, feature_size)
+        hidden, _ = head.lstm((features - head.feature_mean) * head.feature_scale)
+    torch.testing.assert_close(angles, head.angles(hidden))
+    torch.testing.assert_close(translations, head.translations(hidden))
+
+
 def test_raft_rejects_a_resolution_it_cannot_take():
     flow = FlowConfig(backend="raft_small", weights="none")
     with pytest.raises(InputError, match="multiple of 8"):

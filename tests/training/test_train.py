@@ -14,11 +14,12 @@ import numpy as np  # noqa: E402
 from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.runtime.core.geometry import relative_to_absolute  # noqa: E402
 from deepvo.training import train as train_module  # noqa: E402
-from deepvo.training.cache import FlowCache  # noqa: E402
+from deepvo.training.cache import FlowCache, quantize_flow  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.data import open_sequences, read_frame  # noqa: E402
 from deepvo.training.model import DeepVO, DeepVOHead  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402
+from deepvo.training.refit import MIN_FEATURE_STD, FeatureMemo  # noqa: E402
 from deepvo.training.train import carry_state, train  # noqa: E402
 
 
@@ -114,6 +115,103 @@ def test_a_corrupt_cache_entry_is_recomputed_not_trained_on(tmp_path, dis_config
     assert flipped.read_bytes() == original  # the flipped one, rewritten when first read
     assert [r["train_loss"] for r in again.history] == [r["train_loss"] for r in reference.history]
     assert [r["val_loss"] for r in again.history] == [r["val_loss"] for r in reference.history]
+
+
+@pytest.mark.slow
+def test_a_refit_keeps_the_encoder_and_trains_a_fresh_lstm_on_standardised_features(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    source_config = dis_config(conv_norm="batch")
+    train(source_config, train_config(max_epochs=1), out_dir=tmp_path / "source")
+    source = load_checkpoint(tmp_path / "source" / "last.pt").model
+    refit_config = dis_config(conv_norm="batch", feature_norm="standardize")
+    settings = dict(init_from=str(tmp_path / "source" / "last.pt"), freeze_encoder=True, mirror=0.5, lr=1e-3)
+    train(refit_config, train_config(**settings), out_dir=tmp_path / "refit")
+    refit = load_checkpoint(tmp_path / "refit" / "last.pt")
+
+    # The encoder, batch-norm statistics included, is the source's to the bit: frozen in eval mode.
+    assert_same_weights(refit.model.head.encoder, source.head.encoder)
+    torch.manual_seed(0)
+    fresh = DeepVO(config=refit_config).head
+    for name, tensor in refit.model.head.lstm.state_dict().items():
+        assert not torch.equal(tensor, fresh.lstm.state_dict()[name]), name  # it learned
+    # The statistics: every training pair of 00, plain and mirrored (training mirrors half the chunks).
+    seq = open_sequences(train_config().data, ["00"], camera=0, chunk_frames=5)[0]
+    frames = torch.from_numpy(np.stack([read_frame(p, width=192, height=64) for p in seq.image_paths]))
+    with torch.no_grad():
+        flow = quantize_flow(source.flow(frames[:-1], frames[1:]))  # (12, 2, H, W)
+        mirrored = torch.flip(flow, dims=[-1]) * torch.tensor([-1.0, 1.0])[:, None, None]
+        features = source.head.encoder.eval()(torch.cat([flow, mirrored])).flatten(1).double()  # (24, F)
+    head = refit.model.head
+    torch.testing.assert_close(head.feature_mean.double(), features.mean(0), rtol=1e-5, atol=1e-6)
+    std = features.std(0, unbiased=False).clamp(min=MIN_FEATURE_STD)
+    torch.testing.assert_close(head.feature_scale.double(), 1.0 / std, rtol=1e-4, atol=1e-4)
+    assert (features.std(0) < MIN_FEATURE_STD).any()  # dead ReLUs: the floor is exercised
+
+    # A resume keeps the saved statistics rather than measuring them again.
+    monkeypatch.setattr(train_module, "measure_feature_stats", lambda *a, **k: pytest.fail("measured again"))
+    train(refit_config, train_config(**settings, max_epochs=3), out_dir=tmp_path / "refit", resume_from=refit)
+    assert torch.equal(
+        load_checkpoint(tmp_path / "refit" / "last.pt").model.head.feature_mean, head.feature_mean
+    )
+
+
+@pytest.mark.slow
+def test_a_frozen_encoder_s_remembered_features_train_as_the_encoder_itself_would(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    train(dis_config(conv_norm="batch"), train_config(max_epochs=1), out_dir=tmp_path / "source")
+    config = train_config(
+        init_from=str(tmp_path / "source" / "last.pt"),
+        freeze_encoder=True,
+        mirror=0.5,
+        max_epochs=3,
+        cache_dir=str(tmp_path / "cache"),  # the memo keeps the features of cached flow only
+    )
+    remembered = train(dis_config(conv_norm="batch"), config, out_dir=tmp_path / "remembered")
+
+    class Forgetful(FeatureMemo):
+        def lookup(self, batch, flow):
+            return None  # the head runs its encoder on every batch
+
+    monkeypatch.setattr(train_module, "FeatureMemo", Forgetful)
+    recomputed = train(dis_config(conv_norm="batch"), config, out_dir=tmp_path / "recomputed")
+    for a, b in zip(remembered.history, recomputed.history):
+        assert float(a["train_loss"]) == pytest.approx(float(b["train_loss"]), rel=1e-4)
+        assert float(a["val_loss"]) == pytest.approx(float(b["val_loss"]), rel=1e-4)
+    a, b = (load_checkpoint(tmp_path / name / "last.pt").model.head for name in ("remembered", "recomputed"))
+    for name, tensor in a.state_dict().items():
+        torch.testing.assert_close(tensor, b.state_dict()[name], rtol=1e-3, atol=1e-5)
+
+
+def test_feature_memo_runs_the_encoder_once_per_chunk_and_variant(dis_config):
+    encoder = DeepVO(config=dis_config()).head.encoder.eval()
+    calls = []
+    encoder.register_forward_hook(lambda module, inputs, output: calls.append(len(inputs[0])))
+    memo = FeatureMemo(encoder)
+    flow = torch.randn(3, 4, 2, 64, 192)
+    batch = {
+        "sequence": torch.tensor([0, 0, 1]),
+        "start": torch.tensor([0, 4, 0]),
+        "mirrored": torch.tensor([False, True, False]),
+    }
+    first = memo.lookup(batch, flow)
+    with torch.no_grad():
+        expected = encoder(flow.flatten(0, 1)).reshape(3, 4, -1)
+    torch.testing.assert_close(first, expected)
+    calls.clear()
+    again = {**batch, "mirrored": torch.tensor([False, False, False])}  # row 1 is a new variant
+    second = memo.lookup(again, flow)
+    assert calls == [4]  # one chunk of 4 pairs computed, the other two remembered
+    torch.testing.assert_close(second[[0, 2]], first[[0, 2]])
+
+
+def test_init_from_refuses_an_encoder_trained_for_other_inputs(tmp_path, dis_config, train_config):
+    train(dis_config(), train_config(max_epochs=1, limit_train_batches=1), out_dir=tmp_path / "source")
+    config = train_config(init_from=str(tmp_path / "source" / "last.pt"), freeze_encoder=True)
+    with pytest.raises(InputError, match=r"other settings: conv_norm 'none' \(this run: 'batch'\)"):
+        train(dis_config(conv_norm="batch"), config, out_dir=tmp_path / "refit")
+    assert not (tmp_path / "refit").exists()
 
 
 @pytest.mark.slow

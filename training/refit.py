@@ -1,0 +1,125 @@
+"""A run that starts from another run's conv encoder, and the LSTM input standardisation measured on it.
+
+A linear read-out of a trained encoder's features predicts the motion several times better than the
+LSTM trained with it end to end (the shipped model's card has the figures): the encoder has learned
+the flow, the LSTM has not learned to read it. So a second run keeps the encoder (``init_from``,
+``freeze_encoder``) and trains a fresh LSTM on its features, standardised per feature: the ReLU
+features have means far from zero and spreads that differ by orders of magnitude, which Adam's
+equal steps per weight otherwise follow poorly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+
+from deepvo.runtime.core.errors import InputError
+
+from .augment import mirror_flow
+from .checkpoint import load_checkpoint
+from .model import DeepVO
+
+# Features whose spread over the training flows is below this are near-dead ReLUs: dividing by their
+# tiny spread would turn any activation on other footage into a huge LSTM input.
+MIN_FEATURE_STD = 1e-2
+# Settings the encoder's weights are only meaningful under.
+ENCODER_SETTINGS = ("width", "height", "flow", "conv_norm")
+PAIRS_PER_CALL = 16
+
+
+def load_encoder(model: DeepVO, checkpoint_path: str) -> None:
+    """Copy the conv encoder (and its batch-norm statistics) of ``checkpoint_path`` into ``model``."""
+    source = load_checkpoint(checkpoint_path)
+    differ = [
+        f"{name} {getattr(source.model_config, name)!r} (this run: {getattr(model.config, name)!r})"
+        for name in ENCODER_SETTINGS
+        if getattr(source.model_config, name) != getattr(model.config, name)
+    ]
+    if differ:
+        raise InputError(
+            f"init_from {checkpoint_path}: its encoder was trained with other settings: {'; '.join(differ)}"
+        )
+    model.head.encoder.load_state_dict(source.model.head.encoder.state_dict())
+
+
+@torch.no_grad()
+def measure_feature_stats(
+    model: DeepVO, flows_per_sequence: Iterable[Iterable[torch.Tensor]], *, mirror: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and floored standard deviation (feature_size,) of the eval-mode encoder's features over every pair.
+
+    With ``mirror`` each pair also counts mirrored left-right, as training may show it.
+    """
+    encoder = model.head.encoder
+    was_training = encoder.training
+    encoder.eval()
+    device = next(encoder.parameters()).device
+    total = torch.zeros(model.config.feature_size, dtype=torch.float64)
+    total_sq = torch.zeros_like(total)
+    count = 0
+
+    def add(block: list[torch.Tensor]) -> None:
+        nonlocal total, total_sq, count
+        flow = torch.stack(block).float()  # (n, 2, H, W)
+        variants = [flow, torch.from_numpy(mirror_flow(flow.numpy()))] if mirror else [flow]
+        for x in variants:
+            features = encoder(x.to(device)).flatten(1).double().cpu()  # (n, feature_size)
+            total += features.sum(0)
+            total_sq += (features**2).sum(0)
+            count += len(features)
+
+    for flows in flows_per_sequence:
+        block: list[torch.Tensor] = []
+        for flow_2hw in flows:
+            block.append(flow_2hw.cpu())
+            if len(block) == PAIRS_PER_CALL:
+                add(block)
+                block = []
+        if block:
+            add(block)
+    encoder.train(was_training)
+    if count == 0:
+        raise InputError("no training pairs to measure the feature statistics on")
+    mean = total / count
+    std = (total_sq / count - mean**2).clamp(min=0.0).sqrt()
+    return mean.float(), std.clamp(min=MIN_FEATURE_STD).float()
+
+
+def set_feature_stats(model: DeepVO, mean: torch.Tensor, std: torch.Tensor) -> None:
+    """Store the statistics in a standardising head: its LSTM then reads (features - mean) / std."""
+    head = model.head
+    if not head.standardize:
+        raise InputError(
+            f"feature statistics need feature_norm 'standardize', got {model.config.feature_norm!r}"
+        )
+    head.feature_mean.copy_(mean)
+    head.feature_scale.copy_(1.0 / std)
+
+
+class FeatureMemo:
+    """The frozen encoder's features of each chunk, computed the first time a chunk comes and kept in memory.
+
+    A frozen encoder in eval mode gives a chunk the same features every epoch, and it is most of the
+    head's compute, so a refit's later epochs only run the LSTM. A chunk is (sequence, start,
+    mirrored) of one split; memory grows to chunks x steps x feature_size float32 per variant seen
+    (about 0.4 GB for the shipped model's training split, mirrored and plain).
+    """
+
+    def __init__(self, encoder: torch.nn.Module) -> None:
+        self.encoder = encoder
+        self.features: dict[tuple[int, int, bool], torch.Tensor] = {}
+
+    @torch.no_grad()
+    def lookup(self, batch: dict[str, torch.Tensor], flow: torch.Tensor) -> torch.Tensor:
+        """(B, T, 2, H, W) flow of ``batch``'s chunks -> their features (B, T, feature_size)."""
+        keys = [
+            (int(s), int(t), bool(m)) for s, t, m in zip(batch["sequence"], batch["start"], batch["mirrored"])
+        ]
+        missing = [b for b, key in enumerate(keys) if key not in self.features]
+        if missing:
+            computed = self.encoder(flow[missing].flatten(0, 1).float())  # (M*T, 1024, h, w)
+            computed = computed.reshape(len(missing), flow.shape[1], -1).float()  # (M, T, feature_size)
+            for row, b in enumerate(missing):
+                self.features[keys[b]] = computed[row]
+        return torch.stack([self.features[key] for key in keys])
