@@ -130,6 +130,9 @@ def blocked_cache(tmp_path):
         ("nothing to resume", "does not exist"),
         ("unknown best metric", "best_metric: expected one of val_loss, val_t_rel, got 'val_ate'"),
         ("short drives for t_rel", "val_t_rel needs validation drives of over 100 m; 01 are shorter"),
+        ("frozen random encoder", "freeze_encoder keeps the encoder a run starts with; give init_from"),
+        ("init from nothing", "does not exist"),
+        ("unknown feature norm", "unknown feature_norm 'layer'; expected one of none, standardize"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_1(
@@ -148,6 +151,9 @@ def test_bad_input_is_one_line_and_exit_1(
         "nothing to resume": ["--resume"],
         "unknown best metric": [*data, *TINY_DIS, "--best-metric", "val_ate"],
         "short drives for t_rel": [*data, *TINY_DIS, "--best-metric", "val_t_rel"],
+        "frozen random encoder": [*data, *TINY_DIS, "--freeze-encoder"],
+        "init from nothing": [*data, *TINY_DIS, "--init-from", tmp_path / "none.pt", "--freeze-encoder"],
+        "unknown feature norm": [*data, *TINY_DIS, "--feature-norm", "layer"],
     }[case]  # fmt: skip
     result = run_cli(*args, *QUICK, "--out", tmp_path / "run")
     assert result.exit_code == 1
