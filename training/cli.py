@@ -40,7 +40,8 @@ MODEL_FLAGS: dict[str, tuple[type, str, str]] = {
     "feature_norm": (
         ModelConfig,
         "feature_norm",
-        "LSTM input: none, or standardize (the conv features' mean and deviation over the training flows).",
+        "LSTM input: none, or standardize (less the conv features' mean, over their deviation times "
+        "sqrt(feature count), measured on the training flows).",
     ),
 }
 TRAIN_HELP = {

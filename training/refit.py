@@ -3,13 +3,17 @@
 A linear read-out of a trained encoder's features predicts the motion several times better than the
 LSTM trained with it end to end (the shipped model's card has the figures): the encoder has learned
 the flow, the LSTM has not learned to read it. So a second run keeps the encoder (``init_from``,
-``freeze_encoder``) and trains a fresh LSTM on its features, standardised per feature: the ReLU
-features have means far from zero and spreads that differ by orders of magnitude, which Adam's
-equal steps per weight otherwise follow poorly.
+``freeze_encoder``) and trains a fresh LSTM on its features, standardised per feature and scaled by
+1/sqrt(feature_size). The ReLU features have means far from zero and spreads that differ by orders
+of magnitude; and PyTorch's LSTM init, U(-1/sqrt(hidden), 1/sqrt(hidden)), sums 12,288 unit-variance
+inputs into gate pre-activations of standard deviation ~6 at 384x128 and hidden 128: saturated
+gates, which pass little gradient. Scaled by 1/sqrt(feature_size), they start near 0.05, where
+the gates are linear and Adam can grow the weights the read-out needs.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import torch
@@ -87,14 +91,14 @@ def measure_feature_stats(
 
 
 def set_feature_stats(model: DeepVO, mean: torch.Tensor, std: torch.Tensor) -> None:
-    """Store the statistics in a standardising head: its LSTM then reads (features - mean) / std."""
+    """Store the statistics in a standardising head: its LSTM then reads (features - mean) / (std sqrt(F))."""
     head = model.head
     if not head.standardize:
         raise InputError(
             f"feature statistics need feature_norm 'standardize', got {model.config.feature_norm!r}"
         )
     head.feature_mean.copy_(mean)
-    head.feature_scale.copy_(1.0 / std)
+    head.feature_scale.copy_(1.0 / (std * math.sqrt(model.config.feature_size)))
 
 
 class FeatureMemo:

@@ -110,8 +110,9 @@ class ModelConfig:
     num_layers: int = 2
     dropout: float = 0.5
     conv_norm: str = "none"
-    # "standardize": the LSTM reads the conv features less their mean, over their standard deviation,
-    # both measured on the training flows by the encoder a run starts from (training/refit.py).
+    # "standardize": the LSTM reads the conv features less their mean, over their standard deviation
+    # times sqrt(feature_size), both measured on the training flows by the encoder a run starts from
+    # (training/refit.py).
     feature_norm: str = "none"
 
     def __post_init__(self) -> None:

@@ -145,7 +145,8 @@ def test_a_refit_keeps_the_encoder_and_trains_a_fresh_lstm_on_standardised_featu
     head = refit.model.head
     torch.testing.assert_close(head.feature_mean.double(), features.mean(0), rtol=1e-5, atol=1e-6)
     std = features.std(0, unbiased=False).clamp(min=MIN_FEATURE_STD)
-    torch.testing.assert_close(head.feature_scale.double(), 1.0 / std, rtol=1e-4, atol=1e-4)
+    expected_scale = 1.0 / (std * features.shape[1] ** 0.5)  # unit-scale gate pre-activations at init
+    torch.testing.assert_close(head.feature_scale.double(), expected_scale, rtol=1e-4, atol=1e-6)
     assert (features.std(0) < MIN_FEATURE_STD).any()  # dead ReLUs: the floor is exercised
 
     # A resume keeps the saved statistics rather than measuring them again.
