@@ -237,8 +237,8 @@ def test_stateful_training_carries_the_state_across_chunks(tmp_path, monkeypatch
     real_forward = DeepVOHead.forward
     real_carry = train_module.carry_state
 
-    def recording_forward(self, flow, state=None):
-        angles, translations, new_state = real_forward(self, flow, state)
+    def recording_forward(self, flow, state=None, *, features=None):
+        angles, translations, new_state = real_forward(self, flow, state, features=features)
         if self.training:
             received.append(state)
             returned.append(tuple(s.detach().clone() for s in new_state))
@@ -275,10 +275,10 @@ def test_chunked_training_starts_every_chunk_from_zero_state(tmp_path, monkeypat
     received = []
     real_forward = DeepVOHead.forward
 
-    def recording_forward(self, flow, state=None):
+    def recording_forward(self, flow, state=None, *, features=None):
         if self.training:
             received.append(state)
-        return real_forward(self, flow, state)
+        return real_forward(self, flow, state, features=features)
 
     monkeypatch.setattr(DeepVOHead, "forward", recording_forward)
     train(dis_config(), train_config(max_epochs=1), out_dir=tmp_path / "run")
