@@ -205,3 +205,26 @@ def test_torchrun_ddp_picks_best_pt_by_the_validation_t_rel_rank_0_scores(tmp_pa
     assert t_rel.index(min(t_rel)) != loss.index(min(loss)), (t_rel, loss)
     assert load_checkpoint(out / "best.pt").epoch == 1 + t_rel.index(min(t_rel))
     assert f"best val_t_rel {min(t_rel):.4g} (epoch" in done.stderr
+
+
+@pytest.mark.slow
+def test_torchrun_ddp_refits_the_lstm_on_a_frozen_encoder(tmp_path, synth_data):
+    source, out, cache = tmp_path / "source", tmp_path / "refit", tmp_path / "cache"
+    data = ["--data", synth_data, "--train-seqs", "00", "--val-seqs", "01", *TINY_DIS, "--conv-norm", "batch"]
+    assert run_cli(*data, *QUICK, "--out", source).exit_code == 0
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+        "-m", "deepvo.training.cli", *data, *QUICK, "--batch-size", "1", "--max-epochs", "2",
+        "--cache-dir", cache, "--mirror", "0.5", "--init-from", source / "last.pt", "--freeze-encoder",
+        "--feature-norm", "standardize", "--out", out,
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(c) for c in command], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    refit, original = (load_checkpoint(p / "last.pt").model.head for p in (out, source))
+    assert load_checkpoint(out / "last.pt").epoch == 2
+    for name, tensor in original.encoder.state_dict().items():
+        assert torch.equal(refit.encoder.state_dict()[name], tensor), name  # frozen on both ranks
+    assert refit.feature_mean.abs().sum() > 0 and torch.isfinite(refit.feature_scale).all()
+    for name, tensor in refit.lstm.state_dict().items():
+        assert not torch.equal(tensor, original.lstm.state_dict()[name]), name  # a fresh LSTM, trained
