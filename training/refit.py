@@ -107,7 +107,7 @@ class FeatureMemo:
     A frozen encoder in eval mode gives a chunk the same features every epoch, and it is most of the
     head's compute, so a refit's later epochs only run the LSTM. A chunk is (sequence, start,
     mirrored) of one split; memory grows to chunks x steps x feature_size float32 per variant seen
-    (about 0.4 GB for the shipped model's training split, mirrored and plain).
+    (about 0.7 GB for the shipped model's refit, 47 training drives mirrored and plain).
     """
 
     def __init__(self, encoder: torch.nn.Module) -> None:
