@@ -86,7 +86,9 @@ class FlowCache:
         self.recomputed = 0
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
-            probe = self.dir / ".write-probe"
+            # One name per process: DDP ranks probe the same folder at once, and a shared name
+            # let one rank unlink the other's probe before it did.
+            probe = self.dir / f".write-probe-{os.getpid()}"
             atomic_write_bytes(probe, b"", sync=False)
             probe.unlink()
         except (OSError, OutputError) as exc:

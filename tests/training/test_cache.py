@@ -113,3 +113,27 @@ def test_an_unwritable_cache_dir_is_an_input_error(tmp_path, dis_config):
     blocker.write_text("")
     with pytest.raises(InputError, match="not writable"):
         FlowCache(root=blocker / "cache", config=dis_config(), flow_state={})
+
+
+def test_two_ranks_opening_one_cache_at_once_both_pass_the_write_probe(tmp_path, monkeypatch, dis_config):
+    # DDP ranks open the same cache folder together. Interleave them as they raced under torchrun:
+    # rank 1 writes and removes its probe while rank 0 is between writing and removing its own.
+    import deepvo.training.cache as cache_module
+
+    config = dis_config()
+    state = DeepVO(config=config).flow.state_dict()
+    real_write = cache_module.atomic_write_bytes
+    other_rank = []
+
+    def write_then_let_the_other_rank_probe(path, data, **kwargs):
+        real_write(path, data, **kwargs)
+        if path.name.startswith(".write-probe") and not other_rank:
+            other_rank.append(True)
+            with monkeypatch.context() as m:
+                other_pid = os.getpid() + 1
+                m.setattr(cache_module.os, "getpid", lambda: other_pid)
+                FlowCache(root=tmp_path, config=config, flow_state=state)
+
+    monkeypatch.setattr(cache_module, "atomic_write_bytes", write_then_let_the_other_rank_probe)
+    cache = FlowCache(root=tmp_path, config=config, flow_state=state)
+    assert other_rank and not list(cache.dir.glob(".write-probe*"))
