@@ -149,56 +149,45 @@ def trained_batch_norm(model) -> None:
             layer.bias.data.copy_(0.1 * torch.randn(n, generator=generator))
 
 
-@pytest.mark.slow
-def test_batch_normalised_head_exports_its_statistics(
-    tiny_dis_config, dis_frames, tmp_path, checkpoint_factory
-):
-    from deepvo.training.checkpoint import save_checkpoint
-    from deepvo.training.config import TrainConfig
-
-    def saved(model, name: str) -> Path:
-        return save_checkpoint(
-            tmp_path / name, model=model, train_config=TrainConfig(chunk_frames=5), epoch=2
-        )
-
-    config = replace(tiny_dis_config, conv_norm="batch")
-    model = load_checkpoint(checkpoint_factory(tmp_path / "fresh.pt", config, seed=0)).model
-    trained_batch_norm(model)
-    checkpoint = saved(model, "best.pt")
-    (tmp_path / "onnx").mkdir()
-    export_model(model, tmp_path / "onnx", camera=0, state_reset_period=4)
-    report = run(checkpoint, tmp_path / "onnx", dis_frames)
-    assert report.passed, report.table()
-    # The statistics are in the graph: a checkpoint with one running variance 2 % larger disagrees.
-    model.head.encoder[1].running_var.mul_(1.02)
-    assert not run(saved(model, "moved.pt"), tmp_path / "onnx", dis_frames).passed
-
-
-@pytest.mark.slow
-def test_standardising_head_exports_its_feature_statistics(
-    tiny_dis_config, dis_frames, tmp_path, checkpoint_factory
-):
-    from deepvo.training.checkpoint import save_checkpoint
-    from deepvo.training.config import TrainConfig
-
-    def saved(model, name: str) -> Path:
-        return save_checkpoint(
-            tmp_path / name, model=model, train_config=TrainConfig(chunk_frames=5), epoch=2
-        )
-
-    config = replace(tiny_dis_config, feature_norm="standardize")
-    model = load_checkpoint(checkpoint_factory(tmp_path / "fresh.pt", config, seed=0)).model
+def standardising_statistics(model) -> None:
+    """Feature statistics far from the identity, as a trained encoder's are."""
     generator = torch.Generator().manual_seed(0)
-    with torch.no_grad():  # statistics far from the identity, as a trained encoder's are
+    with torch.no_grad():
         model.head.feature_mean.uniform_(0.0, 0.5, generator=generator)
         model.head.feature_scale.uniform_(1.0, 20.0, generator=generator)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("setting", "set_statistics", "statistic"),
+    [
+        ({"conv_norm": "batch"}, trained_batch_norm, lambda head: head.encoder[1].running_var),
+        ({"feature_norm": "standardize"}, standardising_statistics, lambda head: head.feature_scale),
+    ],
+    ids=["batch_norm", "feature_standardisation"],
+)
+def test_a_head_s_statistics_are_exported_into_its_graph(
+    setting, set_statistics, statistic, tiny_dis_config, dis_frames, tmp_path, checkpoint_factory
+):
+    from deepvo.training.checkpoint import save_checkpoint
+    from deepvo.training.config import TrainConfig
+
+    def saved(model, name: str) -> Path:
+        return save_checkpoint(
+            tmp_path / name, model=model, train_config=TrainConfig(chunk_frames=5), epoch=2
+        )
+
+    config = replace(tiny_dis_config, **setting)
+    model = load_checkpoint(checkpoint_factory(tmp_path / "fresh.pt", config, seed=0)).model
+    set_statistics(model)
     checkpoint = saved(model, "best.pt")
     (tmp_path / "onnx").mkdir()
     export_model(model, tmp_path / "onnx", camera=0, state_reset_period=4)
     report = run(checkpoint, tmp_path / "onnx", dis_frames)
     assert report.passed, report.table()
-    # The statistics are in the graph: a checkpoint with its feature scales 2 % larger disagrees.
-    model.head.feature_scale.mul_(1.02)
+    # The statistics are in the graph: a checkpoint with them 2 % larger disagrees with it.
+    with torch.no_grad():
+        statistic(model.head).mul_(1.02)
     assert not run(saved(model, "moved.pt"), tmp_path / "onnx", dis_frames).passed
 
 
