@@ -43,7 +43,7 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import typer
-from common import KITTI_CLIP, command_line, machine, machine_load, write_report
+from common import KITTI_CLIP, command_line, machine, machine_load, write_report, yaw_gain
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
@@ -86,11 +86,9 @@ def score(gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray) -> d
     motion_gt = absolute_to_relative(gt_poses_world_cam)  # (N-1, 6): yaw, pitch, roll, tx, ty, tz
     motion_pred = absolute_to_relative(pred_poses_world_cam)
     error = motion_pred - motion_gt
-    yaw_energy = float(motion_gt[:, 0] @ motion_gt[:, 0])
     report: dict[str, Any] = {
-        # Least-squares slope of the predicted per-frame yaw on the true one: 1 follows every turn
-        # in full, 0 none of them (zero motion); a low gain is a head that has not learnt to turn.
-        "yaw_gain": float(motion_pred[:, 0] @ motion_gt[:, 0]) / yaw_energy if yaw_energy > 0 else None,
+        # A low gain is a head that has not learnt to turn.
+        "yaw_gain": yaw_gain(motion_pred[:, 0], motion_gt[:, 0]),
         "loss": float(
             TrainConfig.angle_weight * np.mean(error[:, :3] ** 2)
             + TrainConfig.translation_weight * np.mean(error[:, 3:] ** 2)

@@ -233,6 +233,15 @@ def median(values: list[float]) -> float:
     return float(statistics.median(values)) if values else float("nan")
 
 
+def yaw_gain(yaw_pred: Any, yaw_true: Any) -> float | None:
+    """Least-squares slope through the origin of the predicted per-frame yaw on the true one.
+
+    1 follows every turn in full, 0 none of them (zero motion); None when the truth never turns.
+    """
+    energy = float(yaw_true @ yaw_true)
+    return float(yaw_pred @ yaw_true) / energy if energy > 0 else None
+
+
 def describe(values: list[float]) -> dict[str, Any]:
     """Median, spread and the raw samples of a timing, so a reader can judge its noise."""
     return {

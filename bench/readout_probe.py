@@ -19,7 +19,7 @@ from typing import Annotated, Any
 
 import numpy as np
 import typer
-from common import command_line, machine, machine_load, write_report
+from common import command_line, machine, machine_load, write_report, yaw_gain
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.errors import InputError
@@ -55,7 +55,7 @@ def encode(checkpoint, seqs, cache, *, mirror: bool) -> tuple[np.ndarray, np.nda
 
 
 def scores(seqs, motions_per_seq: list[np.ndarray]) -> dict[str, Any]:
-    """Per validation drive: yaw rmse (deg/frame), yaw gain and t_rel (% , align none)."""
+    """Per validation drive: yaw rmse (deg/frame), yaw gain (as bench/accuracy.py's) and t_rel (%, align none)."""
     out = {}
     for seq, pred in zip(seqs, motions_per_seq):
         true = seq.motions_6
@@ -64,7 +64,7 @@ def scores(seqs, motions_per_seq: list[np.ndarray]) -> dict[str, Any]:
         )
         out[seq.name] = {
             "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean((pred[:, 0] - true[:, 0]) ** 2)))),
-            "yaw_gain": float(np.polyfit(true[:, 0], pred[:, 0], 1)[0]),
+            "yaw_gain": yaw_gain(pred[:, 0], true[:, 0]),
             "t_rel_pct": result.t_rel_pct,
         }
     t_rels = [s["t_rel_pct"] for s in out.values()]
@@ -109,7 +109,6 @@ def main(
         weights = x_train.T @ np.linalg.solve(gram + lam * np.eye(len(gram)), y_train - mean_y)  # (F, 6)
         pred = np.split(x_val @ weights + mean_y, np.cumsum(val_counts)[:-1])
         readouts[f"ridge_lambda_{lam:g}"] = scores(val_seqs, pred)
-    torch.set_grad_enabled(False)
     head_pred = [
         predict_motions_from_flow(
             checkpoint.model.head,

@@ -92,13 +92,8 @@ def measure_feature_stats(
 
 def set_feature_stats(model: DeepVO, mean: torch.Tensor, std: torch.Tensor) -> None:
     """Store the statistics in a standardising head: its LSTM then reads (features - mean) / (std sqrt(F))."""
-    head = model.head
-    if not head.standardize:
-        raise InputError(
-            f"feature statistics need feature_norm 'standardize', got {model.config.feature_norm!r}"
-        )
-    head.feature_mean.copy_(mean)
-    head.feature_scale.copy_(1.0 / (std * math.sqrt(model.config.feature_size)))
+    model.head.feature_mean.copy_(mean)
+    model.head.feature_scale.copy_(1.0 / (std * math.sqrt(model.config.feature_size)))
 
 
 class FeatureMemo:
