@@ -115,6 +115,8 @@ def command(
                 "seed": 0,
                 "limit_train_batches": limit_train_batches,
                 "cache_dir": str(cache_dir) if cached else None,
+                # The RAFT presets augment their training frames, which bypasses the cache this times.
+                "augment": {},
             }
             return build_train_config(sections["train"], settings)
 

@@ -107,6 +107,16 @@ def test_presets_hold_the_documented_models():
         build_train_config(load_preset(name)["train"], {})
 
 
+def test_raft_presets_augment_their_training_frames_and_the_dis_presets_do_not():
+    # RAFT's learned front-end sees the looks; the DIS presets train on cached flow, which augmentation bypasses.
+    for name in ("seed", "edge"):
+        train = build_train_config(load_preset(name)["train"], {})
+        assert train.augment.enabled
+        assert TrainConfig.from_dict(train.to_dict()).augment == train.augment  # kept in config.json
+    for name in ("dis", "quickstart", "pretrained"):
+        assert not build_train_config(load_preset(name)["train"], {}).augment.enabled
+
+
 def test_flags_override_preset_values():
     sections = load_preset("edge")
     model = build_model_config(
