@@ -28,7 +28,7 @@ KITTI trajectories the model never saw) and the real KITTI 06 clip; constant vel
 motion of the model's training drives in ``--data``::
 
     python bench/accuracy.py --model models/pretrained/deepvo-dis-384x128 --data build/pretrained/data \
-        --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json
+        --test-seqs h07,h10 --train-seqs 't*,u*' --out bench/results/pretrained_accuracy.json
 """
 
 from __future__ import annotations

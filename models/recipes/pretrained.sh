@@ -2,39 +2,35 @@
 # Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
 # its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
 #
-#   nice -n 10 models/recipes/pretrained.sh            # ~2 h on the 2-core CPU that trained it
+#   nice -n 10 models/recipes/pretrained.sh            # ~95 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
 #    nearly straight) and the 200 frames of 02 and of 09 that turn most (02 from 2401, 09 from 927:
 #    the largest summed |yaw| among windows 30 frames clear of every training stretch); held out
-#    for bench/accuracy.py 07 and 10 (500 frames each); and, for stage 4 only, 21 more training
+#    for bench/accuracy.py 07 and 10 (500 frames each); and, for stage 3 only, 21 more training
 #    stretches midway between the first ones. KITTI 06 (the real test clip's sequence) and 01 are
 #    never rendered.
 # 2. Train the `pretrained` preset (DIS flow at 384x128, a batch-normalised conv stack, hidden 128,
 #    batch 2, half the training chunks mirrored left-right, best.pt the epoch of the lowest mean
-#    validation t_rel) on cached flow. The drives' looks are
-#    randomised at render time; training-time
-#    photometric augmentation (training/augment.py) is off here, since it bypasses the flow cache
-#    and these shared 2-core machines could not afford it.
-# 3. Continue the run for six epochs at 5e-5 with the angles' loss weight at 300 instead of 100
-#    (rotation is what drifts), early stopping out of reach; best.pt stays the epoch of the lowest
-#    validation t_rel over the whole run.
-# 4. Refit: a new run keeps that run's best conv encoder, frozen (--init-from, --freeze-encoder), and
+#    validation t_rel) on cached flow. The drives' looks are randomised at render time;
+#    training-time photometric augmentation (training/augment.py) is off here, since it bypasses
+#    the flow cache and these shared 2-core machines could not afford it. Early stopping on the
+#    validation loss ends it after epoch 20.
+# 3. Refit: a new run keeps that run's best conv encoder, frozen (--init-from, --freeze-encoder), and
 #    trains a fresh LSTM and output layers on its features over all 47 training stretches,
 #    standardised per feature over the training flows and scaled by 1/sqrt(feature count), so the
 #    LSTM's gates start unsaturated (--feature-norm standardize; training/refit.py): a linear
 #    read-out of those features predicts the motion far better than the LSTM trained end to end.
 #    After its first epochs the frozen features are remembered, so an epoch takes about 30 s
 #    instead of 200. best.pt is again the epoch of the lowest validation t_rel.
-# 5. Export the refit to ONNX with the parity gate, then store the weights as float16
+# 4. Export the refit to ONNX with the parity gate, then store the weights as float16
 #    (export/fp16.py), with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
 # interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 24, the preset's
-# cap; early stopping on the validation loss ended the shipped model's run after epoch 20) caps
-# stage 2, FINE_EPOCHS (default 26) stage 3: about 3.5 min an epoch on the machine that trained the
-# shipped model, 12-16 min on the slower machines of earlier runs. REFIT_EPOCHS (default 30) caps
-# stage 4: about 20 min in all there (5 min of feature statistics, then 30-150 s an epoch).
+# cap) caps stage 2: about 3.5 min an epoch on the machine that trained the shipped model.
+# REFIT_EPOCHS (default 20; the shipped refit's epochs 21-30 never beat its epoch 18 on validation)
+# caps stage 3: about 20 min in all there (4 min of feature statistics, then 30-150 s an epoch).
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -47,8 +43,7 @@ SEED=15
 FRAMES=150
 DATA=$WORK/data
 MAX_EPOCHS=${MAX_EPOCHS:-24}
-FINE_EPOCHS=${FINE_EPOCHS:-26}
-REFIT_EPOCHS=${REFIT_EPOCHS:-30}
+REFIT_EPOCHS=${REFIT_EPOCHS:-20}
 
 synth() {  # NAME TRAJECTORY START FRAMES
   if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
@@ -56,7 +51,7 @@ synth() {  # NAME TRAJECTORY START FRAMES
     --seed "$SEED" --width 384 --height 128 --randomize --quiet >/dev/null
 }
 
-echo "pretrained.sh: 1/5 rendering into $DATA" >&2
+echo "pretrained.sh: 1/4 rendering into $DATA" >&2
 TRAIN=()
 # Trajectory:stretches, about in proportion to each trajectory's length.
 for spec in 00:6 02:6 03:2 05:4 08:5 09:3; do
@@ -70,7 +65,7 @@ for spec in 00:6 02:6 03:2 05:4 08:5 09:3; do
     TRAIN+=("$name")
   done
 done
-# The refit's extra training stretches (stage 4 only): midway between consecutive training
+# The refit's extra training stretches (stage 3 only): midway between consecutive training
 # stretches and after the last one, less the five within 30 frames of a turning window kept for
 # validation (the 200 frames of 00, 02, 05, 08 and 09 that turn most outside the training
 # stretches: from 2823, 2401, 743, 2463 and 927).
@@ -87,10 +82,9 @@ synth v09_0927 09 927 200
 synth h07 07 0 500
 synth h10 10 0 500
 
-echo "pretrained.sh: 2/5 training" >&2
+echo "pretrained.sh: 2/4 training" >&2
 if [ -n "${RETRAIN:-}" ]; then rm -rf "$WORK/run" "$WORK/refit"; fi
-# A no-op once MAX_EPOCHS epochs are done or the run stopped early; a run interrupted in stage 3
-# goes on here with the settings its last.pt holds, stage 3's.
+# A no-op once MAX_EPOCHS epochs are done or the run stopped early.
 if [ -f "$WORK/run/last.pt" ]; then
   "$BIN/vo-train" --resume --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 else
@@ -98,11 +92,7 @@ else
     --val-seqs v04,v02_2401,v09_0927 --cache-dir "$WORK/cache" --out "$WORK/run" --max-epochs "$MAX_EPOCHS"
 fi
 
-echo "pretrained.sh: 3/5 fine-tuning" >&2
-"$BIN/vo-train" --resume --out "$WORK/run" --lr 5e-5 --lr-patience 3 --early-stop-patience 12 \
-  --angle-weight 300 --max-epochs "$FINE_EPOCHS"
-
-echo "pretrained.sh: 4/5 refitting the LSTM on the frozen encoder" >&2
+echo "pretrained.sh: 3/4 refitting the LSTM on the frozen encoder" >&2
 if [ -f "$WORK/refit/last.pt" ]; then
   "$BIN/vo-train" --resume --out "$WORK/refit" --max-epochs "$REFIT_EPOCHS"
 else
@@ -112,7 +102,7 @@ else
     --angle-weight 300 --max-epochs "$REFIT_EPOCHS" --lr-patience 3 --early-stop-patience 8
 fi
 
-echo "pretrained.sh: 5/5 export and float16 weights into $OUT" >&2
+echo "pretrained.sh: 4/4 export and float16 weights into $OUT" >&2
 "$BIN/vo-export" "$WORK/refit" --out "$WORK/export" --check-parity --data "$DATA" --sequence v04
 "$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/refit/best.pt" \
   --data "$DATA" --sequence v04 --out "$WORK/fp16"
@@ -120,4 +110,4 @@ echo "pretrained.sh: 5/5 export and float16 weights into $OUT" >&2
 mkdir -p "$OUT"
 cp "$WORK/fp16"/* "$OUT/"
 echo "pretrained.sh: done; score it with:" >&2
-echo "  $BIN/python bench/accuracy.py --model $OUT --data $DATA --test-seqs h07,h10 --train-seqs 't*' --out bench/results/pretrained_accuracy.json" >&2
+echo "  $BIN/python bench/accuracy.py --model $OUT --data $DATA --test-seqs h07,h10 --train-seqs 't*,u*' --out bench/results/pretrained_accuracy.json" >&2

@@ -25,7 +25,7 @@ def vo_export(*args) -> tuple[int, str]:
 
 
 # A random head quantises far worse than a trained one (its heading drifts ~1e-4 rad per step
-# against the trained shipped model's 8e-6, bench/results/int8_accuracy.json), so the tests of the
+# against the trained shipped model's 6e-6, bench/results/int8_accuracy.json), so the tests of the
 # int8 plumbing gate it with a short horizon; the real gate's figures are tested on their own below.
 LENIENT_GATE = quantize.Int8Gate(horizon_steps=quantize.INT8_GATE.steps)
 
