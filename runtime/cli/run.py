@@ -15,7 +15,7 @@ import typer
 
 from ..core.camera import IntrinsicsSpec, parse_intrinsics
 from ..core.errors import InputError
-from ..core.geodesy import parse_origin
+from ..core.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin, parse_origin
 from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
@@ -65,13 +65,15 @@ OUT_HELP = (
     "-> ./cameraN.csv ...)."
 )
 ORIGIN_HELP = (
-    "LAT,LON (WGS84 decimal degrees) of the camera at frame 0: adds lat,lon to the CSV and writes the GeoJSON "
-    "(skipped without it). Exact ellipsoidal conversion, no flat-earth approximation. The GeoJSON LineString "
+    "LAT,LON (WGS84 decimal degrees) of the camera at frame 0: adds lat,lon to the CSV and places the GeoJSON "
+    "there (without it the GeoJSON starts at 0,0, Null Island, and says georeferenced: false). Exact ellipsoidal "
+    "conversion, no flat-earth approximation. The GeoJSON LineString "
     f"holds \\[longitude, latitude] (no altitude) for up to {MAX_GEOJSON_VERTICES} frames, then every 2nd, 4th, ... "
     "frame."
 )
 HEADING_HELP = (
-    "Compass heading of the camera's forward axis at frame 0, degrees clockwise from north (with --origin)."
+    "Compass heading of the camera's forward axis at frame 0, degrees clockwise from north: turns the GeoJSON "
+    "(and, with --origin, the map and the plot) to the compass."
 )
 MAP_HELP = (
     "HTML map of the track (needs --origin and the map extra: pip install 'deepvo[map]'), written at the end: "
@@ -327,9 +329,7 @@ def vo_run(
     prefix = out or spec.default_prefix()
     paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
     map_note = None
-    if lat_lon is None:
-        paths = OutputPaths(csv=paths.csv, kitti=paths.kitti, tum=paths.tum)
-    elif map_path is None:
+    if lat_lon is not None and map_path is None:
         try:
             maps.require_folium()
             map_path = Path(f"{prefix}.html")
@@ -362,14 +362,21 @@ def vo_run(
     ) as poses:
         frames, odometer, estimator = poses.source, poses.odometer, poses.estimator
         config = odometer.manifest.model
-        geo_properties = None
-        if lat_lon is not None:
-            geo_properties = {
-                "source": source,
-                "model": str(model_dir),
-                "origin": {"lat": lat_lon[0], "lon": lat_lon[1]},
-                "heading": heading,
-            }
+        geo_properties = {
+            "source": source,
+            "model": str(model_dir),
+            "georeferenced": lat_lon is not None,
+            "origin": {"lat": lat_lon[0], "lon": lat_lon[1]} if lat_lon is not None else None,
+            "heading": heading,
+        }
+        placement = None
+        if lat_lon is None:
+            # RFC 7946 has no local frame, so the track is drawn true to shape and size from the one
+            # point that map tools already read as "no location", and the file says so.
+            placement = CameraGeoreference(origin=GeoOrigin(*NULL_ISLAND_LAT_LON, heading_deg=heading))
+            geo_properties["placement"] = (
+                "no --origin: frame 0 is drawn at 0,0 (Null Island); pass --origin LAT,LON"
+            )
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
@@ -377,7 +384,10 @@ def vo_run(
         recorder = TrackRecorder() if map_path is not None or plot is not None else None
 
         # The outputs are opened (and locked) before anything is printed: a refused run is one line.
-        with StopSignals() as stop, TrajectoryWriters(paths=paths, geo_properties=geo_properties) as writers:
+        with (
+            StopSignals() as stop,
+            TrajectoryWriters(paths=paths, geo_properties=geo_properties, placement=placement) as writers,
+        ):
             _say(
                 f"model {model_dir} ({choice.origin}; {config.flow.backend} {config.width}x{config.height}, "
                 f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}; motion {motion}"
@@ -388,9 +398,10 @@ def vo_run(
                     "warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
                     f"{estimator.intrinsics.origin}"
                 )
-            if lat_lon is None:
+            if lat_lon is None and paths.geojson is not None:
                 _say(
-                    "GeoJSON skipped: no --origin LAT,LON given (lat,lon are left out of the CSV too, and there is no map)"
+                    "no --origin LAT,LON given: the GeoJSON starts at 0,0 (Null Island) and says georeferenced: "
+                    "false; the CSV has no lat,lon and there is no map"
                 )
             if map_note is not None:
                 _say(map_note)

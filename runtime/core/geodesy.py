@@ -135,6 +135,11 @@ class GeoOrigin:
             )
 
 
+# Where a track with no known origin is drawn: 0 deg N, 0 deg E ("Null Island", open sea in the Gulf of
+# Guinea), the point map tools already read as "no location". The shape and size stay true there.
+NULL_ISLAND_LAT_LON = (0.0, 0.0)
+
+
 class CameraGeoreference:
     """Places camera positions (frame-0 camera frame, metres) on the WGS84 ellipsoid."""
 

@@ -5,7 +5,9 @@ GeoJSON (RFC 7946): a FeatureCollection with one Feature, the trajectory as a Li
 monocular camera's height is too uncertain to map), split into a MultiLineString where it crosses
 the antimeridian (RFC 7946 section 3.1.9). Memory stays bounded on any stream: the vertices are
 kept at full rate up to ``max_vertices``, then every 2nd, 4th, ... frame (the latest position is
-always the last vertex); ``properties.decimation`` says which.
+always the last vertex); ``properties.decimation`` says which. A run with no known origin is drawn
+from Null Island (:data:`~deepvo.runtime.core.geodesy.NULL_ISLAND_LAT_LON`) by a ``placement``, and
+its properties say ``georeferenced: false``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import InputError, OutputError
+from ..core.geodesy import CameraGeoreference
 from ..core.io import default_file_mode, output_error, write_all
 from .records import PoseRecord
 
@@ -130,8 +133,11 @@ class GeoJsonWriter:
         properties: dict[str, Any],
         every: int = 25,
         max_vertices: int = MAX_GEOJSON_VERTICES,
+        placement: CameraGeoreference | None = None,
     ) -> None:
+        """``placement`` places the records that carry no ``lat_lon`` (a run with no origin)."""
         self.path = Path(path)
+        self.placement = placement
         # A pipe or device (/dev/stdout) is written into; a link to a file is written through, like the
         # line files: its target is replaced, never the link itself.
         self.regular = not (self.path.exists() and not self.path.is_file())
@@ -167,9 +173,12 @@ class GeoJsonWriter:
                 ) from None
 
     def write(self, record: PoseRecord) -> None:
-        if record.lat_lon is None:
-            raise ValueError("GeoJSON needs lat_lon in every record")
-        lat, lon = record.lat_lon
+        lat_lon = record.lat_lon
+        if lat_lon is None:
+            if self.placement is None:
+                raise ValueError("GeoJSON needs lat_lon in every record, or a placement for records without")
+            lat_lon = self.placement.lat_lon(record.T_world_cam[:3, 3])
+        lat, lon = lat_lon
         self.path_lon_lat.append(lon, lat)
         self.frames += 1
         self.distance_m = record.distance_m

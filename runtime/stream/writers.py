@@ -14,7 +14,7 @@ the previous frame, the GeoJSON keeps its last complete version, no temporary fi
 the failure is one :class:`OutputError`. Each regular output is locked (``flock``) while it is
 written, so a second run writing the same file is refused instead of interleaving with the first.
 
-CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with an origin,
+CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with a known origin,
 ``lat,lon``. ``frame`` is the source's frame index: there is one row per source frame, so the CSV,
 KITTI and TUM files line up with the source's numbering (and a KITTI ground truth) even where a
 frame could not be used. ``time_s`` is seconds, ``x y z`` the camera position in metres in the
@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import InputError, OutputError
+from ..core.geodesy import CameraGeoreference
 from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
 from ..core.io import check_output_paths, default_file_mode, is_regular_fd, output_error, sync_fd, write_all
 from ..core.poses_io import format_kitti_row, format_tum_row
@@ -216,7 +217,11 @@ class TumWriter(LineWriter):
 
 
 class TrajectoryWriters:
-    """All requested outputs, written together per frame (all or nothing) and closed together."""
+    """All requested outputs, written together per frame (all or nothing) and closed together.
+
+    ``geo_properties`` None writes no GeoJSON. A ``placement`` is for records without lat_lon (no
+    origin is known): it places the GeoJSON, and the CSV has no lat,lon columns.
+    """
 
     def __init__(
         self,
@@ -226,6 +231,7 @@ class TrajectoryWriters:
         fsync_every: int = 100,
         geojson_every: int = 25,
         max_vertices: int = MAX_GEOJSON_VERTICES,
+        placement: CameraGeoreference | None = None,
     ) -> None:
         self.writers: list[LineWriter | GeoJsonWriter] = []
         self.rows = 0
@@ -233,7 +239,11 @@ class TrajectoryWriters:
         try:
             if paths.csv is not None:
                 self.writers.append(
-                    CsvWriter(path=paths.csv, with_geo=geo_properties is not None, fsync_every=fsync_every)
+                    CsvWriter(
+                        path=paths.csv,
+                        with_geo=geo_properties is not None and placement is None,
+                        fsync_every=fsync_every,
+                    )
                 )
             if paths.kitti is not None:
                 self.writers.append(KittiWriter(path=paths.kitti, fsync_every=fsync_every))
@@ -246,6 +256,7 @@ class TrajectoryWriters:
                         properties=geo_properties,
                         every=geojson_every,
                         max_vertices=max_vertices,
+                        placement=placement,
                     )
                 )
             # Every lock is held: only now are earlier runs' files cleared, so a refused run changes nothing.

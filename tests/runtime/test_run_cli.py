@@ -24,11 +24,12 @@ from typer.testing import CliRunner
 
 from deepvo.runtime.cli.run import ProgressLine, app
 from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.core.geodesy import WGS84_A, WGS84_E2
 from deepvo.runtime.core.geometry import relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream.pipeline import RunStats
 from deepvo.runtime.stream.records import MOTIONS
-from deepvo.runtime.stream.writers import CSV_COLUMNS
+from deepvo.runtime.stream.writers import CSV_COLUMNS, OUTPUT_SUFFIXES
 
 pytest.importorskip("onnx")
 
@@ -54,16 +55,19 @@ def check_outputs(prefix: Path, n_frames: int, *, geo: bool, complete: bool = Tr
     np.testing.assert_allclose(tum, kitti, atol=1e-8)
     np.testing.assert_allclose([[float(r[c]) for c in "xyz"] for r in rows], kitti[:, :3, 3], atol=1e-6)
     np.testing.assert_allclose([float(r["time_s"]) for r in rows], stamps, atol=1e-6)
-    geojson = Path(f"{prefix}.geojson")
-    if not geo:
-        assert not geojson.exists()
-        return
-    doc = json.loads(geojson.read_text())
+    doc = json.loads(Path(f"{prefix}.geojson").read_text())
     (feature,) = doc["features"]
     coords = feature["geometry"]["coordinates"]
     assert feature["geometry"]["type"] == "LineString" and len(coords) == n_frames
-    np.testing.assert_allclose(coords, [[float(r["lon"]), float(r["lat"])] for r in rows], atol=1e-8)
     assert feature["properties"]["frames"] == n_frames and feature["properties"]["complete"] is complete
+    assert feature["properties"]["georeferenced"] is geo
+    if geo:
+        np.testing.assert_allclose(coords, [[float(r["lon"]), float(r["lat"])] for r in rows], atol=1e-8)
+        return
+    # No origin: drawn from 0,0 facing north (x east, z north), true to size; degrees at the equator.
+    assert coords[0] == [0.0, 0.0] and feature["properties"]["origin"] is None
+    east_north_m = np.radians(coords) * [WGS84_A, WGS84_A * (1 - WGS84_E2)]  # (N, 2)
+    np.testing.assert_allclose(east_north_m, kitti[:, [0, 2], 3], atol=1e-3)
 
 
 def test_help_documents_units_and_the_default_model():
@@ -136,6 +140,28 @@ def test_dash_video_torch_free_all_four_outputs(torch_free, shared_data, tiny_mo
     assert "15 frames" in result.stderr and "fps" in result.stderr
 
 
+def test_bare_dash_video_on_a_clean_clone_runs_the_shipped_model_into_four_files(
+    torch_free, shared_data, tmp_path
+):
+    # The README's first command: no --model, no $DEEPVO_MODEL, no models/default, no --origin.
+    video = tmp_path / DASH.name
+    video.symlink_to(shared_data / DASH)  # the outputs go beside the source: here, not into shared data
+    no_default = (
+        "from deepvo.runtime.core import paths\n"
+        f"paths.checkout_model_dir = lambda: paths.Path({str(tmp_path / 'no-default')!r})\n"
+    )
+    result = torch_free.run(
+        video, code=no_default + "from deepvo.runtime.cli.run import main\nmain()\n", timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+    assert "(the shipped pretrained model;" in result.stderr
+    n_frames = int(cv2.VideoCapture(str(shared_data / DASH)).get(cv2.CAP_PROP_FRAME_COUNT))
+    check_outputs(tmp_path / video.stem, n_frames, geo=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [video.name] + [f"{video.stem}{suffix}" for suffix in OUTPUT_SUFFIXES.values()]
+    )
+
+
 def test_synthetic_mp4_default_prefix_and_model_from_env(
     video_writer, torch_free, tiny_model, tmp_path, make_frames
 ):
@@ -143,7 +169,7 @@ def test_synthetic_mp4_default_prefix_and_model_from_env(
     result = torch_free.run(video, env={"DEEPVO_MODEL": str(tiny_model)})
     assert result.returncode == 0, result.stderr
     check_outputs(tmp_path / "drive", 12, geo=False)
-    assert "GeoJSON skipped" in result.stderr
+    assert "GeoJSON starts at 0,0 (Null Island)" in " ".join(result.stderr.split())
 
 
 def test_principal_point_outside_the_frames_is_one_error_line(torch_free, bad_input_targets, tiny_model):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.core.geodesy import NULL_ISLAND_LAT_LON, WGS84_A, WGS84_E2, CameraGeoreference, GeoOrigin
 from deepvo.runtime.core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
 from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.stream import writers as writers_module
@@ -89,6 +90,26 @@ def test_csv_without_origin_has_no_geo_columns_and_no_geojson(tmp_path):
     paths = write_all(tmp_path, trajectory(3), geo=False)
     assert paths.csv.read_text().splitlines()[0] == ",".join(CSV_COLUMNS)
     assert not paths.geojson.exists()
+
+
+def test_geojson_without_origin_is_placed_on_null_island_true_to_size(tmp_path):
+    # Heading 90: the camera looks east, so forward (z) is east and right (x) is south.
+    poses = trajectory(40)
+    paths = OutputPaths.from_prefix(tmp_path / "run")
+    placement = CameraGeoreference(origin=GeoOrigin(*NULL_ISLAND_LAT_LON, heading_deg=90.0))
+    with TrajectoryWriters(paths=paths, geo_properties={"georeferenced": False}, placement=placement) as w:
+        for record in records(poses, geo=False):
+            w.write(record)
+    assert paths.csv.read_text().splitlines()[0] == ",".join(CSV_COLUMNS)  # no lat,lon to read as real
+    feature = json.loads(paths.geojson.read_text())["features"][0]
+    assert feature["properties"]["georeferenced"] is False and feature["properties"]["frames"] == 40
+    lon_lat = np.array(feature["geometry"]["coordinates"])  # (40, 2)
+    assert lon_lat[0].tolist() == [0.0, 0.0]
+    # At the equator a degree of longitude is the equatorial radius's, one of latitude the meridian's.
+    meridian_radius_m = WGS84_A * (1 - WGS84_E2)
+    east_m, north_m = poses[:, 2, 3], -poses[:, 0, 3]
+    np.testing.assert_allclose(np.radians(lon_lat[:, 0]) * WGS84_A, east_m, atol=1e-3)
+    np.testing.assert_allclose(np.radians(lon_lat[:, 1]) * meridian_radius_m, north_m, atol=1e-3)
 
 
 def test_kitti_and_tum_read_back_exactly(tmp_path):
