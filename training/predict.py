@@ -9,7 +9,7 @@ each reset, several runs batched together when they all start from zero.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -24,9 +24,17 @@ STEP_BLOCK = 32
 
 @torch.no_grad()
 def predict_motions_from_flow(
-    head: DeepVOHead, flows: Iterable[torch.Tensor], *, state_reset_period: int
+    head: DeepVOHead,
+    flows: Iterable[torch.Tensor],
+    *,
+    state_reset_period: int,
+    encode: Callable[[int, torch.Tensor], torch.Tensor] | None = None,
 ) -> np.ndarray:
-    """(2, H, W) flow per pair, in order -> (N-1, 6) motions [yaw, pitch, roll, tx, ty, tz]."""
+    """(2, H, W) flow per pair, in order -> (N-1, 6) motions [yaw, pitch, roll, tx, ty, tz].
+
+    ``encode(first_pair, flow)``, (n, 2, H, W) -> (n, feature_size), stands in for the head's encoder
+    (a frozen encoder's :class:`~deepvo.training.refit.FeatureMemo`).
+    """
     was_training = head.training
     head.eval()
     device = next(head.parameters()).device
@@ -36,22 +44,26 @@ def predict_motions_from_flow(
     state: LSTMState | None = None
     out: list[np.ndarray] = []
     pending: list[torch.Tensor] = []
+    done = 0  # pairs predicted so far
 
     def run(pairs: list[torch.Tensor]) -> None:
-        nonlocal state
+        nonlocal state, done
         flow = torch.stack(pairs).to(device=device, dtype=torch.float32)  # (n, 2, H, W)
+        features = encode(done, flow) if encode is not None else None  # (n, feature_size)
+        done += len(flow)
         if period == 0:
-            angles, translations, state = head(flow[None], state)  # (1, n, 3) each, state carried on
+            if features is not None:
+                features = features[None]
+            angles, translations, state = head(flow[None], state, features=features)  # (1, n, 3) each
             out.append(torch.cat([angles, translations], -1)[0].double().cpu().numpy())  # (n, 6)
             return
         whole = len(flow) // period * period
         # Runs that start at a reset are independent: batch them, one row per reset period.
-        for runs in (
-            flow[:whole].reshape(-1, period, *flow.shape[1:]),
-            flow[whole:][None],
-        ):  # (R, T, 2, H, W)
-            if runs.numel():
-                angles, translations, _ = head(runs)
+        for first, stop, steps in ((0, whole, period), (whole, len(flow), len(flow) - whole)):
+            if stop > first:
+                runs = flow[first:stop].reshape(-1, steps, *flow.shape[1:])  # (R, T, 2, H, W)
+                run_features = None if features is None else features[first:stop].reshape(*runs.shape[:2], -1)
+                angles, translations, _ = head(runs, features=run_features)
                 out.append(torch.cat([angles, translations], -1).reshape(-1, 6).double().cpu().numpy())
 
     for flow_2hw in flows:

@@ -14,7 +14,7 @@ the gates are linear and Adam can grow the weights the read-out needs.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 
@@ -49,11 +49,16 @@ def load_encoder(model: DeepVO, checkpoint_path: str) -> None:
 
 @torch.no_grad()
 def measure_feature_stats(
-    model: DeepVO, flows_per_sequence: Iterable[Iterable[torch.Tensor]], *, mirror: bool
+    model: DeepVO,
+    flows_per_sequence: Iterable[Iterable[torch.Tensor]],
+    *,
+    mirror: bool,
+    memo: FeatureMemo | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and floored standard deviation (feature_size,) of the eval-mode encoder's features over every pair.
 
-    With ``mirror`` each pair also counts mirrored left-right, as training may show it.
+    With ``mirror`` each pair also counts mirrored left-right, as training may show it. A ``memo`` of
+    the same split keeps every feature computed here, so training never runs the frozen encoder.
     """
     encoder = model.head.encoder
     was_training = encoder.training
@@ -63,25 +68,36 @@ def measure_feature_stats(
     total_sq = torch.zeros_like(total)
     count = 0
 
-    def add(block: list[torch.Tensor]) -> None:
+    def add(block: list[torch.Tensor], sequence: int, first_pair: int) -> None:
         nonlocal total, total_sq, count
         flow = torch.stack(block).float()  # (n, 2, H, W)
-        variants = [flow, torch.from_numpy(mirror_flow(flow.numpy()))] if mirror else [flow]
-        for x in variants:
-            features = encoder(x.to(device)).flatten(1).double().cpu()  # (n, feature_size)
+        variants = (
+            [(False, flow), (True, torch.from_numpy(mirror_flow(flow.numpy())))]
+            if mirror
+            else [(False, flow)]
+        )
+        for mirrored, x in variants:
+            x = x.to(device)
+            if memo is None:
+                features = encoder(x).flatten(1)  # (n, feature_size)
+            else:
+                features = memo.encode([(sequence, first_pair + i, mirrored) for i in range(len(x))], x)
+            features = features.double().cpu()
             total += features.sum(0)
             total_sq += (features**2).sum(0)
             count += len(features)
 
-    for flows in flows_per_sequence:
+    for sequence, flows in enumerate(flows_per_sequence):
         block: list[torch.Tensor] = []
+        first_pair = 0
         for flow_2hw in flows:
             block.append(flow_2hw.cpu())
             if len(block) == PAIRS_PER_CALL:
-                add(block)
+                add(block, sequence, first_pair)
+                first_pair += len(block)
                 block = []
         if block:
-            add(block)
+            add(block, sequence, first_pair)
     encoder.train(was_training)
     if count == 0:
         raise InputError("no training pairs to measure the feature statistics on")
@@ -96,29 +112,49 @@ def set_feature_stats(model: DeepVO, mean: torch.Tensor, std: torch.Tensor) -> N
     model.head.feature_scale.copy_(1.0 / (std * math.sqrt(model.config.feature_size)))
 
 
-class FeatureMemo:
-    """The frozen encoder's features of each chunk, computed the first time a chunk comes and kept in memory.
+# A pair of a split: (sequence index in the split, pair index in the sequence, mirrored).
+PairKey = tuple[int, int, bool]
 
-    A frozen encoder in eval mode gives a chunk the same features every epoch, and it is most of the
-    head's compute, so a refit's later epochs only run the LSTM. A chunk is (sequence, start,
-    mirrored) of one split; memory grows to chunks x steps x feature_size float32 per variant seen
-    (about 0.7 GB for the shipped model's refit, 47 training drives mirrored and plain).
+
+class FeatureMemo:
+    """The frozen encoder's features of each pair, computed the first time the pair comes and kept in memory.
+
+    A frozen encoder in eval mode gives a pair the same features every epoch, and it is most of the
+    head's compute, so a refit's epochs only run the LSTM. The memo is per split and keyed per pair,
+    so the feature statistics (training split), the chunks and the validation trajectories all reuse
+    one encoding; the encoder's output for a pair does not depend on what it is batched with. Memory
+    grows to pairs x feature_size float32 per variant seen (about 0.7 GB for the shipped model's
+    refit, 47 training drives mirrored and plain).
     """
 
     def __init__(self, encoder: torch.nn.Module) -> None:
         self.encoder = encoder
-        self.features: dict[tuple[int, int, bool], torch.Tensor] = {}
+        self.features: dict[PairKey, torch.Tensor] = {}
 
     @torch.no_grad()
+    def encode(self, keys: list[PairKey], flow: torch.Tensor) -> torch.Tensor:
+        """(N, 2, H, W) flow of the pairs ``keys`` -> their features (N, feature_size); computes the missing ones."""
+        missing = [i for i, key in enumerate(keys) if key not in self.features]
+        if missing:
+            computed = self.encoder(flow[missing].float()).flatten(1)  # (M, feature_size)
+            for i, features in zip(missing, computed):
+                self.features[keys[i]] = features
+        return torch.stack([self.features[key] for key in keys])
+
+    def sequence_encoder(self, sequence: int) -> Callable[[int, torch.Tensor], torch.Tensor]:
+        """``encode(first_pair, flow)`` over one sequence's plain pairs, as ``predict_motions_from_flow`` takes it."""
+
+        def encode(first_pair: int, flow: torch.Tensor) -> torch.Tensor:
+            return self.encode([(sequence, first_pair + i, False) for i in range(len(flow))], flow)
+
+        return encode
+
     def lookup(self, batch: dict[str, torch.Tensor], flow: torch.Tensor) -> torch.Tensor:
         """(B, T, 2, H, W) flow of ``batch``'s chunks -> their features (B, T, feature_size)."""
+        B, T = flow.shape[:2]
         keys = [
-            (int(s), int(t), bool(m)) for s, t, m in zip(batch["sequence"], batch["start"], batch["mirrored"])
+            (int(s), int(start) + t, bool(m))
+            for s, start, m in zip(batch["sequence"], batch["start"], batch["mirrored"])
+            for t in range(T)
         ]
-        missing = [b for b, key in enumerate(keys) if key not in self.features]
-        if missing:
-            computed = self.encoder(flow[missing].flatten(0, 1).float())  # (M*T, 1024, h, w)
-            computed = computed.reshape(len(missing), flow.shape[1], -1).float()  # (M, T, feature_size)
-            for row, b in enumerate(missing):
-                self.features[keys[b]] = computed[row]
-        return torch.stack([self.features[key] for key in keys])
+        return self.encode(keys, flow.flatten(0, 1)).reshape(B, T, -1)  # (B, T, feature_size)

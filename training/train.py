@@ -182,12 +182,20 @@ def validate_trajectories(
     cache: FlowCache | None,
     period: int,
     device: torch.device,
+    memo: FeatureMemo | None = None,
 ) -> dict[str, dict[str, float | None]]:
-    """Per validation sequence: integrate the runtime-style predictions and score them against ground truth."""
+    """Per validation sequence: integrate the runtime-style predictions and score them against ground truth.
+
+    ``memo``, the validation split's (a frozen encoder), encodes each pair of cached flow once per run.
+    """
     scores = {}
-    for seq in sequences:
+    for index, seq in enumerate(sequences):
+        encode = memo.sequence_encoder(index) if memo is not None and cache is not None else None
         motions = predict_motions_from_flow(
-            model.head, sequence_flows(model, seq, cache=cache, device=device), state_reset_period=period
+            model.head,
+            sequence_flows(model, seq, cache=cache, device=device),
+            state_reset_period=period,
+            encode=encode,
         )  # (N-1, 6)
         pred_poses = relative_to_absolute(motions, seq.poses_world_cam[0])  # (N, 4, 4)
         result = evaluate(seq.poses_world_cam, pred_poses, align="none")
@@ -341,19 +349,21 @@ def train(
         # An augmented training split computes its flow every step (training/augment.py): only validation is cached.
         cached_seqs = ([] if cfg.augment.enabled else train_seqs) + val_seqs
         cache = fill_flow_cache(model, cached_seqs, cfg, procs) if cfg.cache_dir else None
-        if resume_from is None and model.head.standardize:
-            train_cache = None if cfg.augment.enabled else cache  # augmented runs cache validation only
-            flows = (sequence_flows(model, seq, cache=train_cache, device=procs.device) for seq in train_seqs)
-            set_feature_stats(model, *measure_feature_stats(model, flows, mirror=cfg.mirror > 0))
-        loaders = make_loaders(
-            train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
-        )
-        opt = make_optimisation(model, cfg, procs)
         memos = (
             {split: FeatureMemo(model.head.encoder) for split in ("train", "val")}
             if cfg.freeze_encoder
             else None
         )
+        if resume_from is None and model.head.standardize:
+            train_cache = None if cfg.augment.enabled else cache  # augmented runs cache validation only
+            flows = (sequence_flows(model, seq, cache=train_cache, device=procs.device) for seq in train_seqs)
+            # The memo keeps what this pass encodes: the frozen encoder then never runs on a training pair again.
+            memo = memos["train"] if memos is not None and train_cache is not None else None
+            set_feature_stats(model, *measure_feature_stats(model, flows, mirror=cfg.mirror > 0, memo=memo))
+        loaders = make_loaders(
+            train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
+        )
+        opt = make_optimisation(model, cfg, procs)
         progress = Progress() if resume_from is None else restore(resume_from, opt, cfg, procs)
         if resume_from is not None:
             keep_best(out_dir, progress, resume_from, model, cfg, write=procs.master)
@@ -373,7 +383,7 @@ def train(
                 )
                 progress = record_epoch(
                     out_dir, progress, losses=losses, started=started, model=model, val_seqs=val_seqs,
-                    cache=cache, cfg=cfg, opt=opt, procs=procs,
+                    cache=cache, cfg=cfg, opt=opt, procs=procs, memo=None if memos is None else memos["val"],
                 )  # fmt: skip
                 stopped_early = progress.bad_epochs >= cfg.early_stop_patience
             if stopped_early and procs.master:
@@ -415,6 +425,7 @@ def record_epoch(
     cfg: TrainConfig,
     opt: Optimisation,
     procs: Processes,
+    memo: FeatureMemo | None = None,
 ) -> Progress:
     """The progress after an epoch; rank 0 also scores the validation trajectories and writes last.pt,
     best.pt (when the best metric improved), metrics.csv and a log line."""
@@ -422,7 +433,9 @@ def record_epoch(
     scores = {}
     if procs.master:
         period = cfg.state_reset_period
-        scores = validate_trajectories(model, val_seqs, cache=cache, period=period, device=procs.device)
+        scores = validate_trajectories(
+            model, val_seqs, cache=cache, period=period, device=procs.device, memo=memo
+        )
     row = epoch_record(
         progress.epoch, train_loss=train_loss, val_loss=val_loss, scores=scores, lr=opt.lr,
         seconds=time.perf_counter() - started,

@@ -45,11 +45,17 @@ DATA=$WORK/data
 MAX_EPOCHS=${MAX_EPOCHS:-24}
 REFIT_EPOCHS=${REFIT_EPOCHS:-20}
 
-synth() {  # NAME TRAJECTORY START FRAMES
+JOBS=${JOBS:-$(nproc)}
+export BIN POSES DATA SEED
+
+render() {  # NAME TRAJECTORY START FRAMES
   if [ -f "$DATA/sequences/$1/image_0/$(printf %06d $(($4 - 1))).png" ]; then return; fi
   "$BIN/vo-synth" "$DATA" --poses "$POSES/$2.txt" --start "$3" --frames "$4" --sequences "$1" \
     --seed "$SEED" --width 384 --height 128 --randomize --quiet >/dev/null
 }
+export -f render
+DRIVES=()
+synth() { DRIVES+=("$*"); }  # NAME TRAJECTORY START FRAMES, rendered below
 
 echo "pretrained.sh: 1/4 rendering into $DATA" >&2
 TRAIN=()
@@ -81,6 +87,9 @@ synth v02_2401 02 2401 200
 synth v09_0927 09 927 200
 synth h07 07 0 500
 synth h10 10 0 500
+# JOBS drives at a time, longest first (vo-synth is mostly one thread). A drive's world and looks
+# depend on its name and the seed only, not on the order; a failed drive fails xargs and the recipe.
+printf '%s\n' "${DRIVES[@]}" | sort -k4,4nr | xargs -P "$JOBS" -L 1 bash -c 'render "$@"' _
 
 echo "pretrained.sh: 2/4 training" >&2
 if [ -n "${RETRAIN:-}" ]; then rm -rf "$WORK/run" "$WORK/refit"; fi

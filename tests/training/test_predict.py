@@ -60,6 +60,25 @@ def test_takes_a_list_of_arrays_and_leaves_the_model_mode(model_and_frames):
     np.testing.assert_allclose(listed, step_by_step(model.eval(), frames, 4), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("period", [0, 4, 5])
+def test_from_flow_with_features_given_is_the_same_prediction(model_and_frames, period):
+    # Blocks of 32 pairs at period 0, of whole reset periods (with a tail) otherwise: every slice used.
+    model, _ = model_and_frames
+    flows = list(torch.randn(70, 2, 64, 192))
+    asked = []
+
+    def encode(first_pair, flow):
+        asked.append((first_pair, len(flow)))
+        return model.head.encoder(flow).flatten(1)
+
+    plain = predict_motions_from_flow(model.head, flows, state_reset_period=period)
+    given = predict_motions_from_flow(model.head, flows, state_reset_period=period, encode=encode)
+    np.testing.assert_allclose(given, plain, rtol=1e-6, atol=1e-7)
+    firsts = [first for first, _ in asked]
+    assert firsts[0] == 0 and sum(n for _, n in asked) == 70
+    assert firsts == list(np.cumsum([0] + [n for _, n in asked[:-1]]))  # each block says where it starts
+
+
 def test_from_flow_of_no_pairs_is_empty(model_and_frames):
     model, _ = model_and_frames
     assert predict_motions_from_flow(model.head, [], state_reset_period=4).shape == (0, 6)

@@ -19,7 +19,7 @@ from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.data import open_sequences, read_frame  # noqa: E402
 from deepvo.training.model import DeepVO, DeepVOHead  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402
-from deepvo.training.refit import MIN_FEATURE_STD, FeatureMemo  # noqa: E402
+from deepvo.training.refit import MIN_FEATURE_STD, FeatureMemo, measure_feature_stats  # noqa: E402
 from deepvo.training.train import carry_state, train  # noqa: E402
 
 
@@ -205,6 +205,74 @@ def test_feature_memo_runs_the_encoder_once_per_chunk_and_variant(dis_config):
     second = memo.lookup(again, flow)
     assert calls == [4]  # one chunk of 4 pairs computed, the other two remembered
     torch.testing.assert_close(second[[0, 2]], first[[0, 2]])
+
+
+def test_the_statistics_pass_fills_the_memo_the_chunks_then_read(dis_config):
+    model = DeepVO(config=dis_config(conv_norm="batch", feature_norm="standardize"))
+    encoder = model.head.encoder.eval()
+    torch.manual_seed(0)
+    flows = [torch.randn(21, 2, 64, 192), torch.randn(9, 2, 64, 192)]  # two sequences, 16 pairs per call
+    plain_stats = measure_feature_stats(model, [list(f) for f in flows], mirror=True)
+    memo = FeatureMemo(encoder)
+    memo_stats = measure_feature_stats(model, [list(f) for f in flows], mirror=True, memo=memo)
+    for a, b in zip(plain_stats, memo_stats):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert len(memo.features) == 2 * (21 + 9)  # every pair, plain and mirrored
+    calls = []
+    encoder.register_forward_hook(lambda module, inputs, output: calls.append(len(inputs[0])))
+    chunks = torch.stack(
+        [flows[0][4:8], flows[1][4:8], flows[0][16:20].flip(-1) * torch.tensor([-1.0, 1.0])[:, None, None]]
+    )
+    batch = {
+        "sequence": torch.tensor([0, 1, 0]),
+        "start": torch.tensor([4, 4, 16]),
+        "mirrored": torch.tensor([False, False, True]),
+    }
+    features = memo.lookup(batch, chunks)  # (3, 4, feature_size)
+    assert calls == []  # nothing left to encode
+    with torch.no_grad():
+        expected = encoder(chunks.flatten(0, 1)).reshape(3, 4, -1)
+    torch.testing.assert_close(features, expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_refit_encodes_each_pair_once_and_its_epochs_only_run_the_lstm(
+    tmp_path, monkeypatch, dis_config, train_config
+):
+    train(dis_config(conv_norm="batch"), train_config(max_epochs=1), out_dir=tmp_path / "source")
+    computed = []  # pairs the memos had to encode, per call
+
+    class Counting(FeatureMemo):
+        def encode(self, keys, flow):
+            computed.append(sum(key not in self.features for key in keys))
+            return super().encode(keys, flow)
+
+    before_epoch = []
+    real_one_epoch = train_module.one_epoch
+
+    def one_epoch(*args, **kwargs):
+        before_epoch.append(sum(computed))
+        return real_one_epoch(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "FeatureMemo", Counting)
+    monkeypatch.setattr(train_module, "one_epoch", one_epoch)
+    config = train_config(
+        init_from=str(tmp_path / "source" / "last.pt"),
+        freeze_encoder=True,
+        mirror=0.5,
+        max_epochs=3,
+        cache_dir=str(tmp_path / "cache"),
+    )
+    train(dis_config(conv_norm="batch", feature_norm="standardize"), config, out_dir=tmp_path / "refit")
+    (train_seq,), (val_seq,) = (
+        open_sequences(config.data, names, camera=0, chunk_frames=5)
+        for names in (config.train_seqs, config.val_seqs)
+    )
+    train_pairs, val_pairs = len(train_seq) - 1, len(val_seq) - 1
+    # The statistics pass encodes every training pair, plain and mirrored; epoch 1 adds each
+    # validation pair once (its loss and its trajectories share them); later epochs encode nothing.
+    assert before_epoch == [2 * train_pairs, 2 * train_pairs + val_pairs, 2 * train_pairs + val_pairs]
+    assert sum(computed) == 2 * train_pairs + val_pairs
 
 
 def test_init_from_refuses_an_encoder_trained_for_other_inputs(tmp_path, dis_config, train_config):
