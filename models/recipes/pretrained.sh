@@ -2,7 +2,7 @@
 # Reproduces the shipped model models/pretrained/deepvo-dis-384x128/ end to end, from a checkout with
 # its venv (make .venv/.deepvo-installed) and ../shared/data/kitti_gt_poses beside it:
 #
-#   nice -n 10 models/recipes/pretrained.sh            # ~95 min on the 2-core CPU that trained it
+#   nice -n 10 models/recipes/pretrained.sh            # 74 min on the 2-core CPU that trained it
 #
 # 1. Render randomised drives (vo-synth --poses --randomize) along real KITTI trajectories:
 #    training 26 stretches of 150 frames of 00, 02, 03, 05, 08, 09; validation 04 (all 271 frames,
@@ -22,15 +22,17 @@
 #    standardised per feature over the training flows and scaled by 1/sqrt(feature count), so the
 #    LSTM's gates start unsaturated (--feature-norm standardize; training/refit.py): a linear
 #    read-out of those features predicts the motion far better than the LSTM trained end to end.
-#    After its first epochs the frozen features are remembered, so an epoch takes about 30 s
-#    instead of 200. best.pt is again the epoch of the lowest validation t_rel.
+#    The statistics pass keeps the frozen encoder's features of every training pair, and epoch 1
+#    those of the validation pairs, so an epoch runs only the LSTM: 13-32 s instead of 150-220.
+#    best.pt is again the epoch of the lowest validation t_rel.
 # 4. Export the refit to ONNX with the parity gate, then store the weights as float16
 #    (export/fp16.py), with parity against the checkpoint recorded in the model folder.
 # Stages whose output exists are skipped, and training resumes its run folder's last.pt, so an
 # interrupted run continues (RETRAIN=1 starts training over). MAX_EPOCHS (default 24, the preset's
-# cap) caps stage 2: about 3.5 min an epoch on the machine that trained the shipped model.
+# cap) caps stage 2: 2.5-3.7 min an epoch on the machine that trained the shipped model.
 # REFIT_EPOCHS (default 20; the shipped refit's epochs 21-30 never beat its epoch 18 on validation)
-# caps stage 3: about 20 min in all there (4 min of feature statistics, then 30-150 s an epoch).
+# caps stage 3: 9 min in all there (3.7 min of flow and feature statistics, then the epochs).
+# JOBS (default: the CPU count) drives are rendered at a time.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
