@@ -1,7 +1,7 @@
 """DIS end to end: frames per second of the real ``vo-run`` with a DIS model, and its per-stage latency.
 
 The whole pipeline per frame: decode, ``preprocess_frame``, DIS flow (OpenCV), the head on
-onnxruntime and every writer (CSV, KITTI, TUM and, with ``--origin``, GeoJSON). Models are seeded
+onnxruntime and every writer (CSV, KITTI, TUM and GeoJSON, placed by ``--origin``). Models are seeded
 random exports (timing does not depend on weight values): DIS medium at 640x192 with the ``dis``
 preset's hidden 128 and with the seed's hidden 1000, each also with ``vo-export --int8``'s head
 (calibrated on the drive's DIS flows; random weights, so no gate), and the ``dis`` preset as it

@@ -5,7 +5,7 @@ and an mp4 of the same drive; kept in ``--workdir`` for the next run), exports a
 model of the ``dis`` preset (DIS medium, hidden 128, 384x128), and runs ``vo-run`` in a
 subprocess on each source (the KITTI sequence folder and the video) with ``--max-frames 300``
 and without a limit, alternating the lengths and flipping their order every repetition. Every
-writer runs (``--origin`` adds the GeoJSON). Peak RSS is the kernel's ``ru_maxrss`` of the
+writer runs (``--origin`` places the GeoJSON and adds the CSV's lat,lon). Peak RSS is the kernel's ``ru_maxrss`` of the
 process (``os.wait4``); VmRSS is also sampled while it runs, and the peak in each quarter of the
 long run shows whether memory creeps up with the stream.
 

@@ -71,11 +71,9 @@ def measure_feature_stats(
     def add(block: list[torch.Tensor], sequence: int, first_pair: int) -> None:
         nonlocal total, total_sq, count
         flow = torch.stack(block).float()  # (n, 2, H, W)
-        variants = (
-            [(False, flow), (True, torch.from_numpy(mirror_flow(flow.numpy())))]
-            if mirror
-            else [(False, flow)]
-        )
+        variants = [(False, flow)]
+        if mirror:
+            variants.append((True, torch.from_numpy(mirror_flow(flow.numpy()))))
         for mirrored, x in variants:
             x = x.to(device)
             if memo is None:

@@ -398,7 +398,7 @@ def vo_run(
                     "warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
                     f"{estimator.intrinsics.origin}"
                 )
-            if lat_lon is None and paths.geojson is not None:
+            if lat_lon is None:
                 _say(
                     "no --origin LAT,LON given: the GeoJSON starts at 0,0 (Null Island) and says georeferenced: "
                     "false; the CSV has no lat,lon and there is no map"
