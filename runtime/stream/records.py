@@ -1,6 +1,7 @@
 """One pose row per source frame (:class:`PoseRecord`), what every consumer of the stream receives.
 
 ``motion`` says how the row's pose was obtained: one of :data:`MOTIONS` (the CSV's column).
+:class:`PairDiagnostics` is what the geometry saw of one pair, for the debug video.
 """
 
 from __future__ import annotations
@@ -47,3 +48,13 @@ class PoseRecord:
     def lon(self) -> float | None:
         """WGS84 longitude in degrees (None without an origin)."""
         return self.lat_lon[1] if self.lat_lon is not None else None
+
+
+@dataclass(frozen=True)
+class PairDiagnostics:
+    """What the road-scale fit of one (previous, current) pair saw, in source-frame pixels."""
+
+    road_prev_px: np.ndarray  # (N, 2) float: the road tracks in the previous frame
+    road_curr_px: np.ndarray  # (N, 2) float: where they went in the current frame
+    road_inlier: np.ndarray  # (N,) bool: inliers of the road-plane fit
+    horizon_px: tuple[tuple[float, float], tuple[float, float]] | None = None  # two points on the horizon
