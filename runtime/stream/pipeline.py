@@ -119,6 +119,7 @@ def stream_poses(
     georef: CameraGeoreference | None = None,
     max_frames: int | None = None,
     warn: Callable[[str], None] = lambda message: None,
+    observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
 ) -> Iterator[PoseRecord]:
     """Yield the pose row of each source frame of ``frames`` (at most ``max_frames`` of them), as it comes.
 
@@ -128,6 +129,8 @@ def stream_poses(
     worked on, leaves ``stats.interrupted`` set; the interrupt propagates. A stream that ends
     without one usable frame is an :class:`InputError`. ``estimator`` picks each pair's motion from
     the head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
+    ``observer`` sees each row before it is yielded, with its source frame and the pair's (1, 2, H, W)
+    model-resolution flow (None on a row without a pair); its time counts as the ``write`` stage.
     """
     warnings = _Warnings(warn)
     integrator = PoseIntegrator()
@@ -170,7 +173,7 @@ def stream_poses(
         for frame in islice(frames, max_frames):
             now = time.perf_counter()
             stage["decode"] += now - tick
-            chw = None
+            chw = flow = None
             if frame.image is not None:
                 try:
                     chw = preprocess_frame(frame.image, width=width, height=height)
@@ -216,6 +219,8 @@ def stream_poses(
                 now = time.perf_counter()
                 record = row(frame, motion)
             stats.elapsed_s = now - start
+            if observer is not None:
+                observer(frame, record, flow)
             yield record
             tick = time.perf_counter()
             stage["write"] += tick - now

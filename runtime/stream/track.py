@@ -34,7 +34,7 @@ from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
 from .records import PoseRecord
 from .session import VisualOdometer, default_threads, resolve_providers
-from .sources import ArraySource, FrameSource, SourceSpec, open_source, parse_source
+from .sources import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
 
 logger = logging.getLogger("deepvo")
 
@@ -58,6 +58,7 @@ class Track(Generator[PoseRecord, None, None]):
         max_frames: int | None = None,
         on_warning: Callable[[str], None] | None = None,
         spec: SourceSpec | None = None,
+        observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
     ) -> None:
         self.source = source
         self.odometer = odometer
@@ -65,9 +66,9 @@ class Track(Generator[PoseRecord, None, None]):
         self.georef = georef
         self.spec = spec
         self.stats = RunStats()
-        self._poses = self._stream(max_frames, on_warning or logger.warning)
+        self._poses = self._stream(max_frames, on_warning or logger.warning, observer)
 
-    def _stream(self, max_frames: int | None, warn: Callable[[str], None]):
+    def _stream(self, max_frames: int | None, warn: Callable[[str], None], observer):
         try:
             yield from stream_poses(
                 frames=self.source,
@@ -77,6 +78,7 @@ class Track(Generator[PoseRecord, None, None]):
                 georef=self.georef,
                 max_frames=max_frames,
                 warn=warn,
+                observer=observer,
             )
         finally:
             self.source.close()
@@ -123,6 +125,7 @@ def track(
     calib: str | os.PathLike | None = None,
     intrinsics: str | None = None,
     hfov_deg: float | None = None,
+    observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
 ) -> Track:
     """Open ``source`` with an exported model and return the generator of its poses.
 
@@ -142,7 +145,8 @@ def track(
     ``--camera-height``. The source camera's intrinsics, in source pixels, come from at most one of
     ``calib`` (a KITTI calib.txt or a 3x3 K file), ``intrinsics`` ("FX,FY,CX,CY") and ``hfov_deg``;
     a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
-    field of view, centred (``Track.camera_defaulted`` is then True).
+    field of view, centred (``Track.camera_defaulted`` is then True). ``observer(frame, pose, flow)``
+    sees each pose with its source frame and the pair's model-resolution flow (stream_poses).
     """
     georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
     _check_count("max_frames", max_frames)
@@ -162,6 +166,7 @@ def track(
         max_frames=max_frames,
         on_warning=on_warning,
         spec=spec,
+        observer=observer,
     )
 
 
@@ -183,6 +188,7 @@ def track_frames(
     calib: str | os.PathLike | None = None,
     intrinsics: str | None = None,
     hfov_deg: float | None = None,
+    observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
 ) -> Track:
     """:func:`track` for images already in memory: any iterable of numpy arrays, pulled one at a time.
 
@@ -207,6 +213,7 @@ def track_frames(
         georef=georef,
         max_frames=max_frames,
         on_warning=on_warning,
+        observer=observer,
     )
 
 
