@@ -126,6 +126,7 @@ def track(
     intrinsics: str | None = None,
     hfov_deg: float | None = None,
     observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
+    odometer: VisualOdometer | None = None,
 ) -> Track:
     """Open ``source`` with an exported model and return the generator of its poses.
 
@@ -147,12 +148,17 @@ def track(
     a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
     field of view, centred (``Track.camera_defaulted`` is then True). ``observer(frame, pose, flow)``
     sees each pose with its source frame and the pair's model-resolution flow (stream_poses).
+    ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
+    the model once; each stream resets their state); ``provider`` and ``threads`` were then its own.
     """
     georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
     _check_count("max_frames", max_frames)
     _check_count("threads", threads)
     spec = parse_source(str(source))
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
+    if odometer is None:
+        odometer = VisualOdometer(
+            model_dir=model_dir, provider=provider, threads=threads or default_threads()
+        )
     camera = source_intrinsics(
         spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
     )
