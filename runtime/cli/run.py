@@ -15,12 +15,12 @@ import typer
 
 from ..core.camera import IntrinsicsSpec, parse_intrinsics
 from ..core.errors import InputError
-from ..core.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin, parse_origin
+from ..core.geodesy import parse_origin
 from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..evaluation import maps, plots
-from ..stream.geojson import MAX_GEOJSON_VERTICES
+from ..stream.geojson import MAX_GEOJSON_VERTICES, run_properties
 from ..stream.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
 from ..stream.motion import MOTION_MODES, SCALE_SOURCES
 from ..stream.pipeline import RunStats
@@ -362,21 +362,9 @@ def vo_run(
     ) as poses:
         frames, odometer, estimator = poses.source, poses.odometer, poses.estimator
         config = odometer.manifest.model
-        geo_properties = {
-            "source": source,
-            "model": str(model_dir),
-            "georeferenced": lat_lon is not None,
-            "origin": {"lat": lat_lon[0], "lon": lat_lon[1]} if lat_lon is not None else None,
-            "heading": heading,
-        }
-        placement = None
-        if lat_lon is None:
-            # RFC 7946 has no local frame, so the track is drawn true to shape and size from the one
-            # point that map tools already read as "no location", and the file says so.
-            placement = CameraGeoreference(origin=GeoOrigin(*NULL_ISLAND_LAT_LON, heading_deg=heading))
-            geo_properties["placement"] = (
-                "no --origin: frame 0 is drawn at 0,0 (Null Island); pass --origin LAT,LON"
-            )
+        geo_properties, placement = run_properties(
+            source=source, model_dir=model_dir, lat_lon=lat_lon, heading=heading
+        )
         total = frames.frame_count
         if total is not None and max_frames is not None:
             total = min(total, max_frames)

@@ -22,11 +22,30 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import InputError, OutputError
-from ..core.geodesy import CameraGeoreference
+from ..core.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin
 from ..core.io import default_file_mode, output_error, write_all
 from .records import PoseRecord
 
 MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
+
+
+def run_properties(
+    *, source: str, model_dir: Path, lat_lon: tuple[float, float] | None, heading: float
+) -> tuple[dict[str, Any], CameraGeoreference | None]:
+    """A run's GeoJSON properties, and the Null Island placement of a run without an origin (else None)."""
+    properties = {
+        "source": source,
+        "model": str(model_dir),
+        "georeferenced": lat_lon is not None,
+        "origin": {"lat": lat_lon[0], "lon": lat_lon[1]} if lat_lon is not None else None,
+        "heading": heading,
+    }
+    if lat_lon is not None:
+        return properties, None
+    # RFC 7946 has no local frame, so the track is drawn true to shape and size from the one
+    # point that map tools already read as "no location", and the file says so.
+    properties["placement"] = "no --origin: frame 0 is drawn at 0,0 (Null Island); pass --origin LAT,LON"
+    return properties, CameraGeoreference(origin=GeoOrigin(*NULL_ISLAND_LAT_LON, heading_deg=heading))
 
 
 class DecimatedPath:
