@@ -1,7 +1,7 @@
 """vo-export and vo-train's files against the adversarial user: never destroy what isn't ours.
 
 Each case asserts the exit code, a one-line ``vo-export: error: ...`` and that nothing outside the
-named output changed (snapshot helpers as in tests/runtime/test_adversarial.py: test files here
+named output changed (snapshot helpers as in the fixtures of tests/runtime/conftest.py: test files here
 are not importable from each other).
 """
 

@@ -162,3 +162,125 @@ def wait_for_rows():
         pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
 
     return wait_for_rows
+
+
+# ---------------------------------------------------------------- the hostile-input suites (test_hostile_*.py)
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, str]]:
+    """Every file under ``root``: (size, sha256), keyed by relative path (links by their target text)."""
+    import hashlib
+    import os
+
+    files = {}
+    for path in sorted(root.rglob("*")):
+        rel = str(path.relative_to(root))
+        if path.is_symlink():
+            files[rel] = (0, "link:" + os.readlink(path))
+        elif path.is_file():
+            files[rel] = (path.stat().st_size, hashlib.sha256(path.read_bytes()).hexdigest())
+        elif path.is_dir():
+            files[rel + "/"] = (0, "dir")
+    return files
+
+
+@pytest.fixture(scope="session")
+def snapshot() -> Callable[[Path], dict]:
+    """``snapshot(root)`` -> every file under ``root`` as (size, sha256), to compare with a later one."""
+    return _snapshot
+
+
+@pytest.fixture(scope="session")
+def assert_only_changed() -> Callable[..., None]:
+    """``assert_only_changed(before, root, allowed)``: nothing under ``root`` changed but ``allowed``."""
+
+    def assert_only_changed(before: dict, root: Path, allowed: set[str] = frozenset()) -> None:
+        after = _snapshot(root)
+        changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
+        assert changed <= set(allowed), f"unexpected changes: {sorted(changed - set(allowed))}"
+
+    return assert_only_changed
+
+
+@pytest.fixture(scope="session")
+def assert_one_line_error() -> Callable[..., str]:
+    """``assert_one_line_error(result, prog, *fragments)``: exit 1 and one ``prog: error:`` line holding them.
+
+    ``result`` is a CliRunner result or (returncode, stderr).
+    """
+
+    def assert_one_line_error(result, prog: str, *fragments: str) -> str:
+        code, stderr = (result.exit_code, result.stderr) if hasattr(result, "exit_code") else result
+        assert code == 1, stderr
+        assert "Traceback" not in stderr, stderr
+        lines = stderr.strip().splitlines()
+        assert len(lines) == 1, stderr
+        assert lines[0].startswith(f"{prog}: error: "), stderr
+        for fragment in fragments:
+            assert fragment in lines[0], stderr
+        return lines[0]
+
+    return assert_one_line_error
+
+
+@pytest.fixture(scope="session")
+def vo_run() -> Callable:
+    """``vo_run(*args)`` -> vo-run's CliRunner result, in this process."""
+    from typer.testing import CliRunner
+
+    from deepvo.runtime.cli.run import app
+
+    return lambda *args: CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="session")
+def vo_eval() -> Callable:
+    """``vo_eval(*args)`` -> vo-eval's CliRunner result, in this process."""
+    from typer.testing import CliRunner
+
+    from deepvo.runtime.cli.eval import app
+
+    return lambda *args: CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="session")
+def vo_run_process() -> Callable[..., subprocess.Popen]:
+    """``vo_run_process(*args, **popen_options)`` -> vo-run started in a subprocess (text pipes)."""
+    import sys
+
+    def vo_run_process(*args, **options) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-c", "from deepvo.runtime.cli.run import main; main()", *map(str, args)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            **options,
+        )
+
+    return vo_run_process
+
+
+def _write_frames(folder: Path, frames: list[np.ndarray]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for k, frame in enumerate(frames):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), frame)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def write_frames() -> Callable[[Path, list], Path]:
+    """``write_frames(folder, frames)`` -> the folder, holding the frames as 000000.png, 000001.png ..."""
+    return _write_frames
+
+
+@pytest.fixture()
+def work(tmp_path, tiny_model, make_frames, video_writer) -> Path:
+    """A scratch folder holding a copy of the tiny model (model/), a 6-frame video (in.avi) and frames/."""
+    import shutil
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model, model)
+    frames = make_frames(6)
+    video_writer(tmp_path / "in.avi", frames, fourcc="MJPG")
+    _write_frames(tmp_path / "frames", frames)
+    return tmp_path

@@ -1,0 +1,238 @@
+"""Hostile runs against vo-run's outputs: paths that name inputs, directories, pipes, a full disk, a second run.
+
+Each case states the input and the one-line ``vo-run: error: ...`` or the files expected, and that no
+file outside the outputs the command names changed. Process-level cases (pipes, concurrent runs, a full
+disk, signals) run the real entry point in subprocesses.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.stream import writers as writers_module
+
+pytest.importorskip("onnx")
+HAVE_FOLIUM = importlib.util.find_spec("folium") is not None
+
+RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"
+ORIGIN = ("--origin", "49.0,8.4")
+
+
+# ---------------------------------------------------------------- vo-run: outputs
+
+
+def test_an_output_naming_the_source_video_is_refused(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    before = snapshot(work)
+    result = vo_run(work / "in.avi", "--model", work / "model", "--out", work / "o", "--tum", work / "in.avi")
+    assert_one_line_error(result, "vo-run", "--tum", "would overwrite the input")
+    assert_only_changed(before, work)
+
+
+def test_an_output_linked_to_the_source_is_refused(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    (work / "alias.txt").symlink_to(work / "in.avi")
+    os.link(work / "in.avi", work / "hard.txt")
+    before = snapshot(work)
+    for option, path in (("--kitti", "alias.txt"), ("--csv", "hard.txt")):
+        result = vo_run(work / "in.avi", "--model", work / "model", "--out", work / "o", option, work / path)
+        assert_one_line_error(result, "vo-run", option, "would overwrite the input")
+    assert_only_changed(before, work)
+
+
+def test_one_file_for_several_outputs_is_refused(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    before = snapshot(work)
+    a = work / "a"
+    result = vo_run(work / "in.avi", "--model", work / "model", "--csv", a, "--kitti", a, "--tum", a)
+    assert_one_line_error(result, "vo-run", "is the same file as")
+    assert_only_changed(before, work)
+
+
+@pytest.mark.parametrize("option", ["--geojson", "--csv", "--kitti", "--tum"])
+def test_a_directory_where_a_file_is_expected_is_refused_up_front(
+    work, option, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    (work / "taken").mkdir()
+    before = snapshot(work)
+    result = vo_run(
+        work / "in.avi", "--model", work / "model", "--out", work / "o", *ORIGIN, option, work / "taken"
+    )
+    assert_one_line_error(result, "vo-run", option, "expected a file name, got an existing directory")
+    assert_only_changed(before, work)  # no partial files beside it
+
+
+@pytest.mark.parametrize("where", ["frames", "model"])
+def test_outputs_inside_the_source_or_model_folder_are_refused(
+    work, where, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    before = snapshot(work)
+    result = vo_run(work / "frames", "--model", work / "model", "--out", work / where / "run")
+    assert_one_line_error(result, "vo-run", "is inside the input folder")
+    assert_only_changed(before, work)
+
+
+def test_dev_null_takes_several_outputs(work, vo_run):
+    result = vo_run(
+        work / "frames",
+        "--model",
+        work / "model",
+        "--out",
+        work / "o",
+        "--csv",
+        os.devnull,
+        "--tum",
+        os.devnull,
+    )
+    assert result.exit_code == 0, result.output
+    assert len(read_kitti_poses(work / "o.kitti.txt")) == 6
+
+
+def test_pipes_dev_stdout_and_dev_null_past_the_fsync_interval(
+    tmp_path, tiny_model, make_frames, snapshot, assert_only_changed, write_frames
+):
+    # 150 rows cross writers' fsync interval (100), where fsync on a pipe used to raise EINVAL.
+    folder = write_frames(tmp_path / "frames", make_frames(150, height=24, width=40))
+    before = snapshot(tmp_path)
+    shell = (
+        f"{sys.executable} -c '{RUN_MAIN}' {folder} --model {tiny_model} --out {tmp_path / 'p'} "
+        f"--tum /dev/stdout --csv /dev/null {' '.join(ORIGIN)} | cat"
+    )
+    done = subprocess.run(
+        ["bash", "-o", "pipefail", "-c", shell], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr
+    rows = [line.split() for line in done.stdout.splitlines()]
+    assert len(rows) == 150 and all(len(r) == 8 for r in rows)
+    assert len(read_kitti_poses(tmp_path / "p.kitti.txt")) == 150
+    json.loads((tmp_path / "p.geojson").read_text())
+    # With an origin the map (PREFIX.html) is a default output too, where folium is installed.
+    assert_only_changed(
+        before, tmp_path, {"p.kitti.txt", "p.geojson"} | ({"p.html"} if HAVE_FOLIUM else set())
+    )
+
+
+def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(
+    wait_for_rows, tmp_path, tiny_model, long_folder, assert_one_line_error, vo_run_process
+):
+    prefix = tmp_path / "shared"
+    first = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    try:
+        wait_for_rows(Path(f"{prefix}.csv"), 20, first)
+        second = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+        _, stderr = second.communicate(timeout=60)
+        assert_one_line_error((second.returncode, stderr), "vo-run", "being written by another run")
+        assert first.poll() is None  # the first run goes on, undisturbed
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=60)
+    assert first.returncode == 130
+    csv_rows = Path(f"{prefix}.csv").read_text().splitlines()[1:]
+    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+    stamps, _ = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
+    assert len(csv_rows) == len(kitti) == len(stamps) >= 20
+    assert [int(r.split(",")[0]) for r in csv_rows] == list(range(len(kitti)))  # no interleaved lines
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def mount_tmpfs(path: Path, size: str) -> bool:
+    path.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+    )
+    return done.returncode == 0
+
+
+def test_a_full_disk_is_one_line_with_every_file_cut_to_its_last_row(
+    tmp_path, tiny_model, long_folder, assert_one_line_error, vo_run_process
+):
+    disk = tmp_path / "disk"
+    if not mount_tmpfs(disk, "200k"):
+        pytest.skip("cannot mount a tmpfs here (needs root); the injected-error test covers the logic")
+    try:
+        prefix = disk / "run"
+        # --motion deepvo: no intrinsics warning for the uncalibrated folder, and the disk fills fast.
+        process = vo_run_process(
+            long_folder, "--model", tiny_model, "--out", prefix, "--motion", "deepvo", *ORIGIN
+        )
+        _, stderr = process.communicate(timeout=300)
+        line = assert_one_line_error((process.returncode, stderr.split("\n", 1)[1]), "vo-run")
+        assert "No space left on device" in line and "all complete" in line
+        kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))  # parses: no partial last line
+        stamps, _ = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
+        csv_rows = Path(f"{prefix}.csv").read_text().splitlines()[1:]
+        assert len(kitti) == len(stamps) == len(csv_rows) > 0
+        assert Path(f"{prefix}.csv").read_text().endswith("\n")
+        doc = json.loads(Path(f"{prefix}.geojson").read_text())
+        assert doc["features"][0]["properties"]["complete"] is False
+        assert sorted(p.name for p in disk.iterdir()) == [
+            "run.csv",
+            "run.geojson",
+            "run.kitti.txt",
+            "run.tum.txt",
+        ]
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+
+
+@pytest.mark.parametrize("errno_name", ["ENOSPC", "EIO"])
+def test_a_failing_write_truncates_every_file_to_the_same_last_row(
+    work, monkeypatch, errno_name, snapshot, assert_only_changed, vo_run
+):
+    # The KITTI file fails at its 4th row, after the CSV already took that frame's row.
+    import errno
+
+    real_write = os.write
+    kitti_rows = []
+
+    def failing_write(fd, data):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith(".kitti.txt"):
+            kitti_rows.append(data)
+            if len(kitti_rows) == 4:
+                real_write(fd, bytes(data)[:10])  # a partial line reaches the disk first
+                raise OSError(getattr(errno, errno_name), os.strerror(getattr(errno, errno_name)))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(writers_module, "write_all", lambda fd, data: failing_write(fd, bytes(data)))
+    before = snapshot(work)
+    result = vo_run(work / "frames", "--model", work / "model", "--out", work / "o", *ORIGIN)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert os.strerror(getattr(errno, errno_name)) in result.stderr.splitlines()[-1]
+    assert "the outputs hold the first 3 rows, all complete" in result.stderr
+    assert len(read_kitti_poses(work / "o.kitti.txt")) == 3
+    assert len((work / "o.csv").read_text().splitlines()) == 1 + 3
+    assert len(read_tum_trajectory(work / "o.tum.txt")[0]) == 3
+    doc = json.loads((work / "o.geojson").read_text())
+    assert doc["features"][0]["properties"]["complete"] is False
+    assert_only_changed(before, work, {"o.csv", "o.kitti.txt", "o.tum.txt", "o.geojson"})
+
+
+def test_the_geojson_says_incomplete_after_an_interrupt(
+    wait_for_rows, tmp_path, tiny_model, long_folder, vo_run_process
+):
+    prefix = tmp_path / "cut"
+    process = vo_run_process(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
+    wait_for_rows(Path(f"{prefix}.csv"), 30, process)
+    process.send_signal(signal.SIGTERM)
+    process.communicate(timeout=60)
+    assert process.returncode == 130
+    props = json.loads(Path(f"{prefix}.geojson").read_text())["features"][0]["properties"]
+    assert props["complete"] is False and props["frames"] == len(
+        read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+    )

@@ -1,0 +1,309 @@
+"""Hostile sources: cameras, URLs, KITTI clocks, undecodable images, live streams and broken video clocks.
+
+Each case states the source and the one-line ``vo-run: error: ...`` or the rows expected.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory, write_kitti_poses
+from deepvo.runtime.stream.live import LiveSource
+
+pytest.importorskip("onnx")
+
+RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"
+ORIGIN = ("--origin", "49.0,8.4")
+
+
+@pytest.fixture()
+def write_kitti_sequence(write_frames):
+    """``write_kitti_sequence(root, frames, times=...)``: image_0/, calib.txt and, unless None, times.txt."""
+
+    def write(root: Path, frames: list[np.ndarray], *, times: str | None) -> Path:
+        write_frames(root / "image_0", [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames])
+        # A K whose principal point lies in the frames (vo-run's hybrid motion checks it against them).
+        height, width = frames[0].shape[:2]
+        projection = f"200 0 {width / 2} 0 0 200 {height / 2} 0 0 0 1 0"
+        (root / "calib.txt").write_text("".join(f"P{k}: {projection}\n" for k in range(4)))
+        if times is not None:
+            (root / "times.txt").write_text(times)
+        return root
+
+    return write
+
+
+@pytest.mark.parametrize(
+    ("source", "fragment"),
+    [
+        ("99999999999999999999", "camera index 99999999999999999999 is out of range"),
+        ("2147483647", "camera 2147483647 cannot be opened"),
+        ("ftp://127.0.0.1/x.mp4", "unsupported stream URL"),
+        ("http://127.0.0.1:9/nothing", "stream http://127.0.0.1:9/nothing cannot be opened"),
+    ],
+)
+def test_bad_cameras_and_urls_are_one_line(
+    work, source, fragment, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    before = snapshot(work)
+    assert_one_line_error(vo_run(source, "--model", work / "model"), "vo-run", fragment)
+    assert_only_changed(before, work)
+
+
+@pytest.mark.parametrize(
+    ("times", "fragment"),
+    [
+        ("0.0\n0.1\nnan\n0.3\n0.4\n0.5\n", "times.txt:3: timestamp nan is not finite"),
+        ("0.0\n0.1\n0.2\n0.15\n0.4\n0.5\n", "times.txt:4: timestamp 0.15 s goes back from 0.2 s"),
+    ],
+)
+def test_corrupt_kitti_times_are_refused(
+    work,
+    make_frames,
+    times,
+    fragment,
+    snapshot,
+    assert_only_changed,
+    assert_one_line_error,
+    vo_run,
+    write_kitti_sequence,
+):
+    seq = write_kitti_sequence(work / "seq", make_frames(6), times=times)
+    before = snapshot(work)
+    assert_one_line_error(vo_run(seq, "--model", work / "model", "--out", work / "o"), "vo-run", fragment)
+    assert_only_changed(before, work)
+
+
+def test_a_kitti_folder_without_times_runs_at_10_hz(work, make_frames, vo_run, write_kitti_sequence):
+    seq = write_kitti_sequence(work / "seq", make_frames(6), times=None)
+    result = vo_run(seq, "--model", work / "model", "--out", work / "o")
+    assert result.exit_code == 0, result.output
+    assert "KITTI sequence" in result.stderr
+    stamps, _ = read_tum_trajectory(work / "o.tum.txt")
+    np.testing.assert_allclose(stamps, np.arange(6) * 0.1)
+
+
+def test_undecodable_frames_keep_their_rows_so_kitti_scores(
+    work, make_frames, vo_run, vo_eval, write_kitti_sequence
+):
+    seq = write_kitti_sequence(
+        work / "seq", make_frames(8), times="".join(f"{0.1 * k:.1f}\n" for k in range(8))
+    )
+    for k in (0, 4):
+        (seq / "image_0" / f"{k:06d}.png").write_bytes(b"not a png")
+    result = vo_run(seq, "--model", work / "model", "--out", work / "o")
+    assert result.exit_code == 0, result.output
+    assert "rows by motion: skipped 2, start 1, " in result.stderr
+    poses = read_kitti_poses(work / "o.kitti.txt")
+    assert len(poses) == 8  # one per image: aligned with an 8-pose ground truth
+    np.testing.assert_array_equal(poses[0], np.eye(4))  # skipped before the start: identity
+    np.testing.assert_array_equal(poses[4], poses[3])  # skipped: pose held
+    motions = [r.split(",")[12] for r in (work / "o.csv").read_text().splitlines()[1:]]
+    assert [m if m in ("skipped", "start") else "moved" for m in motions] == [
+        "skipped",
+        "start",
+        "moved",
+        "moved",
+        "skipped",
+        "moved",
+        "moved",
+        "moved",
+    ]
+    # The frames pan a flat texture, a camera turning on the spot: most pairs are rotations.
+    assert motions.count("rotation") >= 3 and set(motions) <= {
+        "skipped",
+        "start",
+        "rotation",
+        "essential",
+        "head",
+    }
+    stamps, _ = read_tum_trajectory(work / "o.tum.txt")
+    assert np.all(np.isfinite(stamps)) and np.all(np.diff(stamps) >= 0)
+    gt = work / "gt.txt"
+    write_kitti_poses(gt, relative_to_absolute(np.tile([0, 0, 0, 0, 0, 1.0], (7, 1))))
+    assert vo_eval("--gt", gt, "--pred", work / "o.kitti.txt").exit_code == 0
+
+
+# ---------------------------------------------------------------- live sources
+
+
+class FakeCapture:
+    """A capture delivering ``count`` frames every ``period_s``, then failing (the stream ended)."""
+
+    def __init__(self, count: int, period_s: float) -> None:
+        self.count, self.period_s, self.read_count = count, period_s, 0
+
+    def read(self):
+        if self.read_count >= self.count:
+            return False, None
+        time.sleep(self.period_s)
+        self.read_count += 1
+        return True, np.full((4, 4), self.read_count, np.uint8)
+
+    def release(self) -> None:
+        pass
+
+
+def test_realtime_drops_frames_when_behind_and_counts_them():
+    source = LiveSource(
+        capture=FakeCapture(120, 0.001), description="fake", fps=None, realtime=True, max_failures=1
+    )
+    seen = []
+    for frame in source:
+        seen.append(frame.index)
+        time.sleep(0.01)  # a model ten times slower than the camera
+    source.close()
+    assert source.dropped > 0 and len(seen) + source.dropped == 120
+    assert seen == sorted(set(seen)) and seen[-1] == 119  # source numbering, newest frame last
+
+
+def test_without_realtime_every_live_frame_is_processed():
+    source = LiveSource(
+        capture=FakeCapture(30, 0.0), description="fake", fps=None, realtime=False, max_failures=1
+    )
+    assert [f.index for f in source] == list(range(30)) and source.dropped == 0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve_stream(frames: int, port: int) -> subprocess.Popen:
+    """ffmpeg serving a 10 fps test pattern over HTTP (MPEG-TS, every frame a key frame) to one client."""
+    return subprocess.Popen(
+        [
+            "ffmpeg", "-hide_banner", "-loglevel", "error", "-re",
+            "-f", "lavfi", "-i", "testsrc=size=160x96:rate=10", "-frames:v", str(frames),
+            "-c:v", "mpeg2video", "-g", "1", "-q:v", "3",
+            "-f", "mpegts", "-listen", "1", f"http://127.0.0.1:{port}/live.ts",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )  # fmt: skip
+
+
+def wait_listening(port: int, server: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        assert server.poll() is None, server.communicate()
+        time.sleep(0.05)
+    pytest.fail("ffmpeg did not start listening")
+
+
+needs_ffmpeg = pytest.mark.skipif(
+    shutil.which("ffmpeg") is None, reason="needs the ffmpeg binary (apt install ffmpeg)"
+)
+
+
+def probe_then_connect(port: int, server: subprocess.Popen) -> None:
+    # ffmpeg -listen 1 serves exactly one client: a probe connection would use it up, so wait on the port
+    # through /proc instead of connecting.
+    deadline = time.monotonic() + 10
+    hex_port = f":{port:04X} "
+    while time.monotonic() < deadline:
+        if any(
+            hex_port in line and " 0A " in line for line in Path("/proc/net/tcp").read_text().splitlines()
+        ):
+            return
+        assert server.poll() is None, server.communicate()
+        time.sleep(0.05)
+    pytest.fail("ffmpeg did not start listening")
+
+
+@needs_ffmpeg
+def test_an_http_stream_runs_to_its_end(tmp_path, tiny_model):
+    port = free_port()
+    server = serve_stream(25, port)
+    try:
+        probe_then_connect(port, server)
+        result = subprocess.run(
+            [sys.executable, "-c", RUN_MAIN, f"http://127.0.0.1:{port}/live.ts", "--model", str(tiny_model),
+             "--out", str(tmp_path / "live"), *ORIGIN],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        server.kill()
+        server.communicate()
+    assert result.returncode == 0, result.stderr
+    assert "stream http://127.0.0.1" in result.stderr and "Traceback" not in result.stderr
+    kitti = read_kitti_poses(tmp_path / "live.kitti.txt")
+    stamps, _ = read_tum_trajectory(tmp_path / "live.tum.txt")
+    assert len(kitti) == len(stamps) == 25
+    np.testing.assert_allclose(stamps, np.arange(25) * 0.1, atol=1e-3)  # the stream's own clock
+    assert json.loads((tmp_path / "live.geojson").read_text())["features"][0]["properties"]["frames"] == 25
+
+
+@needs_ffmpeg
+def test_a_dropped_stream_ends_the_run_cleanly_with_complete_files(
+    wait_for_rows, tmp_path, tiny_model, vo_run_process
+):
+    port = free_port()
+    server = serve_stream(100000, port)
+    probe_then_connect(port, server)
+    prefix = tmp_path / "dropped"
+    process = vo_run_process(
+        f"http://127.0.0.1:{port}/live.ts", "--model", tiny_model, "--out", prefix, *ORIGIN
+    )
+    try:
+        wait_for_rows(Path(f"{prefix}.csv"), 10, process)
+        server.send_signal(signal.SIGKILL)  # the connection drops mid-stream
+        server.communicate()
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        server.kill()
+        process.kill()
+    assert process.returncode == 0, stderr
+    assert "ended or dropped the connection" in stderr and "Traceback" not in stderr
+    rows = Path(f"{prefix}.csv").read_text().splitlines()[1:]
+    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
+    assert len(rows) == len(kitti) == len(read_tum_trajectory(Path(f"{prefix}.tum.txt"))[0]) >= 10
+    props = json.loads(Path(f"{prefix}.geojson").read_text())["features"][0]["properties"]
+    assert props["frames"] == len(kitti) and props["complete"] is True
+
+
+class BrokenClockCapture:
+    """A decoder whose clock repeats, jumps back and goes NaN: what broken containers report."""
+
+    def __init__(self, capture, clock_ms) -> None:
+        self.capture, self.clock_ms, self.reads = capture, list(clock_ms), 0
+
+    def read(self):
+        self.reads += 1
+        return self.capture.read()
+
+    def get(self, prop):
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return self.clock_ms[self.reads - 1]
+        return self.capture.get(prop)
+
+    def release(self) -> None:
+        self.capture.release()
+
+
+def test_a_broken_video_clock_is_repaired_counted_and_reported(work):
+    from deepvo.runtime.stream.sources import VideoSource
+
+    source = VideoSource(path=work / "in.avi")
+    source.capture = BrokenClockCapture(source.capture, [0.0, 100.0, 100.0, 50.0, float("nan"), 500.0])
+    source.capture.reads = 1  # the first frame was read when the source opened
+    stamps = [frame.time_s for frame in source]
+    source.close()
+    assert stamps == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])  # 10 fps: one period on each time
+    assert source.repaired_times == 3
