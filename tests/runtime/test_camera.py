@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import cv2
+import numpy as np
 import pytest
 
 from deepvo.runtime.core.camera import (
@@ -93,3 +95,77 @@ def test_k_follows_the_resize_per_axis():
     camera = CameraIntrinsics(1000.0, 1000.0, 640.0, 360.0, 1280, 720).scaled(width=384, height=128)
     assert (camera.fx, camera.cx) == pytest.approx((300.0, 192.0))
     assert (camera.fy, camera.cy) == pytest.approx((1000.0 * 128 / 720, 64.0))
+
+
+# The Udacity dashcam's chessboard calibration at 1280x720 (k1, k2, p1, p2, k3).
+UDACITY = CameraIntrinsics(1157.5, 1151.9, 675.4, 386.7, 1280, 720, (-0.267, 0.103, 0.0, 0.0, -0.196))
+
+
+def test_undistort_points_inverts_opencvs_projection():
+    rng = np.random.default_rng(0)
+    normalised = rng.uniform(-0.55, 0.55, (500, 2)) * [1.0, 0.6]
+    pixels, _ = cv2.projectPoints(
+        np.column_stack([normalised, np.ones(len(normalised))]),
+        np.zeros(3),
+        np.zeros(3),
+        UDACITY.K,
+        np.array(UDACITY.distortion),
+    )
+    pixels = pixels.reshape(-1, 2)
+    assert np.abs(pixels - (normalised * [UDACITY.fx, UDACITY.fy] + [UDACITY.cx, UDACITY.cy])).max() > 20
+    np.testing.assert_allclose(UDACITY.undistort_points(pixels), normalised, atol=1e-6)
+    # The distortion acts on normalised coordinates: the model-sized camera undoes the same points.
+    small = UDACITY.scaled(width=384, height=128)
+    assert small.distortion == UDACITY.distortion
+    scaled_pixels = pixels * [384 / 1280, 128 / 720]
+    np.testing.assert_allclose(small.undistort_points(scaled_pixels), normalised, atol=1e-6)
+
+
+def test_zero_distortion_is_the_pinhole_fast_path():
+    pinhole = CameraIntrinsics(900.0, 880.0, 480.0, 270.0, 960, 540, (0.0, 0.0, 0.0, 0.0, 0.0))
+    assert pinhole.distortion == () and pinhole == CameraIntrinsics(900.0, 880.0, 480.0, 270.0, 960, 540)
+    points = np.array([[0.0, 0.0], [480.0, 270.0], [960.0, 540.0]])
+    expected = (points - [480.0, 270.0]) / [900.0, 880.0]
+    np.testing.assert_array_equal(pinhole.undistort_points(points), expected)
+    assert "distortion" not in pinhole.to_dict()
+    assert CameraIntrinsics.from_dict(UDACITY.to_dict()) == UDACITY
+
+
+def test_undistortion_maps_straighten_a_distorted_point():
+    map_x, map_y = UDACITY.undistortion_maps()
+    assert map_x.shape == (720, 1280)
+    # The undistorted image's pixel (u, v) samples the source where the lens put that ray.
+    u, v = 100, 80
+    ray = UDACITY.undistort_points(np.array([[map_x[v, u], map_y[v, u]]], dtype=np.float64))[0]
+    np.testing.assert_allclose(ray * [UDACITY.fx, UDACITY.fy] + [UDACITY.cx, UDACITY.cy], [u, v], atol=0.01)
+
+
+@pytest.mark.parametrize(
+    "distortion, message",
+    [
+        ((-0.267, 0.103, 0.0), "expected 4, 5 or 8 distortion coefficients"),
+        ((-0.267, float("nan"), 0.0, 0.0, 0.0), "must be finite"),
+        ((-1.2, 0.0, 0.0, 0.0, 0.0), "folds the image.*corner radius 0.673"),
+        ((0.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0), "folds the image"),
+    ],
+)
+def test_bad_distortion_is_refused(distortion, message):
+    with pytest.raises(InputError, match=message):
+        CameraIntrinsics(1157.5, 1151.9, 675.4, 386.7, 1280, 720, distortion)
+
+
+def test_a_calibrated_size_scales_to_the_same_aspect_and_refuses_another():
+    spec = IntrinsicsSpec(
+        "cam.yaml",
+        fx_fy_cx_cy=(1157.5, 1151.9, 675.4, 386.7),
+        size=(1280, 720),
+        distortion=UDACITY.distortion,
+    )
+    assert spec.resolve(width=1280, height=720) == UDACITY
+    half = spec.resolve(width=640, height=360)
+    assert (half.fx, half.fy, half.cx, half.cy) == pytest.approx((578.75, 575.95, 337.7, 193.35))
+    assert half.distortion == UDACITY.distortion
+    with pytest.raises(
+        InputError, match="cam.yaml: calibrated for 1280x720 images, but source frames are 960x720"
+    ):
+        spec.resolve(width=960, height=720)
