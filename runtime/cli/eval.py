@@ -12,8 +12,10 @@ import numpy as np
 import typer
 
 from ..core.errors import InputError
+from ..core.geodesy import CameraGeoreference, GeoOrigin, camera_to_enu, parse_origin
 from ..core.io import atomic_write_text, check_output_paths
 from ..core.poses_io import read_kitti_poses, read_tum_trajectory
+from ..evaluation import maps
 from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from ..evaluation.metrics import (
     ALIGNMENTS,
@@ -54,6 +56,21 @@ ALIGN_HELP = (
     "from. For a scale-free monocular method, pass sim3 (or scale); the estimated scale then also applies to "
     "t_rel and RPE."
 )
+
+
+MAP_HELP = (
+    "Write an offline HTML map (the map extra: pip install 'deepvo[map]'; needs --origin): the ground truth "
+    "(blue) and the prediction as scored, after --align (red), start and end markers, ATE and t_rel."
+)
+ORIGIN_HELP = "LAT,LON (WGS84 decimal degrees) of the first pose, for --map."
+HEADING_HELP = "Compass heading of the first pose's forward axis, degrees clockwise from north, for --map."
+
+
+def _lat_lon(positions_xyz: np.ndarray, origin: GeoOrigin) -> np.ndarray:
+    """(N, 3) positions relative to the first pose -> (N, 2) WGS84 degrees."""
+    plane = CameraGeoreference(origin=origin).plane
+    lat, lon, _ = plane.to_geodetic(camera_to_enu(positions_xyz, heading_deg=origin.heading_deg))
+    return np.stack([lat, lon], axis=1)
 
 
 def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> tuple[np.ndarray, np.ndarray]:
@@ -119,6 +136,9 @@ def vo_eval(
         ),
     ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
+    origin: Annotated[str | None, typer.Option("--origin", help=ORIGIN_HELP, show_default=False)] = None,
+    heading: Annotated[float, typer.Option("--heading", help=HEADING_HELP)] = 0.0,
     baselines_from: Annotated[
         list[Path] | None,
         typer.Option(
@@ -132,8 +152,18 @@ def vo_eval(
     """Print the metrics table; optionally write the JSON report and the plot."""
     # Refuse unusable options and outputs before any work, so a bad one is the only line printed.
     _check_tolerance(t_tol)
+    geo = None
+    if map_path is not None:
+        if origin is None:
+            raise InputError("--map needs --origin LAT,LON: a map shows where the trajectory is on the globe")
+        if not math.isfinite(heading):
+            raise InputError(f"--heading must be a finite number of degrees, got {heading}")
+        geo = GeoOrigin(*parse_origin(origin), heading_deg=heading)
+        maps.require_folium()
     outputs = [
-        (option, path) for option, path in (("--json", json_out), ("--plot", plot)) if path is not None
+        (option, path)
+        for option, path in (("--json", json_out), ("--plot", plot), ("--map", map_path))
+        if path is not None
     ]
     for option, path in outputs:
         if not path.parent.is_dir():
@@ -161,12 +191,29 @@ def vo_eval(
         # allow_nan=False: to_json_dict has already turned every non-finite value into null with a reason.
         atomic_write_text(json_out, json.dumps(result.to_json_dict(), indent=2, allow_nan=False) + "\n")
         typer.echo(f"wrote {json_out}")
-    if plot is not None:
+    if plot is not None or map_path is not None:
         # An alignment that failed (a static prediction) leaves nothing better than the raw positions to show.
-        plot_align = align.value if result.scale is not None else "none"
-        gt_xyz, pred_xyz = aligned_positions(gt_poses, pred_poses, align=plot_align)
+        shown_align = align.value if result.scale is not None else "none"
+        gt_xyz, pred_xyz = aligned_positions(gt_poses, pred_poses, align=shown_align)
+    if plot is not None:
         save_evaluation_plot(plot, gt_positions_xyz=gt_xyz, pred_positions_xyz=pred_xyz, result=result)
         typer.echo(f"wrote {plot}")
+    if map_path is not None:
+        ate, t_rel = result.ate_rmse_m, result.t_rel_pct
+        lines = (
+            f"ATE {format_metric(ate, '.3f', null='n/a')}" + (" m" if ate is not None else ""),
+            f"t_rel {format_metric(t_rel, '.2f', null='n/a')}" + (" %" if t_rel is not None else ""),
+            *(result.reasons[key] for key in ("ate_rmse_m", "t_rel_pct") if key in result.reasons),
+            f"{result.frames} poses, align {shown_align}",
+        )
+        maps.save_eval_map(
+            map_path,
+            gt_lat_lon=_lat_lon(gt_xyz, geo),
+            pred_lat_lon=_lat_lon(pred_xyz, geo),
+            title=f"deepvo: {pred.name} against {gt.name}",
+            lines=lines,
+        )
+        typer.echo(f"wrote {map_path}")
 
 
 def main() -> None:

@@ -9,6 +9,7 @@ a plain background, and OpenStreetMap tiles appear behind them whenever the brow
 
 The track is drawn from the same WGS84 positions, rounded the same way, as the GeoJSON output,
 with Leaflet's line simplification and clipping off, so every vertex given is a vertex drawn.
+:func:`render_eval_map` draws vo-eval's ground truth and prediction the same way, on one page.
 """
 
 from __future__ import annotations
@@ -31,12 +32,16 @@ START_CLASS = "deepvo-start"
 END_CLASS = "deepvo-end"
 POPUP_CLASS = "deepvo-popup"
 TRACK_COLOUR = "#d62728"
+GT_CLASS = "deepvo-gt"
+GT_COLOUR = "#1f77b4"
 # With no tiles (offline) the map shows a plain light background instead of Leaflet's grey.
 PAGE_CSS = (
     ".leaflet-container { background: #f4f3ef; }"
     ".deepvo-info { position: absolute; top: 10px; right: 10px; z-index: 1000; padding: 6px 10px;"
     " background: rgba(255, 255, 255, 0.9); border-radius: 4px; font: 13px/1.4 sans-serif;"
     " box-shadow: 0 1px 4px rgba(0, 0, 0, 0.3); }"
+    ".deepvo-swatch { display: inline-block; width: 18px; height: 4px; margin: 0 6px 3px 0;"
+    " vertical-align: middle; }"
 )
 # The automatic popup spacing aims at about this many popups along a track.
 POPUPS_PER_TRACK = 25
@@ -105,7 +110,7 @@ def render_run_map(
     ``title`` and ``note`` (escaped) go into a box in the corner.
     """
     folium = require_folium()
-    OfflineMap, LayerCall = _folium_classes()
+    _, LayerCall = _folium_classes()
     lat_lon = np.round(np.asarray(lat_lon, dtype=np.float64), COORDINATE_DIGITS)
     n = len(lat_lon)
     if n == 0 or lat_lon.shape != (n, 2):
@@ -120,28 +125,10 @@ def render_run_map(
     every = popup_every if popup_every is not None else popup_spacing(int(frames[-1]) + 1)
     rows = popup_rows(frames, every)  # checks ``every`` before any work
 
-    figure = OfflineMap(
-        location=lat_lon.mean(axis=0).tolist(), tiles="OpenStreetMap", control_scale=True, max_zoom=19
-    )
-    root = figure.get_root()
-    leaflet_js, leaflet_css = leaflet_assets()
     info = html.escape(title) + (f"<br>{html.escape(note)}" if note else "")
-    root.header.add_child(_verbatim(folium, "<style>", leaflet_css, "</style>"), name="leaflet_css")
-    root.header.add_child(_verbatim(folium, "<script>", leaflet_js, "</script>"), name="leaflet")
-    root.header.add_child(_verbatim(folium, "<style>", PAGE_CSS, "</style>"), name="deepvo_css")
-    root.html.add_child(_verbatim(folium, '<div class="deepvo-info">', info, "</div>"), name="deepvo_info")
-
+    figure = _offline_page(folium, lat_lon, info)
     points = lat_lon.tolist()
-    # smoothFactor 0 and noClip: Leaflet would otherwise drop vertices closer than a pixel or off screen.
-    folium.PolyLine(
-        points,
-        color=TRACK_COLOUR,
-        weight=4,
-        opacity=0.9,
-        smooth_factor=0,
-        no_clip=True,
-        class_name=TRACK_CLASS,
-    ).add_to(figure)
+    _polyline(folium, points, colour=TRACK_COLOUR, class_name=TRACK_CLASS).add_to(figure)
 
     def marker(k: int, name: str, **style) -> None:
         text = _popup_html(name, int(frames[k]), float(times_s[k]), float(distance_m[k]), *points[k])
@@ -153,15 +140,101 @@ def render_run_map(
         marker(k, "pose", radius=4, color="#333333", weight=1, fill_color="#ffffff", class_name=POPUP_CLASS)
     marker(0, "start", radius=8, color="#ffffff", weight=2, fill_color="#2ca02c", class_name=START_CLASS)
     marker(n - 1, "end", radius=8, color="#ffffff", weight=2, fill_color="#111111", class_name=END_CLASS)
-    # Not animated: the page opens on the whole track, not on a zoom transition towards it.
-    bounds = [lat_lon.min(axis=0).tolist(), lat_lon.max(axis=0).tolist()]
-    figure.add_child(LayerCall("fitBounds", bounds, {"padding": [30, 30], "maxZoom": 19, "animate": False}))
-    return root.render()
+    _fit(figure, lat_lon)
+    return figure.get_root().render()
 
 
 def save_run_map(path: str | Path, **track) -> Path:
     """Write :func:`render_run_map`'s page to ``path``, atomically (a reader sees the old page or the new one)."""
     return atomic_write_text(path, render_run_map(**track))
+
+
+def render_eval_map(
+    *, gt_lat_lon: np.ndarray, pred_lat_lon: np.ndarray, title: str = "deepvo", lines: tuple[str, ...] = ()
+) -> str:
+    """The HTML page of a scored trajectory: the ground truth and the prediction, (N, 2) WGS84 degrees each.
+
+    One polyline each (ground truth blue, prediction red) with an end marker each, one start
+    marker at the ground truth's first pose, and a box with ``title``, the legend and ``lines``
+    (the metrics; escaped).
+    """
+    folium = require_folium()
+    _, LayerCall = _folium_classes()
+    tracks = {}
+    for name, rows in (("ground truth", gt_lat_lon), ("prediction", pred_lat_lon)):
+        rows = np.round(np.asarray(rows, dtype=np.float64), COORDINATE_DIGITS)
+        if len(rows) == 0 or rows.shape != (len(rows), 2) or not np.all(np.isfinite(rows)):
+            raise InputError(
+                f"the {name} needs (N, 2) finite latitude/longitude rows, N >= 1; got {rows.shape}"
+            )
+        tracks[name] = rows
+    legend = "".join(
+        f'<br><span class="deepvo-swatch" style="background: {colour}"></span>{name}'
+        for name, colour in (("ground truth", GT_COLOUR), ("prediction", TRACK_COLOUR))
+    )
+    info = html.escape(title) + legend + "".join(f"<br>{html.escape(line)}" for line in lines)
+    everything = np.concatenate(list(tracks.values()))
+    figure = _offline_page(folium, everything, info)
+    # The truth drawn wider, under the prediction, so that it shows where the two coincide.
+    for rows, colour, class_name, weight in (
+        (tracks["ground truth"], GT_COLOUR, GT_CLASS, 7),
+        (tracks["prediction"], TRACK_COLOUR, TRACK_CLASS, 3),
+    ):
+        _polyline(folium, rows.tolist(), colour=colour, class_name=class_name, weight=weight).add_to(figure)
+    ends = [
+        (tracks["ground truth"][0], "start", "#2ca02c", START_CLASS),
+        (tracks["ground truth"][-1], "ground truth end", GT_COLOUR, END_CLASS),
+        (tracks["prediction"][-1], "prediction end", TRACK_COLOUR, END_CLASS),
+    ]
+    for point, text, fill, class_name in ends:
+        circle = folium.CircleMarker(
+            point.tolist(),
+            radius=8,
+            color="#ffffff",
+            weight=2,
+            fill_color=fill,
+            fill_opacity=1.0,
+            class_name=class_name,
+        ).add_to(figure)
+        circle.add_child(LayerCall("bindPopup", f"<b>{text}</b><br>{point[0]:.6f}, {point[1]:.6f}"))
+    _fit(figure, everything)
+    return figure.get_root().render()
+
+
+def save_eval_map(path: str | Path, **tracks) -> Path:
+    """Write :func:`render_eval_map`'s page to ``path``, atomically."""
+    return atomic_write_text(path, render_eval_map(**tracks))
+
+
+def _offline_page(folium, lat_lon: np.ndarray, info_html: str):
+    """A map centred on ``lat_lon`` with Leaflet inline, the page's style and the corner box."""
+    OfflineMap, _ = _folium_classes()
+    figure = OfflineMap(
+        location=lat_lon.mean(axis=0).tolist(), tiles="OpenStreetMap", control_scale=True, max_zoom=19
+    )
+    root = figure.get_root()
+    leaflet_js, leaflet_css = leaflet_assets()
+    root.header.add_child(_verbatim(folium, "<style>", leaflet_css, "</style>"), name="leaflet_css")
+    root.header.add_child(_verbatim(folium, "<script>", leaflet_js, "</script>"), name="leaflet")
+    root.header.add_child(_verbatim(folium, "<style>", PAGE_CSS, "</style>"), name="deepvo_css")
+    root.html.add_child(
+        _verbatim(folium, '<div class="deepvo-info">', info_html, "</div>"), name="deepvo_info"
+    )
+    return figure
+
+
+def _polyline(folium, points: list, *, colour: str, class_name: str, weight: int = 4):
+    # smoothFactor 0 and noClip: Leaflet would otherwise drop vertices closer than a pixel or off screen.
+    return folium.PolyLine(
+        points, color=colour, weight=weight, opacity=0.9, smooth_factor=0, no_clip=True, class_name=class_name
+    )
+
+
+def _fit(figure, lat_lon: np.ndarray) -> None:
+    """Open on the whole of ``lat_lon``; not animated, so the page opens on it, not on a zoom towards it."""
+    _, LayerCall = _folium_classes()
+    bounds = [lat_lon.min(axis=0).tolist(), lat_lon.max(axis=0).tolist()]
+    figure.add_child(LayerCall("fitBounds", bounds, {"padding": [30, 30], "maxZoom": 19, "animate": False}))
 
 
 def _verbatim(folium, opening: str, text: str, closing: str):

@@ -205,3 +205,15 @@ def test_baselines_from_training_poses_are_printed_beside_the_model(tmp_path):
     assert t_rel["constant velocity"] == pytest.approx(100 / 3, rel=0.015)
     assert t_rel["zero motion"] == pytest.approx(100.0, rel=0.015)
     assert t_rel["model"] < t_rel["constant velocity"] < t_rel["zero motion"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [((), "--map needs --origin"), (("--origin", "49,8", "--heading", "nan"), "--heading must be a finite")],
+)
+def test_a_map_without_a_usable_origin_is_one_line_and_writes_nothing(tmp_path, kitti_pair, extra, fragment):
+    pytest.importorskip("folium")
+    gt_path, pred_path, _, _ = kitti_pair
+    page = tmp_path / "m.html"
+    assert_one_line_error(run("--gt", gt_path, "--pred", pred_path, "--map", page, *extra), fragment)
+    assert not page.exists()

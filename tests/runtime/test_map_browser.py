@@ -21,9 +21,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
-from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
-from deepvo.runtime.evaluation.maps import END_CLASS, POPUP_CLASS, START_CLASS, TRACK_CLASS, save_run_map
+from deepvo.runtime.cli.eval import app as vo_eval
+from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin, geodetic_to_ecef
+from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.core.poses_io import read_kitti_poses, write_kitti_poses
+from deepvo.runtime.evaluation.maps import (
+    END_CLASS,
+    GT_CLASS,
+    POPUP_CLASS,
+    START_CLASS,
+    TRACK_CLASS,
+    save_run_map,
+)
 
 pytest.importorskip("folium")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -216,6 +227,35 @@ def drive_track(n: int) -> tuple[np.ndarray, np.ndarray]:
     return lat_lon, distance
 
 
+def open_in_chromium(page: Path, tmp_path: Path, probe: str) -> tuple[DevToolsPipe, dict, bytes]:
+    """Load ``page`` offline; the browser (closed, its events kept), what ``probe`` returned, a screenshot."""
+    browser = DevToolsPipe(
+        executable=CHROMIUM, profile=tmp_path / "profile", isolate_network=_network_namespace_works()
+    )
+    try:
+        browser.open_page(width=1000, height=700)
+        browser.send("Page.navigate", url=page.resolve().as_uri())
+        browser.wait_for("Page.loadEventFired")
+        result = browser.send("Runtime.evaluate", expression=probe, returnByValue=True)["result"]["value"]
+        screenshot = base64.b64decode(browser.send("Page.captureScreenshot", format="png")["data"])
+    finally:
+        browser.close()
+    shot = tmp_path / f"{page.stem}.png"
+    shot.write_bytes(screenshot)
+    print(f"screenshot: {shot}")
+    return browser, result, screenshot
+
+
+def assert_page_ran_cleanly(browser: DevToolsPipe) -> None:
+    """No script error, and nothing but (failed) OpenStreetMap tile requests reached for the network."""
+    exceptions = browser.events_named("Runtime.exceptionThrown")
+    console_errors = [e for e in browser.events_named("Runtime.consoleAPICalled") if e["type"] == "error"]
+    assert [e["exceptionDetails"].get("exception", {}).get("description") for e in exceptions] == []
+    assert [e["args"] for e in console_errors] == []
+    requested = [e["request"]["url"] for e in browser.events_named("Fetch.requestPaused")]
+    assert requested and all(url.startswith("https://tile.openstreetmap.org/") for url in requested)
+
+
 def test_map_draws_the_track_offline_in_chromium(tmp_path):
     n = 51
     lat_lon, distance = drive_track(n)
@@ -228,28 +268,8 @@ def test_map_draws_the_track_offline_in_chromium(tmp_path):
         popup_every=10,
         title="browser test",
     )
-    browser = DevToolsPipe(
-        executable=CHROMIUM, profile=tmp_path / "profile", isolate_network=_network_namespace_works()
-    )
-    try:
-        browser.open_page(width=1000, height=700)
-        browser.send("Page.navigate", url=page.resolve().as_uri())
-        browser.wait_for("Page.loadEventFired")
-        probe = browser.send("Runtime.evaluate", expression=PROBE, returnByValue=True)["result"]["value"]
-        screenshot = base64.b64decode(browser.send("Page.captureScreenshot", format="png")["data"])
-    finally:
-        browser.close()
-    shot = tmp_path / "map.png"
-    shot.write_bytes(screenshot)
-    print(f"screenshot: {shot}")
-
-    exceptions = browser.events_named("Runtime.exceptionThrown")
-    console_errors = [e for e in browser.events_named("Runtime.consoleAPICalled") if e["type"] == "error"]
-    assert [e["exceptionDetails"].get("exception", {}).get("description") for e in exceptions] == []
-    assert [e["args"] for e in console_errors] == []
-    # The only requests that reached for the network were OpenStreetMap tiles, and all of them failed.
-    requested = [e["request"]["url"] for e in browser.events_named("Fetch.requestPaused")]
-    assert requested and all(url.startswith("https://tile.openstreetmap.org/") for url in requested)
+    browser, probe, screenshot = open_in_chromium(page, tmp_path, PROBE)
+    assert_page_ran_cleanly(browser)
     assert probe["online"] is False
 
     # One SVG vertex per pose, at the GeoJSON's coordinates, spread across the view.
@@ -259,3 +279,83 @@ def test_map_draws_the_track_offline_in_chromium(tmp_path):
     assert probe["start"] == 1 and probe["end"] == 1 and probe["popups"] == 4  # frames 10, 20, 30, 40
     assert probe["scale"].strip().endswith((" m", " km"))
     assert screenshot[:8] == b"\x89PNG\r\n\x1a\n" and len(screenshot) > 5000
+
+
+# vo-eval's page: each polyline's vertices, by class, and what the corner box says.
+EVAL_PROBE = f"""(() => {{
+  const lines = {{}};
+  for (const key of Object.keys(window)) {{
+    const map = window[key];
+    if (map instanceof L.Map)
+      map.eachLayer(layer => {{
+        if (layer instanceof L.Polyline && !(layer instanceof L.Polygon) && layer.options.className)
+          lines[layer.options.className] = layer.getLatLngs().map(p => [p.lat, p.lng]);
+      }});
+  }}
+  return {{
+    lines: lines,
+    drawn: ["{GT_CLASS}", "{TRACK_CLASS}"].map(c => document.querySelectorAll("path." + c).length),
+    stroke: ["{GT_CLASS}", "{TRACK_CLASS}"].map(c => document.querySelector("path." + c).getAttribute("stroke")),
+    start: document.querySelectorAll("path.{START_CLASS}").length,
+    end: document.querySelectorAll("path.{END_CLASS}").length,
+    info: document.querySelector(".deepvo-info").textContent,
+  }};
+}})()"""
+
+
+def ground_metres(a_lat_lon, b_lat_lon) -> float:
+    """Straight-line metres between two WGS84 points on the ellipsoid."""
+    return float(np.linalg.norm(geodetic_to_ecef(*a_lat_lon) - geodetic_to_ecef(*b_lat_lon)))
+
+
+@pytest.mark.slow
+def test_eval_map_draws_truth_and_prediction_of_the_kitti_clip(tmp_path, shared_data, torch_free):
+    sequence, gt = shared_data / "kitti_clip/sequences/06", shared_data / "kitti_clip/poses/06.txt"
+    ran = torch_free.run(sequence, "--out", tmp_path / "run", timeout=300)
+    assert ran.returncode == 0, ran.stderr
+    pred = tmp_path / "run.kitti.txt"
+    page = tmp_path / "m.html"
+    args = ["--gt", gt, "--pred", pred, "--origin", "49.049526,8.396598", "--heading", "350", "--map", page]
+    result = CliRunner().invoke(vo_eval, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+
+    browser, probe, screenshot = open_in_chromium(page, tmp_path, EVAL_PROBE)
+    assert_page_ran_cleanly(browser)
+    gt_poses, pred_poses = read_kitti_poses(gt), read_kitti_poses(pred)
+    truth, prediction = np.array(probe["lines"][GT_CLASS]), np.array(probe["lines"][TRACK_CLASS])
+    # One vertex per pose on each line, each drawn as one SVG path in its own colour.
+    assert len(truth) == len(gt_poses) == 51 and len(prediction) == len(pred_poses) == 51
+    assert probe["drawn"] == [1, 1] and probe["stroke"][0] != probe["stroke"][1]
+    # Unaligned, both start at the origin, and each ends as far from it as its last pose is from its first.
+    origin = (49.049526, 8.396598)
+    for line, poses in ((truth, gt_poses), (prediction, pred_poses)):
+        assert ground_metres(line[0], origin) < 1e-3
+        travelled = np.linalg.norm(poses[-1][:3, 3] - poses[0][:3, 3])
+        assert ground_metres(line[-1], origin) == pytest.approx(travelled, rel=1e-3)
+    # Heading 350: the ground truth (mostly straight ahead) goes north, a little west.
+    north, east = truth[-1] - truth[0]
+    assert north > 0 and -0.5 < east / north * np.cos(np.radians(origin[0])) < 0
+    assert probe["start"] == 1 and probe["end"] == 2
+    assert "ATE" in probe["info"] and "t_rel" in probe["info"] and "prediction" in probe["info"]
+    assert screenshot[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_eval_map_shows_the_prediction_as_scored(tmp_path):
+    """With --align sim3, the prediction drawn is the aligned one: a half-scale copy lands on the truth."""
+    motions = np.zeros((40, 6))
+    motions[:, 0], motions[:, 5] = 0.02, 1.0
+    gt_poses = relative_to_absolute(motions)
+    motions[:, 5] = 0.5
+    gt, pred = tmp_path / "gt.txt", tmp_path / "pred.txt"
+    write_kitti_poses(gt, gt_poses)
+    write_kitti_poses(pred, relative_to_absolute(motions))
+    lines = {}
+    for align in ("none", "sim3"):
+        page = tmp_path / f"{align}.html"
+        args = ["--gt", gt, "--pred", pred, "--origin", "10,20", "--align", align, "--map", page]
+        result = CliRunner().invoke(vo_eval, [str(a) for a in args])
+        assert result.exit_code == 0, result.output
+        lines[align] = open_in_chromium(page, tmp_path / align, EVAL_PROBE)[1]["lines"]
+    raw, aligned = lines["none"], lines["sim3"]
+    np.testing.assert_allclose(aligned[TRACK_CLASS], aligned[GT_CLASS], atol=1e-8)  # ~1 mm
+    assert ground_metres(raw[TRACK_CLASS][-1], raw[GT_CLASS][-1]) > 10.0
