@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .calibration import read_calibration_file
 from .errors import InputError
 
 # OpenCV's order: k1, k2, p1, p2[, k3[, k4, k5, k6]] (radial k, tangential p; k4..k6 the rational model's denominator).
@@ -216,7 +217,12 @@ class IntrinsicsSpec:
         try:
             camera = CameraIntrinsics(*self.fx_fy_cx_cy, *calibrated, self.distortion)
         except InputError as exc:
-            raise InputError(f"{self.origin}: {exc} (source frames are {width}x{height})") from None
+            size = (
+                f"calibrated for {calibrated[0]}x{calibrated[1]}"
+                if self.size
+                else f"source frames are {width}x{height}"
+            )
+            raise InputError(f"{self.origin}: {exc} ({size})") from None
         return camera if calibrated == (width, height) else camera.scaled(width=width, height=height)
 
 
@@ -239,39 +245,21 @@ def parse_intrinsics(text: str) -> IntrinsicsSpec:
 
 
 def read_calibration(path: str | Path, *, camera: int) -> IntrinsicsSpec:
-    """K from a KITTI ``calib.txt`` (its ``P<camera>`` line) or a text file of a plain 3x3 K."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read the calibration file ({exc})") from None
-    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
-    if lines and all(":" in line for line in lines):
-        key = f"P{camera}"
-        rows = {name.strip(): values for name, _, values in (line.partition(":") for line in lines)}
-        if key not in rows:
-            raise InputError(
-                f"{path}: no {key} line for camera {camera} (the model's camera); it has {', '.join(sorted(rows))}"
-            )
-        numbers = _numbers(rows[key], path, 12)
-        K = np.array(numbers).reshape(3, 4)[:, :3]
-    else:
-        K = np.array(_numbers(" ".join(lines), path, 9)).reshape(3, 3)
-    if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise InputError(f"{path}: expected a pinhole K [[fx 0 cx] [0 fy cy] [0 0 1]], got {K.tolist()}")
-    return IntrinsicsSpec(str(path), fx_fy_cx_cy=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    """The spec a calibration file gives (:mod:`.calibration`: KITTI ``P<camera>`` line, 3x3 K, OpenCV or ROS YAML).
 
-
-def _numbers(text: str, path: Path, count: int) -> list[float]:
-    try:
-        numbers = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise InputError(f"{path}: unparsable calibration (expected {count} numbers)") from None
-    if len(numbers) != count or not all(math.isfinite(v) for v in numbers):
-        raise InputError(
-            f"{path}: unparsable calibration: expected a KITTI calib.txt or {count} finite numbers, got {len(numbers)}"
-        )
-    return numbers
+    A file that states its image size is checked whole (principal point, distortion) against it now.
+    """
+    calibration = read_calibration_file(path, camera=camera)
+    K = calibration.K
+    spec = IntrinsicsSpec(
+        str(path),
+        fx_fy_cx_cy=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+        distortion=calibration.distortion,
+        size=calibration.size,
+    )
+    if calibration.size is not None:
+        spec.resolve(width=calibration.size[0], height=calibration.size[1])
+    return spec
 
 
 def default_intrinsics(training_camera: CameraIntrinsics) -> IntrinsicsSpec:

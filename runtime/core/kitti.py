@@ -15,31 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration import read_kitti_calib as read_calib
 from .errors import InputError
 from .geometry import change_camera_frame
 from .poses_io import read_kitti_poses
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
-def read_calib(path: str | Path) -> dict[str, np.ndarray]:
-    """Read ``calib.txt`` into {name: (3, 4)} projection matrices (keys like 'P0'...'P3', 'Tr')."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: missing calibration file")
-    calib = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        name, _, values = line.partition(":")
-        try:
-            numbers = np.array([float(v) for v in values.split()])
-        except ValueError:
-            raise InputError(f"{path}:{line_no}: non-numeric calibration values") from None
-        if numbers.size != 12:
-            raise InputError(f"{path}:{line_no}: expected 12 numbers for {name.strip()}, got {numbers.size}")
-        calib[name.strip()] = numbers.reshape(3, 4)
-    return calib
 
 
 def camera_offset(calib: dict[str, np.ndarray], camera: int) -> np.ndarray:
