@@ -381,11 +381,6 @@ def vo_run(
                 f"{precision_text(odometer)}, {', '.join(odometer.providers)}); {frames.description}; motion {motion}"
                 + (f" ({scale} scale, camera {estimator.intrinsics.origin})" if motion == "hybrid" else "")
             )
-            if motion == "hybrid" and estimator.intrinsics_defaulted:
-                _say(
-                    "warning: no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
-                    f"{estimator.intrinsics.origin}"
-                )
             if lat_lon is None:
                 _say(
                     "no --origin LAT,LON given: the GeoJSON starts at 0,0 (Null Island) and says georeferenced: "

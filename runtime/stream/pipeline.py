@@ -82,8 +82,9 @@ class RunStats:
             lines.append("rows by motion: " + ", ".join(f"{k} {n}" for k, n in self.motions.items()))
         if self.skipped or self.held:
             lines.append(
-                f"{self.skipped} frames skipped (undecodable; pose held, row kept), "
+                f"{self.skipped} frames skipped (unusable; pose held, row kept), "
                 f"{self.held} held (non-finite head output)"
+                + (f"; the first skipped: {self.first_problem}" if self.first_problem else "")
             )
         if self.repaired_times:
             lines.append(

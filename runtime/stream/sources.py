@@ -44,6 +44,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.io import read_image
 from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
+from ..core.preprocess import UnusableFrame, check_source_image
 from .frames import Frame, FrameSource, ReadAheadSource, skipped_frames
 from .live import CameraSource, StreamSource
 
@@ -157,10 +158,13 @@ class ImageSequenceSource(ReadAheadSource):
                 time_s = index / self.fps
             else:
                 time_s = float(self.times_s[index]) if self.times_s is not None else float(index)
-            image = read_image(path)
-            yield Frame(
-                index, time_s, image, "" if image is not None else f"{path.name}: cannot decode the image"
-            )
+            image, problem = read_image(path), f"{path.name}: cannot decode the image"
+            if image is not None:
+                try:
+                    image, problem = check_source_image(image), ""
+                except InputError as exc:  # a stray file among the frames costs its row, not the run
+                    image, problem = None, f"{path.name}: {exc}"
+            yield Frame(index, time_s, image, problem)
 
 
 class VideoSource(ReadAheadSource):
@@ -191,6 +195,11 @@ class VideoSource(ReadAheadSource):
         self.fps = fps
         self.missing_at_end = 0
         self.repaired_times = 0
+        try:
+            self._first = check_source_image(self._first)
+        except InputError as exc:
+            self.capture.release()
+            raise InputError(f"{path}: {exc}") from None
         h, w = self._first.shape[:2]
         rate = f", {self.video_fps:g} fps" if self.video_fps > 0 else ""
         count_text = f"{self.frame_count} frames" if self.frame_count else "unknown length"
@@ -269,11 +278,17 @@ class ArraySource(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         for index, image in enumerate(self.frames):
-            if not isinstance(image, np.ndarray):
-                raise InputError(f"frame {index}: expected a numpy array image, got {type(image).__name__}")
-            if self.colour == "rgb" and image.ndim == 3 and image.shape[2] in (3, 4):
+            time_s = index / self.fps if self.fps else float(index)
+            try:
+                image = check_source_image(image)
+            except UnusableFrame as exc:
+                yield Frame(index, time_s, None, f"frame {index}: {exc}")
+                continue
+            except InputError as exc:  # the caller's frames are not what the API takes: say which one
+                raise InputError(f"frame {index}: {exc}") from None
+            if self.colour == "rgb" and image.ndim == 3:
                 image = image[:, :, [2, 1, 0, 3][: image.shape[2]]]  # RGB(A) -> BGR(A), a copy
-            yield Frame(index, index / self.fps if self.fps else float(index), image)
+            yield Frame(index, time_s, image)
 
     def close(self) -> None:
         close = getattr(self.frames, "close", None)

@@ -70,6 +70,11 @@ class Track(Generator[PoseRecord, None, None]):
 
     def _stream(self, max_frames: int | None, warn: Callable[[str], None], observer):
         try:
+            if self.estimator.mode == "hybrid" and self.estimator.intrinsics_defaulted:
+                warn(
+                    "no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
+                    f"{self.estimator.intrinsics.origin}"
+                )
             yield from stream_poses(
                 frames=self.source,
                 odometer=self.odometer,
@@ -137,17 +142,18 @@ def track(
     forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
     clock; ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's
     (the physical cores, at most ``MAX_DEFAULT_THREADS``); ``realtime`` (cameras and stream
-    URLs) drops the frames that arrive while the model is busy. Warnings (skipped frames, held
-    poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad arguments, a missing source
-    and a model that breaks the contract raise :class:`~deepvo.runtime.core.errors.InputError` or
-    ``ContractError`` here, before any frame is read.
+    URLs) drops the frames that arrive while the model is busy. Warnings (no intrinsics given,
+    skipped frames, held poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad
+    arguments, a missing source and a model that breaks the contract raise
+    :class:`~deepvo.runtime.core.errors.InputError` or ``ContractError`` here, before any frame is read.
 
     ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
     ``--camera-height``. The source camera's intrinsics, in source pixels, come from at most one of
     ``calib`` (a KITTI calib.txt or a 3x3 K file), ``intrinsics`` ("FX,FY,CX,CY") and ``hfov_deg``;
     a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
-    field of view, centred (``Track.camera_defaulted`` is then True). ``observer(frame, pose, flow)``
-    sees each pose with its source frame and the pair's model-resolution flow (stream_poses).
+    field of view, centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
+    ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
+    model-resolution flow (stream_poses).
     ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
     the model once; each stream resets their state); ``provider`` and ``threads`` were then its own.
     """
@@ -198,8 +204,12 @@ def track_frames(
 ) -> Track:
     """:func:`track` for images already in memory: any iterable of numpy arrays, pulled one at a time.
 
-    Images may be gray (H, W), BGR (H, W, 3) or BGRA, uint8, uint16 or float in [0, 1], of any
-    size; ``colour="rgb"`` takes three- and four-channel images as RGB(A) instead. A generator
+    Images may be gray (H, W) or (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4); uint8, uint16, or
+    float32/float64 in [0, 1]; at least ``MIN_FRAME_SIDE_PX`` a side and at most
+    ``MAX_FRAME_ASPECT``:1 (core.preprocess). Anything else raises an ``InputError`` naming the frame,
+    what came and what was expected, when that frame is pulled; a frame with NaN or infinite pixels
+    is a ``skipped`` row, its reason in the warnings. ``colour="rgb"`` takes three- and
+    four-channel images as RGB(A) instead. A generator
     passed as ``frames`` is closed when the track is. Timestamps are ``index / fps`` (the index
     without ``fps``). The motion and camera arguments are :func:`track`'s.
     """
