@@ -101,9 +101,10 @@ SCALE_HELP = (
     "horizon, filtered over frames) or head (the DeepVO head's translation norm)."
 )
 CALIB_HELP = (
-    "Camera intrinsics file, in source pixels: a KITTI calib.txt (the P line of the model's camera) or a plain "
-    "3x3 K. Default: a KITTI sequence's own calib.txt; other sources get the training camera's field of view, "
-    "centred, with a warning. Used by --motion hybrid."
+    "Camera intrinsics file, in source pixels: a KITTI calib.txt (the P line of the model's camera), a plain "
+    "3x3 K, or an OpenCV or ROS camera_info YAML (K, distortion, image size; a video of another size with the "
+    "same aspect gets K scaled). Default: a KITTI sequence's own calib.txt; other sources get the training "
+    "camera's field of view, centred, with a warning. Used by --motion hybrid."
 )
 INTRINSICS_HELP = "FX,FY,CX,CY in source pixels (instead of --calib)."
 HFOV_HELP = "Horizontal field of view in degrees, principal point centred (when nothing better is known)."
