@@ -149,7 +149,8 @@ def track(
 
     ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
     ``--camera-height``. The source camera's intrinsics, in source pixels, come from at most one of
-    ``calib`` (a KITTI calib.txt or a 3x3 K file), ``intrinsics`` ("FX,FY,CX,CY") and ``hfov_deg``;
+    ``calib`` (a KITTI calib.txt, a 3x3 K file or an OpenCV / ROS camera_info YAML), ``intrinsics``
+    ("FX,FY,CX,CY") and ``hfov_deg``;
     a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
     field of view, centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
     ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
