@@ -1,7 +1,8 @@
-"""Pinhole camera intrinsics, always paired with the image size they belong to.
+"""Camera intrinsics and lens distortion, always paired with the image size they belong to.
 
-Where a K comes from (vo-run): ``--calib FILE`` (a KITTI ``calib.txt``, the line of the model's
-camera, or a plain 3x3 K), ``--intrinsics FX,FY,CX,CY`` or ``--hfov DEG``, all in source pixels;
+Where a K comes from (vo-run): ``--calib FILE`` (any format :mod:`.calibration` reads: a KITTI
+``calib.txt``, a plain 3x3 K, an OpenCV or ROS YAML with distortion), ``--intrinsics FX,FY,CX,CY``
+or ``--hfov DEG``, all in source pixels;
 a KITTI sequence folder reads its own ``calib.txt``. With none of these, the source gets the
 model's training camera's horizontal field of view, centred (:func:`default_intrinsics`).
 
