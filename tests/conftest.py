@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable
@@ -184,6 +185,36 @@ def model_folder_writer() -> Callable:
 @pytest.fixture(scope="session")
 def eval_json_keys() -> frozenset[str]:
     return EVAL_JSON_KEYS
+
+
+# A dashcam drive's defaults for tests: what a real one looks like (deepvo.runtime.synth.dashcam).
+DASHCAM_TEST_DEFAULTS = {"frames": 60, "distortion": (-0.267, 0.103, -0.196)}
+
+
+@pytest.fixture(scope="session")
+def dashcam(tmp_path_factory) -> Callable:
+    """``dashcam(*, video='h264', **config) -> DashcamDrive``: rendered once per session per arguments.
+
+    ``config``: DashcamConfig's fields (frames, fps, width, height, hfov_deg, pitch_down_deg, roll_deg,
+    camera_height_m, speed_mps, min_curve_radius_m, distortion, roadside, seed), over 60 frames with the
+    Udacity dashcam's barrel distortion. ``video`` 'h264' (skips without ffmpeg), 'mp4v' or None. The
+    drive's ``truth`` holds the true pitch, roll, height and speed; see its ``truth_json``.
+    """
+    from deepvo.runtime.synth.dashcam import DashcamConfig, render_dashcam
+
+    drives: dict = {}
+
+    def render(*, video: str | None = "h264", **config):
+        if video == "h264" and shutil.which("ffmpeg") is None:
+            pytest.skip("an H.264 dashcam video needs the ffmpeg binary (apt install ffmpeg)")
+        fields = DASHCAM_TEST_DEFAULTS | config
+        key = (video, tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in fields.items())))
+        if key not in drives:
+            out = tmp_path_factory.mktemp("dashcam")
+            drives[key] = render_dashcam(out, config=DashcamConfig(**fields), video=video)
+        return drives[key]
+
+    return render
 
 
 pytest_plugins = ["pytester"]

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .road import Road
 from .route import CAMERA_HEIGHT_M, VIEW_RANGE_M, StreetGrid, Terrain, _drive, sequence_rngs
 from .textures import SHADE_SUFFIX, SKY_BGR, TextureAtlas
 
@@ -195,6 +196,7 @@ class Scene:
     T_scene_world: np.ndarray  # (4, 4) the world frame (camera 0's first pose) in scene coordinates
     terrain: Terrain | None = None  # local ground planes along a given path; None: the grid's plane
     sky_bgr: tuple[int, int, int] = SKY_BGR
+    road: Road | None = None  # the ground texture follows this road's coordinates; None: the grid's
 
     def ground_plane(self, x: float, z: float) -> tuple[float, float, float]:
         """``(slope_x, slope_z, y0)`` of the ground plane ``y = slope_x x + slope_z z + y0`` under (x, z)."""

@@ -280,26 +280,32 @@ def _dense(path_xz: np.ndarray, step_m: float = 0.25) -> np.ndarray:
     return np.concatenate(pieces)
 
 
+def roadside_quads(
+    rng: np.random.Generator, path_xz: np.ndarray, style: CorridorStyle
+) -> list[tuple[np.ndarray, float, str]]:
+    """Boxes ((4, 2) corners, height, tile) along both sides of a path, clear of it and its extensions."""
+    line = _centreline(path_xz)
+    builder = _Builder(rng, line, style)
+    length = (len(line.xz) - 1) * SAMPLE_M
+    for side in (+1, -1):
+        s = 0.0
+        while s < length:
+            stretch = float(rng.uniform(30.0, 120.0))
+            builder.stretch(s, min(s + stretch, length), side)
+            s += stretch
+    builder.oncoming(length)
+    # Clear of the camera path itself and of its straight extensions, where the cameras look.
+    keep = _clear_of(np.concatenate([_dense(path_xz), line.xz]), builder.boxes)
+    return [builder.boxes[i][:3] for i in keep]
+
+
 def make_path_sequence(*, seed: int, sequence: str, poses_world_cam: np.ndarray) -> SyntheticSequence:
     """A world built around given camera-0 poses ``T_world_cam`` (world y down), which are kept as given."""
     poses = np.asarray(poses_world_cam, np.float64)
     route_rng, city_rng, texture_rng, _ = sequence_rngs(seed, sequence)
     style = CorridorStyle.draw(route_rng, camera_height_m=1.65 + float(route_rng.uniform(-0.08, 0.08)))
     terrain = terrain_under(poses, camera_height_m=style.camera_height_m)
-    path_xz = poses[:, [0, 2], 3]
-    line = _centreline(path_xz)
-    builder = _Builder(city_rng, line, style)
-    length = (len(line.xz) - 1) * SAMPLE_M
-    for side in (+1, -1):
-        s = 0.0
-        while s < length:
-            stretch = float(city_rng.uniform(30.0, 120.0))
-            builder.stretch(s, min(s + stretch, length), side)
-            s += stretch
-    builder.oncoming(length)
-    # Clear of the camera path itself and of its straight extensions, where the cameras look.
-    keep = _clear_of(np.concatenate([_dense(path_xz), line.xz]), builder.boxes)
-    quads = [builder.boxes[i][:3] for i in keep]
+    quads = roadside_quads(city_rng, poses[:, [0, 2], 3], style)
     # The ground texture repeats every pitch; no street grid is drawn on it.
     tile_m = 64 * GROUND_TEXEL_M
     grid = StreetGrid(

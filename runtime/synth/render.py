@@ -88,21 +88,38 @@ class Renderer:
             rows = slice(first, None)
             inv_g = self._affine(c_g, rows)
             t_g = 1.0 / np.maximum(inv_g, 1e-4)
-            # Ground hit in periods of the ground tile, which repeats once per block.
-            gx = self._affine(R[0] / grid.pitch_x, rows) * t_g + (o[0] / grid.pitch_x) % 1.0
-            gz = self._affine(R[2] / grid.pitch_z, rows) * t_g + (o[2] / grid.pitch_z) % 1.0
+            if scene.road is None:
+                # Ground hit in periods of the ground tile, which repeats once per block.
+                gx = self._affine(R[0] / grid.pitch_x, rows) * t_g + (o[0] / grid.pitch_x) % 1.0
+                gz = self._affine(R[2] / grid.pitch_z, rows) * t_g + (o[2] / grid.pitch_z) % 1.0
+            else:
+                x = self._affine(R[0], rows) * t_g + np.float32(o[0])
+                z = self._affine(R[2], rows) * t_g + np.float32(o[2])
+                gx, gz = scene.road.tile_coords(x, z, near_xz=o[[0, 2]])
             gx -= np.floor(gx)
             gz -= np.floor(gz)
             # Texels per pixel: t / f across the view, growing with t^2 along it at grazing angles.
             # The mip level is taken per row, at the centre column: depth varies little along a
             # row at small roll, and it saves per-pixel work.
             t_row = 1.0 / np.maximum(c_g[0] * self._xn[k.width // 2] + c_g[1] * self._yn[rows] + c_g[2], 1e-4)
-            level = mip_level(t_row * (1.0 + t_row * abs(c_g[1])) / (k.fy * GROUND_TEXEL_M))[:, None]
+            stretch = 1.0 + t_row * abs(c_g[1])
+            # A road's markings run along the view: the geometric mean of the footprints keeps a
+            # line a few pixels wide sharp where the larger one would blur it into the asphalt.
+            stretch = stretch if scene.road is None else np.sqrt(stretch)
+            level = mip_level(t_row * stretch / (k.fy * GROUND_TEXEL_M))[:, None]
             u_g = gx * self._ground_u_scale[0, level] + self._ground_u_offset[0, level]
             v_g = gz * self._ground_v_scale[0, level] + self._ground_v_offset[0, level]
-            ground = (inv_g > inv_depth[rows]).astype(np.float32)
-            for dst, src in ((map_x[rows], u_g), (map_y[rows], v_g)):
-                dst += ground * (src - dst)
+            if scene.road is None:
+                ground = (inv_g > inv_depth[rows]).astype(np.float32)
+                for dst, src in ((map_x[rows], u_g), (map_y[rows], v_g)):
+                    dst += ground * (src - dst)
+            else:
+                # Where no face lies behind the ground, map_x holds -1e9 (sky): the blend above then
+                # rounds the ground's atlas x to float32's spacing there, 64 texels. Copy instead.
+                # (The grid path keeps the blend, so the training drives it renders stay as they were.)
+                ground = inv_g > inv_depth[rows]
+                np.copyto(map_x[rows], u_g, where=ground)
+                np.copyto(map_y[rows], v_g, where=ground)
             np.maximum(inv_depth[rows], inv_g, out=inv_depth[rows])
 
         with np.errstate(divide="ignore"):
