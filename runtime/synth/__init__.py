@@ -17,7 +17,8 @@ relative pose and the intrinsics. Textures live in one mip-mapped atlas sampled 
 
 Modules: ``route`` (grid, route, drive, terrain), ``textures`` (atlas), ``city`` (walls around the
 drive), ``corridor`` (a world around a given path, e.g. a real KITTI trajectory), ``look``
-(per-sequence camera randomisation), ``render`` (ray caster), ``flow`` (ground-truth flow),
+(per-sequence camera randomisation), ``road`` and ``dashcam`` (a highway seen by a tilted,
+distorting dashcam), ``render`` (ray caster), ``flow`` (ground-truth flow),
 ``dataset`` (the KITTI layout on disk).
 The names below are the package's public API; other packages import them from here, so the
 modules behind them may be rearranged freely.
@@ -25,6 +26,7 @@ modules behind them may be rearranged freely.
 
 from .city import make_sequence
 from .corridor import make_path_sequence
+from .dashcam import UDACITY_DISTORTION, DashcamConfig, DashcamDrive, render_dashcam
 from .dataset import camera_offset_cam0, format_calib, generate_dataset, load_path
 from .flow import flow_from_depth
 from .route import CAMERA_HEIGHT_M, FRAME_RATE_HZ, make_trajectory
@@ -32,6 +34,9 @@ from .route import CAMERA_HEIGHT_M, FRAME_RATE_HZ, make_trajectory
 __all__ = [
     "CAMERA_HEIGHT_M",
     "FRAME_RATE_HZ",
+    "UDACITY_DISTORTION",
+    "DashcamConfig",
+    "DashcamDrive",
     "camera_offset_cam0",
     "flow_from_depth",
     "format_calib",
@@ -40,4 +45,5 @@ __all__ = [
     "make_path_sequence",
     "make_sequence",
     "make_trajectory",
+    "render_dashcam",
 ]

@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
 
+from deepvo.runtime.cli.synth import app
 from deepvo.runtime.core.errors import InputError
 from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.synth.dashcam import DashcamConfig
@@ -167,3 +169,28 @@ def test_a_lens_that_folds_over_is_refused(tmp_path):
 
     with pytest.raises(InputError, match="folds"):
         Lens.of(DashcamConfig(distortion=(-0.9, 0.0, 0.0)))
+
+
+def test_cli_writes_a_dashcam_drive_with_its_options(tmp_path):
+    args = [str(tmp_path), "--dashcam", "--frames", "3", "--width", "320", "--height", "180", "--quiet"]
+    args += ["--hfov", "55", "--pitch", "3", "--roll", "-2", "--camera-height", "1.2", "--fps", "30"]
+    args += ["--distortion", "udacity", "--video", "--codec", "mp4v"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    seq = tmp_path / "sequences" / "00"
+    assert result.stdout.strip() == str(seq)
+    truth = json.loads((seq / "truth.json").read_text())
+    assert (truth["pitch_down_deg"], truth["roll_deg"], truth["camera_height_m"], truth["fps"]) == (
+        3,
+        -2,
+        1.2,
+        30,
+    )
+    K, D, size = read_opencv_yaml(seq / "calib.yaml")
+    assert size == (320, 180) and math.degrees(2 * math.atan(160 / K[0, 0])) == pytest.approx(55.0)
+    assert len(list((seq / "image_0").glob("*.png"))) == 3 and (tmp_path / "videos" / "00.mp4").is_file()
+
+
+def test_cli_refuses_a_bad_distortion(tmp_path):
+    result = CliRunner().invoke(app, [str(tmp_path), "--dashcam", "--distortion", "1,2"])
+    assert result.exit_code == 1 and "bad --distortion '1,2'" in result.output
