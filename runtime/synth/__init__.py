@@ -18,7 +18,8 @@ relative pose and the intrinsics. Textures live in one mip-mapped atlas sampled 
 Modules: ``route`` (grid, route, drive, terrain), ``textures`` (atlas), ``city`` (walls around the
 drive), ``corridor`` (a world around a given path, e.g. a real KITTI trajectory), ``look``
 (per-sequence camera randomisation), ``road`` and ``dashcam`` (a highway seen by a tilted,
-distorting dashcam), ``render`` (ray caster), ``flow`` (ground-truth flow),
+distorting dashcam), ``kitti_views`` (real frames
+as a narrower or turned camera), ``render`` (ray caster), ``flow`` (ground-truth flow),
 ``dataset`` (the KITTI layout on disk).
 The names below are the package's public API; other packages import them from here, so the
 modules behind them may be rearranged freely.
@@ -29,6 +30,7 @@ from .corridor import make_path_sequence
 from .dashcam import UDACITY_DISTORTION, DashcamConfig, DashcamDrive, render_dashcam
 from .dataset import camera_offset_cam0, format_calib, generate_dataset, load_path
 from .flow import flow_from_depth
+from .kitti_views import KittiView, derive_kitti_view
 from .route import CAMERA_HEIGHT_M, FRAME_RATE_HZ, make_trajectory
 
 __all__ = [
@@ -37,7 +39,9 @@ __all__ = [
     "UDACITY_DISTORTION",
     "DashcamConfig",
     "DashcamDrive",
+    "KittiView",
     "camera_offset_cam0",
+    "derive_kitti_view",
     "flow_from_depth",
     "format_calib",
     "generate_dataset",
