@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -20,12 +21,19 @@ from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
 from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..evaluation import maps, plots
+from ..stream import debug_video, flow_preview
 from ..stream.geojson import MAX_GEOJSON_VERTICES, run_properties
 from ..stream.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
 from ..stream.motion import MOTION_MODES, SCALE_SOURCES
 from ..stream.pipeline import RunStats
 from ..stream.recorder import RecordedTrack, TrackRecorder
-from ..stream.session import MAX_DEFAULT_THREADS, PROVIDERS, VisualOdometer, resolve_providers
+from ..stream.session import (
+    HEAD_PRECISIONS,
+    MAX_DEFAULT_THREADS,
+    PROVIDERS,
+    VisualOdometer,
+    resolve_providers,
+)
 from ..stream.sources import SOURCE_HELP, SourceSpec, VideoSource, parse_source
 from ..stream.track import Track, track
 from ..stream.writers import OutputPaths, TrajectoryWriters
@@ -108,6 +116,14 @@ CALIB_HELP = (
 )
 INTRINSICS_HELP = "FX,FY,CX,CY in source pixels (instead of --calib)."
 HFOV_HELP = "Horizontal field of view in degrees, principal point centred (when nothing better is known)."
+FLOW_PREVIEW_HELP = (
+    "PNG grid written at the end: a few evenly spaced source frames beside their optical flow (hue: "
+    "direction, saturation: magnitude; the scale in the legend), kept in bounded memory while streaming."
+)
+DEBUG_VIDEO_HELP = (
+    "Video (.mp4 or .avi) of every source frame at source size, written as the run goes: the road tracks of the "
+    "ground scale (inliers green, outliers red), the horizon, and frame, motion, scale source, speed, distance."
+)
 HEIGHT_HELP = f"Camera height over the road in metres, for --scale ground (KITTI: {KITTI_CAMERA_HEIGHT_M})."
 
 
@@ -227,12 +243,10 @@ def _source_warnings(frames) -> list[str]:
 
 
 def precision_text(odometer: VisualOdometer) -> str:
-    """'fp32' when every graph is, else each graph's, e.g. 'flow fp32, head int8'."""
+    """Each graph's precision, the head's with why it runs, e.g. 'flow fp32, head int8 (auto: this CPU has avx2)'."""
     manifest = odometer.manifest
-    precisions = {role: manifest.precision_of(role) for role in manifest.graphs}
-    if set(precisions.values()) == {"fp32"}:
-        return "fp32"
-    return ", ".join(f"{role} {value}" for role, value in precisions.items())
+    flows = [f"{role} {manifest.precision_of(role)}" for role in manifest.graphs if role != "head"]
+    return ", ".join([*flows, f"head {odometer.head_precision} ({odometer.precision_reason})"])
 
 
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
@@ -271,6 +285,14 @@ def vo_run(
             show_default=False,
         ),
     ] = None,
+    precision: Annotated[
+        str,
+        typer.Option(
+            "--precision",
+            help=f"Head graph: {'|'.join(HEAD_PRECISIONS)}. auto: int8 where the model ships one and the CPU "
+            "has int8 dot products (AVX2, VNNI, AMX), else fp32 (README, Speed). The first line says which ran and why.",
+        ),
+    ] = "auto",
     max_frames: Annotated[
         int | None, typer.Option("--max-frames", help="Stop after N source frames.")
     ] = None,
@@ -291,6 +313,12 @@ def vo_run(
         str | None, typer.Option("--intrinsics", help=INTRINSICS_HELP, show_default=False)
     ] = None,
     hfov: Annotated[float | None, typer.Option("--hfov", help=HFOV_HELP, show_default=False)] = None,
+    preview_path: Annotated[
+        Path | None, typer.Option("--flow-preview", help=FLOW_PREVIEW_HELP, show_default=False)
+    ] = None,
+    video_path: Annotated[
+        Path | None, typer.Option("--debug-video", help=DEBUG_VIDEO_HELP, show_default=False)
+    ] = None,
 ) -> None:
     """Stream SOURCE through the model (deepvo.track, the Python API) into the files; report speed and latency."""
     # Cheap checks first, so a typo costs nothing and is the only line printed.
@@ -298,6 +326,8 @@ def vo_run(
     lat_lon = parse_origin(origin) if origin is not None else None
     resolve_providers(provider)
     _check_threads(threads)
+    if precision not in HEAD_PRECISIONS:
+        raise InputError(f"--precision must be one of {', '.join(HEAD_PRECISIONS)}, got {precision!r}")
     _check_positive("--max-frames", max_frames)
     _check_positive("--fps", fps)
     _check_positive("--map-every", map_every)
@@ -324,6 +354,8 @@ def vo_run(
     if plot is not None:
         plots.plot_format(plot)
         plots.require_matplotlib()
+    if video_path is not None:
+        debug_video.check_video_path(video_path)
     spec = parse_source(source)
     choice = find_model(model)
     model_dir = choice.path
@@ -336,13 +368,16 @@ def vo_run(
             map_path = Path(f"{prefix}.html")
         except InputError as exc:
             map_note = f"map skipped: {exc}"
-    _check_outputs(paths, {"--map": map_path, "--plot": plot}, spec, model_dir)
+    views = {"--map": map_path, "--plot": plot, "--flow-preview": preview_path, "--debug-video": video_path}
+    _check_outputs(paths, views, spec, model_dir)
 
     def warn(message: str) -> None:
         progress.clear()
         _say(f"warning: {message}")
 
     progress = ProgressLine(stream=sys.stderr, total=None, enabled=False)
+    observers: list = []  # the flow preview and the debug video, made once the source is open
+    wanted = preview_path is not None or video_path is not None
     with track(
         source,
         model=model_dir,
@@ -353,6 +388,7 @@ def vo_run(
         realtime=realtime,
         provider=provider,
         threads=threads,
+        precision=precision,
         on_warning=warn,
         motion=motion,
         scale=scale,
@@ -360,6 +396,7 @@ def vo_run(
         calib=calib,
         intrinsics=intrinsics,
         hfov_deg=hfov,
+        observer=(lambda *row: [view(*row) for view in observers]) if wanted else None,
     ) as poses:
         frames, odometer, estimator = poses.source, poses.odometer, poses.estimator
         config = odometer.manifest.model
@@ -371,11 +408,18 @@ def vo_run(
             total = min(total, max_frames)
         progress = ProgressLine(stream=sys.stderr, total=total, enabled=sys.stderr.isatty())
         recorder = TrackRecorder() if map_path is not None or plot is not None else None
+        sampler = flow_preview.FlowSampler() if preview_path is not None else None
+        video = None
+        if video_path is not None:
+            rate = fps or getattr(frames, "video_fps", None)
+            video = debug_video.DebugVideo(path=video_path, estimator=estimator, fps=rate)
+        observers += [view for view in (sampler, video) if view is not None]
 
         # The outputs are opened (and locked) before anything is printed: a refused run is one line.
         with (
             StopSignals() as stop,
             TrajectoryWriters(paths=paths, geo_properties=geo_properties, placement=placement) as writers,
+            video or contextlib.nullcontext(),
         ):
             _say(
                 f"model {model_dir} ({choice.origin}; {config.flow.backend} {config.width}x{config.height}, "
@@ -404,11 +448,17 @@ def vo_run(
             progress.clear()
             # The GeoJSON says complete only for a stream that reached its end (or --max-frames).
             writers.close(complete=not stats.interrupted)
+            video_written = video.close() if video is not None else None
     for note in _source_warnings(frames):
         _say(f"warning: {note}")
     for line in stats.summary():
         _say(line)
-    written = list(writers.paths)
+    written = list(writers.paths) + ([video_written] if video_written is not None else [])
+    if sampler is not None and sampler.kept:
+        title = f"deepvo: {Path(source).name or source}"
+        written.append(flow_preview.save_flow_preview(preview_path, sampler, title=title))
+    elif sampler is not None:
+        _say("warning: no flow preview: the stream had fewer than two usable frames")
     if recorder is not None and recorder.poses:
         written += _draw(
             recorder.track(), poses, source=source, map_path=map_path, map_every=map_every, plot=plot

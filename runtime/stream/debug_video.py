@@ -151,11 +151,17 @@ class DebugVideo:
         return self.path
 
     def discard(self) -> None:
-        """Drop the partial file (the run failed before it could be finished)."""
+        """Drop the partial file, if any (the run failed before it could be finished)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
-        self.temporary.unlink(missing_ok=True)
+            self.temporary.unlink(missing_ok=True)
+
+    def __enter__(self) -> DebugVideo:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.discard()  # after close(), nothing is left to drop
 
 
 def check_video_path(path: Path) -> None:

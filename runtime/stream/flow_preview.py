@@ -3,13 +3,14 @@
 The flow is drawn in the Middlebury colour wheel (Baker et al., "A Database and Evaluation
 Methodology for Optical Flow", IJCV 2011) as torchvision's ``flow_to_image`` draws it: hue is the
 direction, saturation the magnitude (white is still, full colour is the scale's top). All rows
-share one scale, the largest flow shown, so their colours compare; the legend gives it in source
+share one scale so their colours compare: the 99th percentile of the flow shown (torchvision
+takes each image's maximum, which one fast outlier washes out); the legend gives it in source
 pixels per frame.
 
 The stream's length is unknown in advance (a camera), so :class:`FlowSampler` keeps every
 ``stride``-th pair and doubles the stride (dropping every other kept pair) whenever it holds more
-than ``2 * rows``: at most ``2 * rows + 1`` thumbnails whatever the length, spread evenly over the
-stream, from which the grid takes ``rows`` evenly spaced ones.
+than ``KEEP_PER_ROW * rows``: a bounded number of thumbnails whatever the length, spread evenly
+over the stream, from which the grid takes ``rows`` evenly spaced ones.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from .records import PoseRecord
 from .sources import Frame
 
 DEFAULT_ROWS = 5
+# Kept pairs per grid row, at most: picking rows from 2-4x as many keeps their spacing within 1.5x.
+KEEP_PER_ROW = 4
+SCALE_PERCENTILE = 99.0
 TILE_WIDTH_PX = 480  # each frame and each flow image in the grid
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 # Colours per segment of the wheel (red-yellow, yellow-green, green-cyan, cyan-blue, blue-magenta,
@@ -111,7 +115,7 @@ class FlowSampler:
         tile = cv2.resize(as_bgr(frame.image), (self.tile_width, tile_height), interpolation=cv2.INTER_AREA)
         uv = source_flow(flow, source_size=(width, height), size=(self.tile_width, tile_height))
         self.kept.append((pair, record.frame, tile, uv))
-        if len(self.kept) > 2 * self.rows:
+        if len(self.kept) > KEEP_PER_ROW * self.rows:
             self.stride *= 2
             self.kept = [item for item in self.kept if item[0] % self.stride == 0]
 
@@ -127,8 +131,11 @@ def render_grid(samples: list[tuple[int, int, np.ndarray, np.ndarray]], *, title
     """The BGR grid: each sample's frame beside its flow, then a legend with the wheel and the scale."""
     if not samples:
         raise InputError("no frame pair to preview: the stream had fewer than two usable frames")
-    norms = [float(np.sqrt((uv**2).sum(axis=2)).max()) for *_, uv in samples]
-    max_norm = max(max(norms), 1e-3)
+    magnitudes = [np.sqrt((uv**2).sum(axis=2)) for *_, uv in samples]
+    norms = [float(m.max()) for m in magnitudes]
+    max_norm = max(
+        float(np.percentile(np.concatenate([m.ravel() for m in magnitudes]), SCALE_PERCENTILE)), 1e-3
+    )
     rows = []
     for (_, frame, tile, uv), norm in zip(samples, norms, strict=True):
         colours = cv2.cvtColor(flow_to_colour(uv, max_norm=max_norm), cv2.COLOR_RGB2BGR)
@@ -168,7 +175,7 @@ def _legend(width: int, max_norm: float, title: str) -> np.ndarray:
     lines = [
         title,
         "flow colour: hue = direction (the disc: motion from its centre), saturation = magnitude",
-        f"white = still, full colour = {max_norm:.1f} px/frame (source pixels; all rows on one scale)",
+        f"white = still, full colour = {max_norm:.1f} px/frame or more (source pixels; all rows on one scale)",
     ]
     for k, line in enumerate(filter(None, lines)):
         cv2.putText(strip, line, (size + 24, 30 + 26 * k), FONT, 0.5, (40, 40, 40), 1, cv2.LINE_AA)

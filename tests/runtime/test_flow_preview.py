@@ -61,11 +61,11 @@ def test_the_sampler_keeps_evenly_spaced_pairs_in_bounded_memory():
     for k in range(1, 1001):
         sampler(Frame(k, k / 10.0, image), record(k), flow)
         most = max(most, len(sampler.kept))
-    assert most <= 2 * 4 + 1
+    assert most <= 4 * 4 + 1
     frames = [frame for _, frame, _, _ in sampler.chosen()]
     assert len(frames) == 4 and frames[0] == 1 and frames[-1] > 800
     gaps = np.diff(frames)
-    assert gaps.min() > 0 and gaps.max() <= 2 * gaps.min()
+    assert gaps.min() > 0 and gaps.max() <= 1.5 * gaps.min()
     # A short stream shows every pair it had.
     short = FlowSampler(rows=4, tile_width=32)
     for k in range(3):
