@@ -8,11 +8,15 @@ rewritten to a temporary file with a name unique to this run, in the target's fo
 over the old one (atomic) every ``geojson_every`` frames and at the end: at any moment it is the
 last complete version. Its ``properties.complete`` is true only once the stream really ended.
 
-One frame is all or nothing across the files: if a write fails part way (a full disk, an I/O
-error) or a second Ctrl-C lands between two files, every line file is truncated back to the end of
-the previous frame, the GeoJSON keeps its last complete version, no temporary file is left, and
-the failure is one :class:`OutputError`. Each regular output is locked (``flock``) while it is
-written, so a second run writing the same file is refused instead of interleaving with the first.
+A run's set of files is all or nothing: each regular output is written as ``NAME.part`` beside it
+(beside a link's target), and only a run that ends (its stream's end, ``--max-frames``, or a stop
+asked for by Ctrl-C/SIGTERM, whose GeoJSON says ``complete: false``) renames the parts over the
+names, the GeoJSON last. Until then the previous set stays whole; a refused or failed run removes
+its parts, except a write failure (a full disk, an I/O error), which keeps them, every line file cut
+back to the end of the same frame, and says so. A killed run leaves its parts (whole rows, never a
+finished name), and the next run on the prefix takes them over. Each part is locked (``flock``)
+while it is written, so a second run writing the same files is refused instead of interleaving.
+Pipes and devices (``/dev/stdout``, ``/dev/null``, a FIFO) have no part: they are written into.
 
 CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with a known origin,
 ``lat,lon``. ``frame`` is the source's frame index: there is one row per source frame, so the CSV,
@@ -47,6 +51,17 @@ from .records import PoseRecord
 CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion")
 CSV_GEO_COLUMNS = ("lat", "lon")
 OUTPUT_SUFFIXES = {"csv": ".csv", "geojson": ".geojson", "kitti": ".kitti.txt", "tum": ".tum.txt"}
+# A run's files are written as NAME.part and renamed to NAME when the run ends.
+PART_SUFFIX = ".part"
+
+
+def part_path(path: Path) -> Path | None:
+    """Where a run writes ``path`` until it ends: ``NAME.part`` beside the real file; None for a pipe or device."""
+    path = Path(path)
+    if path.exists() and not path.is_file():  # is_file follows links: a link to a file is a file
+        return None
+    real = Path(os.path.realpath(path))
+    return real.with_name(real.name + PART_SUFFIX)
 
 
 # The CSV ``motion`` values: how each row's pose came about.
@@ -236,37 +251,45 @@ class TrajectoryWriters:
         self.writers: list[LineWriter | GeoJsonWriter] = []
         self.rows = 0
         self._closed = False
+        # Per writer, in order: (the real file its part is renamed over, or None for a pipe; the name given).
+        self._finals: list[tuple[Path | None, Path]] = []
+        named = dict(paths.items())
+
+        def open_part(key: str, make) -> None:
+            part = part_path(named[key])
+            self.writers.append(make(part if part is not None else named[key]))
+            self._finals.append(
+                (Path(os.path.realpath(named[key])) if part is not None else None, named[key])
+            )
+
         try:
             if paths.csv is not None:
-                self.writers.append(
-                    CsvWriter(
-                        path=paths.csv,
-                        with_geo=geo_properties is not None and placement is None,
-                        fsync_every=fsync_every,
-                    )
-                )
+                with_geo = geo_properties is not None and placement is None
+                open_part("csv", lambda p: CsvWriter(path=p, with_geo=with_geo, fsync_every=fsync_every))
             if paths.kitti is not None:
-                self.writers.append(KittiWriter(path=paths.kitti, fsync_every=fsync_every))
+                open_part("kitti", lambda p: KittiWriter(path=p, fsync_every=fsync_every))
             if paths.tum is not None:
-                self.writers.append(TumWriter(path=paths.tum, fsync_every=fsync_every))
+                open_part("tum", lambda p: TumWriter(path=p, fsync_every=fsync_every))
             if paths.geojson is not None and geo_properties is not None:
-                self.writers.append(
-                    GeoJsonWriter(
-                        path=paths.geojson,
+                open_part(
+                    "geojson",
+                    lambda p: GeoJsonWriter(
+                        path=p,
                         properties=geo_properties,
                         every=geojson_every,
                         max_vertices=max_vertices,
                         placement=placement,
-                    )
+                    ),
                 )
             # Every lock is held: only now are earlier runs' files cleared, so a refused run changes nothing.
             for writer in self.writers:
                 if isinstance(writer, LineWriter):
                     writer.start()
         except BaseException:
-            self.close(complete=False)
+            self.discard()
             raise
-        self.paths = [w.path for w in self.writers]
+        self.paths = [named for _, named in self._finals]  # as the caller named them
+        self.parts = [w.path for w in self.writers]  # where the rows are until the run ends
 
     def write(self, record: PoseRecord) -> None:
         """One row in every file, or (on a failed write or an interrupt part way) in none of them."""
@@ -285,14 +308,19 @@ class TrajectoryWriters:
                     # Its last version on disk matches the rows kept (or is older, saying complete: false).
                     writer.abandon()
             if isinstance(exc, OutputError):
+                kept = [str(w.path) for w, (final, _) in zip(self.writers, self._finals) if final is not None]
                 raise OutputError(
-                    f"{exc}; the outputs hold the first {self.rows} rows, all complete"
+                    f"{exc}; the first {self.rows} rows, all complete, are kept in {', '.join(kept) or 'none'}"
+                    "; the previous outputs are unchanged"
                 ) from None
             raise
         self.rows += 1
 
     def close(self, *, complete: bool = True) -> None:
-        """Close every file (even if one fails); the first failure is raised after."""
+        """End the run: close every part and rename it over its name (the GeoJSON, saying ``complete``, last).
+
+        If a part cannot be closed, none is renamed: the parts stay and the first failure is raised.
+        """
         if self._closed:
             return
         self._closed = True
@@ -304,6 +332,28 @@ class TrajectoryWriters:
                 error = error or exc
         if error is not None:
             raise error
+        for writer, (final, _) in zip(self.writers, self._finals):
+            if final is not None and writer.path.exists():  # a GeoJSON with no frame wrote nothing
+                try:
+                    os.replace(writer.path, final)
+                except OSError as exc:
+                    raise output_error(final, exc, "renaming the finished part over") from None
+
+    def discard(self, *, keep_parts: bool = False) -> None:
+        """End a refused or failed run: the names keep the previous set; the parts go (or stay, ``keep_parts``)."""
+        if self._closed:
+            return
+        self._closed = True
+        for writer, (final, _) in zip(self.writers, self._finals):
+            try:
+                if isinstance(writer, GeoJsonWriter) and not keep_parts:
+                    writer.abandon()
+                else:
+                    writer.close(complete=False)
+            except OutputError:
+                pass  # the failure being raised is the news; the part goes or stays as it is
+            if final is not None and not keep_parts:
+                writer.path.unlink(missing_ok=True)  # ours: it was locked by this run
 
     def __enter__(self) -> TrajectoryWriters:
         return self
@@ -312,8 +362,6 @@ class TrajectoryWriters:
         if exc_type is None:
             self.close(complete=True)
             return
-        # Leaving by an exception: the stream did not reach its end, and that exception is the news.
-        try:
-            self.close(complete=False)
-        except OutputError:
-            pass
+        # Leaving by an exception: the run failed, and that exception is the news. A write failure
+        # keeps the rows already whole in the parts; anything else leaves no trace.
+        self.discard(keep_parts=issubclass(exc_type, OutputError) and self.rows > 0)

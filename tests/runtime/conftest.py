@@ -149,12 +149,16 @@ def long_folder(tmp_path_factory, make_frames) -> Path:
 
 @pytest.fixture(scope="session")
 def wait_for_rows():
-    """``wait_for_rows(path, rows, process)``: block until a running vo-run has written more than ``rows`` lines."""
+    """``wait_for_rows(path, rows, process)``: block until a running vo-run has written more than ``rows`` lines.
+
+    A run writes ``path`` as ``path.part`` until it ends, so that is the file watched.
+    """
 
     def wait_for_rows(path: Path, rows: int, process: subprocess.Popen, timeout_s: float = 60.0) -> None:
+        part = Path(f"{path}.part")
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if path.exists() and path.read_text().count("\n") > rows:
+            if part.exists() and part.read_text().count("\n") > rows:
                 return
             assert process.poll() is None, process.communicate()
             time.sleep(0.05)

@@ -146,7 +146,7 @@ def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(
     stamps, _ = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
     assert len(csv_rows) == len(kitti) == len(stamps) >= 20
     assert [int(r.split(",")[0]) for r in csv_rows] == list(range(len(kitti)))  # no interleaved lines
-    assert not list(tmp_path.glob(".*tmp"))
+    assert not list(tmp_path.glob(".*tmp")) and not list(tmp_path.glob("*.part"))
 
 
 def mount_tmpfs(path: Path, size: str) -> bool:
@@ -159,7 +159,7 @@ def mount_tmpfs(path: Path, size: str) -> bool:
     return done.returncode == 0
 
 
-def test_a_full_disk_is_one_line_with_every_file_cut_to_its_last_row(
+def test_a_full_disk_is_one_line_with_every_part_cut_to_its_last_row(
     tmp_path, tiny_model, long_folder, assert_one_line_error, vo_run_process
 ):
     disk = tmp_path / "disk"
@@ -173,36 +173,39 @@ def test_a_full_disk_is_one_line_with_every_file_cut_to_its_last_row(
         )
         _, stderr = process.communicate(timeout=300)
         line = assert_one_line_error((process.returncode, stderr.split("\n", 1)[1]), "vo-run")
-        assert "No space left on device" in line and "all complete" in line
-        kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))  # parses: no partial last line
-        stamps, _ = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
-        csv_rows = Path(f"{prefix}.csv").read_text().splitlines()[1:]
+        assert "No space left on device" in line and "all complete, are kept in" in line
+        kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt.part"))  # parses: no partial last line
+        stamps, _ = read_tum_trajectory(Path(f"{prefix}.tum.txt.part"))
+        csv_rows = Path(f"{prefix}.csv.part").read_text().splitlines()[1:]
         assert len(kitti) == len(stamps) == len(csv_rows) > 0
-        assert Path(f"{prefix}.csv").read_text().endswith("\n")
-        doc = json.loads(Path(f"{prefix}.geojson").read_text())
+        assert Path(f"{prefix}.csv.part").read_text().endswith("\n")
+        doc = json.loads(Path(f"{prefix}.geojson.part").read_text())
         assert doc["features"][0]["properties"]["complete"] is False
+        # A failed run never takes a finished name: only the parts, no temporary file.
         assert sorted(p.name for p in disk.iterdir()) == [
-            "run.csv",
-            "run.geojson",
-            "run.kitti.txt",
-            "run.tum.txt",
+            "run.csv.part",
+            "run.geojson.part",
+            "run.kitti.txt.part",
+            "run.tum.txt.part",
         ]
     finally:
         subprocess.run(["umount", str(disk)], check=False)
 
 
 @pytest.mark.parametrize("errno_name", ["ENOSPC", "EIO"])
-def test_a_failing_write_truncates_every_file_to_the_same_last_row(
+def test_a_failing_write_keeps_the_previous_set_and_cuts_every_part_to_the_same_last_row(
     work, monkeypatch, errno_name, snapshot, assert_only_changed, vo_run
 ):
-    # The KITTI file fails at its 4th row, after the CSV already took that frame's row.
+    # Input: a finished run's set, then a rerun whose KITTI part fails at its 4th row, after the CSV
+    # took that frame's row. Expected: one line; the previous set unchanged; the parts hold 3 rows each.
     import errno
 
+    assert vo_run(work / "frames", "--model", work / "model", "--out", work / "o", *ORIGIN).exit_code == 0
     real_write = os.write
     kitti_rows = []
 
     def failing_write(fd, data):
-        if os.readlink(f"/proc/self/fd/{fd}").endswith(".kitti.txt"):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith(".kitti.txt.part"):
             kitti_rows.append(data)
             if len(kitti_rows) == 4:
                 real_write(fd, bytes(data)[:10])  # a partial line reaches the disk first
@@ -214,13 +217,16 @@ def test_a_failing_write_truncates_every_file_to_the_same_last_row(
     result = vo_run(work / "frames", "--model", work / "model", "--out", work / "o", *ORIGIN)
     assert result.exit_code == 1 and "Traceback" not in result.output
     assert os.strerror(getattr(errno, errno_name)) in result.stderr.splitlines()[-1]
-    assert "the outputs hold the first 3 rows, all complete" in result.stderr
-    assert len(read_kitti_poses(work / "o.kitti.txt")) == 3
-    assert len((work / "o.csv").read_text().splitlines()) == 1 + 3
-    assert len(read_tum_trajectory(work / "o.tum.txt")[0]) == 3
-    doc = json.loads((work / "o.geojson").read_text())
+    assert "the first 3 rows, all complete, are kept in " in result.stderr
+    assert "the previous outputs are unchanged" in result.stderr
+    assert len(read_kitti_poses(work / "o.kitti.txt.part")) == 3
+    assert len((work / "o.csv.part").read_text().splitlines()) == 1 + 3
+    assert len(read_tum_trajectory(work / "o.tum.txt.part")[0]) == 3
+    doc = json.loads((work / "o.geojson.part").read_text())
     assert doc["features"][0]["properties"]["complete"] is False
-    assert_only_changed(before, work, {"o.csv", "o.kitti.txt", "o.tum.txt", "o.geojson"})
+    parts = {"o.csv.part", "o.kitti.txt.part", "o.tum.txt.part", "o.geojson.part"}
+    assert_only_changed(before, work, parts | {"o.html"})  # the map is drawn only by a finished run
+    assert not (work / "o.html").exists() or "o.html" in before
 
 
 def test_the_geojson_says_incomplete_after_an_interrupt(
