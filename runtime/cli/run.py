@@ -49,9 +49,9 @@ COMMAND_HELP = (
     "lat,lon with --origin); yaw, pitch and roll are intrinsic YXZ Euler angles of T_world_cam in DEGREES; motion "
     "says how each pose was obtained (start, head, essential, rotation, static, held, skipped). Every source frame gets a "
     "row: an undecodable one holds the pose (motion 'skipped'), as does a non-finite model output ('held'). Rows "
-    "are written whole every frame and the GeoJSON is replaced atomically, so a killed run leaves readable files; "
-    "a full disk stops the run with every file cut back to its last complete row. A second run writing the same "
-    "files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, files closed (exit "
+    "are written whole every frame to NAME.part files, renamed over the names when the run ends: a refused, "
+    "failed or killed run leaves the previous files as they were (a full disk keeps the parts, cut back to their "
+    "last complete row). A second run writing the same files is refused while the first runs. Ctrl-C or SIGTERM stops after the current frame, files closed (exit "
     "130); a second one stops at once."
 )
 REALTIME_HELP = (

@@ -256,19 +256,21 @@ def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
 
 
 def test_kill_9_leaves_every_file_parseable(wait_for_rows, torch_free, tiny_model, tmp_path, long_folder):
+    # A killed run leaves its parts (PREFIX.csv.part ...), never a finished name.
     prefix = tmp_path / "killed"
     process = torch_free.start(long_folder, "--model", tiny_model, "--out", prefix, *ORIGIN)
     wait_for_rows(Path(f"{prefix}.csv"), 30, process)
     process.send_signal(signal.SIGKILL)
     process.communicate(timeout=30)
     assert process.returncode == -signal.SIGKILL  # killed mid-run, not finished
-    rows = read_csv(Path(f"{prefix}.csv"))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("killed.") and p.suffix != ".part"]
+    rows = read_csv(Path(f"{prefix}.csv.part"))
     assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
     assert all(np.isfinite([float(v) for k, v in row.items() if k != "motion"]).all() for row in rows)
     assert {row["motion"] for row in rows} <= set(MOTIONS)
-    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt"))
-    _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt"))
-    doc = json.loads(Path(f"{prefix}.geojson").read_text())
+    kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt.part"))
+    _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt.part"))
+    doc = json.loads(Path(f"{prefix}.geojson.part").read_text())
     assert doc["features"][0]["geometry"]["type"] == "LineString"
     assert doc["features"][0]["properties"]["complete"] is False
     # The kill lands between files' writes at most: counts differ by the one frame in flight.
