@@ -120,10 +120,10 @@ def export_graph(
 
 
 def save_graph(
-    graph: onnx.ModelProto, folder: Path, *, role: str, config
+    graph: onnx.ModelProto, folder: Path, *, role: str, config, file: str | None = None
 ) -> tuple[GraphEntry, dict[str, int]]:
-    """Write ``graph`` as ``role``'s file and external data in ``folder``, checked; -> its entry and {file: bytes}."""
-    file = GRAPH_FILES[role]
+    """Write ``graph`` as ``file`` (default: ``role``'s) and its external data in ``folder``, checked; -> its entry and {file: bytes}."""
+    file = file or GRAPH_FILES[role]
     data_file = f"{file}.data"
     for stale in (folder / file, folder / data_file):
         # onnx appends external data to an existing file; a re-save (the int8 head) starts afresh.

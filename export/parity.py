@@ -382,7 +382,10 @@ def check_parity(
     figures: list[Figure] = []
     notes: list[str] = []
     for provider in providers or parity_providers():
-        odometer = VisualOdometer(model_dir=model_dir, provider=provider)
+        # The folder's main graphs: an alternative (the int8 head beside it) has its own gate.
+        odometer = VisualOdometer(
+            model_dir=model_dir, provider=provider, precision=manifest.precision_of("head")
+        )
         if provider == "cuda" and odometer.providers[0] != "CUDAExecutionProvider":
             notes.append(f"cuda: onnxruntime ran on {odometer.providers[0]}")
         try:
@@ -398,6 +401,45 @@ def check_parity(
         state_reset_period=state_reset_period,
         notes=tuple(notes),
     )
+
+
+def int8_gate_figures(motions: np.ndarray, int8_motions: np.ndarray, *, gate) -> list[Figure]:
+    """The gate's figures: the int8 model's (steps, 6) motions, integrated, against the float32 model's."""
+    poses = relative_to_absolute(motions)  # (steps + 1, 4, 4)
+    positions = poses[:, :3, 3]
+    path_m = float(path_length(positions)[-1])
+    int8_poses = relative_to_absolute(int8_motions)
+    int8_positions = int8_poses[:, :3, 3]
+    position_difference = float(np.max(np.linalg.norm(int8_positions - positions, axis=1)))
+    angle_difference = _max_abs(int8_motions[:, :3], motions[:, :3])
+    distance_bias = abs(float(path_length(int8_positions)[-1]) / path_m - 1.0) if path_m > 0 else math.inf
+    end_rotation = poses[-1, :3, :3].T @ int8_poses[-1, :3, :3]  # R_fp32_int8 after the last step
+    rotation_drift = float(rotation_angle(end_rotation)) / len(motions)
+    return [
+        Figure(
+            f"int8 position max |diff| (<= {100 * gate.position_fraction:g} % of the {path_m:.3g} m path)",
+            "cpu",
+            position_difference,
+            gate.position_fraction * path_m,
+            "m",
+        ),
+        Figure("int8 angles max |diff| per step", "cpu", angle_difference, gate.angle_rad, "rad"),
+        Figure(
+            "int8 path length |ratio - 1| (a distance bias, the same at any length)",
+            "cpu",
+            distance_bias,
+            gate.position_fraction,
+            "",
+        ),
+        Figure(
+            f"int8 rotation drift per step (<= {100 * gate.position_fraction:g} % of the path "
+            f"at {gate.horizon_steps} steps)",
+            "cpu",
+            rotation_drift,
+            gate.rotation_drift_rad_per_step,
+            "rad",
+        ),
+    ]
 
 
 def check_int8_gate(
@@ -426,10 +468,7 @@ def check_int8_gate(
     motions = predict_motions_from_flow(
         model.head, (torch.from_numpy(f) for f in flows), state_reset_period=state_reset_period
     )
-    poses = relative_to_absolute(motions)  # (steps + 1, 4, 4)
-    positions = poses[:, :3, 3]
-    path_m = float(path_length(positions)[-1])
-    odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
+    odometer = VisualOdometer(model_dir=model_dir, provider="cpu", precision=manifest.precision_of("head"))
     notes: list[str] = []
     try:
         _, int8_motions = _onnx_end_to_end(odometer, frames)
@@ -437,39 +476,7 @@ def check_int8_gate(
         notes.append(f"cpu: {exc}")
         figures = [Figure("head output finite", "cpu", math.inf, 0.0, "")]
     else:
-        int8_poses = relative_to_absolute(int8_motions)
-        int8_positions = int8_poses[:, :3, 3]
-        position_difference = float(np.max(np.linalg.norm(int8_positions - positions, axis=1)))
-        angle_difference = _max_abs(int8_motions[:, :3], motions[:, :3])
-        distance_bias = abs(float(path_length(int8_positions)[-1]) / path_m - 1.0) if path_m > 0 else math.inf
-        steps = len(motions)
-        end_rotation = poses[-1, :3, :3].T @ int8_poses[-1, :3, :3]  # R_fp32_int8 after the last step
-        rotation_drift = float(rotation_angle(end_rotation)) / steps
-        figures = [
-            Figure(
-                f"int8 position max |diff| (<= {100 * gate.position_fraction:g} % of the {path_m:.3g} m path)",
-                "cpu",
-                position_difference,
-                gate.position_fraction * path_m,
-                "m",
-            ),
-            Figure("int8 angles max |diff| per step", "cpu", angle_difference, gate.angle_rad, "rad"),
-            Figure(
-                "int8 path length |ratio - 1| (a distance bias, the same at any length)",
-                "cpu",
-                distance_bias,
-                gate.position_fraction,
-                "",
-            ),
-            Figure(
-                f"int8 rotation drift per step (<= {100 * gate.position_fraction:g} % of the path "
-                f"at {gate.horizon_steps} steps)",
-                "cpu",
-                rotation_drift,
-                gate.rotation_drift_rad_per_step,
-                "rad",
-            ),
-        ]
+        figures = int8_gate_figures(motions, int8_motions, gate=gate)
     return ParityReport(
         figures=tuple(figures),
         frames=frames_source,

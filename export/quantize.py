@@ -17,6 +17,13 @@ and AMX where the CPU has them:
 
 int8 cannot meet the float32 parity tolerances (the outputs move by a few per cent of their
 magnitude), so the int8 graph has its own gate, on the trajectory it produces (``INT8_GATE``).
+
+``python -m deepvo.export.quantize MODEL --data DIR --sequence XX`` adds the int8 head to a float32
+model folder beside its float32 one (the manifest's ``alternatives``), for the runtime to choose
+per CPU; the gate then compares it with the folder's own float32 graph, whose parity with PyTorch
+the manifest records:
+
+    python -m deepvo.export.quantize models/pretrained/deepvo-dis-384x128 --data DATA --sequence v04
 """
 
 from __future__ import annotations
@@ -28,10 +35,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import onnx
+import typer
+from onnx import numpy_helper
 from onnxruntime.quantization import (
     CalibrationDataReader,
     CalibrationMethod,
@@ -40,8 +49,9 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 
-from deepvo.runtime.core.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest
-from deepvo.runtime.core.errors import ContractError
+from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.core.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest, load_manifest
+from deepvo.runtime.core.errors import ContractError, InputError
 
 from .exporter import GRAPH_FILES, save_graph, write_manifest
 
@@ -81,6 +91,8 @@ class Int8Gate:
 
 
 INT8_GATE = Int8Gate()
+# The int8 head beside a float32 one in the same folder.
+INT8_HEAD_FILE = "head_int8.onnx"
 
 
 class FlowCalibration(CalibrationDataReader):
@@ -187,3 +199,202 @@ def quantize_export(
     )
     write_manifest(folder, manifest)
     return manifest, sizes
+
+
+def float32_initializers(graph: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of ``graph`` whose float16-stored weights (export/fp16.py: NAME.float16 -> Cast -> NAME) are
+    float32 initializers again, holding the same rounded values: the quantiser reads weights as initializers."""
+    out = onnx.ModelProto()
+    out.CopyFrom(graph)
+    stored = {init.name: init for init in out.graph.initializer}
+    casts = [n for n in out.graph.node if n.op_type == "Cast" and n.input[0] in stored]
+    for node in casts:
+        values = numpy_helper.to_array(stored[node.input[0]]).astype(np.float32)
+        out.graph.initializer.remove(stored.pop(node.input[0]))
+        out.graph.initializer.append(numpy_helper.from_array(values, node.output[0]))
+        out.graph.node.remove(node)
+    return out
+
+
+def share_weights(graph: onnx.ModelProto, folder: Path, entry: GraphEntry) -> str | None:
+    """Point ``graph``'s weights that ``folder``'s ``entry`` graph stores byte for byte (the LSTM, the output
+    layers) at that graph's external data, so the two heads ship them once; -> that file, or None if nothing is shared.
+    """
+    reference = onnx.load(str(folder / entry.file), load_external_data=False)
+    stored = {
+        init.name: init
+        for init in reference.graph.initializer
+        if init.data_location == onnx.TensorProto.EXTERNAL
+    }
+    shared = None
+    for init in graph.graph.initializer:
+        other = stored.get(init.name)
+        if other is None or (other.data_type, list(other.dims)) != (init.data_type, list(init.dims)):
+            continue
+        where = {item.key: item.value for item in other.external_data}
+        with open(folder / where["location"], "rb") as f:
+            f.seek(int(where.get("offset", 0)))
+            if f.read(int(where["length"])) != init.raw_data:
+                continue
+        init.ClearField("raw_data")
+        init.data_location = onnx.TensorProto.EXTERNAL
+        init.external_data.extend(other.external_data)
+        shared = where["location"]
+    return shared
+
+
+def roll(odometer, frames: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Preprocessed ``frames`` through the runtime's session as vo-run rolls them -> ((2, H, W) flows, (steps, 6) motions)."""
+    odometer.reset()
+    odometer.prime(frames[0])
+    steps = [odometer.step(frame) for frame in frames[1:]]
+    return [flow[0] for _, flow in steps], np.stack([motion for motion, _ in steps])
+
+
+def add_int8_head(
+    folder: Path,
+    *,
+    frames: list[np.ndarray],
+    frames_source: str,
+    calibration_frames: list[np.ndarray],
+    calibration_source: str,
+    gate: Int8Gate = INT8_GATE,
+):
+    """Quantise ``folder``'s float32 head and, if it passes ``gate``, ship it beside it; -> the gate's report.
+
+    The gate rolls ``frames`` through the runtime with each graph; a failed gate leaves the folder as it was.
+    """
+    from deepvo.runtime.stream.session import VisualOdometer
+
+    from .fp16 import float16_weights
+    from .parity import ParityReport, int8_gate_figures
+
+    manifest = load_manifest(folder)
+    if manifest.precision_of("head") != "fp32" or manifest.alternatives:
+        raise InputError(
+            f"{folder}: expected a float32 head and no alternative graphs, got {manifest.precisions_of('head')}"
+        )
+    if len(frames) - 1 < gate.steps:
+        raise InputError(f"the int8 gate needs at least {gate.steps + 1} frames, got {len(frames)}")
+    fp32 = VisualOdometer(model_dir=folder, provider="cpu", precision="fp32")
+    flows, _ = roll(fp32, calibration_frames)
+    float16_stored = manifest.export.get("weights", {}).get("storage") == "float16"
+    work = Path(tempfile.mkdtemp(prefix=".head-int8-", dir=folder))
+    try:
+        with _quiet_quantizer():
+            source = float32_initializers(onnx.load(str(folder / manifest.graphs["head"].file)))
+            onnx.save_model(
+                source, str(work / "fp32.onnx"), save_as_external_data=True, location="fp32.onnx.data"
+            )
+            convs = conv_nodes(source)
+            quantize_static(
+                str(work / "fp32.onnx"),
+                work / "int8.onnx",
+                FlowCalibration(
+                    flows, state_shape=(manifest.model.num_layers, 1, manifest.model.hidden_size)
+                ),
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=["Conv", "Relu"],
+                nodes_to_exclude=[convs[0]],
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.MinMax,
+                use_external_data_format=True,
+            )
+            graph = onnx.load(str(work / "int8.onnx"))
+        onnx.helper.set_model_props(
+            graph, {**{p.key: p.value for p in source.metadata_props}, META_PRECISION: "int8"}
+        )
+        if float16_stored:
+            # What stays float32 (conv 1, the LSTM, the output layers) is stored as the float32 graph stores it.
+            graph, _ = float16_weights(graph)
+        staging = work / "staging"
+        staging.mkdir()
+        shared = share_weights(graph, folder, manifest.graphs["head"])
+        if shared is not None:
+            # The graph reads it from beside itself (a copy: onnx's checker refuses hard links).
+            shutil.copyfile(folder / shared, staging / shared)
+        entry, sizes = save_graph(graph, staging, role="head", config=manifest.model, file=INT8_HEAD_FILE)
+        if shared is not None:
+            entry = replace(entry, sha256={**entry.sha256, shared: manifest.graphs["head"].sha256[shared]})
+        info = {
+            "method": METHOD,
+            "float32_conv_nodes": [convs[0]],
+            "ops": sorted({node.op_type for node in graph.graph.node}),
+            "calibration": {"source": calibration_source, "flow_fields": len(flows)},
+            "weights": "float16 storage for the float32 parts" if float16_stored else "float32",
+            "shares": shared,
+        }
+        # The gate runs the int8 graph through the runtime as a folder of its own, where it is the main head.
+        write_manifest(
+            staging,
+            replace(
+                manifest, graphs={"head": entry}, precision={"head": "int8"}, quantization={"head": info}
+            ),
+        )
+        int8 = VisualOdometer(model_dir=staging, provider="cpu", precision="int8")
+        figures = int8_gate_figures(roll(fp32, frames)[1], roll(int8, frames)[1], gate=gate)
+        report = ParityReport(
+            figures=tuple(figures),
+            frames=frames_source,
+            steps=len(frames) - 1,
+            head_steps=len(frames) - 1,
+            state_reset_period=manifest.state_reset_period,
+            notes=("reference: this folder's float32 head graph (its parity with PyTorch: manifest parity)",),
+        )
+        if report.passed:
+            for name in entry.sha256:
+                if name != shared:
+                    (staging / name).replace(folder / name)
+            info["gate"] = report.to_dict()
+            write_manifest(
+                folder,
+                replace(
+                    manifest,
+                    alternatives={"head": {"int8": entry}},
+                    quantization={"head": info},
+                    export={**manifest.export, "bytes": {**manifest.export.get("bytes", {}), **sizes}},
+                ),
+            )
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return report
+
+
+app = make_app("Add the int8 head, behind its accuracy gate, beside the float32 head of a model folder.")
+
+
+@app.command()
+@reports_errors("deepvo.export.quantize")
+def command(
+    model_dir: Annotated[Path, typer.Argument(help="A model folder with a float32 head (vo-export --out).")],
+    data: Annotated[Path, typer.Option("--data", help="KITTI-layout folder with the gate's frames.")],
+    sequence: Annotated[str, typer.Option("--sequence", help="Its sequence (a validation drive).")],
+    calibration_pairs: Annotated[
+        int, typer.Option("--calibration-pairs", help="Flow fields to calibrate on, after the gate's frames.")
+    ] = 24,
+) -> None:
+    """Calibrate on the frames after the gate's, quantise, gate against the folder's float32 head, write."""
+    from .parity import ParityError, read_frames
+
+    manifest = load_manifest(model_dir)
+    count = INT8_GATE.steps + 1 + calibration_pairs + 1
+    frames = read_frames(data, sequence, camera=manifest.camera, count=count, config=manifest.model)
+    frames_source = f"{data} sequence {sequence} camera {manifest.camera}"
+    report = add_int8_head(
+        model_dir,
+        frames=frames[: INT8_GATE.steps + 1],
+        frames_source=frames_source,
+        calibration_frames=frames[INT8_GATE.steps + 1 :],
+        calibration_source=f"{frames_source}, frames {INT8_GATE.steps + 1} to {count - 1}",
+    )
+    typer.echo(report.table().replace("parity:", "int8 gate:"))
+    if not report.passed:
+        figures = "; ".join(f.describe() for f in report.failures)
+        raise ParityError(f"int8 gate failed: {figures}; {model_dir} was left as it was")
+    typer.echo(f"wrote {model_dir / INT8_HEAD_FILE} beside the float32 head")
+
+
+if __name__ == "__main__":
+    app()

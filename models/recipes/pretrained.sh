@@ -113,10 +113,12 @@ else
     --angle-weight 300 --max-epochs "$REFIT_EPOCHS" --lr-patience 3 --early-stop-patience 8
 fi
 
-echo "pretrained.sh: 4/4 export and float16 weights into $OUT" >&2
+echo "pretrained.sh: 4/4 export, float16 weights and the int8 head into $OUT" >&2
 "$BIN/vo-export" "$WORK/refit" --out "$WORK/export" --check-parity --data "$DATA" --sequence v04
 "$BIN/python" -m deepvo.export.fp16 "$WORK/export" --checkpoint "$WORK/refit/best.pt" \
   --data "$DATA" --sequence v04 --out "$WORK/fp16"
+# The int8 head beside the float32 one, behind its gate (vo-run --precision auto picks per CPU).
+"$BIN/python" -m deepvo.export.quantize "$WORK/fp16" --data "$DATA" --sequence v04
 # The model folder also holds the hand-written MODEL_CARD.md, so the export is copied in beside it.
 mkdir -p "$OUT"
 cp "$WORK/fp16"/* "$OUT/"

@@ -64,6 +64,8 @@ META_PRECISION = "deepvo_precision"
 # own accuracy gate instead of the float32 parity tolerances; its manifest says so under
 # "quantization", with the data it was calibrated on.
 PRECISIONS = ("fp32", "int8")
+# A graph may ship beside its alternative in the other precision ("alternatives": {role: {precision:
+# entry}}), so the runtime picks per CPU (runtime/stream/session.choose_precision) from one folder.
 
 # The opsets the exporter writes and the runtime promises to run.
 MIN_OPSET, MAX_OPSET = 17, 20
@@ -111,9 +113,9 @@ MANIFEST_FIELDS = (
     "created",
 )
 # Fields that older manifests lack, each with its documented fallback: every graph fp32 and
-# nothing quantised; ``intrinsics`` (the training camera's K at the model's width x height)
+# nothing quantised, no alternative graphs; ``intrinsics`` (the training camera's K at the model's width x height)
 # read as KITTI camera 0 resized; ``export`` (how the graphs were made) empty.
-OPTIONAL_MANIFEST_FIELDS = ("precision", "quantization", "intrinsics", "export")
+OPTIONAL_MANIFEST_FIELDS = ("precision", "quantization", "intrinsics", "export", "alternatives")
 
 
 def fallback_intrinsics(config: ModelConfig) -> CameraIntrinsics:
@@ -223,6 +225,8 @@ class Manifest:
     quantization: dict[str, Any] | None = None
     # The training camera at the model's resolution; None (older manifests) reads as the fallback.
     intrinsics: CameraIntrinsics | None = None
+    # {role: {precision: entry}}: the same graph in another precision, e.g. the int8 head beside the fp32 one.
+    alternatives: dict[str, dict[str, GraphEntry]] = field(default_factory=dict)
 
     @property
     def training_camera(self) -> CameraIntrinsics:
@@ -242,6 +246,20 @@ class Manifest:
     def precision_of(self, role: str) -> str:
         return self.precision.get(role, "fp32")
 
+    def precisions_of(self, role: str) -> tuple[str, ...]:
+        """Every precision the folder holds a ``role`` graph in, the main graph's first."""
+        return (self.precision_of(role), *self.alternatives.get(role, {}))
+
+    def graph(self, role: str, precision: str | None = None) -> GraphEntry:
+        """The ``role`` graph in ``precision`` (None: the main one); a precision the folder lacks is an InputError."""
+        if precision is None or precision == self.precision_of(role):
+            return self.graphs[role]
+        if precision not in self.alternatives.get(role, {}):
+            raise InputError(
+                f"this model has its {role} graph in {' and '.join(self.precisions_of(role))} only, not {precision}"
+            )
+        return self.alternatives[role][precision]
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": MANIFEST_FORMAT,
@@ -259,6 +277,10 @@ class Manifest:
             "precision": {role: self.precision_of(role) for role in self.graphs},
             "quantization": self.quantization,
             "intrinsics": None if self.intrinsics is None else self.intrinsics.to_dict(),
+            "alternatives": {
+                role: {precision: vars(entry) for precision, entry in entries.items()}
+                for role, entries in self.alternatives.items()
+            },
         }
 
     @classmethod
@@ -311,6 +333,7 @@ class Manifest:
                 f"got graphs {sorted(graphs)}"
             )
         precision, quantization = _check_precision(data, graphs, source=source)
+        alternatives = _alternative_entries(data, graphs, precision, quantization, source=source)
         intrinsics = None
         if data.get("intrinsics") is not None:
             _require(source, "intrinsics", data["intrinsics"], dict, "an object")
@@ -339,6 +362,7 @@ class Manifest:
             precision=precision,
             quantization=quantization,
             intrinsics=intrinsics,
+            alternatives=alternatives,
         )
 
     def expected_io(self, role: str) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
@@ -365,20 +389,76 @@ def _check_precision(
             f"{source}: expected quantization to be an object or null, got {type(quantization).__name__}"
         )
     for role in (r for r, value in precision.items() if value == "int8"):
-        entry = (quantization or {}).get(role)
-        calibration = entry.get("calibration") if isinstance(entry, dict) else None
-        if not (
-            isinstance(calibration, dict)
-            and isinstance(calibration.get("source"), str)
-            and calibration["source"]
-            and type(calibration.get("flow_fields")) is int
-            and calibration["flow_fields"] > 0
-        ):
-            raise ContractError(
-                f"{source}: int8 {role} graph needs quantization.{role}.calibration with a source and a positive "
-                f"flow_fields count, got {calibration!r}"
-            )
+        _check_calibration(quantization, role, what=f"int8 {role} graph", source=source)
     return {role: value for role, value in precision.items() if value != "fp32"}, quantization
+
+
+def _check_calibration(quantization: dict[str, Any] | None, role: str, *, what: str, source: str) -> None:
+    """An int8 graph's quantization.ROLE.calibration names its source and a positive count of flow fields."""
+    entry = (quantization or {}).get(role)
+    calibration = entry.get("calibration") if isinstance(entry, dict) else None
+    if not (
+        isinstance(calibration, dict)
+        and isinstance(calibration.get("source"), str)
+        and calibration["source"]
+        and type(calibration.get("flow_fields")) is int
+        and calibration["flow_fields"] > 0
+    ):
+        raise ContractError(
+            f"{source}: {what} needs quantization.{role}.calibration with a source and a positive "
+            f"flow_fields count, got {calibration!r}"
+        )
+
+
+def _alternative_entries(
+    data: dict[str, Any],
+    graphs: dict[str, GraphEntry],
+    precision: dict[str, str],
+    quantization: dict[str, Any] | None,
+    *,
+    source: str,
+) -> dict[str, dict[str, GraphEntry]]:
+    """The ``alternatives`` field: per role of ``graphs``, entries in precisions other than the main graph's.
+
+    The runtime may pick an int8 alternative on its own, so each must come with its calibration and
+    a gate report that passed.
+    """
+    value = data.get("alternatives")
+    if value is None:
+        return {}
+    _require(source, "alternatives", value, dict, "an object {role: {precision: graph entry}}")
+    alternatives: dict[str, dict[str, GraphEntry]] = {}
+    for role, entries in value.items():
+        if role not in graphs:
+            raise ContractError(
+                f"{source}: alternatives for {role!r}, which is not one of the graphs {sorted(graphs)}"
+            )
+        where = f"alternatives.{role}"
+        _require(source, where, entries, dict, "an object {precision: graph entry}")
+        main = precision.get(role, "fp32")
+        for name in entries:
+            if name not in PRECISIONS or name == main:
+                raise ContractError(
+                    f"{source}: {where} must name precisions of {', '.join(PRECISIONS)} other than the main "
+                    f"graph's {main}, got {name!r}"
+                )
+        parsed = {
+            name: _graph_entries(f"{source}: {where}", {role: entry})[role] for name, entry in entries.items()
+        }
+        for name, entry in parsed.items():
+            if entry.file == graphs[role].file:
+                raise ContractError(f"{source}: {where}.{name} names the main graph's file {entry.file}")
+            if name == "int8":
+                _check_calibration(quantization, role, what=f"int8 {role} alternative", source=source)
+                gate = ((quantization or {}).get(role) or {}).get("gate")
+                if not (isinstance(gate, dict) and gate.get("passed") is True):
+                    raise ContractError(
+                        f"{source}: int8 {role} alternative needs quantization.{role}.gate with passed: true "
+                        f"(its accuracy gate's report), got {gate!r:.100}"
+                    )
+        if parsed:
+            alternatives[role] = parsed
+    return alternatives
 
 
 def _require(source: str, name: str, value: Any, kind: type, expected: str) -> Any:
@@ -444,7 +524,9 @@ def _graph_entries(source: str, value: Any) -> dict[str, GraphEntry]:
     return graphs
 
 
-def _check_graph_scan(manifest: Manifest, role: str, entry: GraphEntry, scan: GraphScan, where: str) -> None:
+def _check_graph_scan(
+    manifest: Manifest, role: str, entry: GraphEntry, scan: GraphScan, where: str, *, precision: str
+) -> None:
     """The graph's external files are hashed, and its metadata says what the manifest says."""
     for location in scan.external_files:
         check_member_name(where, location)
@@ -467,10 +549,10 @@ def _check_graph_scan(manifest: Manifest, role: str, entry: GraphEntry, scan: Gr
                 f"{where}: graph metadata {key} is {meta.get(key)!r}, the manifest says {value!r}"
             )
     # Older graphs carry no precision; those are float32.
-    if meta.get(META_PRECISION, "fp32") != manifest.precision_of(role):
+    if meta.get(META_PRECISION, "fp32") != precision:
         raise ContractError(
             f"{where}: graph metadata {META_PRECISION} is {meta.get(META_PRECISION, 'fp32')!r}, "
-            f"the manifest says {manifest.precision_of(role)!r}"
+            f"the manifest says {precision!r}"
         )
     try:
         graph_config = ModelConfig.from_dict(json.loads(meta.get(META_MODEL_CONFIG, "")))
@@ -500,26 +582,33 @@ def load_manifest(model_dir: str | Path, *, verify_hashes: bool = True) -> Manif
     except (OSError, json.JSONDecodeError) as exc:
         raise ContractError(f"{path}: unreadable manifest ({exc})") from None
     manifest = Manifest.from_dict(data, source=str(path))
-    for role, entry in manifest.graphs.items():
+    root = model_dir.resolve()
+    checked: set[str] = set()  # files two graphs share (an alternative's) are hashed once
+    graphs = [(role, manifest.precision_of(role), entry) for role, entry in manifest.graphs.items()]
+    graphs += [(role, p, e) for role, entries in manifest.alternatives.items() for p, e in entries.items()]
+    for role, precision, entry in graphs:
+        what = role if precision == manifest.precision_of(role) else f"{precision} {role}"
         expected_in, expected_out = manifest.expected_io(role)
         if entry.inputs != expected_in or entry.outputs != expected_out:
             raise ContractError(
-                f"{path}: {role} graph I/O {entry.inputs} -> {entry.outputs} does not match the model config, "
+                f"{path}: {what} graph I/O {entry.inputs} -> {entry.outputs} does not match the model config, "
                 f"expected {expected_in} -> {expected_out}"
             )
         if entry.file not in entry.sha256:
-            raise ContractError(f"{path}: {role} graph file {entry.file} has no sha256 in the manifest")
-        root = model_dir.resolve()
+            raise ContractError(f"{path}: {what} graph file {entry.file} has no sha256 in the manifest")
         for name, digest in entry.sha256.items():
             file = model_dir / name
             if not file.is_file():
-                raise ContractError(f"{model_dir}: {role} graph file {name} is missing")
+                raise ContractError(f"{model_dir}: {what} graph file {name} is missing")
             if not file.resolve().is_relative_to(root):
-                raise ContractError(f"{model_dir}: {role} graph file {name} leads outside the model folder")
-            if verify_hashes and sha256_file(file) != digest:
+                raise ContractError(f"{model_dir}: {what} graph file {name} leads outside the model folder")
+            if verify_hashes and name not in checked and sha256_file(file) != digest:
                 raise ContractError(
                     f"{model_dir}: {name} does not match its sha256 in the manifest (modified?)"
                 )
+            checked.add(name)
         where = f"{model_dir / entry.file}"
-        _check_graph_scan(manifest, role, entry, scan_graph(model_dir / entry.file), where)
+        _check_graph_scan(
+            manifest, role, entry, scan_graph(model_dir / entry.file), where, precision=precision
+        )
     return manifest

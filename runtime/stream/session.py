@@ -70,6 +70,55 @@ def physical_cores(cpus: set[int] | None = None, *, sysfs: Path = Path("/sys/dev
     return max(1, len(cores))
 
 
+# vo-run --precision: which head graph runs, where a model ships it in more than one precision.
+HEAD_PRECISIONS = ("auto", "fp32", "int8")
+# x86 features under which onnxruntime's int8 convolutions (u8 x s8) beat float32: VNNI and AMX do
+# the 8-bit dot products in one instruction; plain AVX2 widens them in two (vpmaddubsw, vpmaddwd),
+# and still measured about 1.9x faster than float32 on the shipped head (bench/realtime.py on an
+# AVX2-only EPYC). Elsewhere (no AVX2, other architectures) int8 is unmeasured: fp32 stays.
+INT8_CPU_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni", "avx2")
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The first processor's feature flags (Linux); empty where the file or its flags line is missing."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags":
+                    return frozenset(value.split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def choose_precision(
+    requested: str, available: tuple[str, ...], *, provider: str, flags: frozenset[str]
+) -> tuple[str, str]:
+    """The head precision to run -> (precision, why), from ``available`` (the main graph's first).
+
+    ``auto`` decides by the CPU's features, not by timing a probe: the choice, and so the
+    trajectory, is the same on every run on one machine, however busy it is.
+    """
+    if requested not in HEAD_PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(HEAD_PRECISIONS)}, got {requested!r}")
+    if requested != "auto":
+        if requested not in available:
+            raise InputError(f"this model has its head in {' and '.join(available)} only, not {requested}")
+        return requested, "as asked"
+    if len(available) == 1:
+        return available[0], "the model's only head"
+    fallback = "fp32" if "fp32" in available else available[0]
+    if "int8" not in available:
+        return fallback, "auto"
+    if provider != "CPUExecutionProvider":
+        return fallback, f"auto: {provider} runs the float32 graph"
+    flag = next((f for f in INT8_CPU_FLAGS if f in flags), None)
+    if flag is None:
+        return fallback, "auto: this CPU has no int8 dot-product kernels (AVX2, VNNI or AMX)"
+    return "int8", f"auto: this CPU has {flag}"
+
+
 def default_threads() -> int:
     """vo-run's onnxruntime intra-op threads: the physical cores it may use, at most MAX_DEFAULT_THREADS."""
     return min(physical_cores(), MAX_DEFAULT_THREADS)
@@ -126,7 +175,14 @@ class GraphSession:
 class VisualOdometer:
     """Consecutive preprocessed frames -> motions ``[yaw, pitch, roll, tx, ty, tz]`` (T_prev_curr)."""
 
-    def __init__(self, *, model_dir: str | Path, provider: str = "auto", threads: int | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        model_dir: str | Path,
+        provider: str = "auto",
+        threads: int | None = None,
+        precision: str = "auto",
+    ) -> None:
         self.model_dir = Path(model_dir)
         self.manifest: Manifest = load_manifest(self.model_dir)
         config = self.manifest.model
@@ -142,15 +198,24 @@ class VisualOdometer:
             self.flow_session = self._session("flow", provider, threads)
         else:
             self.dis = DisFlow(preset=config.flow.dis_preset)
-        self.head_session = self._session("head", provider, threads)
+        # The head's precision (HEAD_PRECISIONS) and why, for the run's header line.
+        self.head_precision, self.precision_reason = choose_precision(
+            precision,
+            self.manifest.precisions_of("head"),
+            provider=resolve_providers(provider)[0],
+            flags=cpu_flags(),
+        )
+        self.head_session = self._session("head", provider, threads, precision=self.head_precision)
         self.reset_period = self.manifest.state_reset_period
         self._state_shape = (config.num_layers, 1, config.hidden_size)
         # Seconds the last step() spent on flow and on the head, for per-stage latency reports.
         self.last_step_s = {"flow": 0.0, "head": 0.0}
         self.reset()
 
-    def _session(self, role: str, provider: str, threads: int | None) -> GraphSession:
-        entry = self.manifest.graphs[role]
+    def _session(
+        self, role: str, provider: str, threads: int | None, *, precision: str | None = None
+    ) -> GraphSession:
+        entry = self.manifest.graph(role, precision)
         inputs, outputs = self.manifest.expected_io(role)
         return GraphSession(
             path=self.model_dir / entry.file,
@@ -216,16 +281,21 @@ class VisualOdometer:
         self.steps_since_reset += 1
         return motion
 
-    def step(self, frame_chw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Next preprocessed (3, H, W) frame -> ((6,) motion from the previous frame, (1, 2, H, W) flow)."""
+    def flow_step(self, frame_chw: np.ndarray) -> np.ndarray:
+        """Next preprocessed (3, H, W) frame -> (1, 2, H, W) flow from the previous frame; the head is not run."""
         if self._prev is None:
             raise InputError("VisualOdometer.step needs a previous frame: call prime() with the first frame")
         start = time.perf_counter()
         curr = self._flow_input(frame_chw)
         flow = self.flow(self._prev, curr)
         self._prev = curr
+        self.last_step_s["flow"] = time.perf_counter() - start
+        return flow
+
+    def step(self, frame_chw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Next preprocessed (3, H, W) frame -> ((6,) motion from the previous frame, (1, 2, H, W) flow)."""
+        flow = self.flow_step(frame_chw)
         flow_done = time.perf_counter()
-        self.last_step_s["flow"] = flow_done - start
         try:
             return self.head_step(flow), flow
         finally:

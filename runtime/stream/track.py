@@ -33,7 +33,7 @@ from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
 from .records import PoseRecord
-from .session import VisualOdometer, default_threads, resolve_providers
+from .session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
 from .sources import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
 
 logger = logging.getLogger("deepvo")
@@ -123,6 +123,7 @@ def track(
     realtime: bool = False,
     provider: str = "auto",
     threads: int | None = None,
+    precision: str = "auto",
     on_warning: Callable[[str], None] | None = None,
     motion: str = "hybrid",
     scale: str = "ground",
@@ -156,15 +157,18 @@ def track(
     ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
     model-resolution flow (stream_poses).
     ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
-    the model once; each stream resets their state); ``provider`` and ``threads`` were then its own.
+    the model once; each stream resets their state); ``provider``, ``threads`` and ``precision`` were then its own.
+    ``precision`` is vo-run's ``--precision``: the head graph to run where the model ships more than one
+    (``"auto"``, ``"fp32"`` or ``"int8"``; ``Track.odometer.precision_reason`` says why auto chose).
     """
     georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
     _check_count("max_frames", max_frames)
     _check_count("threads", threads)
+    _check_precision(precision)
     spec = parse_source(str(source))
     if odometer is None:
         odometer = VisualOdometer(
-            model_dir=model_dir, provider=provider, threads=threads or default_threads()
+            model_dir=model_dir, provider=provider, threads=threads or default_threads(), precision=precision
         )
     camera = source_intrinsics(
         spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
@@ -194,6 +198,7 @@ def track_frames(
     max_frames: int | None = None,
     provider: str = "auto",
     threads: int | None = None,
+    precision: str = "auto",
     on_warning: Callable[[str], None] | None = None,
     motion: str = "hybrid",
     scale: str = "ground",
@@ -217,7 +222,10 @@ def track_frames(
     georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
     _check_count("max_frames", max_frames)
     _check_count("threads", threads)
-    odometer = VisualOdometer(model_dir=model_dir, provider=provider, threads=threads or default_threads())
+    _check_precision(precision)
+    odometer = VisualOdometer(
+        model_dir=model_dir, provider=provider, threads=threads or default_threads(), precision=precision
+    )
     camera = source_intrinsics(
         None, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
     )
@@ -298,6 +306,11 @@ def _check_common(*, origin, heading: float, model, provider: str) -> tuple[Came
         raise InputError(f"heading must be a finite number of degrees, got {heading}")
     resolve_providers(provider)
     return georef, resolve_model_dir(model)
+
+
+def _check_precision(precision: str) -> None:
+    if precision not in HEAD_PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(HEAD_PRECISIONS)}, got {precision!r}")
 
 
 def _check_count(name: str, value: int | None) -> None:

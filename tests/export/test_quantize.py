@@ -15,6 +15,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 from deepvo.export import cli, parity, quantize  # noqa: E402
 from deepvo.runtime.core.contract import MANIFEST_FILE, META_PRECISION, load_manifest  # noqa: E402
+from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.runtime.stream.session import VisualOdometer  # noqa: E402
 
 
@@ -209,5 +210,56 @@ def test_bad_calibration_options(dis_checkpoint, tmp_path):
 def test_vo_run_names_each_graphs_precision(int8_export, dis_export):
     from deepvo.runtime.cli.run import precision_text
 
-    assert precision_text(VisualOdometer(model_dir=int8_export[0], provider="cpu")) == "head int8"
-    assert precision_text(VisualOdometer(model_dir=dis_export, provider="cpu")) == "fp32"
+    assert (
+        precision_text(VisualOdometer(model_dir=int8_export[0], provider="cpu"))
+        == "head int8 (the model's only head)"
+    )
+    assert (
+        precision_text(VisualOdometer(model_dir=dis_export, provider="cpu"))
+        == "head fp32 (the model's only head)"
+    )
+
+
+def test_an_int8_head_ships_beside_the_float32_one_behind_its_gate(dis_export, tmp_path):
+    folder = tmp_path / "model"
+    shutil.copytree(dis_export, folder)
+    config = load_manifest(folder).model
+    frames = parity.synthetic_frames(count=LENIENT_GATE.steps + 1, config=config)
+    calibration = parity.synthetic_frames(count=7, config=config, seed=1)
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+
+    def add(gate):
+        return quantize.add_int8_head(
+            folder,
+            frames=frames,
+            frames_source="test drive",
+            calibration_frames=calibration,
+            calibration_source="test calibration",
+            gate=gate,
+        )
+
+    # A gate no int8 graph can meet: the folder is left exactly as it was.
+    strict = quantize.Int8Gate(position_fraction=1e-12, angle_rad=1e-12)
+    assert not add(strict).passed
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+    assert add(LENIENT_GATE).passed
+    manifest = load_manifest(folder)
+    assert manifest.precisions_of("head") == ("fp32", "int8")
+    assert manifest.graphs["head"] == load_manifest(dis_export).graphs["head"]  # the float32 head untouched
+    head = manifest.quantization["head"]
+    assert head["calibration"] == {"source": "test calibration", "flow_fields": 6}
+    assert head["gate"]["passed"] and head["gate"]["frames"] == "test drive"
+    int8 = onnx.load(str(folder / quantize.INT8_HEAD_FILE), load_external_data=False)
+    assert {p.key: p.value for p in int8.metadata_props}[META_PRECISION] == "int8"
+    assert "QuantizeLinear" in {node.op_type for node in int8.graph.node}
+    # The runtime runs either from the one folder, and the two differ only by quantisation.
+    motions = {
+        precision: quantize.roll(
+            VisualOdometer(model_dir=folder, provider="cpu", precision=precision), frames
+        )[1]
+        for precision in ("fp32", "int8")
+    }
+    assert 0 < np.max(np.abs(motions["int8"][:, :3] - motions["fp32"][:, :3])) < LENIENT_GATE.angle_rad
+    with pytest.raises(InputError, match="expected a float32 head and no alternative graphs"):
+        add(LENIENT_GATE)

@@ -321,6 +321,108 @@ def test_malformed_precision(tmp_path, precision, quantization, message):
         load_manifest(tmp_path)
 
 
+GATED_INT8_HEAD = {
+    "head": {
+        "method": "test",
+        "calibration": {"source": "synthetic drive", "flow_fields": 24},
+        "gate": {"passed": True, "figures": []},
+    }
+}
+
+
+def int8_alternative_folder(folder: Path, *, graph_precision: str = "int8") -> None:
+    """A DIS folder with its float32 head and an int8 head beside it, that graph's metadata ``graph_precision``."""
+    write_folder(folder, DIS)
+    stand_in_graph(
+        folder / "head_int8.onnx",
+        "head",
+        DIS,
+        metadata=graph_metadata("head", DIS, PERIOD, precision=graph_precision),
+    )
+    inputs, outputs = head_io_shapes(DIS)
+    entry = {
+        "file": "head_int8.onnx",
+        "sha256": {name: sha256_file(folder / name) for name in ("head_int8.onnx", "head_int8.onnx.data")},
+        "inputs": inputs,
+        "outputs": outputs,
+    }
+    edit_manifest(
+        folder, lambda d: d.update(alternatives={"head": {"int8": entry}}, quantization=GATED_INT8_HEAD)
+    )
+
+
+def test_an_int8_head_beside_the_float32_one_loads_and_round_trips(tmp_path):
+    int8_alternative_folder(tmp_path)
+    manifest = load_manifest(tmp_path)
+    assert manifest.precisions_of("head") == ("fp32", "int8")
+    assert manifest.graph("head").file == HEAD_GRAPH_FILE
+    assert manifest.graph("head", "int8").file == "head_int8.onnx"
+    assert Manifest.from_dict(json.loads(json.dumps(manifest.to_dict()))) == manifest
+
+
+def test_asking_for_a_precision_the_folder_lacks_says_what_it_has(tmp_path):
+    manifest = write_folder(tmp_path, DIS)
+    assert manifest.precisions_of("head") == ("fp32",)
+    with pytest.raises(InputError, match="head graph in fp32 only, not int8"):
+        manifest.graph("head", "int8")
+
+
+def test_an_alternative_graph_is_checked_like_a_main_one(tmp_path):
+    int8_alternative_folder(tmp_path, graph_precision="fp32")
+    with pytest.raises(ContractError, match="deepvo_precision is 'fp32', the manifest says 'int8'"):
+        load_manifest(tmp_path)
+    int8_alternative_folder(tmp_path)
+    (tmp_path / "head_int8.onnx.data").write_bytes(b"changed")
+    with pytest.raises(ContractError, match="head_int8.onnx.data does not match its sha256"):
+        load_manifest(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d.update(alternatives=[]), "alternatives must be an object"),
+        (
+            lambda d: d["alternatives"].update(flow=d["alternatives"]["head"]),
+            "alternatives for 'flow', which is not",
+        ),
+        (
+            lambda d: d["alternatives"]["head"].update(fp32=d["alternatives"]["head"]["int8"]),
+            "other than the main",
+        ),
+        (lambda d: d["alternatives"]["head"].update(int4=d["alternatives"]["head"]["int8"]), "got 'int4'"),
+        (
+            lambda d: d["alternatives"]["head"]["int8"].update(file=HEAD_GRAPH_FILE),
+            "names the main graph's file",
+        ),
+        (lambda d: d["alternatives"]["head"]["int8"].pop("sha256"), "malformed graph entry"),
+        (
+            lambda d: d["quantization"]["head"].pop("calibration"),
+            "int8 head alternative needs quantization.head.calib",
+        ),
+        (lambda d: d["quantization"]["head"]["gate"].update(passed=False), "gate with passed: true"),
+        (lambda d: d["quantization"]["head"]["gate"].update(passed="yes"), "gate with passed: true"),
+        (lambda d: d.update(quantization=None), "needs quantization.head.calibration"),
+    ],
+    ids=[
+        "not-an-object",
+        "foreign-role",
+        "main-precision",
+        "unknown-precision",
+        "main-file",
+        "no-hashes",
+        "no-calibration",
+        "gate-failed",
+        "gate-not-bool",
+        "no-quantization",
+    ],
+)
+def test_malformed_alternatives(tmp_path, edit, message):
+    int8_alternative_folder(tmp_path)
+    edit_manifest(tmp_path, edit)
+    with pytest.raises(ContractError, match=message):
+        load_manifest(tmp_path)
+
+
 def test_training_camera_is_recorded_and_older_manifests_fall_back(tmp_path):
     from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
 

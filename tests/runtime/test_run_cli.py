@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -155,6 +156,8 @@ def test_bare_dash_video_on_a_clean_clone_runs_the_shipped_model_into_four_files
     )
     assert result.returncode == 0, result.stderr
     assert "(the shipped pretrained model;" in result.stderr
+    # The shipped model has both heads; which one ran, and why, is on the first line.
+    assert re.search(r"head (int8|fp32) \(auto: ", result.stderr.splitlines()[0]), result.stderr
     n_frames = int(cv2.VideoCapture(str(shared_data / DASH)).get(cv2.CAP_PROP_FRAME_COUNT))
     check_outputs(tmp_path / video.stem, n_frames, geo=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
@@ -346,6 +349,14 @@ BAD_INPUTS = {
         "at most one of --calib, --intrinsics and --hfov",
     ),
     "unknown motion mode": (lambda t, m: [t["video"], "--model", m, "--motion", "magic"], "--motion must be"),
+    "unknown precision": (
+        lambda t, m: [t["video"], "--model", m, "--precision", "fp16"],
+        "--precision must be one of auto, fp32, int8",
+    ),
+    "precision the model lacks": (
+        lambda t, m: [t["video"], "--model", m, "--precision", "int8"],
+        "this model has its head in fp32 only, not int8",
+    ),
 }
 
 

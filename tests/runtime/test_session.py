@@ -353,3 +353,82 @@ def test_default_threads_are_the_physical_cores_capped(monkeypatch):
     assert session_module.default_threads() == 2
     monkeypatch.setattr(session_module, "physical_cores", lambda: 64)
     assert session_module.default_threads() == session_module.MAX_DEFAULT_THREADS
+
+
+BOTH = ("fp32", "int8")
+
+
+@pytest.mark.parametrize(
+    ("requested", "available", "provider", "flags", "expected"),
+    [
+        ("auto", BOTH, "CPUExecutionProvider", {"avx2", "fma"}, ("int8", "auto: this CPU has avx2")),
+        (
+            "auto",
+            BOTH,
+            "CPUExecutionProvider",
+            {"avx2", "avx512_vnni"},
+            ("int8", "auto: this CPU has avx512_vnni"),
+        ),
+        (
+            "auto",
+            BOTH,
+            "CPUExecutionProvider",
+            {"sse4_2"},
+            ("fp32", "auto: this CPU has no int8 dot-product"),
+        ),
+        (
+            "auto",
+            BOTH,
+            "CUDAExecutionProvider",
+            {"avx2"},
+            ("fp32", "auto: CUDAExecutionProvider runs the float32"),
+        ),
+        ("auto", ("fp32",), "CPUExecutionProvider", {"avx2"}, ("fp32", "the model's only head")),
+        ("auto", ("int8",), "CPUExecutionProvider", set(), ("int8", "the model's only head")),
+        ("fp32", BOTH, "CPUExecutionProvider", {"avx2"}, ("fp32", "as asked")),
+        ("int8", BOTH, "CPUExecutionProvider", set(), ("int8", "as asked")),
+    ],
+)
+def test_choose_precision(requested, available, provider, flags, expected):
+    precision, why = session_module.choose_precision(
+        requested, available, provider=provider, flags=frozenset(flags)
+    )
+    assert (precision, why[: len(expected[1])]) == expected
+
+
+def test_choose_precision_refuses_what_the_model_lacks():
+    with pytest.raises(InputError, match="head in fp32 only, not int8"):
+        session_module.choose_precision("int8", ("fp32",), provider="CPUExecutionProvider", flags=frozenset())
+    with pytest.raises(InputError, match="precision must be one of auto, fp32, int8, got 'fp16'"):
+        session_module.choose_precision("fp16", BOTH, provider="CPUExecutionProvider", flags=frozenset())
+
+
+def test_cpu_flags_reads_the_flags_line(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 fma\n\nprocessor\t: 1\n")
+    assert session_module.cpu_flags(cpuinfo) == {"fpu", "avx2", "fma"}
+    assert session_module.cpu_flags(tmp_path / "missing") == frozenset()
+
+
+def test_the_shipped_model_runs_either_head_and_they_agree(tmp_path):
+    from deepvo.runtime.core.paths import shipped_model_dirs
+
+    model = shipped_model_dirs()[0]
+    rng = np.random.default_rng(0)
+    # A smooth forward-motion flow (expansion from the centre) of a few pixels, as DIS gives on a road.
+    rows, cols = np.mgrid[0:128, 0:384].astype(np.float32)
+    flow = np.stack([(cols - 192) * 0.02, (rows - 64) * 0.02])[None] + rng.normal(0, 0.05, (1, 2, 128, 384))
+    motions = {}
+    for precision in ("fp32", "int8"):
+        odometer = VisualOdometer(model_dir=model, provider="cpu", precision=precision)
+        assert odometer.head_precision == precision
+        assert Path(odometer.head_session.path).name == (
+            "head.onnx" if precision == "fp32" else "head_int8.onnx"
+        )
+        motions[precision] = np.stack([odometer.head_step(flow.astype(np.float32)) for _ in range(6)])
+    # The int8 gate's per-step angle bound, and a few per cent of the translation.
+    assert np.max(np.abs(motions["int8"][:, :3] - motions["fp32"][:, :3])) < 5e-3
+    assert np.max(np.abs(motions["int8"][:, 3:] - motions["fp32"][:, 3:])) < 0.05 * np.max(
+        np.abs(motions["fp32"][:, 3:])
+    )
+    assert not np.allclose(motions["int8"], motions["fp32"])  # two different graphs ran

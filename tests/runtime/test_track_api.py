@@ -160,6 +160,8 @@ def test_the_source_is_released_when_the_stream_ends(tiny_model, tmp_path, make_
         ({"threads": 1.5}, "threads must be a positive whole number"),
         ({"provider": "tpu"}, "unknown provider"),
         ({"fps": -1.0}, "fps must be a positive number"),
+        ({"precision": "fp16"}, "precision must be one of auto, fp32, int8, got 'fp16'"),
+        ({"precision": "int8"}, "this model has its head in fp32 only, not int8"),
     ],
 )
 def test_bad_arguments_fail_before_any_frame(tiny_model, make_frames, options, message):
