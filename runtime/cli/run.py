@@ -446,8 +446,9 @@ def vo_run(
                 pass  # the second signal: the stream says interrupted, the files close below
             stats = poses.stats
             progress.clear()
-            # The GeoJSON says complete only for a stream that reached its end (or --max-frames).
-            writers.close(complete=not stats.interrupted)
+            # The GeoJSON says complete only for a stream that reached its end (or --max-frames) and
+            # lost none of the frames its container announced.
+            writers.close(complete=not stats.interrupted and not getattr(frames, "missing_at_end", 0))
             video_written = video.close() if video is not None else None
     for note in _source_warnings(frames):
         _say(f"warning: {note}")

@@ -25,6 +25,7 @@ trajectory silently:
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -171,7 +172,9 @@ def stream_poses(
 
     start = tick = time.perf_counter()
     try:
-        for frame in islice(frames, max_frames):
+        # islice takes a C ssize_t: a larger limit is no limit on any stream.
+        limit = max_frames if max_frames is None or max_frames <= sys.maxsize else None
+        for frame in islice(frames, limit):
             now = time.perf_counter()
             stage["decode"] += now - tick
             chw = flow = None

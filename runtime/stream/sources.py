@@ -60,6 +60,19 @@ STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
 MAX_CAMERA_INDEX = 2**31 - 1
 # A container's frame count is an estimate; reads may fail for a while before it and still recover.
 MAX_VIDEO_READ_FAILURES = 100
+# Frame rates a source or --fps may have: a frame an hour to a high-speed camera. Outside, a rate is
+# garbage from a broken container (1e-320, 1e308), and times written to the microsecond would collapse.
+MIN_FPS, MAX_FPS = 1.0 / 3600.0, 100_000.0
+
+
+def check_fps(fps: float | None, *, what: str = "fps") -> None:
+    """Refuse a frame rate that is not a finite number within MIN_FPS..MAX_FPS frames per second."""
+    if fps is not None and not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise InputError(
+            f"{what} must be a frame rate from 1/3600 to {MAX_FPS:g} frames per second, got {fps:g}"
+        )
+
+
 _GLOB_MAGIC = re.compile(r"[*?[]")
 
 
@@ -192,6 +205,8 @@ class VideoSource(ReadAheadSource):
                 f"{path}: the video has no frames to decode (frame count {self.frame_count or 0})"
             )
         self.video_fps = self.capture.get(cv2.CAP_PROP_FPS) or 0.0
+        # The container's nominal rate, where it is one a camera could have (None: missing or garbage).
+        self.rate = self.video_fps if MIN_FPS <= self.video_fps <= MAX_FPS else None
         self.fps = fps
         self.missing_at_end = 0
         self.repaired_times = 0
@@ -201,36 +216,55 @@ class VideoSource(ReadAheadSource):
             self.capture.release()
             raise InputError(f"{path}: {exc}") from None
         h, w = self._first.shape[:2]
-        rate = f", {self.video_fps:g} fps" if self.video_fps > 0 else ""
+        rate = f", {self.video_fps:g} fps" if self.rate else ""
         count_text = f"{self.frame_count} frames" if self.frame_count else "unknown length"
         self.description = f"video {path.name}: {count_text}, {w}x{h}{rate}"
 
-    def _time_s(self, index: int, last_time_s: float) -> float:
-        if self.fps:
-            return index / self.fps
-        time_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-        if math.isfinite(time_s) and time_s > last_time_s:
-            return time_s
-        # No clock (0 after the first frame), a repeated or a broken stamp: one frame period on.
-        if math.isfinite(last_time_s):
-            self.repaired_times += 1
-            step = 1.0 / self.video_fps if math.isfinite(self.video_fps) and self.video_fps > 0 else 1.0
-            return last_time_s + step
-        return 0.0 if not math.isfinite(time_s) else time_s
+    def _clock_s(self, index: int, last_clock_s: float) -> float:
+        """The container's time of the frame just read; a missing or non-increasing one, repaired."""
+        clock_s = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if math.isfinite(clock_s) and clock_s > last_clock_s:
+            return clock_s
+        if not math.isfinite(last_clock_s):  # the first frame
+            return clock_s if math.isfinite(clock_s) and clock_s >= 0 else 0.0
+        if self.rate is None and not self.fps:
+            raise InputError(
+                f"{self.path}: frame {index} has no usable timestamp ({clock_s:g} s after {last_clock_s:g} s) "
+                f"and the container's frame rate ({self.video_fps:g} fps) is unusable; pass --fps"
+            )
+        # No clock (0 after the first frame), a repeated or a backward stamp: one frame period on.
+        self.repaired_times += 1
+        return last_clock_s + 1.0 / (self.rate or self.fps)
 
     def _frames(self) -> Generator[Frame, None, None]:
         # position: the frame the last read returned; the frames before the first good one failed.
         position = failures = self._first_position
-        last_time_s = -math.inf
+        last_clock_s = last_time_s = -math.inf
         image, ok = self._first, True
         while True:
             if ok:
-                time_s = self._time_s(position, last_time_s)
+                clock_s = self._clock_s(position, last_clock_s)
+                if self.rate is not None and math.isfinite(last_clock_s):
+                    # The decoder drops a damaged stretch without a failed read: the clock says how
+                    # many frame periods passed, so those frames keep their rows (and the later
+                    # frames their numbers). Never beyond the announced length: a clock jump is no loss.
+                    between = round((clock_s - last_clock_s) * self.rate) - 1
+                    lost = between - failures
+                    if lost > 0 and self.frame_count is not None and position + lost < self.frame_count:
+                        position += lost
+                        failures += lost
+                time_s = position / self.fps if self.fps else clock_s
+                if not math.isfinite(last_time_s) and failures:
+                    # Frames lost before the first good one: their own period back from it, not its time.
+                    period = 1.0 / self.fps if self.fps else 1.0 / self.rate if self.rate else 0.0
+                    period = min(period, max(0.0, time_s) / failures)  # never before 0 s
+                    last_time_s = time_s - period * (failures + 1)
                 yield from skipped_frames(
-                    position, failures, "video frame {} cannot be decoded", last_time_s, time_s
+                    position, failures, "video frame {} was lost or cannot be decoded", last_time_s, time_s
                 )
                 failures = 0
-                last_time_s = time_s
+                last_clock_s, last_time_s = clock_s, time_s
+                last_good = position
                 yield Frame(position, time_s, image)
             else:
                 # Past the announced length a failed read is the end; before it, a corrupt frame
@@ -244,7 +278,8 @@ class VideoSource(ReadAheadSource):
                 failures += 1
             position += 1
             ok, image = self.capture.read()
-        self.missing_at_end = failures
+        # The frames the announced length promised after the last one decoded (a truncated file).
+        self.missing_at_end = max(failures, (self.frame_count or 0) - (last_good + 1))
 
     def close(self) -> None:
         super().close()  # the reader thread is done with the capture before it is released
@@ -267,8 +302,7 @@ class ArraySource(FrameSource):
     ) -> None:
         if colour not in COLOUR_ORDERS:
             raise InputError(f"colour must be one of {', '.join(COLOUR_ORDERS)}, got {colour!r}")
-        if fps is not None and not (math.isfinite(fps) and fps > 0):
-            raise InputError(f"fps must be a positive number of frames per second, got {fps}")
+        check_fps(fps)
         self.frames = frames
         self.fps = fps
         self.colour = colour
@@ -303,8 +337,7 @@ def open_source(
 
     ``realtime`` (live sources only) drops the frames the consumer has no time for.
     """
-    if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise InputError(f"--fps must be a positive number of frames per second, got {fps}")
+    check_fps(fps, what="--fps")
     if realtime and spec.kind not in ("camera", "stream"):
         raise InputError(
             f"--realtime applies to live sources (a camera or a stream URL), not to a {spec.kind}"

@@ -242,3 +242,46 @@ def test_the_geojson_says_incomplete_after_an_interrupt(
     assert props["complete"] is False and props["frames"] == len(
         read_kitti_poses(Path(f"{prefix}.kitti.txt"))
     )
+
+
+def test_a_run_refused_at_its_first_frame_leaves_the_previous_set_untouched(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    # Input: a finished run on prefix o, then a rerun whose principal point lies outside the frames
+    # (refused when the first frame's size is known). Expected: one line; every file of the first
+    # run as it was (the CSV once was cut to its header, KITTI and TUM to 0 bytes); no part left.
+    assert vo_run(work / "frames", "--model", work / "model", "--out", work / "o", *ORIGIN).exit_code == 0
+    before = snapshot(work)
+    result = vo_run(
+        work / "frames",
+        "--model",
+        work / "model",
+        "--out",
+        work / "o",
+        *ORIGIN,
+        "--intrinsics",
+        "200,200,5000,50",
+    )
+    assert "Traceback" not in result.stderr  # the run started (its model line), then one error line
+    assert_one_line_error(
+        (result.exit_code, result.stderr.strip().splitlines()[-1]), "vo-run", "principal point"
+    )
+    assert_only_changed(before, work)
+
+
+def test_a_failed_run_leaves_no_file_that_reads_as_a_trajectory(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    # Input: a folder of undecodable images. Expected: one line "no usable frame", and no CSV, KITTI,
+    # TUM or GeoJSON (they once held identity poses: a car standing still).
+    bad = work / "bad"
+    bad.mkdir()
+    for k in range(4):
+        (bad / f"{k:06d}.png").write_bytes(b"not a png")
+    before = snapshot(work)
+    result = vo_run(bad, "--model", work / "model", "--out", work / "b", *ORIGIN)
+    assert "Traceback" not in result.stderr  # the run started (its model line), then one error line
+    assert_one_line_error(
+        (result.exit_code, result.stderr.strip().splitlines()[-1]), "vo-run", "no usable frame in the source"
+    )
+    assert_only_changed(before, work)

@@ -307,3 +307,155 @@ def test_a_broken_video_clock_is_repaired_counted_and_reported(work):
     source.close()
     assert stamps == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])  # 10 fps: one period on each time
     assert source.repaired_times == 3
+
+
+# ---------------------------------------------------------------- video timing and lost frames
+
+
+class ClockCapture:
+    """A real capture whose clock (ms per read) and frame rate are replaced: what damaged containers report.
+
+    ``stop_after`` reads end the stream early (a truncated file).
+    """
+
+    def __init__(self, capture, clock_ms, *, fps=None, stop_after=None) -> None:
+        self.capture, self.clock_ms, self.fps, self.stop_after, self.reads = (
+            capture,
+            clock_ms,
+            fps,
+            stop_after,
+            1,
+        )
+
+    def read(self):
+        if self.stop_after is not None and self.reads >= self.stop_after:
+            return False, None
+        self.reads += 1
+        return self.capture.read()
+
+    def get(self, prop):
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return self.clock_ms[self.reads - 1]
+        if prop == cv2.CAP_PROP_FPS and self.fps is not None:
+            return self.fps
+        return self.capture.get(prop)
+
+    def release(self) -> None:
+        self.capture.release()
+
+
+def video_rows(path, clock_ms, **options):
+    from deepvo.runtime.stream.sources import VideoSource
+
+    fps = options.pop("source_fps", None)
+    source = VideoSource(path=path, fps=fps)
+    source.capture = ClockCapture(source.capture, clock_ms, **options)
+    if "fps" in options:
+        source.rate = options["fps"] if 1 / 3600 <= options["fps"] <= 1e5 else None
+    rows = [(f.index, round(f.time_s, 6), f.image is None) for f in source]
+    source.close()
+    return source, rows
+
+
+def test_frames_the_decoder_loses_are_skipped_rows_by_the_container_clock(work, video_writer, make_frames):
+    # Input: a 10-frame 10 fps video whose decoder returns frames 0, 1, 2, 6, 7, 8, 9 (clock 0..900 ms,
+    # frames 3-5 dropped without a failed read). Expected: 10 rows, 3-5 skipped, each frame its own
+    # index and time, so frame == time_s * fps after the damage.
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    _, rows = video_rows(work / "ten.avi", [0, 100, 200, 600, 700, 800, 900], stop_after=7)
+    assert [r[0] for r in rows] == list(range(10))
+    assert [r[2] for r in rows] == [False] * 3 + [True] * 3 + [False] * 4
+    assert [r[1] for r in rows] == pytest.approx([0.1 * k for k in range(10)])
+
+
+def test_bad_frames_at_the_start_keep_their_own_times(work, video_writer, make_frames, monkeypatch):
+    # Input: a 10 fps video whose reads of frames 0-2 fail. Expected: rows 0-2 skipped at 0.0, 0.1,
+    # 0.2 s (they once all took frame 3's time), then frames 3-9 at their clock.
+    from deepvo.runtime.stream import sources
+
+    real_capture = cv2.VideoCapture
+
+    class FailingStart:
+        def __init__(self, path):
+            self.capture, self.reads = real_capture(path), 0
+
+        def read(self):
+            self.reads += 1
+            ok, image = self.capture.read()
+            return (False, None) if self.reads <= 3 else (ok, image)
+
+        def __getattr__(self, name):
+            return getattr(self.capture, name)
+
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    monkeypatch.setattr(sources.cv2, "VideoCapture", FailingStart)
+    source = sources.VideoSource(path=work / "ten.avi")
+    rows = [(f.index, f.time_s, f.image is None) for f in source]
+    source.close()
+    assert [r[0] for r in rows] == list(range(10))
+    assert [r[2] for r in rows] == [True] * 3 + [False] * 7
+    assert [r[1] for r in rows] == pytest.approx([0.1 * k for k in range(10)])
+
+
+def test_a_truncated_video_counts_every_missing_frame(work, video_writer, make_frames):
+    # Input: a video announcing 10 frames that ends after 4. Expected: 4 rows and missing_at_end 6.
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    source, rows = video_rows(work / "ten.avi", [0, 100, 200, 300], stop_after=4)
+    assert len(rows) == 4 and source.missing_at_end == 6
+
+
+@pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, -25.0, float("nan")])
+def test_an_absurd_container_rate_with_a_good_clock_uses_the_clock(work, fps):
+    # Input: the 6-frame video claiming `fps`, its clock 0, 100 ... 500 ms. Expected: the clock's times.
+    _, rows = video_rows(work / "in.avi", [0, 100, 200, 300, 400, 500], fps=fps)
+    assert [r[1] for r in rows] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+
+
+@pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, float("nan")])
+def test_an_absurd_rate_without_a_clock_is_refused_in_one_line(work, fps):
+    # Input: the video claiming `fps` whose clock stays at 0. Expected: InputError naming the rate and --fps.
+    from deepvo import InputError
+
+    with pytest.raises(InputError, match=r"has no usable timestamp .* frame rate .* is unusable; pass --fps"):
+        video_rows(work / "in.avi", [0.0] * 6, fps=fps)
+
+
+def test_an_absurd_rate_without_a_clock_runs_with_fps(work):
+    # Input: the same video with --fps 5. Expected: times index / 5.
+    _, rows = video_rows(work / "in.avi", [0.0] * 6, fps=1e-320, source_fps=5.0)
+    assert [r[1] for r in rows] == pytest.approx([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+
+
+@pytest.mark.parametrize(
+    ("value", "fragment"),
+    [
+        ("1e300", "--fps must be a frame rate from 1/3600 to 100000 frames per second, got 1e+300"),
+        ("1e-320", "--fps must be a frame rate from 1/3600 to 100000"),
+        ("1e6", "got 1e+06"),
+    ],
+)
+def test_absurd_fps_is_refused_in_one_line(
+    work, value, fragment, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    # Input: vo-run --fps VALUE. Expected: one line, nothing written.
+    before = snapshot(work)
+    result = vo_run(work / "frames", "--model", work / "model", "--out", work / "o", "--fps", value)
+    assert_one_line_error(result, "vo-run", fragment)
+    assert_only_changed(before, work)
+
+
+def test_max_frames_beyond_the_platform_int_is_no_limit(work, vo_run):
+    # Input: vo-run --max-frames 10**30. Expected: exit 0, all 6 rows (islice once raised ValueError).
+    result = vo_run(
+        work / "frames",
+        "--model",
+        work / "model",
+        "--out",
+        work / "o",
+        "--max-frames",
+        10**30,
+        "--motion",
+        "deepvo",
+    )
+    assert result.exit_code == 0, result.output
+    assert len(read_kitti_poses(work / "o.kitti.txt")) == 6

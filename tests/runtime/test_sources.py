@@ -150,8 +150,8 @@ def test_corrupt_video_frames_are_skipped_and_counted(video_writer, tmp_path, ma
     frames = list(source)
     assert [f.index for f in frames] == list(range(11))
     assert [k for k, f in enumerate(frames) if f.image is None] == [0, 4, 5]
-    # Skipped frames get times between their good neighbours' (a leading one, the first good time).
-    assert [frames[k].time_s for k in (0, 4, 5, 6)] == pytest.approx([1 / 5.0, 4 / 5.0, 5 / 5.0, 6 / 5.0])
+    # Skipped frames get times between their good neighbours' (a leading one, a period before the first).
+    assert [frames[k].time_s for k in (0, 4, 5, 6)] == pytest.approx([0.0, 4 / 5.0, 5 / 5.0, 6 / 5.0])
     assert np.all(np.diff([f.time_s for f in frames]) >= 0)
     # The last frame failed too: that is the stream ending early, not a skip followed by more video.
     assert source.missing_at_end == 1
