@@ -19,7 +19,7 @@ from ..core.errors import InputError
 from ..core.geodesy import parse_origin
 from ..core.io import check_output_paths
 from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
-from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from ..core.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from ..evaluation import maps, plots
 from ..stream import debug_video, flow_preview
 from ..stream.geojson import MAX_GEOJSON_VERTICES, run_properties
@@ -124,7 +124,11 @@ DEBUG_VIDEO_HELP = (
     "Video (.mp4 or .avi) of every source frame at source size, written as the run goes: the road tracks of the "
     "ground scale (inliers green, outliers red), the horizon, and frame, motion, scale source, speed, distance."
 )
-HEIGHT_HELP = f"Camera height over the road in metres, for --scale ground (KITTI: {KITTI_CAMERA_HEIGHT_M})."
+HEIGHT_HELP = (
+    "Camera height over the road in metres, for --scale ground: the road's distances scale with it. Default: "
+    f"{KITTI_CAMERA_HEIGHT_M} for a KITTI sequence folder (KITTI's camera), else {DEFAULT_CAMERA_HEIGHT_M}, a car "
+    "dashcam's (1.2-1.5 m), with a warning."
+)
 
 
 class ProgressLine:
@@ -306,8 +310,8 @@ def vo_run(
     motion: Annotated[str, typer.Option("--motion", help=MOTION_HELP)] = "hybrid",
     scale: Annotated[str, typer.Option("--scale", help=SCALE_HELP)] = "ground",
     camera_height: Annotated[
-        float, typer.Option("--camera-height", help=HEIGHT_HELP)
-    ] = KITTI_CAMERA_HEIGHT_M,
+        float | None, typer.Option("--camera-height", help=HEIGHT_HELP, show_default=False)
+    ] = None,
     calib: Annotated[Path | None, typer.Option("--calib", help=CALIB_HELP, show_default=False)] = None,
     intrinsics: Annotated[
         str | None, typer.Option("--intrinsics", help=INTRINSICS_HELP, show_default=False)
@@ -452,7 +456,7 @@ def vo_run(
             video_written = video.close() if video is not None else None
     for note in _source_warnings(frames):
         _say(f"warning: {note}")
-    for line in stats.summary():
+    for line in stats.summary() + poses.estimator.report():
         _say(line)
     written = list(writers.paths) + ([video_written] if video_written is not None else [])
     if sampler is not None and sampler.kept:

@@ -3,8 +3,8 @@
 Where a K comes from (vo-run): ``--calib FILE`` (any format :mod:`.calibration` reads: a KITTI
 ``calib.txt``, a plain 3x3 K, an OpenCV or ROS YAML with distortion), ``--intrinsics FX,FY,CX,CY``
 or ``--hfov DEG``, all in source pixels;
-a KITTI sequence folder reads its own ``calib.txt``. With none of these, the source gets the
-model's training camera's horizontal field of view, centred (:func:`default_intrinsics`).
+a KITTI sequence folder reads its own ``calib.txt``. With none of these, the source gets a
+dashcam's typical horizontal field of view, centred (:func:`default_intrinsics`).
 
 K follows the frame through preprocessing: ``preprocess_frame`` resizes the whole frame to the
 model's size without cropping, so K is scaled per axis (:meth:`CameraIntrinsics.scaled`). A 16:9
@@ -263,9 +263,15 @@ def read_calibration(path: str | Path, *, camera: int) -> IntrinsicsSpec:
     return spec
 
 
-def default_intrinsics(training_camera: CameraIntrinsics) -> IntrinsicsSpec:
-    """The fallback for an uncalibrated source: the training camera's horizontal field of view, centred."""
+# A windscreen dashcam or phone records 50-65 degrees across; the middle of that is the guess for a
+# camera nobody described. The distance the road gives scales with the focal length, so a camera
+# at either end of the range reads 10-12 % long or short (the warning says so).
+DEFAULT_HFOV_DEG = 58.0
+
+
+def default_intrinsics() -> IntrinsicsSpec:
+    """The fallback for an uncalibrated source: a typical dashcam's horizontal field of view, centred."""
     return IntrinsicsSpec(
-        f"default (the model's training camera, {training_camera.hfov_deg:.0f} deg horizontal field of view)",
-        hfov_deg=training_camera.hfov_deg,
+        f"default ({DEFAULT_HFOV_DEG:.0f} deg horizontal field of view, a typical dashcam's)",
+        hfov_deg=DEFAULT_HFOV_DEG,
     )

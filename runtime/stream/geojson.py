@@ -24,7 +24,7 @@ import numpy as np
 from ..core.errors import InputError, OutputError
 from ..core.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin
 from ..core.io import default_file_mode, output_error, write_all
-from .records import PoseRecord
+from .records import SCALES, PoseRecord
 
 MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
 
@@ -162,6 +162,7 @@ class GeoJsonWriter:
         self.regular = not (self.path.exists() and not self.path.is_file())
         self._target = Path(os.path.realpath(self.path)) if self.regular else self.path
         self.properties = dict(properties)
+        self.scale_rows: dict[str, int] = {}
         self.every = max(1, every)
         self.path_lon_lat = DecimatedPath(max_vertices=max_vertices)
         self.frames = 0
@@ -200,6 +201,7 @@ class GeoJsonWriter:
         lat, lon = lat_lon
         self.path_lon_lat.append(lon, lat)
         self.frames += 1
+        self.scale_rows[record.scale] = self.scale_rows.get(record.scale, 0) + 1
         self.distance_m = record.distance_m
         # The first frame writes at once, so the file exists from the start of the run.
         if self.regular and (self.frames - 1) % self.every == 0:
@@ -211,6 +213,8 @@ class GeoJsonWriter:
             **self.properties,
             "frames": self.frames,
             "distance_m": round(self.distance_m, 3),
+            # Rows by where their step's length came from (the CSV's scale column).
+            "scale_rows": {name: self.scale_rows.get(name, 0) for name in SCALES},
             "vertices": len(vertices),
             "decimation": self.path_lon_lat.stride,
         }

@@ -3,57 +3,56 @@
 Modes (``vo-run --motion``):
 
 * ``deepvo``: the head's motion, composed as it comes (the seed's model, exactly);
-* ``hybrid``: rotation and translation direction from the essential matrix of the flow the head
-  already got (:mod:`deepvo.runtime.core.epipolar`), the translation's length from the scale
-  source (``--scale``): ``ground`` (camera height over the road plane, :mod:`deepvo.runtime.core.scale`)
-  or ``head`` (the head's translation norm), both through the same temporal filter. Until the
-  ground has given a scale the head's norm stands in (for a few frames after a stop: nothing,
-  the car has barely moved). A standstill is zero motion; a pair with too little parallax (a car
-  at walking pace or standing, or only turning) keeps the rotation, fit alone, and does not move;
-  a pair with too few inliers takes the head's motion. On a synthetic drive along KITTI 07 with a
-  60-frame stop, the head's motion in those frames (what the hybrid did before) made the 190 m
-  path 11 % too long.
+* ``hybrid``: rotation and translation direction from the essential matrix of the flow
+  (:mod:`deepvo.runtime.core.epipolar`), the translation's length from the scale source
+  (``--scale``): ``ground``, the road under a camera of known height
+  (:mod:`deepvo.runtime.core.road`), or ``head``, the head's translation norm, both through the
+  same temporal filter (:class:`~deepvo.runtime.core.scale.ScaleFilter`). A standstill is zero
+  motion; a pair with too little parallax (a car at walking pace or standing, or only turning)
+  keeps the rotation, fit alone, and does not move; a pair with too few inliers takes the head's
+  motion.
 
-The road is re-tracked on the source frame, not the model's: at 384x128 the asphalt's texture is
-averaged away and both DIS and Lucas-Kanade under-estimate its motion (the road then looks
-farther and the scale comes out short), while the source frame, capped at ``TRACKING_MAX_WIDTH``,
-still has it. The tracking runs on the current frame warped back by the dense flow
-(:func:`~deepvo.runtime.core.scale.track_road`), so the road's stretch between frames does not
-shorten it. The essential matrix itself needs no more than the model-resolution flow.
+Each row says where its translation's length came from (the CSV's ``scale`` column,
+:data:`~deepvo.runtime.stream.records.SCALES`): ``ground`` where the road measured it, ``carried``
+where the filter carried a road scale over at most ``CARRY_FRAMES`` pairs without one, ``head``
+where the head's norm stood in, ``none`` where the row does not move. The head runs only when its
+output is used (:class:`LazyHead`).
 
-Each motion comes with its label, the CSV's ``motion`` column: ``essential``, ``rotation``, ``static``
-or ``head``.
+The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.tracking_width_px``:
+at the model's 384x128 a 16:9 frame is squashed to a quarter of its rows, and the asphalt's grain
+with them.
 """
 
 from __future__ import annotations
+
+import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
 
 from ..core.camera import CameraIntrinsics, IntrinsicsSpec
-from ..core.epipolar import EpipolarConfig, estimate_two_view, grid_pixels, grid_step, normalise
+from ..core.epipolar import EpipolarConfig, estimate_two_view
 from ..core.errors import InputError
 from ..core.geometry import matrix_to_euler
-from ..core.scale import (
-    KITTI_CAMERA_HEIGHT_M,
-    GroundConfig,
-    ScaleFilter,
-    fit_ground_plane,
-    ground_candidates,
-    track_road,
-)
+from ..core.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
+from ..core.scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
 from .flow_dis import gray_u8
+from .records import PairDiagnostics
 
 MOTION_MODES = ("deepvo", "hybrid")
-# Wider source frames are shrunk to this width for tracking the road: more costs time, not accuracy.
-TRACKING_MAX_WIDTH = 1280
 SCALE_SOURCES = ("ground", "head")
-# After a standstill, at most this many frames move by nothing while the ground has no scale yet.
+# After a standstill, at most this many frames move by nothing while the road has no scale yet.
 STOP_HOLD_FRAMES = 9
+# A road scale is carried over at most this many pairs without a road reading (1 s at 25 fps,
+# 2.5 s at 10 Hz); after that the head's norm stands in and the road search starts afresh.
+CARRY_FRAMES = 25
+# The footprint is rebuilt when the learnt road normal has moved this far (degrees) since it was built.
+FOOTPRINT_REBUILD_DEG = 0.25
 
 
 class MotionEstimator:
-    """Flow, head motion and frames of one pair -> ``(motion [yaw, pitch, roll, tx, ty, tz], label)``."""
+    """Flow and frames of one pair -> ``(motion [yaw, pitch, roll, tx, ty, tz], motion label, scale label)``."""
 
     def __init__(
         self,
@@ -65,8 +64,9 @@ class MotionEstimator:
         height: int,
         scale: str = "ground",
         camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+        camera_height_origin: str = "--camera-height",
         epipolar: EpipolarConfig | None = None,
-        ground: GroundConfig | None = None,
+        road: RoadConfig | None = None,
     ) -> None:
         if mode not in MOTION_MODES:
             raise InputError(f"unknown motion mode {mode!r}; expected one of {', '.join(MOTION_MODES)}")
@@ -78,18 +78,27 @@ class MotionEstimator:
         # True when nobody said what the camera is: vo-run warns that a default K is in use.
         self.intrinsics_defaulted = intrinsics_defaulted
         self.width, self.height = width, height
-        self.camera_height_m = camera_height_m
-        self.epipolar, self.ground = epipolar or EpipolarConfig(), ground or GroundConfig()
+        self.camera_height_m, self.camera_height_origin = camera_height_m, camera_height_origin
+        self.epipolar, self.road = epipolar or EpipolarConfig(), road or RoadConfig()
         self.filter = ScaleFilter()
+        self.attitude = RoadAttitude()
         self.source_camera: CameraIntrinsics | None = None
-        self.camera: CameraIntrinsics | None = None  # K at the model's resolution
-        self.tracking_camera: CameraIntrinsics | None = None  # K of the image the road is tracked on
-        self._prev_gray: np.ndarray | None = None
-        # Frames since a standstill without a measured scale (None: a scale was measured since).
-        self._since_stop: int | None = None
-        self._road_grid = np.zeros((0, 2), np.intp)  # model pixels that may be road (set_source_size)
-        self._warp_buffer: np.ndarray | None = None  # the road tracking's warp map, reused
-        self._model_pixels = np.indices((height, width), dtype=np.float32)  # (2, H, W): row, column
+        self.camera: CameraIntrinsics | None = None  # K (and distortion) at the model's resolution
+        self.tracking_camera: CameraIntrinsics | None = None  # pinhole K of the undistorted tracking image
+        self.last_pair: PairDiagnostics | None = None  # what the geometry saw of the latest pair
+        self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._footprint: RoadFootprint | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """A new stream: forget the previous frame, the scale history and the learnt attitude."""
+        self.filter.reset()
+        self.attitude = RoadAttitude()
+        self._footprint = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # tracking image and its gradient
+        self._since_stop: int | None = None  # frames since a standstill without a road scale
+        self._since_ground: int | None = None  # pairs since the last road reading the filter took
+        self.last_pair = None
 
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
@@ -103,153 +112,298 @@ class MotionEstimator:
         self.source_camera = self.intrinsics.resolve(width=width, height=height)
         # preprocess_frame resizes the whole frame (no crop), so K scales per axis.
         self.camera = self.source_camera.scaled(width=self.width, height=self.height)
-        shrink = min(1.0, TRACKING_MAX_WIDTH / width)
-        self.tracking_camera = self.source_camera.scaled(
+        shrink = min(1.0, self.road.tracking_width_px / width)
+        tracking = self.source_camera.scaled(
             width=max(1, round(width * shrink)), height=max(1, round(height * shrink))
         )
-        # The model pixels that may be road (low in the image): the same grid for every pair.
-        step = grid_step(self.ground.step_px, width=self.width, height=self.height)
-        grid = grid_pixels(
-            width=self.width, height=self.height, step_px=step, border_px=self.ground.border_px
+        self._undistort_maps = tracking.undistortion_maps() if tracking.distortion else None
+        self.tracking_camera = CameraIntrinsics(
+            tracking.fx, tracking.fy, tracking.cx, tracking.cy, tracking.width, tracking.height
         )
-        self._road_grid = grid[normalise(grid.astype(np.float64), self.camera)[:, 1] > self.ground.min_y_norm]
+        self._footprint = None
+        self._prev = None
 
-    def _tracking_gray(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
-        """The uint8 gray image the road is tracked on: the source frame (capped), else the model's."""
+    def _tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
+        """The float32 gray image the road is scored on: the source frame (shrunk, undistorted), else the model's."""
         if source_image is None:
-            return gray_u8(frame_chw)
-        image = source_image
-        if image.ndim == 3:
-            code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-            image = image[:, :, 0] if image.shape[2] == 1 else cv2.cvtColor(image, code)
-        if image.dtype == np.uint16:
-            image = (image >> 8).astype(np.uint8)
-        elif image.dtype != np.uint8:
-            image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+            image = gray_u8(frame_chw)
+        else:
+            image = source_image
+            if image.ndim == 3:
+                code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+                image = image[:, :, 0] if image.shape[2] == 1 else cv2.cvtColor(image, code)
         size = (self.tracking_camera.width, self.tracking_camera.height)
         if image.shape[::-1] != size:
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        # On the uint8 scale whatever the source's depth, so the correlation's floor means the same.
+        gain = {"u": 255.0 / 65535.0 if image.dtype == np.uint16 else 1.0, "f": 255.0}.get(
+            image.dtype.kind, 1.0
+        )
+        image = image.astype(np.float32)
+        if gain != 1.0:
+            image *= np.float32(gain)
+        if self._undistort_maps is not None:
+            image = cv2.remap(image, *self._undistort_maps, cv2.INTER_LINEAR, borderValue=-1.0)
         return image
 
-    def reset(self) -> None:
-        """A new stream: forget the previous frame and the scale history."""
-        self.filter.reset()
-        self._prev_gray = None
-        self._since_stop = None
+    def _gradient(self, image: np.ndarray) -> np.ndarray:
+        foe = self.tracking_camera.K @ self.attitude.travel_direction
+        return radial_gradient(image, foe[:2] / foe[2])
 
     def prime(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
         """Take the first (or, after a gap, the new previous) preprocessed frame and its source image."""
         if self.mode == "hybrid":
             if self.camera is None:
                 raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-            self._prev_gray = self._tracking_gray(frame_chw, source_image)
+            image = self._tracking_image(frame_chw, source_image)
+            self._prev = (image, self._gradient(image))
 
     def estimate(
         self,
         frame_chw: np.ndarray,
         flow: np.ndarray,
-        head_motion: np.ndarray,
+        head: Callable[[], np.ndarray],
         source_image: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str]:
-        """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow and the head's motion.
+    ) -> tuple[np.ndarray, str, str]:
+        """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow.
 
-        ``source_image`` is the decoded frame that ``frame_chw`` was made from (None: track the road
-        on the model-resolution frame); pass the same kind to :meth:`prime`.
+        ``head()`` returns the DeepVO head's motion for the pair; it is called only when that motion
+        or its norm is used. ``source_image`` is the decoded frame that ``frame_chw`` was made from
+        (None: score the road on the model-resolution frame); pass the same kind to :meth:`prime`.
         """
         if self.mode == "deepvo":
-            return head_motion, "head"
+            return head(), "head", "head"
         if self.camera is None:
             raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-        gray = self._tracking_gray(frame_chw, source_image)
-        prev_gray, self._prev_gray = self._prev_gray, gray
-        flow_2hw = flow[0]
-        pair = estimate_two_view(flow_2hw, self.camera, self.epipolar)
-        head_norm = float(np.linalg.norm(head_motion[3:]))
+        image = self._tracking_image(frame_chw, source_image)
+        prev, self._prev = self._prev, (image, self._gradient(image))
+        self.last_pair = None
+        pair = estimate_two_view(flow[0], self.camera, self.epipolar)
         if pair.status in ("static", "low_parallax"):
             # The car stands (or crawls): the speeds before the stop say nothing about those after it.
             # Only where the road has given a scale before is "no scale yet" the car pulling away.
             if self.filter.value is not None or self._since_stop is not None:
                 self._since_stop = 0
             self.filter.reset()
+            self._since_ground = None
         if pair.status == "static":
-            return np.zeros(6), "static"
+            return np.zeros(6), "static", "none"
         if pair.status == "low_parallax":
-            return np.concatenate([matrix_to_euler(pair.R_prev_curr), np.zeros(3)]), "rotation"
+            return np.concatenate([matrix_to_euler(pair.R_prev_curr), np.zeros(3)]), "rotation", "none"
         if not pair.ok:
-            self.filter.update(head_norm if self.scale_source == "head" else None)
-            return head_motion, "head"
-        if self.scale_source == "ground" and prev_gray is not None and prev_gray.shape == gray.shape:
-            scale = self.filter.update(self._ground_scale(prev_gray, gray, flow_2hw, pair))
+            if self.scale_source == "head":
+                motion = head()
+                self.filter.update(float(np.linalg.norm(motion[3:])))
+                return motion, "head", "head"
+            self.filter.update(None)
+            self._age_ground()
+            return head(), "head", "head"
+        forward = self.attitude.add_direction(pair.t_prev_curr_unit) and self.attitude.agrees(
+            pair.t_prev_curr_unit
+        )
+        if self.scale_source == "head":
+            scale, label = self.filter.update(float(np.linalg.norm(head()[3:]))), "head"
         else:
-            scale = self.filter.update(head_norm)
+            scale, label = self._road_scale(prev if forward else None, image, pair)
         if scale is None:
-            # No measurement yet. Pulling away from a stop, where the road has too little parallax
-            # to measure, the car has barely moved: for a few frames that is zero. Otherwise (the
-            # start, or a road the ground plane cannot be fit on, such as smooth highway asphalt),
-            # the head's norm is the only metric scale there is.
+            # No scale yet. Pulling away from a stop, where the road moves too little to measure,
+            # the car has barely moved: for a few frames that is zero. Otherwise the head's norm is
+            # the only metric scale there is.
             if self._since_stop is not None and self._since_stop < STOP_HOLD_FRAMES:
-                scale, self._since_stop = 0.0, self._since_stop + 1
+                scale, label, self._since_stop = 0.0, "none", self._since_stop + 1
             else:
-                scale = head_norm
-        else:
+                scale, label = float(np.linalg.norm(head()[3:])), "head"
+        elif label == "ground":
             self._since_stop = None
         motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
-        return motion, "essential"
+        return motion, "essential", label
 
-    def _track_road(
-        self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, CameraIntrinsics] | None:
-        """Road pixels of the previous frame and where they went, (N, 2) each in tracking pixels, and K for them."""
-        config = self.ground
-        grid = self._road_grid
-        p1 = grid[np.all(np.isfinite(flow_2hw[:, grid[:, 1], grid[:, 0]]), axis=0)].astype(np.float64)
-        tracking = (
-            self.tracking_camera
-            if gray1.shape == (self.tracking_camera.height, self.tracking_camera.width)
-            else self.camera
-        )
-        # Model pixel centres -> tracking pixel centres (the resize maps pixel areas, not corners).
-        sx, sy = tracking.width / self.width, tracking.height / self.height
-        to_tracking = np.array([sx, sy])
-        offset = 0.5 * (to_tracking - 1.0)
-        p1 = p1 * to_tracking + offset
-        if len(p1) == 0:
-            return None
-        # Where the dense flow sends each tracking pixel of the rows the road candidates' windows
-        # can reach. It is only the warp's prior (the points' motion is read off the warp where
-        # Lucas-Kanade lands, see track_road), so it is built at the model's resolution and
-        # resized once; the band's rows need not line up with the frame's to a fraction of a pixel.
-        top_model = max(0, int(np.floor((p1[:, 1].min() - config.lk_window_px) / sy)))
-        top = min(int(round(top_model * sy)), tracking.height - 1)
-        v, u = self._model_pixels[:, top_model:]  # (H - top_model, W) each
-        warp_model = np.empty(u.shape + (2,), np.float32)
-        warp_model[..., 0] = (u + flow_2hw[0, top_model:] + 0.5) * sx - 0.5
-        warp_model[..., 1] = (v + flow_2hw[1, top_model:] + 0.5) * sy - (0.5 + top)
-        size = (tracking.width, tracking.height - top)
-        # A buffer kept from frame to frame: a fresh megabyte each frame costs more in page faults
-        # (about 1 ms here) than the resize itself.
-        if self._warp_buffer is None or self._warp_buffer.shape != (size[1], size[0], 2):
-            self._warp_buffer = np.empty((size[1], size[0], 2), np.float32)
-        warp_xy = cv2.resize(warp_model, size, dst=self._warp_buffer)
-        p1, p2 = track_road(gray1, gray2, p1, warp_xy, top=top, config=config)
-        return p1, p2, tracking
+    def assumptions(self) -> list[str]:
+        """Warnings, before the run, about what the metric scale rests on that nobody said."""
+        if self.mode != "hybrid":
+            return []
+        notes = []
+        if self.intrinsics_defaulted:
+            notes.append(
+                f"no camera intrinsics given (--calib, --intrinsics or --hfov): using the {self.intrinsics.origin}; "
+                "distances scale with the focal length"
+            )
+        if self.scale_source == "ground" and self.camera_height_origin == "assumed":
+            notes.append(
+                f"no --camera-height given: assuming {self.camera_height_m:g} m, a car dashcam's (1.2-1.5 m); "
+                "distances scale with it"
+            )
+        return notes
 
-    def _ground_scale(self, gray1: np.ndarray, gray2: np.ndarray, flow_2hw: np.ndarray, pair) -> float | None:
-        """Metres per unit baseline from the road plane of this pair, or None if no credible plane."""
-        tracks = self._track_road(gray1, gray2, flow_2hw)
-        if tracks is None:
+    def scale_warning(self, road_share: float | None) -> str | None:
+        """The end-of-run warning when fewer than half of the moving rows have a road scale, else None."""
+        if self.mode != "hybrid" or self.scale_source != "ground" or road_share is None or road_share >= 0.5:
             return None
-        p1, p2, tracking = tracks
-        config = self.ground
-        R = pair.R_prev_curr.T  # X_curr = R X_prev + t
-        t = -R @ pair.t_prev_curr_unit
-        X = ground_candidates(
-            normalise(p1, tracking),
-            normalise(p2, tracking),
-            R,
-            t,
-            focal_px=float(np.sqrt(tracking.fx * tracking.fy)),
-            config=config,
+        return (
+            f"only {100 * road_share:.0f} % of the moving rows have a scale from the road: the other distances are "
+            "the DeepVO head's, not measured; a calibrated camera (--calib) and its height (--camera-height) help "
+            "the road to measure, and --debug-video shows what it saw"
         )
-        plane = fit_ground_plane(X, config)
-        return None if plane is None else self.camera_height_m / plane.distance
+
+    def report(self) -> list[str]:
+        """The camera and road summary of a hybrid run, one line each."""
+        if self.mode != "hybrid" or self.source_camera is None:
+            return []
+        camera = self.source_camera
+        lines = [
+            f"camera: {camera.hfov_deg:.1f} deg horizontal field of view, fx {camera.fx:.1f} px at "
+            f"{camera.width}x{camera.height} ({self.intrinsics.origin})"
+            + (", lens distortion undistorted" if camera.distortion else "")
+        ]
+        if self.scale_source == "ground":
+            attitude = self.attitude
+            lines.append(
+                f"road: camera height {self.camera_height_m:g} m ({self.camera_height_origin}); "
+                f"camera pitch {attitude.pitch_deg:+.1f} deg (down +), roll {attitude.roll_deg:+.1f} deg, "
+                f"learnt from {attitude.readings} road readings"
+            )
+        return lines
+
+    def _age_ground(self) -> None:
+        if self._since_ground is not None:
+            self._since_ground += 1
+
+    def _road_scale(self, prev, image: np.ndarray, pair) -> tuple[float | None, str]:
+        """This pair's filtered metres per frame and its provenance, from the road if it can say."""
+        fresh = self._since_ground is not None and self._since_ground < CARRY_FRAMES
+        measurement = None
+        if prev is not None and prev[0].shape == image.shape:
+            footprint = self._current_footprint()
+            R = pair.R_prev_curr.T  # X_curr = R X_prev + t
+            t = -R @ pair.t_prev_curr_unit
+            prior = self.filter.value / self.camera_height_m if fresh and self.filter.value else None
+            measurement = measure_road(
+                prev[1],
+                self._prev[1],
+                footprint=footprint,
+                normal=self.attitude.normal,
+                R=R,
+                t=t,
+                prior_tau=prior,
+            )
+            if measurement is not None:
+                self.attitude.add_lean(measurement.lean)
+                self.last_pair = PairDiagnostics(
+                    road_prev_px=self._to_source(measurement.cell_centres_px),
+                    road_curr_px=self._to_source(self._moved(measurement, R, t, self.attitude.normal)),
+                    road_inlier=measurement.inlier,
+                    horizon_px=self._horizon_px(),
+                )
+        if measurement is not None:
+            scale = self.filter.update(measurement.tau * self.camera_height_m)
+            if self.filter.last_accepted:
+                self._since_ground = 0
+                return scale, "ground"
+        else:
+            scale = self.filter.update(None)
+        self._age_ground()
+        if scale is not None and self._since_ground is not None and self._since_ground <= CARRY_FRAMES:
+            return scale, "carried"
+        return None, "head"
+
+    def _current_footprint(self) -> RoadFootprint:
+        normal = self.attitude.normal
+        built = self._footprint
+        if (
+            built is None
+            or np.degrees(np.arccos(np.clip(built.normal @ normal, -1, 1))) > FOOTPRINT_REBUILD_DEG
+        ):
+            self._footprint = RoadFootprint(camera=self.tracking_camera, normal=normal, config=self.road)
+        return self._footprint
+
+    def _moved(self, measurement, R: np.ndarray, t: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """Where each voting cell's centre went under its own reading: (C, 2) tracking pixels."""
+        K = self.tracking_camera.K
+        x = (
+            np.column_stack([measurement.cell_centres_px, np.ones(len(measurement.cell_taus))])
+            @ np.linalg.inv(K).T
+        )
+        moved = x @ R.T + np.outer((x @ normal) * measurement.cell_taus, t)  # (R + tau t n^T) x per cell
+        moved = moved @ K.T
+        return moved[:, :2] / moved[:, 2:3]
+
+    def _to_source(self, points_px: np.ndarray) -> np.ndarray:
+        """Undistorted tracking pixels -> source pixels (distorted again where the lens has distortion)."""
+        tracking, source = self.tracking_camera, self.source_camera
+        x = (points_px - [tracking.cx, tracking.cy]) / [tracking.fx, tracking.fy]
+        if source.distortion:
+            x3 = np.column_stack([x, np.ones(len(x))])
+            px, _ = cv2.projectPoints(x3, np.zeros(3), np.zeros(3), source.K, np.array(source.distortion))
+            return px.reshape(-1, 2)
+        return x * [source.fx, source.fy] + [source.cx, source.cy]
+
+    def _horizon_px(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Two source pixels on the horizon of the learnt road plane, at the frame's left and right edges."""
+        n, source = self.attitude.normal, self.source_camera
+        ends = []
+        for u in (0.0, float(source.width)):
+            x = (u - source.cx) / source.fx
+            y = -(n[0] * x + n[2]) / n[1]  # the ray (x, y, 1) square to the normal
+            ends.append((u, float(source.cy + y * source.fy)))
+        return ends[0], ends[1]
+
+
+class LazyHead:
+    """The head's motion for each pair, run only when asked, with the state an always-running head would have.
+
+    The head's LSTM state is reset every ``period`` steps (the manifest's ``state_reset_period``),
+    so what it says of a pair depends on the pairs since the last reset alone. Pairs whose head
+    output nobody asks for are kept, not run; when one is asked, the kept pairs since that reset
+    are run first, so the answer is the one an always-running head gives, exactly. A model without
+    a reset period (``period`` 0) keeps the last ``warmup`` pairs instead: its state is then
+    rebuilt from those, an approximation.
+    """
+
+    def __init__(
+        self,
+        *,
+        step: Callable[[np.ndarray], np.ndarray],
+        reset: Callable[[], None],
+        period: int,
+        warmup: int = 8,
+    ) -> None:
+        self._step, self._reset, self.period, self.warmup = step, reset, period, warmup
+        self._pending: list[np.ndarray] = []  # flows since the state was last brought up to date
+        self._since_reset = 0  # steps an always-running head would have taken since its last reset
+        self._stale = False  # the real state is not that of the always-running head at the pending pairs
+        self.steps = 0  # head steps run, replays included
+        self.seconds = 0.0
+
+    def new_pair(self, flow: np.ndarray) -> Callable[[], np.ndarray]:
+        """Take this pair's (1, 2, H, W) flow and return the callable that runs the head on it, once."""
+        if self.period > 0 and self._since_reset >= self.period:
+            self._pending.clear()  # the always-running head resets here: nothing before counts
+            self._stale, self._since_reset = True, 0
+        self._pending.append(flow)
+        self._since_reset += 1
+        if self.period == 0 and len(self._pending) > self.warmup + 1:
+            del self._pending[0]
+            self._stale = True
+        answer: list[np.ndarray] = []
+
+        def run() -> np.ndarray:
+            if not answer:
+                start = time.perf_counter()
+                try:
+                    if self._stale:
+                        self._reset()
+                    self._stale = False
+                    pending, self._pending = self._pending, []
+                    for past in pending:
+                        motion = self._step(past)
+                        self.steps += 1
+                    answer.append(motion)
+                except Exception:
+                    # The odometer has reset itself (a non-finite output): start again from zero.
+                    self._pending, self._stale, self._since_reset = [], False, 0
+                    raise
+                finally:
+                    self.seconds += time.perf_counter() - start
+            return answer[0]
+
+        return run

@@ -37,8 +37,8 @@ from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference
 from ..core.geometry import PoseIntegrator
 from ..core.preprocess import preprocess_frame
-from .motion import MotionEstimator
-from .records import PoseRecord
+from .motion import LazyHead, MotionEstimator
+from .records import SCALES, PoseRecord
 from .session import NonFiniteOutput, VisualOdometer
 from .sources import Frame
 
@@ -58,11 +58,18 @@ class RunStats:
     held: int = 0  # frames whose head output was non-finite: pose held
     repaired_times: int = 0  # timestamps that were not finite or went backwards
     motions: dict[str, int] = field(default_factory=dict)  # rows per CSV motion value
+    scales: dict[str, int] = field(default_factory=dict)  # rows per CSV scale value
     distance_m: float = 0.0
     elapsed_s: float = 0.0
     interrupted: bool = False
     first_problem: str = ""
     stage_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    @property
+    def road_scaled_share(self) -> float | None:
+        """Share of the moving rows whose length the road measured or carried (None: no row moved)."""
+        moving = sum(self.scales.get(k, 0) for k in ("ground", "carried", "head"))
+        return (self.scales.get("ground", 0) + self.scales.get("carried", 0)) / moving if moving else None
 
     @property
     def fps(self) -> float:
@@ -81,6 +88,8 @@ class RunStats:
         ]
         if self.motions:
             lines.append("rows by motion: " + ", ".join(f"{k} {n}" for k, n in self.motions.items()))
+        if self.scales:
+            lines.append("rows by scale: " + ", ".join(f"{k} {self.scales.get(k, 0)}" for k in SCALES))
         if self.skipped or self.held:
             lines.append(
                 f"{self.skipped} frames skipped (unusable; pose held, row kept), "
@@ -143,8 +152,9 @@ def stream_poses(
     last_time_s = -math.inf
     width, height = odometer.width, odometer.height
     stage = stats.stage_s
+    head = LazyHead(step=odometer.head_step, reset=odometer.reset_state, period=odometer.reset_period)
 
-    def row(frame: Frame, motion: str) -> PoseRecord:
+    def row(frame: Frame, motion: str, scale: str) -> PoseRecord:
         nonlocal position, last_time_s
         time_s = frame.time_s
         if not time_s >= last_time_s:  # NaN, infinity or a step back
@@ -161,12 +171,14 @@ def stream_poses(
         lat_lon = georef.lat_lon(position) if georef is not None else None
         stats.frames += 1
         stats.motions[motion] = stats.motions.get(motion, 0) + 1
+        stats.scales[scale] = stats.scales.get(scale, 0) + 1
         return PoseRecord(
             frame=frame.index,
             time_s=time_s,
             T_world_cam=T_world_cam,
             distance_m=stats.distance_m,
             motion=motion,
+            scale=scale,
             lat_lon=lat_lon,
         )
 
@@ -190,7 +202,7 @@ def stream_poses(
                 tick = time.perf_counter()
                 stage["preprocess"] += tick - now
                 now = tick
-                record = row(frame, "skipped")
+                record = row(frame, "skipped", "none")
             else:
                 tick = time.perf_counter()
                 stage["preprocess"] += tick - now
@@ -200,28 +212,32 @@ def stream_poses(
                     odometer.prime(chw)
                     if estimator is not None:
                         estimator.prime(chw, frame.image)
-                    motion = "start"
+                    motion, scale = "start", "none"
                 else:
                     stats.steps += 1
-                    motion = "head"
+                    motion, scale = "head", "head"
+                    head_s = head.seconds
                     try:
-                        step, flow = odometer.step(chw)
+                        flow = odometer.flow_step(chw)
+                        stage["flow"] += odometer.last_step_s["flow"]
+                        run_head = head.new_pair(flow)
+                        geometry_start = time.perf_counter()
                         if estimator is not None:
-                            geometry_start = time.perf_counter()
-                            step, motion = estimator.estimate(chw, flow, step, frame.image)
-                            stage["geometry"] += time.perf_counter() - geometry_start
+                            step, motion, scale = estimator.estimate(chw, flow, run_head, frame.image)
+                        else:
+                            step = run_head()
+                        stage["geometry"] += time.perf_counter() - geometry_start - (head.seconds - head_s)
                         integrator.step(step)
                     except NonFiniteOutput as exc:
                         stats.held += 1
-                        motion = "held"
+                        motion, scale = "held", "none"
                         if estimator is not None:
                             estimator.prime(chw, frame.image)  # the odometer moved on to this frame too
                         warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
-                    stage["flow"] += odometer.last_step_s["flow"]
-                    stage["head"] += odometer.last_step_s["head"]
+                    stage["head"] += head.seconds - head_s
                 stats.decoded += 1
                 now = time.perf_counter()
-                record = row(frame, motion)
+                record = row(frame, motion, scale)
             stats.elapsed_s = now - start
             if observer is not None:
                 observer(frame, record, flow)

@@ -23,6 +23,15 @@ MOTIONS = {
 }
 
 
+SCALES = {
+    "ground": "the road measured this pair's distance (--scale ground)",
+    "carried": "no road reading this pair: the scale filter carried a recent one forward (at most "
+    "motion.CARRY_FRAMES pairs)",
+    "head": "the DeepVO head's translation norm stood in",
+    "none": "the row does not move (start, static, rotation, held, skipped, or a stop's hold)",
+}
+
+
 @dataclass(frozen=True)
 class PoseRecord:
     """One frame's row: where the camera is (T_world_cam), when, how far it went, how, and where on the map."""
@@ -33,6 +42,7 @@ class PoseRecord:
     distance_m: float
     motion: str
     lat_lon: tuple[float, float] | None = None
+    scale: str = "none"  # where the step's length came from: one of SCALES
 
     @property
     def position_xyz(self) -> np.ndarray:

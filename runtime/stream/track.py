@@ -29,7 +29,7 @@ from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, 
 from ..core.errors import InputError
 from ..core.geodesy import CameraGeoreference, GeoOrigin
 from ..core.paths import find_model
-from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from ..core.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
 from .records import PoseRecord
@@ -70,11 +70,8 @@ class Track(Generator[PoseRecord, None, None]):
 
     def _stream(self, max_frames: int | None, warn: Callable[[str], None], observer):
         try:
-            if self.estimator.mode == "hybrid" and self.estimator.intrinsics_defaulted:
-                warn(
-                    "no camera intrinsics given (--calib, --intrinsics or --hfov): using the "
-                    f"{self.estimator.intrinsics.origin}"
-                )
+            for note in self.estimator.assumptions():
+                warn(note)
             yield from stream_poses(
                 frames=self.source,
                 odometer=self.odometer,
@@ -85,6 +82,9 @@ class Track(Generator[PoseRecord, None, None]):
                 warn=warn,
                 observer=observer,
             )
+            note = self.estimator.scale_warning(self.stats.road_scaled_share)
+            if note:
+                warn(note)
         finally:
             self.source.close()
 
@@ -127,7 +127,7 @@ def track(
     on_warning: Callable[[str], None] | None = None,
     motion: str = "hybrid",
     scale: str = "ground",
-    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+    camera_height_m: float | None = None,
     calib: str | os.PathLike | None = None,
     intrinsics: str | None = None,
     hfov_deg: float | None = None,
@@ -149,11 +149,13 @@ def track(
     :class:`~deepvo.runtime.core.errors.InputError` or ``ContractError`` here, before any frame is read.
 
     ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
-    ``--camera-height``. The source camera's intrinsics, in source pixels, come from at most one of
+    ``--camera-height`` (None: KITTI's 1.65 m for a KITTI sequence folder, else a dashcam's
+    ``DEFAULT_CAMERA_HEIGHT_M``, with a warning). The source camera's intrinsics, in source pixels, come from at most one of
     ``calib`` (a KITTI calib.txt, a 3x3 K file or an OpenCV / ROS camera_info YAML), ``intrinsics``
     ("FX,FY,CX,CY") and ``hfov_deg``;
     a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
-    field of view, centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
+    field of view (``camera.DEFAULT_HFOV_DEG``), centred, with a warning
+    (``Track.estimator.intrinsics_defaulted`` is then True).
     ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
     model-resolution flow (stream_poses).
     ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
@@ -173,7 +175,9 @@ def track(
     camera = source_intrinsics(
         spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
     )
-    estimator = _estimator(odometer, camera, motion=motion, scale=scale, height_m=camera_height_m)
+    estimator = _estimator(
+        odometer, camera, motion=motion, scale=scale, height=camera_height(camera_height_m, spec)
+    )
     frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
     return Track(
         source=frames,
@@ -202,7 +206,7 @@ def track_frames(
     on_warning: Callable[[str], None] | None = None,
     motion: str = "hybrid",
     scale: str = "ground",
-    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
+    camera_height_m: float | None = None,
     calib: str | os.PathLike | None = None,
     intrinsics: str | None = None,
     hfov_deg: float | None = None,
@@ -229,7 +233,9 @@ def track_frames(
     camera = source_intrinsics(
         None, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
     )
-    estimator = _estimator(odometer, camera, motion=motion, scale=scale, height_m=camera_height_m)
+    estimator = _estimator(
+        odometer, camera, motion=motion, scale=scale, height=camera_height(camera_height_m, None)
+    )
     source = ArraySource(frames=frames, fps=fps, colour=colour)
     return Track(
         source=source,
@@ -273,19 +279,34 @@ def source_intrinsics(
     return None
 
 
+def camera_height(given_m: float | None, spec: SourceSpec | None) -> tuple[float, str]:
+    """The camera's height over the road in metres and where it came from."""
+    if given_m is not None:
+        return given_m, "--camera-height"
+    if spec is not None and spec.kind == "kitti":
+        return KITTI_CAMERA_HEIGHT_M, "KITTI's camera"
+    return DEFAULT_CAMERA_HEIGHT_M, "assumed"
+
+
 def _estimator(
-    odometer: VisualOdometer, camera: IntrinsicsSpec | None, *, motion: str, scale: str, height_m: float
+    odometer: VisualOdometer,
+    camera: IntrinsicsSpec | None,
+    *,
+    motion: str,
+    scale: str,
+    height: tuple[float, str],
 ) -> MotionEstimator:
-    """The per-pair motion of ``motion`` mode; an unknown camera gets the training camera's field of view."""
+    """The per-pair motion of ``motion`` mode; an unknown camera gets a typical dashcam's field of view."""
     manifest = odometer.manifest
     return MotionEstimator(
         mode=motion,
-        intrinsics=camera if camera is not None else default_intrinsics(manifest.training_camera),
+        intrinsics=camera if camera is not None else default_intrinsics(),
         intrinsics_defaulted=camera is None,
         width=manifest.model.width,
         height=manifest.model.height,
         scale=scale,
-        camera_height_m=height_m,
+        camera_height_m=height[0],
+        camera_height_origin=height[1],
     )
 
 

@@ -18,14 +18,15 @@ finished name), and the next run on the prefix takes them over. Each part is loc
 while it is written, so a second run writing the same files is refused instead of interleaving.
 Pipes and devices (``/dev/stdout``, ``/dev/null``, a FIFO) have no part: they are written into.
 
-CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion`` and, with a known origin,
+CSV columns: ``frame,time_s,x,y,z,qw,qx,qy,qz,yaw,pitch,roll,motion,scale`` and, with a known origin,
 ``lat,lon``. ``frame`` is the source's frame index: there is one row per source frame, so the CSV,
 KITTI and TUM files line up with the source's numbering (and a KITTI ground truth) even where a
 frame could not be used. ``time_s`` is seconds, ``x y z`` the camera position in metres in the
 frame-0 camera frame (x right, y down, z forward), ``qw..qz`` the rotation of T_world_cam as a
 unit quaternion, ``yaw pitch roll`` the same rotation as intrinsic YXZ Euler angles in
 **degrees** (the project's convention, radians inside), ``motion`` how the row's pose was
-obtained (:data:`MOTIONS`) and ``lat lon`` WGS84 degrees.
+obtained (:data:`MOTIONS`), ``scale`` where its step's length came from (``records.SCALES``: ground,
+carried, head, none) and ``lat lon`` WGS84 degrees.
 
 The GeoJSON writer and its bounded polyline live in :mod:`.geojson`.
 """
@@ -48,7 +49,9 @@ from ..core.poses_io import format_kitti_row, format_tum_row
 from .geojson import MAX_GEOJSON_VERTICES, GeoJsonWriter
 from .records import PoseRecord
 
-CSV_COLUMNS = ("frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion")
+CSV_COLUMNS = (
+    "frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion", "scale"
+)  # fmt: skip
 CSV_GEO_COLUMNS = ("lat", "lon")
 OUTPUT_SUFFIXES = {"csv": ".csv", "geojson": ".geojson", "kitti": ".kitti.txt", "tum": ".tum.txt"}
 # A run's files are written as NAME.part and renamed to NAME when the run ends.
@@ -209,7 +212,7 @@ class CsvWriter(LineWriter):
         yaw, pitch, roll = np.degrees(matrix_to_euler(T[:3, :3]))
         fields = [str(record.frame), f"{record.time_s:.6f}"]
         fields += [f"{v:.6f}" for v in (x, y, z)] + [f"{v:.9f}" for v in (qw, qx, qy, qz)]
-        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)] + [record.motion]
+        fields += [f"{v:.6f}" for v in (yaw, pitch, roll)] + [record.motion, record.scale]
         if self.with_geo:
             if record.lat_lon is None:
                 raise ValueError("a CSV with lat,lon columns needs lat_lon in every record")

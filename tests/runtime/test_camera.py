@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.camera import (
-    KITTI_INTRINSICS,
     CameraIntrinsics,
     IntrinsicsSpec,
     default_intrinsics,
@@ -84,9 +83,8 @@ def test_bad_intrinsics_option(text):
 def test_hfov_and_the_default():
     camera = IntrinsicsSpec("--hfov", hfov_deg=90.0).resolve(width=960, height=540)
     assert camera.fx == pytest.approx(480.0) and (camera.cx, camera.cy) == (480.0, 270.0)
-    training = KITTI_INTRINSICS.scaled(width=384, height=128)
-    default = default_intrinsics(training).resolve(width=960, height=540)
-    assert default.hfov_deg == pytest.approx(KITTI_INTRINSICS.hfov_deg)
+    default = default_intrinsics().resolve(width=960, height=540)
+    assert default.hfov_deg == pytest.approx(58.0) and (default.cx, default.cy) == (480.0, 270.0)
     with pytest.raises(InputError, match="field of view"):
         IntrinsicsSpec("--hfov", hfov_deg=180.0)
 

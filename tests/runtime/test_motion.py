@@ -25,21 +25,25 @@ def frame(seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1, 1, (3, 64, 192)).astype(np.float32)
 
 
+def head() -> np.ndarray:
+    return HEAD
+
+
 def test_deepvo_mode_is_the_head_exactly():
     motion = estimator(mode="deepvo")
     motion.prime(frame())
-    out, label = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), HEAD)
-    assert label == "head" and out is HEAD
+    out, label, scale = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
+    assert (label, scale) == ("head", "head") and out is HEAD
 
 
 def test_standstill_is_zero_motion_and_noise_falls_back_to_the_head():
     motion = estimator()
     motion.prime(frame())
-    out, label = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), HEAD)
-    assert label == "static" and not out.any()
+    out, label, scale = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
+    assert (label, scale) == ("static", "none") and not out.any()
     noise = np.random.default_rng(2).normal(0, 5, (1, 2, 64, 192)).astype(np.float32)
-    out, label = motion.estimate(frame(2), noise, HEAD)  # no camera motion explains random flow
-    assert label == "head"
+    out, label, scale = motion.estimate(frame(2), noise, head)  # no camera motion explains random flow
+    assert (label, scale) == ("head", "head")
     np.testing.assert_array_equal(out, HEAD)
 
 
@@ -58,8 +62,8 @@ def test_too_little_parallax_keeps_the_rotation_and_does_not_move():
         ]
     )[None].astype(np.float32)
     motion.prime(frame())
-    out, label = motion.estimate(frame(1), flow, HEAD)
-    assert label == "rotation"
+    out, label, scale = motion.estimate(frame(1), flow, head)
+    assert (label, scale) == ("rotation", "none")
     np.testing.assert_allclose(out[:3], matrix_to_euler(R_prev_curr), atol=1e-4)
     assert not out[3:].any()
 

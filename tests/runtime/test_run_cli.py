@@ -269,7 +269,9 @@ def test_kill_9_leaves_every_file_parseable(wait_for_rows, torch_free, tiny_mode
     assert not [p for p in tmp_path.iterdir() if p.name.startswith("killed.") and p.suffix != ".part"]
     rows = read_csv(Path(f"{prefix}.csv.part"))
     assert all(None not in row and all(v is not None for v in row.values()) for row in rows)
-    assert all(np.isfinite([float(v) for k, v in row.items() if k != "motion"]).all() for row in rows)
+    assert all(
+        np.isfinite([float(v) for k, v in row.items() if k not in ("motion", "scale")]).all() for row in rows
+    )
     assert {row["motion"] for row in rows} <= set(MOTIONS)
     kitti = read_kitti_poses(Path(f"{prefix}.kitti.txt.part"))
     _, tum = read_tum_trajectory(Path(f"{prefix}.tum.txt.part"))

@@ -1,4 +1,4 @@
-"""Ground-plane scale: the plane fit, the temporal filter, and metric scale on a synthetic drive."""
+"""Metric scale: the temporal filter, and the road's scale on a synthetic drive."""
 
 from __future__ import annotations
 
@@ -10,28 +10,10 @@ from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.geometry import invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import GroundConfig, ScaleFilter, fit_ground_plane, track_road
+from deepvo.runtime.core.scale import ScaleFilter
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
 from deepvo.runtime.synth import generate_dataset
-
-
-def flow_to_warp(flow_xy: np.ndarray) -> np.ndarray:
-    """(h, w, 2) dense flow in pixels -> float32 warp ``(x + dx, y + dy)`` for ``track_road``."""
-    v, u = np.indices(flow_xy.shape[:2], dtype=np.float32)
-    return (flow_xy + np.stack([u, v], axis=-1)).astype(np.float32)
-
-
-def test_plane_fit_finds_the_road_among_a_wall():
-    rng = np.random.default_rng(0)
-    road = np.column_stack([rng.uniform(-4, 4, 150), np.full(150, 1.3), rng.uniform(3, 15, 150)])
-    road[:, 1] += rng.normal(0, 0.01, 150)
-    wall = np.column_stack([np.full(80, 3.0), rng.uniform(-2, 1.2, 80), rng.uniform(3, 15, 80)])
-    plane = fit_ground_plane(np.vstack([road, wall]))
-    assert plane is not None
-    assert plane.distance == pytest.approx(1.3, rel=0.01)
-    assert plane.normal[1] > 0.999
-    assert fit_ground_plane(wall) is None  # a vertical plane is never the road
 
 
 def test_scale_filter_rejects_outliers_and_follows_a_real_change():
@@ -81,28 +63,6 @@ def drive(tmp_path_factory):
     return out
 
 
-def test_road_tracking_recovers_the_exact_flow_from_a_short_prior(tmp_path):
-    # Exact flow of a synthetic drive at KITTI's size (a pair once the car is moving); the prior is
-    # that flow 15 % short, as DIS reads weakly textured road. Tracking on the frame warped back by
-    # the prior recovers the true motion of the road's pixels, not the prior's.
-    generate_dataset(tmp_path, sequences=["03"], frames=12, seed=2, width=1241, height=376, flow=True)
-    sequence = open_sequence(tmp_path, "03")
-    gray = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in sequence.image_paths[10:12]]
-    exact = np.load(tmp_path / "sequences" / "03" / "flow_0" / "000010.npy").transpose(1, 2, 0)  # (H, W, 2)
-    top = 200
-    v, u = np.mgrid[top + 12 : 370 : 16, 12:1230:16]
-    p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
-    p1 = p1[np.isfinite(exact[p1[:, 1].astype(int), p1[:, 0].astype(int)]).all(axis=1)]
-    prior = np.nan_to_num(0.85 * exact[top:])
-    p1_kept, p2 = track_road(gray[0], gray[1], p1, flow_to_warp(prior), top=top, config=GroundConfig())
-    assert len(p1_kept) > 0.4 * len(p1)
-    true = exact[p1_kept[:, 1].astype(int), p1_kept[:, 0].astype(int)]
-    assert np.median(np.linalg.norm(true, axis=1)) > 5  # pixels: the prior is off by more than 0.75
-    ratio = np.einsum("ij,ij->i", p2 - p1_kept, true) / np.einsum("ij,ij->i", true, true)
-    assert np.median(ratio) == pytest.approx(1.0, abs=0.01)  # the prior alone: 0.85
-    assert np.median(np.linalg.norm(p2 - p1_kept - true, axis=1)) < 0.6
-
-
 def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
     # A drive that cruises and then brakes (1.0 -> 0.3 m per frame), frames at KITTI's size, a
     # 384x128 model: the distance that geometry alone gives matches the true one.
@@ -121,14 +81,14 @@ def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
             estimator.prime(chw, image)
         else:
             flow = dis.flow_gray(prev, gray)[None]
-            # The head's motion is zero: any length below comes from the ground plane.
-            motion, label = estimator.estimate(chw, flow, np.zeros(6), image)
+            # The head's motion is zero: any length below comes from the road.
+            motion, label, scale = estimator.estimate(chw, flow, lambda: np.zeros(6), image)
             T = invert(sequence.poses_world_cam[k - 1]) @ sequence.poses_world_cam[k]
-            if label == "essential":
+            if scale == "ground":
                 measured.append(np.linalg.norm(motion[3:]))
                 true.append(np.linalg.norm(T[:3, 3]))
         prev = gray
     assert len(measured) >= 20
     ratio = np.sum(measured) / np.sum(true)
-    print(f"ground-plane distance ratio {ratio:.4f} over {len(measured)} pairs")
+    print(f"road distance ratio {ratio:.4f} over {len(measured)} pairs")
     assert ratio == pytest.approx(1.0, abs=0.05)

@@ -16,6 +16,7 @@ import pytest
 
 import deepvo
 from deepvo import InputError, PoseRecord, Track, track, track_frames
+from deepvo.runtime.core.camera import KITTI_INTRINSICS
 from deepvo.runtime.core.poses_io import format_kitti_row
 from deepvo.runtime.stream.sources import VideoSource
 
@@ -103,7 +104,8 @@ def test_gray_and_16_bit_frames_are_accepted(tiny_model, make_frames):
         images[2],
         images[3].astype(np.float32) / 255,
     ]
-    poses = track_frames(frames, model=tiny_model, origin=ORIGIN)
+    # The tiny model's training camera (KITTI's field of view): every pair of the pan is then essential.
+    poses = track_frames(frames, model=tiny_model, origin=ORIGIN, hfov_deg=KITTI_INTRINSICS.hfov_deg)
     out = list(poses)
     assert [p.frame for p in out] == [0, 1, 2, 3] and poses.stats.skipped == 0
     assert out[-1].distance_m == pytest.approx(3.0) and out[-1].lat > ORIGIN[0] - 1e-3
