@@ -1,0 +1,309 @@
+"""vo-batch: a folder of videos on a local Dask cluster gives each video exactly vo-run's files.
+
+The engine-free parts (naming, sidecars, markers) run without Dask; the cluster tests need the
+batch extra and skip without it.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from deepvo.runtime.batch.jobs import RunOptions, completed, find_videos, plan_jobs
+from deepvo.runtime.cli.run import app as vo_run_app
+from deepvo.runtime.core.paths import shipped_model_dirs
+from deepvo.runtime.synth import generate_dataset
+
+VO_BATCH = "from deepvo.runtime.cli.batch import main\nmain()\n"
+OUTPUTS = (".csv", ".geojson", ".kitti.txt", ".tum.txt")
+# A 3x3 K for the sidecar test, in the synthetic videos' pixels (384x128).
+SIDECAR_K = "300 0 192\n0 300 64\n0 0 1\n"
+
+
+def needs_dask():
+    return pytest.importorskip(
+        "distributed", reason="vo-batch needs the batch extra: pip install 'deepvo[batch]'"
+    )
+
+
+@pytest.fixture(scope="module")
+def model() -> Path:
+    return shipped_model_dirs()[0]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    """Three short synthetic drives (vo-synth), 384x128, 30 frames."""
+    data = tmp_path_factory.mktemp("synth")
+    generate_dataset(data, sequences=["00", "01", "02"], frames=30, seed=0, width=384, height=128, video=True)
+    return data / "videos"
+
+
+@pytest.fixture
+def fleet(tmp_path, rendered) -> Path:
+    """car1/clip.mp4 (with a K sidecar), car2/clip.mp4 (the same name), car2/other.mp4 and a corrupt broken.mp4."""
+    root = tmp_path / "fleet"
+    for name, drive in (("car1/clip.mp4", "00"), ("car2/clip.mp4", "01"), ("car2/other.mp4", "02")):
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(rendered / f"{drive}.mp4", root / name)
+    (root / "car1" / "clip.calib.txt").write_text(SIDECAR_K)
+    (root / "broken.mp4").write_bytes((rendered / "00.mp4").read_bytes()[:2000])
+    return root
+
+
+def vo_batch(*args, timeout: float = 300) -> subprocess.CompletedProcess:
+    argv = [sys.executable, "-c", VO_BATCH, *map(str, args), "--threads", "1"]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+
+
+def vo_run(source: Path, prefix: Path, model: Path, *extra: str) -> str:
+    """vo-run on one video with the batch's onnxruntime threads (their count changes the sums' last bits)."""
+    args = [str(source), "--out", str(prefix), "--model", str(model), "--threads", "1", *extra]
+    result = CliRunner().invoke(vo_run_app, args)
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def summary_rows(out: Path) -> dict[str, dict[str, str]]:
+    with open(out / "summary.csv", newline="") as handle:
+        return {row["source"]: row for row in csv.DictReader(handle)}
+
+
+def figures_from_csv(path: Path) -> dict[str, float]:
+    """Frames, duration, distance and speeds, computed here from a vo-run CSV."""
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    t = np.array([float(r["time_s"]) for r in rows])
+    xyz = np.array([[float(r[k]) for k in "xyz"] for r in rows])
+    steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+    dt = np.diff(t)
+    return {
+        "frames": len(rows),
+        "duration_s": t[-1] - t[0],
+        "distance_m": steps.sum(),
+        "mean_speed_mps": steps.sum() / (t[-1] - t[0]),
+        "max_speed_mps": (steps[dt > 0] / dt[dt > 0]).max(),
+    }
+
+
+def test_outputs_are_named_apart_for_equal_names_and_stems(tmp_path):
+    for name in ("a/clip.mp4", "b/clip.mp4", "b/clip.avi", "b/deep/x.mp4", "notes.txt"):
+        (tmp_path / "in" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "in" / name).write_bytes(b"x")
+    jobs = plan_jobs(find_videos([str(tmp_path / "in")]), tmp_path / "out")
+    prefixes = sorted(str(job.prefix.relative_to(tmp_path / "out")) for job in jobs)
+    assert prefixes == ["a/clip", "b/clip.avi", "b/clip.mp4", "b/deep/x"]  # notes.txt is no video
+
+
+def test_two_calibration_sidecars_are_refused_for_that_video(tmp_path):
+    (tmp_path / "clip.mp4").write_bytes(b"x")
+    (tmp_path / "clip.calib.txt").write_text(SIDECAR_K)
+    (tmp_path / "clip.calib.yaml").write_text("K: [300, 0, 192, 0, 300, 64, 0, 0, 1]\n")
+    (job,) = plan_jobs(find_videos([str(tmp_path / "clip.mp4")]), tmp_path / "out")
+    assert job.calib is None and "clip.calib.yaml and clip.calib.txt" in job.problem
+
+
+def test_missing_source_is_one_line_before_any_work(tmp_path):
+    result = vo_batch(tmp_path / "nope", "--out", tmp_path / "out")
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [
+        f"vo-batch: error: {tmp_path / 'nope'} does not exist; expected a video file, a folder of videos or a glob"
+    ]
+    assert not (tmp_path / "out").exists()
+
+
+def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fleet, model):
+    needs_dask()
+    out = tmp_path / "out"
+    result = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
+    assert result.returncode == 0, result.stderr
+    assert "3 done, 0 skipped, 1 failed of 4 videos" in result.stderr
+    rows = summary_rows(out)
+    broken = rows.pop(str(fleet / "broken.mp4"))
+    assert broken["status"] == "failed" and "not a video OpenCV can decode" in broken["reason"]
+    assert not list(out.glob("broken*"))
+    for name, prefix in (
+        ("car1/clip", "car1/clip"),
+        ("car2/clip", "car2/clip"),
+        ("car2/other", "car2/other"),
+    ):
+        source = fleet / f"{name}.mp4"
+        # vo-run on that video alone, with the sidecar as --calib where there is one.
+        sidecar = ["--calib", str(fleet / "car1" / "clip.calib.txt")] if name == "car1/clip" else []
+        reference = tmp_path / "ref" / name
+        printed = vo_run(source, reference, model, *sidecar)
+        for suffix in OUTPUTS:
+            assert (out / f"{prefix}{suffix}").read_bytes() == Path(f"{reference}{suffix}").read_bytes(), (
+                suffix
+            )
+        row = rows[str(source)]
+        assert row["status"] == "done" and row["reason"] == "" and row["outputs"] == str(out / prefix)
+        expected = figures_from_csv(Path(f"{reference}.csv"))
+        assert int(row["frames"]) == expected["frames"] == 30
+        for key in ("duration_s", "distance_m", "mean_speed_mps", "max_speed_mps"):
+            assert float(row[key]) == pytest.approx(expected[key], abs=2e-3), key
+        distance = re.search(r"distance ([0-9.]+) m", printed).group(1)
+        assert f"{float(row['distance_m']):.2f}" == distance  # what vo-run prints
+        assert row["road_scale_share"] == ""  # this CSV has no scale column
+    # The sidecar was used: the calibrated run differs from one with the default camera.
+    default = tmp_path / "ref" / "default"
+    vo_run(fleet / "car1" / "clip.mp4", default, model)
+    assert Path(f"{default}.kitti.txt").read_bytes() != (out / "car1" / "clip.kitti.txt").read_bytes()
+
+    # A rerun skips the done videos without touching their files, and tries the failed one again.
+    mtimes = {p: p.stat().st_mtime_ns for p in out.glob("car*/*.csv")}
+    started = time.monotonic()
+    again = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
+    assert again.returncode == 0, again.stderr
+    assert "0 done, 3 skipped, 1 failed of 4 videos" in again.stderr
+    assert time.monotonic() - started < 30
+    assert {p: p.stat().st_mtime_ns for p in out.glob("car*/*.csv")} == mtimes
+    assert {r["status"] for s, r in summary_rows(out).items() if s != str(fleet / "broken.mp4")} == {
+        "skipped"
+    }
+
+
+def test_a_changed_source_or_a_lost_output_is_not_done(tmp_path, fleet, model):
+    needs_dask()
+    out = tmp_path / "out"
+    source = fleet / "car2" / "other.mp4"
+    assert vo_batch(source, "--out", out, "--workers", "1", "--model", model).returncode == 0
+    (job,) = plan_jobs([source], out)
+    fingerprint = RunOptions(model_dir=model).fingerprint()
+    assert completed(job, fingerprint).status == "skipped"
+    assert completed(job, RunOptions(model_dir=model, motion="deepvo").fingerprint()) is None
+    os.utime(source, ns=(source.stat().st_atime_ns, source.stat().st_mtime_ns + 10**9))
+    assert completed(job, fingerprint) is None
+    assert vo_batch(source, "--out", out, "--workers", "1", "--model", model).returncode == 0
+    assert completed(job, fingerprint) is not None
+    Path(f"{job.prefix}.tum.txt").write_text("")
+    assert completed(job, fingerprint) is None
+
+
+@pytest.fixture(scope="module")
+def long_video(tmp_path_factory, make_frames, video_writer) -> Path:
+    """300 frames: a batch is still on it when a test kills something."""
+    frames = make_frames(300, height=128, width=384, shift_px=1)
+    return video_writer(tmp_path_factory.mktemp("long") / "long.mp4", frames, fps=25.0)
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    found, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        found += kids
+        todo += kids
+    return found
+
+
+def _writer_of(path: Path, root_pid: int) -> tuple[int, Path] | None:
+    """The process under ``root_pid`` writing ``path`` (the worker running that video), and the file it has open.
+
+    The open file is ``path`` itself or a temporary beside it that starts with its name.
+    """
+    for pid in _descendants(root_pid):
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith(str(path)):
+                    return pid, Path(target)
+        except OSError:
+            continue
+    return None
+
+
+def _wait_for_writer(path: Path, process: subprocess.Popen, *, rows: int, not_pid: int | None = None) -> int:
+    """The pid of the worker writing ``path`` once it has written more than ``rows`` rows."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        assert process.poll() is None, process.communicate()
+        found = _writer_of(path, process.pid)
+        if found is not None and found[0] != not_pid:
+            try:
+                if found[1].read_text().count("\n") > rows:
+                    return found[0]
+            except OSError:
+                pass  # renamed or replaced between the look and the read
+        time.sleep(0.05)
+    process.kill()
+    pytest.fail(f"no worker wrote {rows} rows of {path}")
+
+
+def _start_batch(*args) -> subprocess.Popen:
+    argv = [sys.executable, "-c", VO_BATCH, *map(str, args), "--threads", "1"]
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+
+
+@pytest.mark.slow
+def test_kill_9_mid_video_leaves_nothing_a_rerun_takes_as_done(tmp_path, long_video, model):
+    needs_dask()
+    out = tmp_path / "out"
+    batch = _start_batch(long_video, "--out", out, "--workers", "1", "--model", model)
+    _wait_for_writer(out / "long.csv", batch, rows=20)
+    os.killpg(batch.pid, signal.SIGKILL)  # the driver and its cluster, as a kill -9 of the job would
+    batch.communicate()
+    assert not (out / "long.done.json").exists()
+    rerun = vo_batch(long_video, "--out", out, "--workers", "1", "--model", model)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "1 done, 0 skipped, 0 failed" in rerun.stderr
+    vo_run(long_video, tmp_path / "ref", model)
+    for suffix in OUTPUTS:
+        assert (out / f"long{suffix}").read_bytes() == (tmp_path / f"ref{suffix}").read_bytes(), suffix
+
+
+@pytest.mark.slow
+def test_a_killed_worker_takes_only_its_video_retried_once_then_failed(tmp_path, long_video, rendered, model):
+    needs_dask()
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    shutil.copy(long_video, videos / "long.mp4")
+    shutil.copy(rendered / "00.mp4", videos / "short.mp4")
+    out = tmp_path / "out"
+    args = (videos, "--out", out, "--workers", "2", "--model", model)
+
+    # Killed once: another worker runs it again, whole.
+    batch = _start_batch(*args)
+    os.kill(_wait_for_writer(out / "long.csv", batch, rows=20), signal.SIGKILL)
+    _, stderr = batch.communicate(timeout=300)
+    assert batch.returncode == 0, stderr
+    assert "2 done, 0 skipped, 0 failed" in stderr
+    vo_run(videos / "long.mp4", tmp_path / "ref", model)
+    for suffix in OUTPUTS:
+        assert (out / f"long{suffix}").read_bytes() == (tmp_path / f"ref{suffix}").read_bytes(), suffix
+
+    # Killed on its retry too: a failed row, and the other video is done.
+    batch = _start_batch(*args, "--force")
+    first = _wait_for_writer(out / "long.csv", batch, rows=20)
+    os.kill(first, signal.SIGKILL)
+    os.kill(_wait_for_writer(out / "long.csv", batch, rows=20, not_pid=first), signal.SIGKILL)
+    _, stderr = batch.communicate(timeout=300)
+    assert batch.returncode == 0, stderr
+    assert "1 done, 0 skipped, 1 failed" in stderr
+    rows = summary_rows(out)
+    assert (
+        rows[str(videos / "long.mp4")]["reason"]
+        == "the worker running it died 2 times (killed, or out of memory)"
+    )
+    assert rows[str(videos / "short.mp4")]["status"] == "done"
+    assert not (out / "long.done.json").exists()
