@@ -1,8 +1,8 @@
 """Two-view motion from dense optical flow: the essential matrix of a sampled flow grid.
 
 A pixel ``p1`` of the previous frame moves to ``p2 = p1 + flow(p1)`` in the current one. With
-normalised coordinates ``x = K^-1 p`` (so a non-square pixel, e.g. a squashed frame, costs
-nothing), ``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
+normalised coordinates ``x = K^-1 p``, undistorted where the camera has lens distortion (so a
+non-square pixel, e.g. a squashed frame, costs nothing), ``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
 ``cv2.recoverPose`` keeps the decomposition that puts the points in front of both cameras:
 ``X_curr = R X_prev + t`` with ``|t| = 1``. In deepvo's convention that is
 ``T_prev_curr = inv([R | t])``: rotation ``R^T`` and unit translation ``-R^T t``.
@@ -108,11 +108,6 @@ def grid_step(step_px: int, *, width: int, height: int) -> int:
     return max(2, round(step_px * shrink))
 
 
-def normalise(points_px: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
-    """(N, 2) pixels -> (N, 2) normalised image coordinates ``K^-1 p`` (z = 1)."""
-    return (points_px - np.array([camera.cx, camera.cy])) / np.array([camera.fx, camera.fy])
-
-
 def percentile(values: np.ndarray, q: float) -> float:
     """``np.percentile(values, q)`` (linear interpolation) by partial sorting: a tenth of its cost on a few hundred values."""
     n = len(values)
@@ -179,7 +174,8 @@ def estimate_two_view(
     magnitude = np.linalg.norm(p2 - p1, axis=1)
     if percentile(magnitude, 95) < config.static_flow_px:
         return _degenerate("static", n)
-    x1, x2 = normalise(p1, camera), normalise(p2, camera)
+    # Normalised and undistorted: a dashcam lens bends the lines the epipolar geometry needs straight.
+    x1, x2 = camera.undistort_points(p1), camera.undistort_points(p2)
     # RANSAC measures in normalised units; one pixel is 1/f of them (geometric mean for non-square pixels).
     focal = float(np.sqrt(camera.fx * camera.fy))
     E, mask = cv2.findEssentialMat(
