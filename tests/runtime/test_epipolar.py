@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.core.epipolar import estimate_two_view, normalise, percentile, rotation_only
+from deepvo.runtime.core.epipolar import estimate_two_view, percentile, rotation_only
 from deepvo.runtime.core.geometry import euler_to_matrix, invert
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
@@ -90,7 +90,7 @@ def test_rotation_only_ignores_a_moving_object():
     v, u = np.mgrid[4 : HEIGHT - 4 : 10, 4 : WIDTH - 4 : 10]
     p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
     p2 = p1 + flow[:, v, u].reshape(2, -1).T
-    assert rotation_angle(rotation_only(normalise(p1, camera), normalise(p2, camera)).T @ R) < 1e-4
+    assert rotation_angle(rotation_only(camera.undistort_points(p1), camera.undistort_points(p2)).T @ R) < 1e-4
 
 
 def test_squashed_16_9_frame_keeps_its_geometry():
