@@ -1,0 +1,91 @@
+"""Focal self-calibration: right where the motion reveals the focal, not confident where it does not."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from deepvo.runtime.core.selfcal import estimate_focal, focal_from_hfov
+from deepvo.runtime.stream.selfcal_pass import calibrate_focal
+from deepvo.runtime.stream.sources import parse_source
+
+WIDTH, HEIGHT, FOCAL = 1226, 370, 707.0
+
+
+def _project(points, focal):
+    return points[:, :2] / points[:, 2:3] * focal + [WIDTH / 2, HEIGHT / 2]
+
+
+def _pairs(motions, *, noise_px=0.2, seed=0):
+    """Pixel tracks of random points in front of the camera, seen before and after each (R, t): X2 = R X1 + t."""
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for R, t in motions:
+        X1 = np.column_stack([rng.uniform(-25, 25, 500), rng.uniform(-3, 2, 500), rng.uniform(5, 60, 500)])
+        X2 = X1 @ R.T + t
+        p1, p2 = _project(X1, FOCAL), _project(X2, FOCAL)
+        inside = np.all((p1 >= 0) & (p1 < [WIDTH, HEIGHT]) & (p2 >= 0) & (p2 < [WIDTH, HEIGHT]), axis=1)
+        inside &= X2[:, 2] > 1
+        pairs.append(
+            (
+                p1[inside] + rng.normal(0, noise_px, (inside.sum(), 2)),
+                p2[inside] + rng.normal(0, noise_px, (inside.sum(), 2)),
+            )
+        )
+    return pairs
+
+
+def test_general_rotations_give_the_focal_within_5_percent_and_confident():
+    # Turning about axes that are not the optical axis (bumps, a pitched mount) and translating
+    # forward: the focal is observable.
+    rng = np.random.default_rng(1)
+    motions = []
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(4.0))[0]
+        motions.append((R, np.array([0.05, 0.0, 1.0]) + rng.normal(0, 0.05, 3)))
+    estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
+    assert estimate.confident, estimate.reason
+    assert abs(estimate.fx_px / FOCAL - 1) < 0.05
+    assert estimate.confidence >= 0.9 and estimate.pairs_used == 20
+
+
+def test_straight_driving_is_not_confident_and_gives_no_number():
+    motions = [(np.eye(3), np.array([0.0, 0.0, 1.0]))] * 20
+    estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
+    assert not estimate.confident
+    assert estimate.fx_px is None and estimate.pairs_used == 0
+    assert "not observable" in estimate.reason
+
+
+@pytest.mark.parametrize("turn_deg", [3.0, 6.0])
+def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
+    # A forward-looking camera on a circle (a level car in a steady curve), turning this much per
+    # pair: 6 degrees pin the focal down; 3 degrees, under 0.2 px noise, do not, and must say so.
+    motions = []
+    for _ in range(20):
+        yaw = math.radians(turn_deg)
+        R = cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0]
+        chord = np.array([math.sin(yaw / 2), 0.0, math.cos(yaw / 2)])  # C2 in frame 1, along the arc's chord
+        motions.append((R, -R @ chord))
+    estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
+    assert estimate.fx_px is not None and math.isfinite(estimate.fx_px)
+    assert not estimate.confident or abs(estimate.fx_px / FOCAL - 1) < 0.05, estimate
+    assert estimate.confident == (turn_deg == 6.0), estimate.reason
+
+
+def test_the_search_range_bounds_the_answer():
+    estimate = estimate_focal([], width=WIDTH, height=HEIGHT)
+    assert not estimate.confident and estimate.fx_px is None and estimate.confidence == 0.0
+    assert focal_from_hfov(90.0, 1000) == pytest.approx(500.0)
+
+
+def test_the_straight_dash_video_falls_back_to_the_default(shared_data):
+    video = shared_data / "video" / "solidWhiteRight.mp4"
+    calibration = calibrate_focal(parse_source(str(video)))
+    assert calibration.defaulted
+    assert calibration.intrinsics.hfov_deg == 58.0
+    assert "self-calibration not confident" in calibration.intrinsics.origin
