@@ -7,8 +7,8 @@ the ordinary training loop (its own settings, on the bench's synthetic split: tr
 checkpoint's state reset period, frames through the runtime's preprocessing. Beside the head's own
 motions (deepvo), the runtime's hybrid motion (deepvo.runtime.stream.motion.MotionEstimator: rotation
 and direction from the essential matrix of the DIS flow, the head's motion as the fallback) is scored
-with each scale source: the head's translation norm and the ground plane. Each prediction and the
-two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
+with each scale source: the head's translation norm and the road (runtime/core/road.py). Each prediction
+and the two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
 training sequences; zero motion) are scored with deepvo.runtime.evaluation.metrics, unaligned and sim3-aligned.
 
 The run keeps to a wall-clock budget: each preset trains one epoch, then as many more (up to its own
@@ -23,7 +23,7 @@ With ``--model DIR`` it trains nothing: it scores that exported model folder (th
 model) through the API ``vo-run`` is a loop over (deepvo.runtime.stream.track.track on each sequence
 folder, its calib.txt as the camera), in pure DeepVO mode (``--motion deepvo``: the head's motion
 composed every frame) and in the hybrid mode (``--motion hybrid``, vo-run's default, with the
-ground-plane scale and with the head's), on held-out sequences of ``--data`` (drives rendered along
+road scale and with the head's), on held-out sequences of ``--data`` (drives rendered along
 KITTI trajectories the model never saw) and the real KITTI 06 clip; constant velocity is the mean
 motion of the model's training drives in ``--data``::
 
@@ -107,8 +107,8 @@ def score(gt_poses_world_cam: np.ndarray, pred_poses_world_cam: np.ndarray) -> d
 
 def hybrid_motions(
     seq: KittiSequence, head_motions: np.ndarray, config: ModelConfig, *, scale: str
-) -> tuple[np.ndarray, dict[str, int]]:
-    """(N-1, 6) motions of vo-run's hybrid mode given the head's, and how many pairs took each label.
+) -> tuple[np.ndarray, dict[str, dict[str, int]]]:
+    """(N-1, 6) motions of vo-run's hybrid mode given the head's, and how many pairs took each motion and scale label.
 
     The flow is OpenCV DIS with the model's preset (the flow a DIS model's head got), the camera the
     sequence's own calib.txt, and the road is tracked on the source frames, as vo-run does.
@@ -116,7 +116,7 @@ def hybrid_motions(
     spec = read_calibration(seq.root / "sequences" / seq.sequence / "calib.txt", camera=seq.camera)
     estimator = MotionEstimator(intrinsics=spec, width=config.width, height=config.height, scale=scale)
     dis = DisFlow(preset=config.flow.dis_preset)
-    motions, labels = [], {}
+    motions, labels, scales = [], {}, {}
     prev = None
     for k, path in enumerate(seq.image_paths):
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -126,13 +126,15 @@ def hybrid_motions(
         if prev is None:
             estimator.prime(chw, image)
         else:
-            motion, label = estimator.estimate(
-                chw, dis.flow_gray(prev, gray)[None], head_motions[k - 1], image
+            head = head_motions[k - 1]
+            motion, label, scale_label = estimator.estimate(
+                chw, dis.flow_gray(prev, gray)[None], lambda head=head: head, image
             )
             motions.append(motion)
             labels[label] = labels.get(label, 0) + 1
+            scales[scale_label] = scales.get(scale_label, 0) + 1
         prev = gray
-    return np.array(motions), labels
+    return np.array(motions), {"motion": labels, "scale": scales}
 
 
 def baseline_trajectories(velocity_6: np.ndarray, frames: int) -> dict[str, np.ndarray]:
@@ -233,16 +235,16 @@ def markdown_table(name: str, info: dict[str, Any], rows: dict[str, dict[str, An
 
 def runtime_trajectory(
     model_dir: Path, seq: KittiSequence, *, motion: str, scale: str = "ground"
-) -> tuple[np.ndarray, dict[str, int]]:
+) -> tuple[np.ndarray, dict[str, dict[str, int]]]:
     """(N, 4, 4) poses of ``seq`` from an exported model as ``vo-run SEQUENCE --motion MOTION --scale SCALE``
     computes them (deepvo.runtime.stream.track.track on the sequence folder, which reads its calib.txt),
-    and how many rows took each motion label."""
+    and how many rows took each motion and scale label."""
     from deepvo.runtime.stream.track import track
 
     folder = seq.root / "sequences" / seq.sequence
     with track(folder, model=model_dir, provider="cpu", motion=motion, scale=scale) as poses:
         trajectory = np.stack([pose.T_world_cam for pose in poses])
-        labels = dict(poses.stats.motions)
+        labels = {"motion": dict(poses.stats.motions), "scale": dict(poses.stats.scales)}
     if len(trajectory) != len(seq):
         raise RuntimeError(f"{folder}: {len(trajectory)} poses for {len(seq)} frames")
     return trajectory, labels
@@ -293,7 +295,7 @@ def score_model(
             stage = time.perf_counter()
             trajectories[method], labels = runtime_trajectory(model, seq, motion=motion, scale=scale)
             seconds[f"{method}/{name}"] = time.perf_counter() - stage
-            rows[method] = {**score(gt, trajectories[method]), "motion": labels}
+            rows[method] = {**score(gt, trajectories[method]), **labels}
         for method, poses in baseline_trajectories(velocity, len(gt)).items():
             trajectories[method] = poses
             rows[method] = score(gt, poses)
@@ -319,7 +321,8 @@ def score_model(
                 "deepvo": "vo-run --motion deepvo: the exported head's motion composed every frame "
                 "(deepvo.runtime.stream.track.track on the sequence folder, CPU)",
                 "hybrid_ground_scale": "vo-run --motion hybrid --scale ground (vo-run's default): rotation and "
-                "direction from the essential matrix of the DIS flow, length from the ground plane, the "
+                "direction from the essential matrix of the DIS flow, length from the road (runtime/core/road.py), "
+                "the "
                 "head's motion where a pair has no geometry; the sequence's calib.txt as K",
                 "hybrid_head_scale": "vo-run --motion hybrid --scale head: the same with the head's "
                 "translation norm as the length",
@@ -463,7 +466,7 @@ def command(
                 seconds[f"{name}/{method}/{seq_name}"] = time.perf_counter() - stage
                 per_seq[seq_name][method] = {
                     **score(gt[seq_name], relative_to_absolute(hybrid)),
-                    "motion": labels,
+                    **labels,
                 }
             per_seq[seq_name].update(baselines[seq_name])
         results[name] = {
@@ -501,7 +504,7 @@ def command(
                 "deepvo": "the preset's best.pt, predicted with its state reset period",
                 "hybrid_head_scale": "vo-run --motion hybrid --scale head: essential matrix of the DIS flow, "
                 "the head's translation norm as the scale, the head's motion where a pair has no geometry",
-                "hybrid_ground_scale": "vo-run --motion hybrid (the default): the same with the ground-plane "
+                "hybrid_ground_scale": "vo-run --motion hybrid (the default): the same with the road "
                 "scale (camera height 1.65 m)",
                 "constant_velocity": f"the mean per-frame motion of training sequences {', '.join(split['train'])}",
                 "zero_motion": "identity poses: a camera that never moves",

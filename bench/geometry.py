@@ -48,17 +48,13 @@ from deepvo.runtime import synth
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.geometry import path_length, relative_to_absolute
+from deepvo.runtime.core.geometry import path_length
 from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.paths import find_model
 from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import GroundConfig
 from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
-from deepvo.runtime.stream.session import VisualOdometer
-from deepvo.runtime.stream.sources import open_source, parse_source
 from deepvo.runtime.synth import generate_dataset, make_path_sequence
 
 app = make_app(__doc__)
@@ -234,63 +230,12 @@ def time_geometry(seq_dir: Path, paths: list[Path]) -> dict[str, Any]:
     for k in range(1, len(images)):
         for estimator, chws, flows, times in state.values():
             start = time.perf_counter()
-            estimator.estimate(chws[k], flows[k - 1], np.zeros(6), images[k])
+            estimator.estimate(chws[k], flows[k - 1], lambda: np.zeros(6), images[k])
             times.append(1000.0 * (time.perf_counter() - start))
     return {
         size: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)), "pairs": len(t)}
         for size, (_, _, _, t) in state.items()
     }
-
-
-PLANE_SEEDS = range(5)
-
-
-def decoded_frames(source: Path) -> list[np.ndarray]:
-    """Every frame of an image folder or a video, decoded by vo-run's own source."""
-    with open_source(parse_source(str(source))) as frames:
-        return [frame.image for frame in frames]
-
-
-def plane_seed_spread(seq_dir: Path, gt: np.ndarray, sources: dict[str, Path]) -> dict[str, Any]:
-    """ATE of vo-run's default motion on each source under several seeds of the road plane's RANSAC.
-
-    The same steps as vo-run's pipeline (shipped model, DIS flow, MotionEstimator with the
-    sequence's calib), only the plane fit's draw changes: how far one 51-frame clip's ATE moves
-    by chance, so that a folder-versus-mp4 ratio can be read against it.
-    """
-    spec = read_calibration(seq_dir / "calib.txt", camera=0)
-    odometer = VisualOdometer(model_dir=find_model(None).path)
-    width, height = odometer.width, odometer.height
-    spread: dict[str, Any] = {}
-    for name, source in sources.items():
-        images = decoded_frames(source)
-        chws = [preprocess_frame(im, width=width, height=height) for im in images]
-        odometer.reset()
-        odometer.prime(chws[0])
-        steps = [odometer.step(chw) for chw in chws[1:]]  # (head motion, flow) per pair
-        ates = []
-        for seed in PLANE_SEEDS:
-            estimator = MotionEstimator(
-                intrinsics=spec, width=width, height=height, ground=GroundConfig(seed=seed)
-            )
-            estimator.set_source_size(width=images[0].shape[1], height=images[0].shape[0])
-            estimator.prime(chws[0], images[0])
-            motions = [
-                estimator.estimate(chw, flow, head, image)[0]
-                for chw, image, (head, flow) in zip(chws[1:], images[1:], steps)
-            ]
-            ates.append(score(gt, relative_to_absolute(np.array(motions)))["ate_m"])
-        spread[name] = {
-            "seeds": list(PLANE_SEEDS),
-            "ate_m": ates,
-            "mean_m": float(np.mean(ates)),
-            "min_m": float(np.min(ates)),
-            "max_m": float(np.max(ates)),
-        }
-    folder = spread["folder"]["mean_m"]
-    for entry in spread.values():
-        entry["mean_over_folder_mean"] = entry["mean_m"] / folder
-    return spread
 
 
 @app.command()
@@ -386,14 +331,6 @@ def command(
                 f"{entry['ate_m']:.2f} | {entry['rpe_m_per_frame']:.3f} | {entry['rpe_deg_per_frame']:.3f} | "
                 f"{entry['distance_ratio']:.3f} | |"
             )
-    seeds = plane_seed_spread(
-        seq_dir, gt, {"folder": seq_dir / "image_0", **{kind: Path(v) for kind, v in videos.items()}}
-    )
-    for name, entry in seeds.items():
-        lines.append(
-            f"| 384x128 | {name}, plane seeds {PLANE_SEEDS.start}-{PLANE_SEEDS.stop - 1} | hybrid (default) | "
-            f"{entry['mean_m']:.2f} ({entry['min_m']:.2f}-{entry['max_m']:.2f}) | | | | |"
-        )
     with other.paused("geometry stage alone"):
         timing = time_geometry(seq_dir, list(sequence.image_paths))
     report = {
@@ -412,7 +349,6 @@ def command(
         },
         "results": results,
         "synthetic": synthetic,
-        "plane_seed_spread": seeds,
         "geometry_timing_ms": timing,
         "machine": machine(),
         "load": {"start": load_start, "end": machine_load()},
