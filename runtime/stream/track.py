@@ -33,6 +33,7 @@ from ..core.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from .motion import MotionEstimator
 from .pipeline import RunStats, stream_poses
 from .records import PoseRecord
+from .selfcal_pass import FILE_KINDS, calibrate_focal
 from .session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
 from .sources import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
 
@@ -133,6 +134,7 @@ def track(
     hfov_deg: float | None = None,
     observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
     odometer: VisualOdometer | None = None,
+    self_calibrate: bool = True,
 ) -> Track:
     """Open ``source`` with an exported model and return the generator of its poses.
 
@@ -153,9 +155,10 @@ def track(
     ``DEFAULT_CAMERA_HEIGHT_M``, with a warning). The source camera's intrinsics, in source pixels, come from at most one of
     ``calib`` (a KITTI calib.txt, a 3x3 K file or an OpenCV / ROS camera_info YAML), ``intrinsics``
     ("FX,FY,CX,CY") and ``hfov_deg``;
-    a KITTI sequence folder reads its own calib.txt, and anything else gets the training camera's
-    field of view (``camera.DEFAULT_HFOV_DEG``), centred, with a warning
-    (``Track.estimator.intrinsics_defaulted`` is then True).
+    a KITTI sequence folder reads its own calib.txt. With none of these, a hybrid run on a file source
+    (``self_calibrate``) first estimates the focal from a sample of its frame pairs
+    (docs/self_calibration.md); where that is not confident, or for a live source, the camera gets
+    ``camera.DEFAULT_HFOV_DEG``, centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
     ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
     model-resolution flow (stream_poses).
     ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
@@ -175,8 +178,20 @@ def track(
     camera = source_intrinsics(
         spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
     )
+    camera, defaulted = _self_calibrated(
+        spec,
+        camera,
+        enabled=self_calibrate and motion == "hybrid",
+        model_camera=odometer.manifest.camera,
+        fps=fps,
+    )
     estimator = _estimator(
-        odometer, camera, motion=motion, scale=scale, height=camera_height(camera_height_m, spec)
+        odometer,
+        camera,
+        motion=motion,
+        scale=scale,
+        height=camera_height(camera_height_m, spec),
+        defaulted=defaulted,
     )
     frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
     return Track(
@@ -288,6 +303,19 @@ def camera_height(given_m: float | None, spec: SourceSpec | None) -> tuple[float
     return DEFAULT_CAMERA_HEIGHT_M, "assumed"
 
 
+def _self_calibrated(
+    spec: SourceSpec, camera: IntrinsicsSpec | None, *, enabled: bool, model_camera: int, fps: float | None
+) -> tuple[IntrinsicsSpec | None, bool]:
+    """The intrinsics and whether they are a default: a file source nobody described gets its focal from its frames.
+
+    Live sources cannot be read twice; a focal the frames do not pin down falls back to the default, with why.
+    """
+    if camera is not None or not enabled or spec.kind not in FILE_KINDS:
+        return camera, camera is None
+    calibration = calibrate_focal(spec, camera=model_camera, fps=fps)
+    return calibration.intrinsics, calibration.defaulted
+
+
 def _estimator(
     odometer: VisualOdometer,
     camera: IntrinsicsSpec | None,
@@ -295,13 +323,14 @@ def _estimator(
     motion: str,
     scale: str,
     height: tuple[float, str],
+    defaulted: bool | None = None,
 ) -> MotionEstimator:
     """The per-pair motion of ``motion`` mode; an unknown camera gets a typical dashcam's field of view."""
     manifest = odometer.manifest
     return MotionEstimator(
         mode=motion,
         intrinsics=camera if camera is not None else default_intrinsics(),
-        intrinsics_defaulted=camera is None,
+        intrinsics_defaulted=camera is None if defaulted is None else defaulted,
         width=manifest.model.width,
         height=manifest.model.height,
         scale=scale,
