@@ -33,8 +33,14 @@ motion of the model's training drives in ``--data``::
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
+import hashlib
+import json
 import math
+import shlex
 import shutil
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -43,14 +49,26 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import typer
-from common import KITTI_CLIP, command_line, machine, machine_load, write_report, yaw_gain
+from common import (
+    KITTI_CLIP,
+    REPO,
+    SHARED_DATA,
+    command_line,
+    machine,
+    machine_load,
+    write_report,
+    yaw_gain,
+)
 
+from deepvo.runtime import synth as synth_package
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.core.camera import read_calibration
 from deepvo.runtime.core.config import ModelConfig
 from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
 from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
+from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.core.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
@@ -59,7 +77,7 @@ from deepvo.runtime.evaluation.baselines import (
 from deepvo.runtime.evaluation.metrics import evaluate, format_metric, relative_to_first
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
-from deepvo.runtime.synth import generate_dataset
+from deepvo.runtime.synth import UDACITY_DISTORTION, DashcamConfig, generate_dataset, render_dashcam
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
 from deepvo.training.data import read_frame
@@ -343,10 +361,340 @@ def score_model(
     print("\n\n".join(tables))
 
 
+# --footage: vo-run's defaults on dashcam-like footage and on real footage, scored unaligned first.
+FOOTAGE_OUT = REPO / "build" / "bench" / "real_footage.json"
+ACCURACY_OUT = REPO / "build" / "bench" / "accuracy.json"
+DASH_VIDEO = SHARED_DATA / "video" / "solidWhiteRight.mp4"
+# The dash video's cross-check: the lane dashes pass one cycle every 12 frames (counted by eye), and a
+# cycle is 10 + 30 ft (12.2 m, US) or 12 + 36 ft (14.6 m, California).
+DASH_CYCLE_FRAMES = 12
+DASH_CYCLE_M = {"us_12.2m": 12.192, "california_14.6m": 14.6304}
+# Dashcam-like drives (issue 27's test footage): 960x540 at 25 fps, H.264, the Udacity dashcam's barrel
+# distortion, pitched down and rolled, at a car's camera height and highway speed. Fixed here, never tuned.
+DASHCAM_DRIVES = {
+    "dash58_p4.5_r1.5_h1.35_27mps": DashcamConfig(
+        frames=150,
+        hfov_deg=58.0,
+        pitch_down_deg=4.5,
+        roll_deg=1.5,
+        camera_height_m=1.35,
+        speed_mps=27.0,
+        distortion=UDACITY_DISTORTION,
+        seed=11,
+    ),
+    "dash55_p6_r-2_h1.2_30mps_r800": DashcamConfig(
+        frames=150,
+        hfov_deg=55.0,
+        pitch_down_deg=6.0,
+        roll_deg=-2.0,
+        camera_height_m=1.2,
+        speed_mps=30.0,
+        min_curve_radius_m=800.0,
+        distortion=UDACITY_DISTORTION,
+        seed=12,
+    ),
+    "dash60_p3_r1_h1.5_25mps": DashcamConfig(
+        frames=150,
+        hfov_deg=60.0,
+        pitch_down_deg=3.0,
+        roll_deg=1.0,
+        camera_height_m=1.5,
+        speed_mps=25.0,
+        distortion=UDACITY_DISTORTION,
+        seed=13,
+    ),
+}
+KITTI_H264_CRF = "23"
+
+
+def run_default(source: Path, **options: Any) -> dict[str, Any]:
+    """vo-run SOURCE [options] through the API it is a loop over (track, the shipped model, CPU): poses and what it said."""
+    from deepvo.runtime.stream.track import track
+
+    warnings: list[str] = []
+    argv = ["vo-run", str(source)]
+    flags = {"calib": "--calib", "camera_height_m": "--camera-height"}
+    for key, value in options.items():
+        argv += [flags[key], str(value)]
+    start = time.perf_counter()
+    with track(source, provider="cpu", on_warning=warnings.append, **options) as poses:
+        trajectory = np.stack([pose.T_world_cam for pose in poses])
+        stats, estimator = poses.stats, poses.estimator
+    attitude = estimator.attitude
+    return {
+        "command": shlex.join(argv),
+        "poses": trajectory,
+        "frames": stats.frames,
+        "seconds": time.perf_counter() - start,
+        "fps": stats.fps,
+        "distance_m": float(path_length(trajectory[:, :3, 3])[-1]),
+        "motion": dict(stats.motions),
+        "scale": dict(stats.scales),
+        "road_scaled_share": stats.road_scaled_share,
+        "ground_share": (
+            stats.scales.get("ground", 0) / sum(stats.scales.get(k, 0) for k in ("ground", "carried", "head"))
+            if stats.road_scaled_share is not None
+            else None
+        ),
+        "camera": {
+            "origin": estimator.intrinsics.origin,
+            "hfov_deg": estimator.source_camera.hfov_deg if estimator.source_camera else None,
+            "fx_px": estimator.source_camera.fx if estimator.source_camera else None,
+            "defaulted": estimator.intrinsics_defaulted,
+            "height_m": estimator.camera_height_m,
+            "height_origin": estimator.camera_height_origin,
+        },
+        "attitude": {
+            "pitch_down_deg": attitude.pitch_deg,
+            "roll_deg": attitude.roll_deg,
+            "road_readings": attitude.readings,
+        },
+        "summary": stats.summary() + estimator.report(),
+        "warnings": warnings,
+    }
+
+
+def score_unaligned_first(gt: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
+    """vo-eval's metrics, align none first, then sim3; the distance ratio and ATE over the path."""
+    length = float(path_length(gt[:, :3, 3])[-1])
+    report: dict[str, Any] = {}
+    for align in ALIGNS:
+        result = evaluate(gt, pred, align=align)
+        report[f"align_{align}"] = {**result.to_json_dict(), "null_reasons": result.reasons}
+        report[f"align_{align}"].pop("per_length", None)
+    ate = report["align_none"]["ate_rmse_m"]
+    report["ate_none_pct_of_path"] = 100.0 * ate / length if ate is not None else None
+    report["distance_ratio"] = float(path_length(pred[:, :3, 3])[-1]) / length
+    return report
+
+
+def scored_runs(gt: np.ndarray, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Each run (without its poses) with its scores, then constant velocity at the truth's mean motion and zero motion."""
+    rows = {}
+    for name, run in runs.items():
+        if len(run["poses"]) != len(gt):
+            raise RuntimeError(f"{run['command']}: {len(run['poses'])} poses for {len(gt)} frames of truth")
+        rows[name] = {
+            **{k: v for k, v in run.items() if k != "poses"},
+            **score_unaligned_first(gt, run["poses"]),
+        }
+    velocity = mean_motion([gt])
+    for name, poses in baseline_trajectories(velocity, len(gt)).items():
+        rows[name] = score_unaligned_first(gt, poses)
+    return rows
+
+
+def render_drive(workdir: Path, name: str, config: DashcamConfig):
+    """Render a DASHCAM_DRIVES drive into workdir, again only when its config or the renderer changed."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(synth_package.__file__).parent.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    key = {"config": dataclasses.asdict(config), "synth_sha256": digest.hexdigest(), "video": "h264"}
+    folder = workdir / "dashcam" / name
+    stamp = folder / "render.json"
+    if not (stamp.is_file() and json.loads(stamp.read_text()) == key):
+        shutil.rmtree(folder, ignore_errors=True)
+        render_dashcam(folder, config=config, name="00", video="h264")
+        stamp.write_text(json.dumps(key, sort_keys=True))
+    seq = folder / "sequences" / "00"  # render_dashcam's layout
+    return {
+        "video": folder / "videos" / "00.mp4",
+        "calib_yaml": seq / "calib.yaml",
+        "poses": read_kitti_poses(folder / "poses" / "00.txt"),
+        "truth": json.loads((seq / "truth.json").read_text()),
+    }, key
+
+
+def dashcam_section(workdir: Path) -> dict[str, Any]:
+    results = {}
+    for name, config in DASHCAM_DRIVES.items():
+        stage = time.perf_counter()
+        drive, key = render_drive(workdir, name, config)
+        render_s = time.perf_counter() - stage
+        gt, truth = drive["poses"], drive["truth"]
+        normal = np.asarray(truth["road_normal_cam"])
+        true_attitude = {
+            # The same definitions as RoadAttitude's, from the road normal the renderer used.
+            "pitch_down_deg": float(np.degrees(np.arcsin(normal[2]))),
+            "roll_deg": float(np.degrees(np.arctan2(normal[0], normal[1]))),
+        }
+        runs = {
+            "vo-run, --calib YAML and --camera-height": run_default(
+                drive["video"], calib=drive["calib_yaml"], camera_height_m=config.camera_height_m
+            ),
+            "vo-run, no calibration (default camera)": run_default(drive["video"]),
+        }
+        rows = scored_runs(gt, runs)
+        for run_name in runs:
+            learnt = rows[run_name]["attitude"]
+            learnt["pitch_error_deg"] = learnt["pitch_down_deg"] - true_attitude["pitch_down_deg"]
+            learnt["roll_error_deg"] = learnt["roll_deg"] - true_attitude["roll_deg"]
+        results[name] = {
+            "config": dataclasses.asdict(config),
+            "render": key,
+            "render_s": render_s,
+            "video": str(drive["video"]),
+            "true_length_m": float(path_length(gt[:, :3, 3])[-1]),
+            "true_attitude": true_attitude,
+            "rows": rows,
+        }
+    return results
+
+
+def dash_video_section() -> dict[str, Any]:
+    if not DASH_VIDEO.is_file():
+        return {"present": False, "reason": f"no {DASH_VIDEO}"}
+    run = run_default(DASH_VIDEO)
+    run.pop("poses")
+    cycles = (run["frames"] - 1) / DASH_CYCLE_FRAMES
+    cross = {name: cycles * metres for name, metres in DASH_CYCLE_M.items()}
+    return {
+        "present": True,
+        "video": str(DASH_VIDEO),
+        **run,
+        "cross_check_m": cross,
+        "distance_over_cross_check": {name: run["distance_m"] / m for name, m in cross.items()},
+        "cross_check": f"one lane-dash cycle every {DASH_CYCLE_FRAMES} frames over {run['frames'] - 1} frame "
+        "steps; a cycle is 12.2 m (US, 10 + 30 ft) or 14.6 m (California, 12 + 36 ft)",
+    }
+
+
+def kitti_section(kitti_clip: Path, workdir: Path) -> dict[str, Any]:
+    seq_dir = kitti_clip / "sequences" / KITTI_CLIP_SEQUENCE
+    if not is_sequence_dir(seq_dir):
+        return {"present": False, "reason": f"no KITTI sequence {KITTI_CLIP_SEQUENCE} at {kitti_clip}"}
+    gt = open_sequence(kitti_clip, KITTI_CLIP_SEQUENCE).poses_world_cam
+    runs = {"vo-run, the folder (its calib.txt, KITTI's 1.65 m)": run_default(seq_dir)}
+    ffmpeg = None
+    if shutil.which("ffmpeg") is not None:
+        video = workdir / "kitti06-h264-crf23.mp4"
+        video.parent.mkdir(parents=True, exist_ok=True)
+        ffmpeg = [
+            "ffmpeg", "-hide_banner", "-loglevel", "error", "-y", "-framerate", "10",
+            "-i", str(seq_dir / "image_0" / "%06d.png"),
+            "-c:v", "libx264", "-crf", KITTI_H264_CRF, "-pix_fmt", "yuv420p", str(video),
+        ]  # fmt: skip
+        subprocess.run(ffmpeg, check=True)
+        runs["vo-run, H.264 mp4 (crf 23), --calib calib.txt --camera-height 1.65"] = run_default(
+            video, calib=seq_dir / "calib.txt", camera_height_m=KITTI_CAMERA_HEIGHT_M
+        )
+    rows = scored_runs(gt, runs)
+    result: dict[str, Any] = {
+        "present": True,
+        "clip": str(seq_dir),
+        "frames": len(gt),
+        "true_length_m": float(path_length(gt[:, :3, 3])[-1]),
+        "ffmpeg_command": shlex.join(ffmpeg) if ffmpeg else None,
+        "rows": rows,
+    }
+    if len(runs) == 2:
+        folder, mp4 = (rows[name] for name in runs)
+        result["mp4_over_folder"] = {
+            "ate_none": mp4["align_none"]["ate_rmse_m"] / folder["align_none"]["ate_rmse_m"],
+            "distance": mp4["distance_m"] / folder["distance_m"],
+        }
+    return result
+
+
+def code_state() -> dict[str, Any]:
+    """The commit vo-run ran, and the code paths with uncommitted changes (other work in the shared tree)."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+    dirty = [
+        line[3:] for line in git("status", "--porcelain", "--", "runtime", "deepvo", "models").splitlines()
+    ]
+    return {"commit": git("rev-parse", "HEAD"), "uncommitted_code": dirty}
+
+
+def footage_table(report: dict[str, Any]) -> str:
+    lines = [
+        "| footage | run | distance ratio | ATE m (none) | ATE % of path | ATE m (sim3) | ground+carried % | "
+        "ground % | pitch err deg | roll err deg |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def pct(value):
+        return format_metric(None if value is None else 100.0 * value, ".0f")
+
+    sections = list(report["dashcam_synthetic"].items())
+    if report["kitti_06"].get("present"):
+        sections.append(("kitti_06", report["kitti_06"]))
+    for name, section in sections:
+        for run, row in section["rows"].items():
+            attitude = row.get("attitude", {})
+            lines.append(
+                f"| {name} | {run} | {row['distance_ratio']:.3f} | "
+                f"{format_metric(row['align_none']['ate_rmse_m'], '.2f')} | "
+                f"{format_metric(row['ate_none_pct_of_path'], '.1f')} | "
+                f"{format_metric(row['align_sim3']['ate_rmse_m'], '.2f')} | "
+                f"{pct(row.get('road_scaled_share'))} | {pct(row.get('ground_share'))} | "
+                f"{format_metric(attitude.get('pitch_error_deg'), '+.1f')} | "
+                f"{format_metric(attitude.get('roll_error_deg'), '+.1f')} |"
+            )
+    dash = report["dash_video"]
+    if dash.get("present"):
+        cross = dash["cross_check_m"]
+        lines += [
+            "",
+            f"solidWhiteRight.mp4, default options: {dash['distance_m']:.0f} m over {dash['frames']} frames; "
+            f"lane-dash cross-check {min(cross.values()):.0f}-{max(cross.values()):.0f} m; "
+            f"ground+carried {pct(dash['road_scaled_share'])} %, ground {pct(dash['ground_share'])} % of moving rows",
+        ]
+    return "\n".join(lines)
+
+
+def score_footage(*, out: Path, kitti_clip: Path, workdir: Path) -> None:
+    """vo-run's defaults on the dashcam-like drives, the dash video and the KITTI 06 clip (folder and H.264)."""
+    started = time.perf_counter()
+    load_start = machine_load()
+    report: dict[str, Any] = {
+        "bench": "accuracy --footage",
+        "command": command_line(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "code": code_state(),
+        "setup": {
+            "model": "the shipped model (vo-run's default), CPU, --precision auto",
+            "runs": "deepvo.runtime.stream.track.track, the API vo-run is a loop over; each row's `command` is "
+            "the vo-run command it equals",
+            "metrics": "evaluate(align='none') first, then 'sim3'; distance_ratio = predicted / true path "
+            "length; road_scaled_share = (ground + carried) / moving rows (ground, carried, head), "
+            "ground_share = ground / moving rows; pitch/roll errors: Track.estimator.attitude against the "
+            "renderer's road normal (truth.json's road_normal_cam, the same definitions)",
+            "baselines": "constant_velocity: the truth's own mean per-frame motion (an oracle that knows the "
+            "speed); zero_motion: identity poses",
+            "kitti_clip": "a test: nothing here is tuned on it",
+        },
+    }
+    report["dashcam_synthetic"] = dashcam_section(workdir)
+    report["dash_video"] = dash_video_section()
+    report["kitti_06"] = kitti_section(kitti_clip, workdir)
+    report["seconds"] = time.perf_counter() - started
+    report["machine"] = machine()
+    report["load"] = {"start": load_start, "end": machine_load()}
+    report["table_markdown"] = footage_table(report)
+    write_report(out, report)
+    print(report["table_markdown"])
+
+
 @app.command()
 @reports_errors("bench/accuracy.py")
 def command(
-    out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help=f"JSON report to write (default {ACCURACY_OUT.relative_to(REPO)}, with --footage "
+            f"{FOOTAGE_OUT.relative_to(REPO)}); the committed bench/results/ files only when named."
+        ),
+    ] = None,
+    footage: Annotated[
+        bool,
+        typer.Option(
+            help="Score vo-run's defaults on dashcam-like synthetic drives, the dash video and the KITTI 06 "
+            "clip (folder and H.264) instead; trains nothing."
+        ),
+    ] = False,
     model: Annotated[
         Path | None, typer.Option(help="Score this exported model folder instead of training presets.")
     ] = None,
@@ -380,6 +728,10 @@ def command(
     seed: Annotated[int, typer.Option(help="Seed of the data and the training.")] = 0,
 ) -> None:
     """Train the presets on synthetic data (or take --model); score them and the baselines on held-out sequences."""
+    if footage:
+        score_footage(out=out or FOOTAGE_OUT, kitti_clip=kitti_clip, workdir=workdir)
+        return
+    out = out or ACCURACY_OUT
     if model is not None:
         if data is None:
             raise typer.BadParameter("--model needs --data (the folder of its training and test drives)")
