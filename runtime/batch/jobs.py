@@ -32,7 +32,6 @@ from typing import Any
 from ..core.contract import MANIFEST_FILE
 from ..core.errors import DeepVOError, InputError
 from ..core.io import atomic_write_bytes, check_output_paths
-from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..stream.geojson import run_properties
 from ..stream.records import PoseRecord
 from ..stream.session import VisualOdometer
@@ -158,7 +157,7 @@ class RunOptions:
     max_frames: int | None = None
     motion: str = "hybrid"
     scale: str = "ground"
-    camera_height_m: float = KITTI_CAMERA_HEIGHT_M
+    camera_height_m: float | None = None  # None: what vo-run assumes for the source
     calib: Path | None = None
     intrinsics: str | None = None
     hfov_deg: float | None = None

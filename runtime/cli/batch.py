@@ -29,7 +29,6 @@ from ..core.contract import load_manifest
 from ..core.errors import InputError
 from ..core.geodesy import parse_origin
 from ..core.paths import find_model
-from ..core.scale import KITTI_CAMERA_HEIGHT_M
 from ..stream.motion import MOTION_MODES, SCALE_SOURCES
 from ..stream.session import PROVIDERS, physical_cores
 from .common import make_app, reports_errors
@@ -176,8 +175,8 @@ def vo_batch(
     motion: Annotated[str, typer.Option("--motion", help=MOTION_HELP)] = "hybrid",
     scale: Annotated[str, typer.Option("--scale", help=SCALE_HELP)] = "ground",
     camera_height: Annotated[
-        float, typer.Option("--camera-height", help=HEIGHT_HELP)
-    ] = KITTI_CAMERA_HEIGHT_M,
+        float | None, typer.Option("--camera-height", help=HEIGHT_HELP, show_default=False)
+    ] = None,
     calib: Annotated[Path | None, typer.Option("--calib", help=CALIB_HELP, show_default=False)] = None,
     intrinsics: Annotated[
         str | None, typer.Option("--intrinsics", help=INTRINSICS_HELP, show_default=False)
