@@ -8,7 +8,7 @@ the same preprocessed frames of a synthetic drive through ``VisualOdometer``, ta
 order alternating each round. The flow stage's time is kept (the head is the same graph in both).
 On a shared machine whole stretches run slower, so besides the two medians the gain is quoted as the
 median of the per-round ratios (unsplit time over split time of the same round), which cancels a
-slow stretch that both sides of a round share. Issue 12 keeps the split if it saves at least 5 %.
+slow stretch that both sides of a round share. The split is kept if it saves at least 5 %.
 
     python bench/encoder_cache.py --out bench/results/encoder_cache.json
 """

@@ -4,7 +4,7 @@ torchvision's ``CorrBlock.index_pyramid`` samples each pyramid level with ``grid
 (h*w, 1, H, W) volume. In ONNX that becomes a ``GridSample`` that onnxruntime's CPU kernel runs on
 one thread (it parallelises over channels, here one) plus about eight small arithmetic nodes per
 level and iteration from torchvision's coordinate normalisation; together about 60 % of the
-exported raft_small graph's kernel time (issue 12).
+exported raft_small graph's kernel time.
 
 The lookup needs no general sampler: the (2r+1)^2 points around a centroid are integer offsets of
 it, so they share one fractional part per level. Every point then interpolates between the same

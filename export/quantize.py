@@ -8,9 +8,9 @@ and AMX where the CPU has them:
   8-bit per tensor with MinMax ranges from the calibration flows. Conv 1 stays float32: its
   input is the flow itself (pixels, signed, long-tailed), which 8 bits represent badly, and it is
   a small share of the work. ``quantize_dynamic`` on convolutions (ConvInteger) measured slower
-  than float32 (0.38x, issue 12), so they are never quantised dynamically.
-* the LSTM and the two hidden -> 3 output layers stay float32. Dynamic int8 on the LSTM (issue 12's
-  first recipe) made the trained shipped model's heading drift from the float32 model's by about
+  than float32 (0.38x), so they are never quantised dynamically.
+* the LSTM and the two hidden -> 3 output layers stay float32. Dynamic int8 on the LSTM (the first
+  recipe tried) made the trained shipped model's heading drift from the float32 model's by about
   4e-4 rad every step, systematically (8 % of the path over a 500-step held-out drive, the gate's
   rotation-drift figure 10x over its limit), for about 15 % of the head's time; with the LSTM in
   float32 the drift was 8e-6 rad per step.

@@ -37,7 +37,7 @@ HEAD_GRAPH_FILE = "head.onnx"
 # Flow graph: two preprocessed frames (1, 3, H, W) in [-1, 1] -> flow (1, 2, H, W) in pixels.
 FLOW_INPUTS = ("image1", "image2")
 FLOW_OUTPUTS = ("flow",)
-# RAFT's flow split in two, so that a stream encodes each frame once instead of twice (issue 12).
+# RAFT's flow split in two, so that a stream encodes each frame once instead of twice.
 # Encoder graph: one preprocessed frame (1, 3, H, W) -> its feature-encoder output ``features``
 # and its context-encoder output ``context`` (before RAFT splits it into hidden state and
 # context), both at 1/8 of the frame. Update graph: the previous frame's features and context and

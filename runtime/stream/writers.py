@@ -44,7 +44,7 @@ import numpy as np
 from ..core.errors import InputError, OutputError
 from ..core.geodesy import CameraGeoreference
 from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
-from ..core.io import check_output_paths, default_file_mode, is_regular_fd, output_error, sync_fd, write_all
+from ..core.io import default_file_mode, is_regular_fd, output_error, sync_fd, write_all
 from ..core.poses_io import format_kitti_row, format_tum_row
 from .geojson import MAX_GEOJSON_VERTICES, GeoJsonWriter
 from .records import PoseRecord
@@ -86,17 +86,6 @@ class OutputPaths:
 
     def items(self) -> list[tuple[str, Path]]:
         return [(k, p) for k in OUTPUT_SUFFIXES if (p := getattr(self, k)) is not None]
-
-
-def check_outputs(
-    paths: OutputPaths, *, protected_files: list[Path] = (), protected_dirs: list[Path] = ()
-) -> None:
-    """Refuse, before any work, outputs that are directories, name one file twice, or name an input."""
-    check_output_paths(
-        [(f"--{key}", path) for key, path in paths.items()],
-        protected_files=protected_files,
-        protected_dirs=protected_dirs,
-    )
 
 
 class LineWriter:

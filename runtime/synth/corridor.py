@@ -19,7 +19,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from .city import CLEARANCE_M, Scene, SyntheticSequence, walls_from_quads
-from .route import FRAME_RATE_HZ, GROUND_TEXEL_M, StreetGrid, sequence_rngs, terrain_under
+from .route import CAMERA_HEIGHT_M, FRAME_RATE_HZ, GROUND_TEXEL_M, StreetGrid, sequence_rngs, terrain_under
 from .textures import SHADE_GAIN, SKY_BGR, TextureAtlas, open_ground_tile
 
 EXTEND_M = 120.0  # the road goes on this far straight past the path's ends, in view of its cameras
@@ -303,7 +303,9 @@ def make_path_sequence(*, seed: int, sequence: str, poses_world_cam: np.ndarray)
     """A world built around given camera-0 poses ``T_world_cam`` (world y down), which are kept as given."""
     poses = np.asarray(poses_world_cam, np.float64)
     route_rng, city_rng, texture_rng, _ = sequence_rngs(seed, sequence)
-    style = CorridorStyle.draw(route_rng, camera_height_m=1.65 + float(route_rng.uniform(-0.08, 0.08)))
+    style = CorridorStyle.draw(
+        route_rng, camera_height_m=CAMERA_HEIGHT_M + float(route_rng.uniform(-0.08, 0.08))
+    )
     terrain = terrain_under(poses, camera_height_m=style.camera_height_m)
     quads = roadside_quads(city_rng, poses[:, [0, 2], 3], style)
     # The ground texture repeats every pitch; no street grid is drawn on it.

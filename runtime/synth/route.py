@@ -9,9 +9,10 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from ..core.geometry import euler_to_matrix, invert
+from ..core.scale import KITTI_CAMERA_HEIGHT_M
 
 FRAME_RATE_HZ = 10.0
-CAMERA_HEIGHT_M = 1.65
+CAMERA_HEIGHT_M = KITTI_CAMERA_HEIGHT_M  # the synthetic city drives are filmed from KITTI's rig
 VIEW_RANGE_M = 160.0  # faces farther than this are not drawn, nor built
 PATH_STEP_M = 0.1
 GROUND_TEXEL_M = 0.04  # ground texture metres per texel; street pitches are whole 64-texel tiles
