@@ -110,6 +110,8 @@ def test_static_and_rotation_rows_are_none_and_a_stop_ends_the_carry(monkeypatch
         + [("static", None), ("low_parallax", None)]
         # Pulling away: no road reading yet, no scale to carry (the filter restarts at a stop).
         + [("essential", None)] * (STOP_HOLD_FRAMES + 2)
+        # Then the road at walking pace: a new speed, not one to gate against the speed before the stop.
+        + [("essential", 0.2 * TAU)] * 2
     )
     labels, lengths, head_calls = run_script(monkeypatch, steps)
     assert labels[:5] == ["ground"] * 5
@@ -117,7 +119,8 @@ def test_static_and_rotation_rows_are_none_and_a_stop_ends_the_carry(monkeypatch
     assert lengths[5:7] == [0.0, 0.0]
     assert labels[7 : 7 + STOP_HOLD_FRAMES] == ["none"] * STOP_HOLD_FRAMES
     assert "carried" not in labels[7:]
-    assert labels[7 + STOP_HOLD_FRAMES :] == ["head", "head"]
+    assert labels[7 + STOP_HOLD_FRAMES :] == ["head", "head", "ground", "ground"]
+    np.testing.assert_allclose(lengths[-2:], 0.2 * TAU * HEIGHT_M, rtol=1e-6)
     assert head_calls == 2
 
 

@@ -205,3 +205,25 @@ def test_hybrid_head_rows_carry_the_always_running_heads_motion(stateful_model, 
             assert step_m == pytest.approx(float(np.linalg.norm(motions[k][3:])), rel=1e-9)
             checked += 1
     assert checked >= 3, [(r.motion, r.scale) for r in records]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="LazyHead.new_pair's run() replays whatever is pending when it is called: an earlier pair's "
+    "run() called after a later new_pair returns the later pair's answer, and the later run() then finds "
+    "nothing pending and raises UnboundLocalError (motion.py LazyHead.run, 'answer.append(motion)')",
+)
+def test_an_earlier_pairs_run_called_late_is_its_own_answer_or_refused():
+    pairs = flows(2)
+    truth = always_running(pairs, 4)
+    stub = RecurrentStub(period=4)
+    lazy = LazyHead(step=stub.step, reset=stub.reset_state, period=4)
+    run0 = lazy.new_pair(pairs[0])
+    run1 = lazy.new_pair(pairs[1])
+    try:
+        first = run0()
+    except (RuntimeError, ValueError):  # a clear refusal is fine too
+        first = None
+    if first is not None:
+        np.testing.assert_array_equal(first, truth[0])
+    np.testing.assert_array_equal(run1(), truth[1])
