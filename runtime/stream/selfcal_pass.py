@@ -21,11 +21,12 @@ from ..core.selfcal import FocalEstimate, estimate_focal, track_corners
 from .sources import SourceSpec, open_source
 
 FILE_KINDS = ("video", "images", "glob", "kitti")
-MAX_PAIRS = 60
+MAX_PAIRS = 30
+# The pass is paid before the first row; 30 pairs at 480 px cost about a second on two cores.
 # Every frame up to the last sampled one is decoded (the sources read in order): this bounds the
 # pass's cost on a long video (24 s of 25 fps footage; about 2 s of decoding at 960x540).
 MAX_FRAMES = 600
-TRACKING_WIDTH_PX = 640
+TRACKING_WIDTH_PX = 480
 # A pair's frames are this far apart in time (at least one frame): more rotation per pair than
 # consecutive frames of 25-60 fps footage give, still little enough for Lucas-Kanade.
 PAIR_SPACING_S = 0.1
