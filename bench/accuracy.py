@@ -491,6 +491,7 @@ def render_drive(workdir: Path, name: str, config: DashcamConfig):
     for path in sorted(Path(synth_package.__file__).parent.glob("*.py")):
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
     key = {"config": dataclasses.asdict(config), "synth_sha256": digest.hexdigest(), "video": "h264"}
+    key = json.loads(json.dumps(key))  # as the stamp reads back (the distortion tuple becomes a list)
     folder = workdir / "dashcam" / name
     stamp = folder / "render.json"
     if not (stamp.is_file() and json.loads(stamp.read_text()) == key):
