@@ -155,7 +155,14 @@ def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fle
             assert float(row[key]) == pytest.approx(expected[key], abs=2e-3), key
         distance = re.search(r"distance ([0-9.]+) m", printed).group(1)
         assert f"{float(row['distance_m']):.2f}" == distance  # what vo-run prints
-        assert row["road_scale_share"] == ""  # this CSV has no scale column
+        with open(f"{reference}.csv", newline="") as handle:
+            scales = [r.get("scale") for r in csv.DictReader(handle)]
+        if scales[0] is None:  # a CSV without the scale column
+            assert row["road_scale_share"] == ""
+        else:
+            assert float(row["road_scale_share"]) == pytest.approx(
+                scales.count("ground") / len(scales), abs=1e-4
+            )
     # The sidecar was used: the calibrated run differs from one with the default camera.
     default = tmp_path / "ref" / "default"
     vo_run(fleet / "car1" / "clip.mp4", default, model)
