@@ -3,7 +3,7 @@
 At 384x128 it is vo-run's defaults exactly: no ``--model``, so the shipped pretrained model, whose
 head the hybrid uses only until the road has given a scale (the first pair) and where a pair has
 no usable geometry. At 640x192, for comparison, a random-weight DIS head of that size. Each runs
-the real ``vo-run`` CLI on the clip folder (which reads the sequence's calib.txt), with the ground
+the real ``vo-run`` CLI on the clip folder (which reads the sequence's calib.txt), with the road
 and the head scale, then on mp4s made from the same frames (``cv2.VideoWriter`` 'mp4v', and
 ffmpeg's H.264 at crf 18 where ffmpeg is installed), 10 fps, with ``--calib``. Two randomised
 synthetic drives at KITTI's size along held-out KITTI trajectories (one with a stop) run with
@@ -13,7 +13,7 @@ distance ratio is the predicted path length over the true one. The geometry stag
 vo-run's own latency line, and ``MotionEstimator.estimate`` alone over the clip's pairs, the two
 resolutions alternating pair by pair (medians). With ``$DEEPVO_BENCH_PAUSE_PGID_FILE`` another
 job is stopped while the vo-run cases and that timing run (bench/README.md). The clip is a test:
-nothing here tunes anything::
+nothing here tunes anything. Without ``--out`` the report goes to build/bench/geometry.json::
 
     python bench/geometry.py --out bench/results/geometry.json
 """
@@ -34,6 +34,7 @@ import numpy as np
 import typer
 from common import (
     KITTI_CLIP,
+    REPO,
     SHARED_DATA,
     OtherWork,
     command_line,
@@ -241,7 +242,10 @@ def time_geometry(seq_dir: Path, paths: list[Path]) -> dict[str, Any]:
 @app.command()
 @reports_errors("bench/geometry.py")
 def command(
-    out: Annotated[Path, typer.Option(help="JSON report to write.")],
+    out: Annotated[
+        Path,
+        typer.Option(help="JSON report to write; the committed bench/results/geometry.json only when named."),
+    ] = REPO / "build" / "bench" / "geometry.json",
     kitti_clip: Annotated[Path, typer.Option(help="KITTI layout folder with sequence 06.")] = KITTI_CLIP,
     workdir: Annotated[Path, typer.Option(help="Models, videos and outputs.")] = DEFAULT_WORKDIR,
     timing_only: Annotated[
