@@ -27,6 +27,7 @@ from the video rather than assumed level.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from dataclasses import dataclass
 
@@ -52,8 +53,13 @@ class RoadConfig:
     # A cell votes only with a correlation peak this high, inside the searched range.
     min_peak_ncc: float = 0.3
     min_cells: int = 4
-    # Cells whose reading is within this fraction of the consensus are its inliers.
+    # Cells whose reading is within this fraction of the consensus are its inliers, and they must
+    # be this share of the voting cells: fewer is noise agreeing by chance.
     inlier_fraction: float = 0.12
+    min_inlier_share: float = 0.3
+    # The voting cells' texture-weighted correlation at the consensus: real road readings gave
+    # 0.68 or more (5th percentile on a dash video), cells of noise agreeing on a wrong tau 0.2-0.3.
+    min_consensus_ncc: float = 0.5
     # The search without a prior: tau from 0 to this (3 heights a frame: 50 m/s at 10 Hz under a 1.65 m camera).
     max_tau: float = 3.0
     coarse_steps: int = 31
@@ -76,9 +82,9 @@ class RoadMeasurement:
     cell_centres_px: np.ndarray  # (C, 2) tracking pixels of the voting cells, previous frame
     cell_taus: np.ndarray  # (C,) each cell's own reading
     inlier: np.ndarray  # (C,) bool: agrees with the consensus
-    lean: (
-        np.ndarray
-    )  # (2,) radians the road normal leans beyond the assumed one: across (roll), ahead (pitch)
+    # (2,) radians the road normal leans beyond the assumed one: across (roll), ahead (pitch)
+    lean: np.ndarray
+    at_edge: bool = False  # the consensus lies on the searched range's first or last value
 
 
 def radial_gradient(gray: np.ndarray, foe_px: np.ndarray) -> np.ndarray:
@@ -166,14 +172,44 @@ def measure_road(
     as a gradient: the homography slides the road along the lines through the focus of expansion,
     which keeps a radial gradient radial, so within a cell it differs from the warped image's own
     only by a factor, which the correlation does not see.
+
+    With a prior the search spans ``prior_span`` either side of it. No reading there, or a
+    consensus at the edge of that span, is a prior that may exclude the truth, so the search
+    starts afresh: over the whole range at coarse steps, then refined around what that found.
+    The refinement is needed: the coarse steps are too wide for the near road, whose cells
+    (they leave the frame at the range's far end) only vote in a narrower search.
     """
-    config, camera = footprint.config, footprint.camera
     if footprint.band is None:
         return None
-    if prior_tau is None or not prior_tau > 0:
-        taus = np.linspace(0.0, config.max_tau, config.coarse_steps)
-    else:
-        taus = prior_tau * np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps)
+    config = footprint.config
+    search = functools.partial(
+        _search, prev_gradient, curr_gradient, footprint=footprint, normal=normal, R=R, t=t
+    )
+    if prior_tau is not None and prior_tau > 0:
+        reading = search(
+            prior_tau * np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps)
+        )
+        if reading is None or not reading.at_edge:
+            return reading
+    coarse = search(np.linspace(0.0, config.max_tau, config.coarse_steps))
+    if coarse is None or coarse.at_edge:
+        return None
+    fine = search(coarse.tau * np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps))
+    return None if fine is None or fine.at_edge else fine
+
+
+def _search(
+    prev_gradient: np.ndarray,
+    curr_gradient: np.ndarray,
+    taus: np.ndarray,
+    *,
+    footprint: RoadFootprint,
+    normal: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+) -> RoadMeasurement | None:
+    """The road's reading over the candidate ``taus`` (increasing), or None when too few cells agree."""
+    config, camera = footprint.config, footprint.camera
     taus = taus[_moves_enough(taus, footprint, normal, R, t)]
     if len(taus) < 3:
         return None
@@ -216,9 +252,12 @@ def measure_road(
     cell_taus = np.interp(position, np.arange(len(taus)), taus)
     weights = energy[r, c]
     consensus = scores[:, r, c] @ weights  # (taus,) the texture-weighted score of the voting cells
-    tau0 = float(taus[int(np.argmax(consensus))])
+    best_k = int(np.argmax(consensus))
+    tau0 = float(taus[best_k])
+    if consensus[best_k] < config.min_consensus_ncc * weights.sum():
+        return None
     inlier = np.abs(cell_taus - tau0) <= config.inlier_fraction * tau0
-    if inlier.sum() < config.min_cells or tau0 <= 0:
+    if inlier.sum() < max(config.min_cells, config.min_inlier_share * len(inlier)) or tau0 <= 0:
         return None
     tau = _weighted_median(cell_taus[inlier], weights[inlier])
     r = r + y0 // ch
@@ -229,7 +268,8 @@ def measure_road(
     if len(P) >= 6 and np.linalg.matrix_rank(design) == 3:
         coef = np.linalg.lstsq(design, cell_taus[inlier] / tau, rcond=None)[0]
         lean = coef[1:] / coef[0]
-    return RoadMeasurement(tau, footprint.cell_centres_px[r, c], cell_taus, inlier, lean)
+    at_edge = best_k in (0, len(taus) - 1)
+    return RoadMeasurement(tau, footprint.cell_centres_px[r, c], cell_taus, inlier, lean, at_edge)
 
 
 def _moves_enough(

@@ -39,6 +39,7 @@ from ..core.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, r
 from ..core.scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
 from .flow_dis import gray_u8
 from .records import PairDiagnostics
+from .session import NonFiniteOutput
 
 MOTION_MODES = ("deepvo", "hybrid")
 SCALE_SOURCES = ("ground", "head")
@@ -371,6 +372,7 @@ class LazyHead:
         self._pending: list[np.ndarray] = []  # flows since the state was last brought up to date
         self._since_reset = 0  # steps an always-running head would have taken since its last reset
         self._stale = False  # the real state is not that of the always-running head at the pending pairs
+        self._pairs = 0  # pairs taken: a pair's callable answers only while its pair is the newest
         self.steps = 0  # head steps run, replays included
         self.seconds = 0.0
 
@@ -384,26 +386,36 @@ class LazyHead:
         if self.period == 0 and len(self._pending) > self.warmup + 1:
             del self._pending[0]
             self._stale = True
+        self._pairs += 1
+        pair = self._pairs
         answer: list[np.ndarray] = []
 
         def run() -> np.ndarray:
-            if not answer:
-                start = time.perf_counter()
-                try:
-                    if self._stale:
-                        self._reset()
-                    self._stale = False
-                    pending, self._pending = self._pending, []
-                    for past in pending:
+            if answer:
+                return answer[0]
+            if pair != self._pairs:
+                raise RuntimeError(
+                    "LazyHead: a pair's head motion can only be asked while it is the newest pair"
+                )
+            start = time.perf_counter()
+            try:
+                if self._stale:
+                    self._reset()
+                self._stale = False
+                pending, self._pending = self._pending, []
+                for k, past in enumerate(pending):
+                    self.steps += 1
+                    try:
                         motion = self._step(past)
-                        self.steps += 1
-                    answer.append(motion)
-                except Exception:
-                    # The odometer has reset itself (a non-finite output): start again from zero.
-                    self._pending, self._stale, self._since_reset = [], False, 0
-                    raise
-                finally:
-                    self.seconds += time.perf_counter() - start
+                    except NonFiniteOutput:
+                        # The odometer has reset itself, as an always-running head would have at
+                        # that pair; the pairs after it step on from there.
+                        self._since_reset = len(pending) - 1 - k
+                        if k == len(pending) - 1:
+                            raise
+                answer.append(motion)
+            finally:
+                self.seconds += time.perf_counter() - start
             return answer[0]
 
         return run

@@ -120,12 +120,6 @@ def test_warmup_without_a_reset_period():
     assert lazy.steps == 1 + 2 + 3 + (warmup + 1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="LazyHead.run: a non-finite output while replaying an unasked earlier pair is raised for "
-    "the asked pair (its row is then held) and the pairs after the failure are dropped with _since_reset "
-    "0; an always-running head resets at the failing pair and answers the asked one from the pairs after it",
-)
 def test_a_failure_while_replaying_an_unasked_pair_does_not_lose_the_asked_one():
     period, fail = 6, 7
     pairs = flows(20)
@@ -207,12 +201,6 @@ def test_hybrid_head_rows_carry_the_always_running_heads_motion(stateful_model, 
     assert checked >= 3, [(r.motion, r.scale) for r in records]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="LazyHead.new_pair's run() replays whatever is pending when it is called: an earlier pair's "
-    "run() called after a later new_pair returns the later pair's answer, and the later run() then finds "
-    "nothing pending and raises UnboundLocalError (motion.py LazyHead.run, 'answer.append(motion)')",
-)
 def test_an_earlier_pairs_run_called_late_is_its_own_answer_or_refused():
     pairs = flows(2)
     truth = always_running(pairs, 4)

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from deepvo.runtime.core import road as road_module
 from deepvo.runtime.core.camera import CameraIntrinsics
 from deepvo.runtime.core.geometry import euler_to_matrix
 from deepvo.runtime.core.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
@@ -135,12 +136,6 @@ def test_tau_of_an_exact_road_pair_within_one_percent(tau, prior):
     assert np.abs(reading.lean).max() < np.radians(0.5)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measure_road with a prior searches only prior/1.3..prior*1.3 and accepts interior peaks of "
-    "0.3 NCC: on a road whose truth is outside that window 8-12 cells of texture noise agree on a wrong "
-    "tau (1.65x, 2.7x), so a stale prior confirms itself (road.py measure_road: voting / inlier gates)",
-)
 @pytest.mark.parametrize("prior_factor", [1.5, 2.0])
 def test_a_prior_that_excludes_the_truth_gives_no_reading(prior_factor):
     # The search spans prior_span either side of the prior: when the truth lies outside it, the
@@ -185,20 +180,35 @@ def test_an_off_plane_patch_votes_elsewhere_and_drops_out():
     reading, footprint = measure(prev, curr, camera, normal, R, t)
     assert reading is not None
     assert reading.tau == pytest.approx(tau, rel=0.01)
-    centres = reading.cell_centres_px
-    on_car = (centres[:, 0] > x0) & (centres[:, 0] < x1) & (centres[:, 1] > y0) & (centres[:, 1] < y1)
     config = footprint.config
-    # Each cell wholly on the car that voted is an outlier; at least some of them voted.
-    whole = (
-        (centres[:, 0] - config.cell_w_px / 2 >= x0)
-        & (centres[:, 0] + config.cell_w_px / 2 <= x1)
-        & (centres[:, 1] - config.cell_h_px / 2 >= y0)
-        & (centres[:, 1] + config.cell_h_px / 2 <= y1)
+
+    def wholly_on_car(centres):
+        return (
+            (centres[:, 0] - config.cell_w_px / 2 >= x0)
+            & (centres[:, 0] + config.cell_w_px / 2 <= x1)
+            & (centres[:, 1] - config.cell_h_px / 2 >= y0)
+            & (centres[:, 1] + config.cell_h_px / 2 <= y1)
+        )
+
+    assert not reading.inlier[wholly_on_car(reading.cell_centres_px)].any()
+    # The whole-range search (the first stage without a prior, before the refinement around its
+    # answer): the car's cells vote for the car's own tau, and are its outliers.
+    _, forward = road_frame()
+    foe = camera.K @ forward
+    foe = foe[:2] / foe[2]
+    coarse = road_module._search(
+        radial_gradient(prev, foe),
+        radial_gradient(curr, foe),
+        np.linspace(0.0, config.max_tau, config.coarse_steps),
+        footprint=footprint,
+        normal=normal,
+        R=R,
+        t=t,
     )
-    assert whole.sum() >= 4, centres[on_car]
-    assert not reading.inlier[whole].any(), reading.cell_taus[whole]
-    np.testing.assert_allclose(reading.cell_taus[whole], car_tau, rtol=0.15)
-    assert reading.inlier[~on_car].mean() >= 0.85
+    whole = wholly_on_car(coarse.cell_centres_px)
+    assert whole.sum() >= 4, coarse.cell_centres_px
+    assert not coarse.inlier[whole].any(), coarse.cell_taus[whole]
+    np.testing.assert_allclose(coarse.cell_taus[whole], car_tau, rtol=0.15)
 
 
 def lane_lines(camera, normal, forward, *, offsets_m=(-5.4, -1.8, 1.8, 5.4), width_m=0.15) -> np.ndarray:
