@@ -161,7 +161,7 @@ def test_the_source_is_released_when_the_stream_ends(tiny_model, tmp_path, make_
         ({"max_frames": 0}, "max_frames must be a positive whole number"),
         ({"threads": 1.5}, "threads must be a positive whole number"),
         ({"provider": "tpu"}, "unknown provider"),
-        ({"fps": -1.0}, "fps must be a positive number"),
+        ({"fps": -1.0}, "fps must be a frame rate"),
         ({"precision": "fp16"}, "precision must be one of auto, fp32, int8, got 'fp16'"),
         ({"precision": "int8"}, "this model has its head in fp32 only, not int8"),
     ],
@@ -218,11 +218,12 @@ def test_the_readme_examples_run_as_written(shared_data, tiny_model):
     poses, stopped = outputs
     assert len(poses) == 51 and poses[0] == " 0  0.00 s  x   0.00 z   0.00 m  49.049526 8.396598"
     # The same stream in this process: the example stops at its first pose past 20 m. The tiny head
-    # drives 1 m per frame, but the default hybrid motion scales by the road plane wherever it
-    # finds one (with the default intrinsics at 192x64 it may or may not), so that frame is read
-    # off the poses rather than fixed; either way it is a believable one for a 1.2 m/frame clip.
+    # drives 1 m per frame, but the default hybrid motion scales by the road wherever it reads one,
+    # so that frame is read off the poses rather than fixed. In memory the frames have no calib.txt:
+    # the default camera (58 deg, 1.35 m, against KITTI's 82 deg and 1.65 m) reads the 1.2 m/frame
+    # clip about 1.3x long, as its warnings say, so 20 m comes at frame 13-17 rather than 17.
     paths = sorted((shared_data / KITTI_SEQ / "image_0").glob("*.png"))
     with track_frames((cv2.imread(str(p)) for p in paths), model=tiny_model, fps=10) as poses:
         first_past_20 = next(pose.frame for pose in poses if pose.distance_m > 20)
-    assert 16 <= first_past_20 <= 30
+    assert 12 <= first_past_20 <= 30
     assert len(stopped) == 1 and re.fullmatch(rf"past 20 m at frame {first_past_20}, \d+ fps", stopped[0])
