@@ -31,9 +31,12 @@ counted (``dropped``); the rows keep the source's frame numbers, with gaps where
 
 from __future__ import annotations
 
+import errno
 import glob
 import math
+import os
 import re
+import stat
 from collections.abc import Generator, Iterable, Iterator, Sized
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +58,8 @@ SOURCE_HELP = (
     "(rtsp://, http://, ... read with FFmpeg), a folder of images, a glob ('frames/*.png') or a KITTI sequence "
     "folder (DATA/sequences/XX: image_N/ and calib.txt; times.txt optional, else 10 Hz)"
 )
+# Linux's video4linux devices (/dev/videoN) have this major number; other character devices are no camera.
+V4L_MAJOR = 81
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
 # OpenCV takes a camera index as a C int.
 MAX_CAMERA_INDEX = 2**31 - 1
@@ -126,22 +131,41 @@ def parse_source(text: str) -> SourceSpec:
             )
         return SourceSpec("stream", text)
     path = Path(text)
-    if text.startswith("/dev/"):
-        if not path.exists():
+    try:
+        info = path.stat()  # follows links: a link to a camera or a video is one
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise InputError(f"source {text} is a symlink loop; expected {SOURCE_HELP}") from None
+        if exc.errno not in (errno.ENOENT, errno.ENOTDIR):
+            raise InputError(f"source {text} cannot be read ({exc.strerror or exc})") from None
+        info = None
+    if info is None:
+        if text.startswith("/dev/"):
             raise InputError(f"camera {text} cannot be opened: no such device")
+        if _GLOB_MAGIC.search(text):
+            base = Path(text)
+            while _GLOB_MAGIC.search(str(base)):
+                base = base.parent
+            if not glob.glob(text):
+                raise InputError(f"glob {text!r} matches no files")
+            return SourceSpec("glob", text, path=base)
+        raise InputError(f"source {text} does not exist; expected {SOURCE_HELP}")
+    if stat.S_ISCHR(info.st_mode):
+        # /dev/stdin, a terminal or /dev/null would "open" as a camera and give arrival-time garbage.
+        if os.major(info.st_rdev) != V4L_MAJOR:
+            raise InputError(
+                f"source {text} is a character device but not a video4linux camera (/dev/videoN); "
+                f"expected {SOURCE_HELP}"
+            )
         return SourceSpec("camera", text, path=path)
-    if path.is_dir():
+    if stat.S_ISDIR(info.st_mode):
         return SourceSpec("kitti" if is_sequence_dir(path) else "images", text, path=path)
-    if path.is_file():
+    if stat.S_ISREG(info.st_mode):
         return SourceSpec("video", text, path=path)
-    if _GLOB_MAGIC.search(text):
-        base = Path(text)
-        while _GLOB_MAGIC.search(str(base)):
-            base = base.parent
-        if not glob.glob(text):
-            raise InputError(f"glob {text!r} matches no files")
-        return SourceSpec("glob", text, path=base)
-    raise InputError(f"source {text} does not exist; expected {SOURCE_HELP}")
+    # A pipe cannot be probed for its format or read twice (its first frame is read to check it).
+    kinds = {stat.S_ISFIFO: "a FIFO (named pipe)", stat.S_ISSOCK: "a socket", stat.S_ISBLK: "a block device"}
+    what = next((name for test, name in kinds.items() if test(info.st_mode)), "no file, folder or camera")
+    raise InputError(f"source {text} is {what}; expected {SOURCE_HELP}")
 
 
 class ImageSequenceSource(ReadAheadSource):

@@ -459,3 +459,65 @@ def test_max_frames_beyond_the_platform_int_is_no_limit(work, vo_run):
     )
     assert result.exit_code == 0, result.output
     assert len(read_kitti_poses(work / "o.kitti.txt")) == 6
+
+
+NOT_A_CAMERA = "is a character device but not a video4linux camera (/dev/videoN); expected a video file"
+
+
+def test_a_fifo_source_is_called_a_fifo(work, snapshot, assert_only_changed, assert_one_line_error, vo_run):
+    # Input: a named pipe as SOURCE. Expected: one line "is a FIFO (named pipe)", not "does not exist".
+    import os
+
+    os.mkfifo(work / "pipe.mp4")
+    before = snapshot(work)
+    result = vo_run(work / "pipe.mp4", "--model", work / "model", "--out", work / "o")
+    assert_one_line_error(result, "vo-run", "pipe.mp4 is a FIFO (named pipe); expected a video file")
+    assert_only_changed(before, work)
+
+
+def test_a_symlink_loop_source_is_called_a_loop(
+    work, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    # Input: a.mp4 -> b.mp4 -> a.mp4 as SOURCE. Expected: one line "is a symlink loop", not "does not exist".
+    (work / "a.mp4").symlink_to("b.mp4")
+    (work / "b.mp4").symlink_to("a.mp4")
+    before = snapshot(work)
+    result = vo_run(work / "a.mp4", "--model", work / "model", "--out", work / "o")
+    assert_one_line_error(result, "vo-run", "a.mp4 is a symlink loop; expected a video file")
+    assert_only_changed(before, work)
+
+
+@pytest.mark.parametrize(
+    ("stdin", "fragment"),
+    [
+        (subprocess.DEVNULL, NOT_A_CAMERA),  # /dev/stdin -> /dev/null, a character device
+        (subprocess.PIPE, "is a FIFO (named pipe); expected a video file"),  # /dev/stdin -> a pipe
+    ],
+)
+def test_dev_stdin_is_no_camera(work, stdin, fragment, assert_one_line_error, vo_run_process):
+    # Input: vo-run /dev/stdin (its stdin /dev/null or a pipe). Expected: one line saying what it is and
+    # what is accepted; it was opened as a camera with arrival times.
+    process = vo_run_process("/dev/stdin", "--model", work / "model", "--out", work / "o", stdin=stdin)
+    _, stderr = process.communicate(timeout=60)
+    assert_one_line_error((process.returncode, stderr), "vo-run", "source /dev/stdin ", fragment)
+    assert not list(work.glob("o.*"))
+
+
+def test_dev_null_is_no_camera_but_a_video4linux_device_is(tmp_path):
+    # Input: /dev/null, then a character device with video4linux's major number 81. Expected: the first
+    # is refused (NOT_A_CAMERA), the second is a camera.
+    import os
+    import stat
+
+    from deepvo.runtime.core.errors import InputError
+    from deepvo.runtime.stream.sources import parse_source
+
+    with pytest.raises(InputError, match=r"/dev/null is a character device but not a video4linux camera"):
+        parse_source("/dev/null")
+    device = tmp_path / "video7"
+    try:
+        os.mknod(device, 0o600 | stat.S_IFCHR, os.makedev(81, 7))
+    except PermissionError:
+        pytest.skip("creating a device node needs CAP_MKNOD")
+    spec = parse_source(str(device))
+    assert spec.kind == "camera" and spec.default_prefix() == Path("camera7")
