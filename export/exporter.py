@@ -244,8 +244,15 @@ def foreign_entries(out: Path) -> list[str] | None:
     graphs = data.get("graphs") if isinstance(data, dict) else None
     if not isinstance(graphs, dict) or data.get("format") != MANIFEST_FORMAT:
         return names
+    alternatives = data.get("alternatives") or {}
+    if not isinstance(alternatives, dict) or not all(isinstance(v, dict) for v in alternatives.values()):
+        return names
+    entries = [
+        *graphs.values(),
+        *(entry for by_precision in alternatives.values() for entry in by_precision.values()),
+    ]
     listed = {MANIFEST_FILE}
-    for entry in graphs.values():
+    for entry in entries:
         if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), dict):
             return names
         listed.update(str(name) for name in entry["sha256"])

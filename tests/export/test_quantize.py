@@ -263,3 +263,8 @@ def test_an_int8_head_ships_beside_the_float32_one_behind_its_gate(dis_export, t
     assert 0 < np.max(np.abs(motions["int8"][:, :3] - motions["fp32"][:, :3])) < LENIENT_GATE.angle_rad
     with pytest.raises(InputError, match="expected a float32 head and no alternative graphs"):
         add(LENIENT_GATE)
+    from deepvo.export.exporter import foreign_entries
+
+    assert (
+        foreign_entries(folder) is None
+    )  # a later vo-export --out may replace the folder, int8 head and all
