@@ -70,7 +70,8 @@ OUT_HELP = (
     "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt (and the map, "
     "PREFIX.html, with --origin and folium installed). Default: beside "
     "the source, named after it (video.mp4 -> video.csv ...; FOLDER -> FOLDER/../FOLDERNAME.csv ...; camera N "
-    "-> ./cameraN.csv ...)."
+    "-> ./cameraN.csv ...). A folder (., .., or a path ending in /) gets those names inside it (--out runs/ -> "
+    "runs/video.csv ...); an empty --out is refused."
 )
 ORIGIN_HELP = (
     "LAT,LON (WGS84 decimal degrees) of the camera at frame 0: adds lat,lon to the CSV and places the GeoJSON "
@@ -213,6 +214,20 @@ def _check_heading(heading: float) -> None:
         raise InputError(f"--heading must be a finite number of degrees, got {heading}")
 
 
+def _output_prefix(out: str | None, spec: SourceSpec) -> Path:
+    """--out as a prefix; a folder (., .., or ending in /) holds the source's default names."""
+    if out is None:
+        return spec.default_prefix()
+    if not out.strip():
+        # Path("") is ".", whose prefix writes hidden files named ..csv, ..geojson ...
+        raise InputError(
+            "--out is empty; expected a prefix (runs/drive -> runs/drive.csv ...) or a folder (runs/)"
+        )
+    if out.endswith(("/", os.sep)) or os.path.basename(out) in (".", ".."):
+        return Path(out) / spec.default_prefix().name
+    return Path(out)
+
+
 def _check_outputs(
     paths: OutputPaths, views: dict[str, Path | None], spec: SourceSpec, model_dir: Path
 ) -> None:
@@ -261,7 +276,7 @@ app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnx
 def vo_run(
     source: Annotated[str, typer.Argument(help=f"What to run on: {SOURCE_HELP}.", show_default=False)],
     model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP, show_default=False)] = None,
-    out: Annotated[Path | None, typer.Option("--out", help=OUT_HELP, show_default=False)] = None,
+    out: Annotated[str | None, typer.Option("--out", help=OUT_HELP, show_default=False)] = None,
     csv: Annotated[Path | None, typer.Option("--csv", help="CSV path (overrides the prefix's).")] = None,
     geojson: Annotated[
         Path | None, typer.Option("--geojson", help="GeoJSON path (overrides the prefix's).")
@@ -363,7 +378,7 @@ def vo_run(
     spec = parse_source(source)
     choice = find_model(model)
     model_dir = choice.path
-    prefix = out or spec.default_prefix()
+    prefix = _output_prefix(out, spec)
     paths = OutputPaths.from_prefix(prefix, csv=csv, geojson=geojson, kitti=kitti, tum=tum)
     map_note = None
     if lat_lon is not None and map_path is None:

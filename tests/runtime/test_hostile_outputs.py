@@ -85,6 +85,27 @@ def test_outputs_inside_the_source_or_model_folder_are_refused(
     assert_only_changed(before, work)
 
 
+def test_an_empty_out_is_refused(work, snapshot, assert_only_changed, assert_one_line_error, vo_run):
+    # Input: vo-run --out "". Expected: one line "--out is empty", nothing written (it wrote ..csv, ..geojson).
+    before = snapshot(work)
+    result = vo_run(work / "in.avi", "--model", work / "model", "--out", "")
+    assert_one_line_error(result, "vo-run", "--out is empty; expected a prefix")
+    assert_only_changed(before, work)
+
+
+@pytest.mark.parametrize(("out", "folder"), [(".", ""), ("runs/", "runs"), ("runs/.", "runs")])
+def test_an_out_folder_holds_the_files_named_after_the_source(work, out, folder, monkeypatch, vo_run):
+    # Input: vo-run in.avi --out . (or runs/, runs/.), run in the scratch folder. Expected: FOLDER/in.csv,
+    # in.kitti.txt, in.tum.txt, in.geojson, and no hidden ..csv-style file.
+    monkeypatch.chdir(work)
+    result = vo_run("in.avi", "--model", work / "model", "--out", out)
+    assert result.exit_code == 0, result.output
+    written = {p.name for p in (work / folder).glob("in.*")} - {"in.avi"}
+    assert written == {"in.csv", "in.geojson", "in.kitti.txt", "in.tum.txt"}
+    assert len(read_kitti_poses(work / folder / "in.kitti.txt")) == 6
+    assert not [p for p in work.rglob(".*") if p.is_file()]
+
+
 def test_dev_null_takes_several_outputs(work, vo_run):
     result = vo_run(
         work / "frames",
