@@ -14,7 +14,8 @@ asked for by Ctrl-C/SIGTERM, whose GeoJSON says ``complete: false``) renames the
 names, the GeoJSON last. Until then the previous set stays whole; a refused or failed run removes
 its parts, except a write failure (a full disk, an I/O error), which keeps them, every line file cut
 back to the end of the same frame, and says so. A killed run leaves its parts (whole rows, never a
-finished name), and the next run on the prefix takes them over. Each part is locked (``flock``)
+finished name), and the next run on the prefix takes them over, but only a part that reads as one
+(a regular file holding our header or rows): any other file at ``NAME.part`` is refused. Each part is locked (``flock``)
 while it is written, so a second run writing the same files is refused instead of interleaving.
 Pipes and devices (``/dev/stdout``, ``/dev/null``, a FIFO) have no part: they are written into.
 
@@ -34,7 +35,9 @@ The GeoJSON writer and its bounded polyline live in :mod:`.geojson`.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,6 +59,10 @@ CSV_GEO_COLUMNS = ("lat", "lon")
 OUTPUT_SUFFIXES = {"csv": ".csv", "geojson": ".geojson", "kitti": ".kitti.txt", "tum": ".tum.txt"}
 # A run's files are written as NAME.part and renamed to NAME when the run ends.
 PART_SUFFIX = ".part"
+# A line file's part is judged by its first rows; a GeoJSON part is one whole document, read if no larger.
+PART_HEAD_BYTES = 1 << 16
+MAX_GEOJSON_PART_BYTES = 1 << 26
+PART_FIELDS = {"kitti": 12, "tum": 8}
 
 
 def part_path(path: Path) -> Path | None:
@@ -65,6 +72,58 @@ def part_path(path: Path) -> Path | None:
         return None
     real = Path(os.path.realpath(path))
     return real.with_name(real.name + PART_SUFFIX)
+
+
+def _reads_as_our_part(key: str, data: bytes) -> bool:
+    """Whether ``data`` (a part's start, or the whole GeoJSON) is what a run of ours writes as ``key``."""
+    if not data:
+        return True  # a run killed before its first row
+    try:
+        text = data.decode("utf-8")
+        if key == "geojson":
+            properties = json.loads(text)["features"][0]["properties"]
+            return {"complete", "frames", "distance_m"} <= properties.keys()
+    except (UnicodeDecodeError, ValueError, KeyError, IndexError, TypeError):
+        return False
+    lines = text.split("\n")[:-1]  # whole lines only: the last may be cut by the read
+    if not lines:
+        return False
+    if key == "csv":
+        return lines[0] in (",".join(CSV_COLUMNS), ",".join(CSV_COLUMNS + CSV_GEO_COLUMNS))
+    try:
+        return all(len([float(v) for v in line.split()]) == PART_FIELDS[key] for line in lines)
+    except ValueError:
+        return False
+
+
+def check_part(key: str, part: Path) -> None:
+    """Refuse to take over ``part`` unless it is a regular file that a (killed) run of ours wrote as ``key``."""
+    try:
+        info = os.lstat(part)
+    except (FileNotFoundError, NotADirectoryError):
+        return  # nothing to take over (opening it says why the folder is unusable)
+    except OSError as exc:
+        raise InputError(f"cannot check {part} ({exc.strerror or exc})") from None
+    if stat.S_ISLNK(info.st_mode):
+        what = "a symbolic link"
+    elif not stat.S_ISREG(info.st_mode):
+        what = "not a regular file"
+    elif info.st_nlink != 1:  # our parts have one name; a second one is someone's file
+        what = f"a file with {info.st_nlink} hard links"
+    else:
+        whole = key == "geojson" and info.st_size <= MAX_GEOJSON_PART_BYTES
+        try:
+            with open(part, "rb") as file:
+                data = file.read() if whole else file.read(PART_HEAD_BYTES)
+        except OSError as exc:
+            raise InputError(f"cannot check {part} ({exc.strerror or exc})") from None
+        if _reads_as_our_part(key, data):
+            return
+        what = f"not a {key} part that vo-run wrote"
+    raise InputError(
+        f"{part} exists and is {what}; a run takes over only the parts a killed run left, never a file it "
+        "did not write: move it away or choose another --out"
+    )
 
 
 # The CSV ``motion`` values: how each row's pose came about.
@@ -246,6 +305,10 @@ class TrajectoryWriters:
         # Per writer, in order: (the real file its part is renamed over, or None for a pipe; the name given).
         self._finals: list[tuple[Path | None, Path]] = []
         named = dict(paths.items())
+        # A leftover part is checked before any file is opened, so a refusal changes nothing.
+        for key, path in named.items():
+            if (part := part_path(path)) is not None and (key != "geojson" or geo_properties is not None):
+                check_part(key, part)
 
         def open_part(key: str, make) -> None:
             part = part_path(named[key])

@@ -306,3 +306,60 @@ def test_a_failed_run_leaves_no_file_that_reads_as_a_trajectory(
         (result.exit_code, result.stderr.strip().splitlines()[-1]), "vo-run", "no usable frame in the source"
     )
     assert_only_changed(before, work)
+
+
+def _leave_parts(work: Path, vo_run) -> dict[str, str]:
+    """A run's four files renamed to o.NAME.part, as a killed run leaves them; their texts by part name."""
+    assert vo_run(work / "frames", "--model", work / "model", "--out", work / "k", *ORIGIN).exit_code == 0
+    parts = {}
+    for suffix in (".csv", ".geojson", ".kitti.txt", ".tum.txt"):
+        part = work / f"o{suffix}.part"
+        (work / f"k{suffix}").rename(part)
+        parts[part.name] = part.read_text()
+    return parts
+
+
+def test_a_killed_runs_parts_are_taken_over(work, vo_run):
+    # Input: o.csv.part, o.geojson.part, o.kitti.txt.part, o.tum.txt.part as a killed run left them (an
+    # earlier run's rows), then vo-run --out o. Expected: exit 0, the four files of this run, no part left.
+    _leave_parts(work, vo_run)
+    (work / "o.kitti.txt.part").write_text("")  # killed before its first row
+    result = vo_run(work / "in.avi", "--model", work / "model", "--out", work / "o", *ORIGIN)
+    assert result.exit_code == 0, result.output
+    assert not list(work.glob("o.*.part"))
+    assert len(read_kitti_poses(work / "o.kitti.txt")) == 6
+    assert json.loads((work / "o.geojson").read_text())["features"][0]["properties"]["complete"] is True
+
+
+@pytest.mark.parametrize(
+    ("part", "make", "fragment"),
+    [
+        ("o.csv.part", lambda p, w: p.write_text("my notes\n"), "o.csv.part exists and is not a csv part"),
+        ("o.csv.part", lambda p, w: p.write_text("frame,time_s\n"), "is not a csv part that vo-run wrote"),
+        ("o.kitti.txt.part", lambda p, w: p.write_text("1 2 3\n"), "is not a kitti part that vo-run wrote"),
+        ("o.tum.txt.part", lambda p, w: p.write_bytes(b"\xff\xfe\n"), "is not a tum part that vo-run wrote"),
+        (
+            "o.geojson.part",
+            lambda p, w: p.write_text('{"type": "FeatureCollection", "features": []}'),
+            "geojson",
+        ),
+        ("o.kitti.txt.part", lambda p, w: p.symlink_to(w / "mine.txt"), "is a symbolic link"),
+        ("o.kitti.txt.part", lambda p, w: os.link(w / "mine.txt", p), "is a file with 2 hard links"),
+        ("o.tum.txt.part", lambda p, w: p.mkdir(), "is not a regular file"),
+    ],
+)
+def test_a_part_we_did_not_write_is_never_taken_over(
+    work, part, make, fragment, snapshot, assert_only_changed, assert_one_line_error, vo_run
+):
+    # Input: a killed run's parts but one, PART, made by someone else (MAKE: notes, a wrong header, short
+    # rows, binary, a foreign GeoJSON, a link or hard link to mine.txt, a folder). Expected: one line naming
+    # PART and why; nothing changes: not mine.txt (a link was written through), not the other parts.
+    parts = _leave_parts(work, vo_run)
+    (work / "mine.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")  # reads as a KITTI row, but not ours
+    (work / part).unlink()
+    make(work / part, work)
+    before = snapshot(work)
+    result = vo_run(work / "in.avi", "--model", work / "model", "--out", work / "o", *ORIGIN)
+    assert_one_line_error(result, "vo-run", str(work / part), fragment, "never a file it did not write")
+    assert_only_changed(before, work)
+    assert all((work / name).read_text() == text for name, text in parts.items() if name != part)
