@@ -5,7 +5,7 @@ head the hybrid uses only until the road has given a scale (the first pair) and 
 no usable geometry. At 640x192, for comparison, a random-weight DIS head of that size. Each runs
 the real ``vo-run`` CLI on the clip folder (which reads the sequence's calib.txt), with the road
 and the head scale, then on mp4s made from the same frames (``cv2.VideoWriter`` 'mp4v', and
-ffmpeg's H.264 at crf 18 where ffmpeg is installed), 10 fps, with ``--calib``. Two randomised
+ffmpeg's H.264 at crf 18 where ffmpeg is installed), 10 fps, with ``--calib`` and KITTI's camera height. Two randomised
 synthetic drives at KITTI's size along held-out KITTI trajectories (one with a stop) run with
 vo-run's defaults too, told each drive's camera height (drawn per drive, 1.57-1.73 m). Every
 trajectory is scored with ``vo-eval``'s metrics, unaligned, against the clip's ground truth; the
@@ -53,6 +53,7 @@ from deepvo.runtime.core.geometry import path_length
 from deepvo.runtime.core.kitti import open_sequence
 from deepvo.runtime.core.poses_io import read_kitti_poses
 from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.core.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.stream.flow_dis import DisFlow
 from deepvo.runtime.stream.motion import MotionEstimator
@@ -297,10 +298,12 @@ def command(
         runs: dict[str, Any] = {
             "model": "shipped (vo-run's default)" if not model_args else "random-weight DIS head"
         }
-        calib = ["--calib", str(seq_dir / "calib.txt")]
+        # A video is no KITTI folder: without --camera-height it would get a dashcam's assumed 1.35 m.
+        calib = ["--calib", str(seq_dir / "calib.txt"), "--camera-height", f"{KITTI_CAMERA_HEIGHT_M}"]
         cases = [(name, "folder", str(seq_dir), args) for name, args in RUNS.items()]
         cases += [
-            (f"hybrid (default), {kind} with --calib", kind, str(v), calib) for kind, v in videos.items()
+            (f"hybrid (default), {kind} with --calib --camera-height", kind, str(v), calib)
+            for kind, v in videos.items()
         ]
         with other.paused(f"vo-run cases at {w}x{h}"):
             for name, kind, source, args in cases:
@@ -322,7 +325,8 @@ def command(
                 )
         folder_ate = runs["hybrid (default: ground scale)"]["ate_m"]
         runs["mp4_ate_over_folder_ate"] = {
-            kind: runs[f"hybrid (default), {kind} with --calib"]["ate_m"] / folder_ate for kind in videos
+            kind: runs[f"hybrid (default), {kind} with --calib --camera-height"]["ate_m"] / folder_ate
+            for kind in videos
         }
         results[f"{w}x{h}"] = runs
     synthetic = synthetic_drives(workdir)
