@@ -29,9 +29,26 @@ import json, resource, sys
 limit = int(sys.argv[3])
 if limit:
     resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
-from deepvo.runtime.stream.track import track
+import numpy as np
+from deepvo.runtime.stream.track import track, track_frames
+
+def odd_arrays(count):
+    # float32/float64 in [0, 1], uint16, gray, sizes 16x128..200x400; every 7th frame all NaN.
+    rng = np.random.default_rng(0)
+    sizes = [(48, 144), (200, 400), (16, 128), (120, 90), (62, 496)]
+    for k in range(count):
+        h, w = sizes[k % len(sizes)]
+        image = rng.random((h, w, 3), dtype=np.float32)
+        if k % 7 == 6:
+            image[:] = np.nan
+        yield [image, image.astype(np.float64), (image * 65535).astype(np.uint16), image[:, :, 0]][k % 4]
+
+if sys.argv[1].startswith("arrays:"):
+    poses = track_frames(odd_arrays(int(sys.argv[1][7:])), model=sys.argv[2], motion="deepvo")
+else:
+    poses = track(sys.argv[1], model=sys.argv[2], motion="deepvo", on_warning=lambda message: None)
 motions = {}
-with track(sys.argv[1], model=sys.argv[2], motion="deepvo", on_warning=lambda message: None) as poses:
+with poses:
     for record in poses:
         motions[record.motion] = motions.get(record.motion, 0) + 1
 peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -40,7 +57,7 @@ print(json.dumps({"rss_kib": peak_kib, "data_kib": data_kib, "motions": motions}
 """
 
 
-def _run(folder: Path, model: Path, limit_bytes: int = 0) -> dict:
+def _run(folder: Path | str, model: Path, limit_bytes: int = 0) -> dict:
     # glibc reserves a malloc arena per busy thread: two keep the data size comparable between runs.
     env = {**os.environ, "MALLOC_ARENA_MAX": "2", "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
@@ -111,3 +128,19 @@ def test_ten_thousand_odd_frames_stay_within_one_and_a_half_times_a_plain_runs_m
     assert hostile["motions"]["skipped"] == sum(odd[k % len(odd)].name in unusable for k in range(FRAMES))
     assert normal["rss_kib"] < 1.5 * short["rss_kib"], (normal, short)
     assert hostile["rss_kib"] < 1.5 * normal["rss_kib"], (hostile, normal)
+
+
+@pytest.mark.slow  # two runs of 500 and 10,000 frames: 10-30 s on two loaded cores
+def test_ten_thousand_odd_arrays_through_track_frames_stay_within_one_and_a_half_times_a_short_run(
+    tiny_model,
+):
+    # Input: track_frames on a generator of 500, then 10,000 odd arrays (float32, float64, uint16 and
+    # gray; sizes 16x128..200x400; every 7th all NaN, a skipped row unless cast to uint16). Expected: the long run ends under
+    # RLIMIT_DATA at 1.5x the short run's data size with 10,000 rows, and its peak RSS is under 1.5x.
+    short = _run("arrays:500", tiny_model)
+    long = _run(f"arrays:{FRAMES}", tiny_model, int(1.5 * short["data_kib"] * 1024))
+    print(f"peak RSS {long['rss_kib']} KiB long, {short['rss_kib']} KiB short")
+    assert sum(long["motions"].values()) == FRAMES
+    # The NaN frames but the uint16 ones (a cast NaN is a number there).
+    assert long["motions"]["skipped"] == sum(k % 7 == 6 and k % 4 != 2 for k in range(FRAMES))
+    assert long["rss_kib"] < 1.5 * short["rss_kib"], (long, short)
