@@ -48,6 +48,8 @@ STOP_HOLD_FRAMES = 9
 # A road scale is carried over at most this many pairs without a road reading (1 s at 25 fps,
 # 2.5 s at 10 Hz); after that the head's norm stands in and the road search starts afresh.
 CARRY_FRAMES = 25
+# Road readings the learnt attitude needs before the pairs' rotations are locked to it.
+ROAD_LOCK_READINGS = 5
 # The footprint is rebuilt when the learnt road normal has moved this far (degrees) since it was built.
 FOOTPRINT_REBUILD_DEG = 0.25
 
@@ -216,7 +218,15 @@ class MotionEstimator:
                 scale, label = float(np.linalg.norm(head()[3:])), "head"
         elif label == "ground":
             self._since_stop = None
-        motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
+        R_prev_curr = pair.R_prev_curr
+        if self.scale_source == "ground" and self.attitude.readings >= ROAD_LOCK_READINGS:
+            # The camera rides on its car on its road: between two frames it turns about the road's
+            # normal, and its pitch and roll to the road stay what the run learnt. The essential
+            # matrix's own pitch and roll rates at the model's resolution are noise with a bias
+            # (0.03-0.07 deg a frame on synthetic dashcam drives, 5-10 deg over 150 frames), so
+            # only its turn about the normal is kept. A hill's crest is then not followed in height.
+            R_prev_curr = turn_about(R_prev_curr, self.attitude.normal)
+        motion = np.concatenate([matrix_to_euler(R_prev_curr), pair.t_prev_curr_unit * scale])
         return motion, "essential", label
 
     def assumptions(self) -> list[str]:
@@ -347,6 +357,12 @@ class MotionEstimator:
             y = -(n[0] * x + n[2]) / n[1]  # the ray (x, y, 1) square to the normal
             ends.append((u, float(source.cy + y * source.fy)))
         return ends[0], ends[1]
+
+
+def turn_about(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """The part of rotation ``R`` about the unit ``axis``: its rotation vector projected onto the axis."""
+    rotvec = cv2.Rodrigues(R)[0].ravel()
+    return cv2.Rodrigues((rotvec @ axis) * axis)[0]
 
 
 class LazyHead:

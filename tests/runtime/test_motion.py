@@ -75,3 +75,19 @@ def test_options_are_checked():
         estimator(scale="gps")
     with pytest.raises(InputError, match="camera height"):
         estimator(camera_height_m=0.0)
+
+
+def test_a_turn_about_the_road_normal_is_kept_and_pitch_and_roll_to_it_are_dropped():
+    import cv2
+
+    from deepvo.runtime.stream.motion import turn_about
+
+    normal = np.array([0.02, 0.996, 0.08])
+    normal /= np.linalg.norm(normal)
+    yaw = cv2.Rodrigues(0.03 * normal)[0]
+    np.testing.assert_allclose(turn_about(yaw, normal), yaw, atol=1e-12)
+    across = np.cross(normal, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    np.testing.assert_allclose(turn_about(cv2.Rodrigues(0.01 * across)[0], normal), np.eye(3), atol=1e-12)
+    both = cv2.Rodrigues(0.03 * normal + 0.002 * across)[0]
+    assert np.degrees(np.arccos((np.trace(turn_about(both, normal).T @ yaw) - 1) / 2)) < 0.01
