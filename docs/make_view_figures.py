@@ -17,20 +17,11 @@ import tempfile
 from pathlib import Path
 
 import cv2
+from make_figures import CHROMIUM_FLAGS  # the README figures' script, beside this one
 
 DOCS = Path(__file__).resolve().parent
 REPO = DOCS.parent
 DATA = REPO.parent / "shared" / "data"
-CHROMIUM_FLAGS = (
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--hide-scrollbars",
-)
 
 
 def main() -> None:
