@@ -131,6 +131,23 @@ def _quiet_quantizer() -> Iterator[None]:
         root.setLevel(level)
 
 
+def _quantize_convs(fp32, out, flows, *, state_shape: tuple[int, int, int], first_conv: str) -> None:
+    """Static QDQ int8 of the head's convolutions 2-5 (and their ReLUs), calibrated on ``flows``; conv 1 stays float32."""
+    quantize_static(
+        fp32,
+        out,
+        FlowCalibration(flows, state_shape=state_shape),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=["Conv", "Relu"],
+        nodes_to_exclude=[first_conv],
+        per_channel=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        calibrate_method=CalibrationMethod.MinMax,
+        use_external_data_format=True,
+    )
+
+
 def conv_nodes(graph: onnx.ModelProto) -> list[str]:
     """Names of the graph's Conv nodes in order; the first reads the flow input."""
     return [node.name for node in graph.graph.node if node.op_type == "Conv"]
@@ -151,18 +168,12 @@ def quantize_head(
             if len(convs) < 2:
                 raise ContractError(f"{source}: expected the head's conv encoder, found Conv nodes {convs}")
             static = work / "int8.onnx"
-            quantize_static(
+            _quantize_convs(
                 fp32,
                 static,
-                FlowCalibration(flows, state_shape=(config.num_layers, 1, config.hidden_size)),
-                quant_format=QuantFormat.QDQ,
-                op_types_to_quantize=["Conv", "Relu"],
-                nodes_to_exclude=[convs[0]],
-                per_channel=True,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-                calibrate_method=CalibrationMethod.MinMax,
-                use_external_data_format=True,
+                flows,
+                state_shape=(config.num_layers, 1, config.hidden_size),
+                first_conv=convs[0],
             )
             graph = onnx.load(str(static))
     finally:
@@ -287,20 +298,12 @@ def add_int8_head(
                 source, str(work / "fp32.onnx"), save_as_external_data=True, location="fp32.onnx.data"
             )
             convs = conv_nodes(source)
-            quantize_static(
+            _quantize_convs(
                 str(work / "fp32.onnx"),
                 work / "int8.onnx",
-                FlowCalibration(
-                    flows, state_shape=(manifest.model.num_layers, 1, manifest.model.hidden_size)
-                ),
-                quant_format=QuantFormat.QDQ,
-                op_types_to_quantize=["Conv", "Relu"],
-                nodes_to_exclude=[convs[0]],
-                per_channel=True,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-                calibrate_method=CalibrationMethod.MinMax,
-                use_external_data_format=True,
+                flows,
+                state_shape=(manifest.model.num_layers, 1, manifest.model.hidden_size),
+                first_conv=convs[0],
             )
             graph = onnx.load(str(work / "int8.onnx"))
         onnx.helper.set_model_props(
