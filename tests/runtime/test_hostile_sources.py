@@ -313,51 +313,72 @@ def test_a_broken_video_clock_is_repaired_counted_and_reported(work):
 
 
 class ClockCapture:
-    """A real capture whose clock (ms per read) and frame rate are replaced: what damaged containers report.
+    """A real capture whose clock (ms per read), frame rate and frame count are replaced: what damaged containers report.
 
-    ``stop_after`` reads end the stream early (a truncated file).
+    ``stop_after`` reads end the stream early (a truncated file); the reads numbered in ``fail`` (from 1)
+    fail as a corrupt frame's does. ``clock_ms`` holds one stamp per read, failed ones included.
     """
 
-    def __init__(self, capture, clock_ms, *, fps=None, stop_after=None) -> None:
-        self.capture, self.clock_ms, self.fps, self.stop_after, self.reads = (
-            capture,
-            clock_ms,
-            fps,
-            stop_after,
-            1,
-        )
+    def __init__(self, capture, clock_ms, *, fps=None, count=None, stop_after=None, fail=()) -> None:
+        self.capture, self.clock_ms, self.reads = capture, clock_ms, 0
+        self.fps, self.count, self.stop_after, self.fail = fps, count, stop_after, set(fail)
 
     def read(self):
         if self.stop_after is not None and self.reads >= self.stop_after:
             return False, None
         self.reads += 1
-        return self.capture.read()
+        ok, image = self.capture.read()
+        return (False, None) if self.reads in self.fail else (ok, image)
 
     def get(self, prop):
         if prop == cv2.CAP_PROP_POS_MSEC:
             return self.clock_ms[self.reads - 1]
         if prop == cv2.CAP_PROP_FPS and self.fps is not None:
             return self.fps
+        if prop == cv2.CAP_PROP_FRAME_COUNT and self.count is not None:
+            return self.count
         return self.capture.get(prop)
 
-    def release(self) -> None:
-        self.capture.release()
+    def __getattr__(self, name):  # isOpened, release
+        return getattr(self.capture, name)
 
 
-def video_rows(path, clock_ms, **options):
+@pytest.fixture()
+def damaged_container(monkeypatch):
+    """``damaged_container(clock_ms, **ClockCapture options)``: every video opened from now on reports them.
+
+    The source reads the replaced rate and count when it opens, as it would from a real container.
+    """
+    from deepvo.runtime.stream import sources
+
+    real_capture = cv2.VideoCapture
+
+    def install(clock_ms, **options) -> None:
+        monkeypatch.setattr(
+            sources.cv2, "VideoCapture", lambda name: ClockCapture(real_capture(name), clock_ms, **options)
+        )
+
+    return install
+
+
+@pytest.fixture()
+def video_rows(damaged_container):
+    """``video_rows(path, clock_ms, source_fps=None, **options)`` -> (source, [(index, time_s, skipped)])."""
     from deepvo.runtime.stream.sources import VideoSource
 
-    fps = options.pop("source_fps", None)
-    source = VideoSource(path=path, fps=fps)
-    source.capture = ClockCapture(source.capture, clock_ms, **options)
-    if "fps" in options:
-        source.rate = options["fps"] if 1 / 3600 <= options["fps"] <= 1e5 else None
-    rows = [(f.index, round(f.time_s, 6), f.image is None) for f in source]
-    source.close()
-    return source, rows
+    def rows(path, clock_ms, *, source_fps=None, **options):
+        damaged_container(clock_ms, **options)
+        source = VideoSource(path=path, fps=source_fps)
+        rows = [(f.index, round(f.time_s, 6), f.image is None) for f in source]
+        source.close()
+        return source, rows
+
+    return rows
 
 
-def test_frames_the_decoder_loses_are_skipped_rows_by_the_container_clock(work, video_writer, make_frames):
+def test_frames_the_decoder_loses_are_skipped_rows_by_the_container_clock(
+    work, video_writer, make_frames, video_rows
+):
     # Input: a 10-frame 10 fps video whose decoder returns frames 0, 1, 2, 6, 7, 8, 9 (clock 0..900 ms,
     # frames 3-5 dropped without a failed read). Expected: 10 rows, 3-5 skipped, each frame its own
     # index and time, so frame == time_s * fps after the damage.
@@ -366,6 +387,28 @@ def test_frames_the_decoder_loses_are_skipped_rows_by_the_container_clock(work, 
     assert [r[0] for r in rows] == list(range(10))
     assert [r[2] for r in rows] == [False] * 3 + [True] * 3 + [False] * 4
     assert [r[1] for r in rows] == pytest.approx([0.1 * k for k in range(10)])
+    assert all(index == round(time_s * 10) for index, time_s, _ in rows)
+
+
+def test_a_variable_frame_rate_video_keeps_the_container_times(work, video_rows):
+    # Input: the 6-frame video announcing 10 fps whose clock says 0, 100, 150, 250, 300, 400 ms (every
+    # step under 1.5 nominal periods). Expected: those times, no skipped row (not index / 10).
+    _, rows = video_rows(work / "in.avi", [0, 100, 150, 250, 300, 400], fps=10.0)
+    assert rows == [(k, t, False) for k, t in enumerate([0.0, 0.1, 0.15, 0.25, 0.3, 0.4])]
+
+
+@pytest.mark.parametrize("first_ms", [float("nan"), float("inf")])
+def test_a_broken_first_stamp_starts_at_zero(work, video_rows, first_ms):
+    # Input: the 10 fps video whose first stamp is `first_ms`, then 100 ... 500 ms. Expected: 0.0 s, then the clock.
+    _, rows = video_rows(work / "in.avi", [first_ms, 100, 200, 300, 400, 500], fps=10.0)
+    assert [r[1] for r in rows] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+
+
+def test_a_clock_jump_past_the_announced_length_is_no_loss(work, video_rows):
+    # Input: the 6-frame 10 fps video whose last stamp jumps to 5 s (45 periods on, past its 6 frames).
+    # Expected: 6 rows, none skipped, the last at the container's 5 s.
+    _, rows = video_rows(work / "in.avi", [0, 100, 200, 300, 400, 5000], fps=10.0)
+    assert rows == [(k, t, False) for k, t in enumerate([0.0, 0.1, 0.2, 0.3, 0.4, 5.0])]
 
 
 def test_bad_frames_at_the_start_keep_their_own_times(work, video_writer, make_frames, monkeypatch):
@@ -397,22 +440,53 @@ def test_bad_frames_at_the_start_keep_their_own_times(work, video_writer, make_f
     assert [r[1] for r in rows] == pytest.approx([0.1 * k for k in range(10)])
 
 
-def test_a_truncated_video_counts_every_missing_frame(work, video_writer, make_frames):
-    # Input: a video announcing 10 frames that ends after 4. Expected: 4 rows and missing_at_end 6.
+def test_bad_frames_at_the_start_are_never_before_zero(work, video_writer, make_frames, video_rows):
+    # Input: a 10 fps video whose reads of frames 0-2 fail and whose first good frame says 100 ms (three
+    # periods would reach -0.2 s). Expected: rows 0-2 skipped, spread from 0 s up to frame 3's 0.1 s.
     video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
-    source, rows = video_rows(work / "ten.avi", [0, 100, 200, 300], stop_after=4)
-    assert len(rows) == 4 and source.missing_at_end == 6
+    clock_ms = [0, 0, 0, 100, 200, 300, 400, 500, 600, 700]
+    _, rows = video_rows(work / "ten.avi", clock_ms, fps=10.0, fail={1, 2, 3})
+    assert [r[0] for r in rows] == list(range(10))
+    assert [r[2] for r in rows] == [True] * 3 + [False] * 7
+    assert [r[1] for r in rows] == pytest.approx(
+        [0.0, 0.1 / 3, 0.2 / 3, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7], abs=1e-6
+    )
+
+
+def test_a_truncated_video_counts_every_missing_frame(work, video_writer, make_frames, video_rows):
+    # Input: a video announcing 150 frames that ends after 4. Expected: 4 rows and missing_at_end 146
+    # (counting failed reads gave 100: the reads stop after that many failures).
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    source, rows = video_rows(work / "ten.avi", [0, 100, 200, 300], count=150, stop_after=4)
+    assert len(rows) == 4 and source.missing_at_end == 146
+
+
+def test_a_truncated_video_says_so_and_its_geojson_is_incomplete(
+    work, video_writer, make_frames, damaged_container, vo_run
+):
+    # Input: vo-run on a video announcing 150 frames that ends after 4. Expected: exit 0, 4 rows, the
+    # warning "the video ended 146 frames before its announced 150", and the GeoJSON's complete: false.
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    damaged_container([0, 100, 200, 300], count=150, stop_after=4)
+    result = vo_run(
+        work / "ten.avi", "--model", work / "model", "--out", work / "o", "--motion", "deepvo", *ORIGIN
+    )
+    assert result.exit_code == 0, result.output
+    assert "warning: the video ended 146 frames before its announced 150" in result.stderr
+    assert len(read_kitti_poses(work / "o.kitti.txt")) == 4
+    props = json.loads((work / "o.geojson").read_text())["features"][0]["properties"]
+    assert props["complete"] is False
 
 
 @pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, -25.0, float("nan")])
-def test_an_absurd_container_rate_with_a_good_clock_uses_the_clock(work, fps):
+def test_an_absurd_container_rate_with_a_good_clock_uses_the_clock(work, fps, video_rows):
     # Input: the 6-frame video claiming `fps`, its clock 0, 100 ... 500 ms. Expected: the clock's times.
     _, rows = video_rows(work / "in.avi", [0, 100, 200, 300, 400, 500], fps=fps)
     assert [r[1] for r in rows] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
 
 
-@pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, float("nan")])
-def test_an_absurd_rate_without_a_clock_is_refused_in_one_line(work, fps):
+@pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, -25.0, float("nan")])
+def test_an_absurd_rate_without_a_clock_is_refused_in_one_line(work, fps, video_rows):
     # Input: the video claiming `fps` whose clock stays at 0. Expected: InputError naming the rate and --fps.
     from deepvo import InputError
 
@@ -420,7 +494,7 @@ def test_an_absurd_rate_without_a_clock_is_refused_in_one_line(work, fps):
         video_rows(work / "in.avi", [0.0] * 6, fps=fps)
 
 
-def test_an_absurd_rate_without_a_clock_runs_with_fps(work):
+def test_an_absurd_rate_without_a_clock_runs_with_fps(work, video_rows):
     # Input: the same video with --fps 5. Expected: times index / 5.
     _, rows = video_rows(work / "in.avi", [0.0] * 6, fps=1e-320, source_fps=5.0)
     assert [r[1] for r in rows] == pytest.approx([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
