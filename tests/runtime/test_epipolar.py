@@ -90,7 +90,9 @@ def test_rotation_only_ignores_a_moving_object():
     v, u = np.mgrid[4 : HEIGHT - 4 : 10, 4 : WIDTH - 4 : 10]
     p1 = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
     p2 = p1 + flow[:, v, u].reshape(2, -1).T
-    assert rotation_angle(rotation_only(camera.undistort_points(p1), camera.undistort_points(p2)).T @ R) < 1e-4
+    assert (
+        rotation_angle(rotation_only(camera.undistort_points(p1), camera.undistort_points(p2)).T @ R) < 1e-4
+    )
 
 
 def test_squashed_16_9_frame_keeps_its_geometry():
