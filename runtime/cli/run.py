@@ -309,7 +309,8 @@ def vo_run(
         typer.Option(
             "--precision",
             help=f"Head graph: {'|'.join(HEAD_PRECISIONS)}. auto: int8 where the model ships one and the CPU "
-            "has int8 dot products (AVX2, VNNI, AMX), else fp32 (README, Speed). The first line says which ran and why.",
+            "has int8 dot products (AVX2, VNNI, AMX), else fp32 (README, Speed). The first line says which ran and why. "
+            "fp32 is the exported model exactly (with --motion deepvo, the trained DeepVO bit for bit).",
         ),
     ] = "auto",
     max_frames: Annotated[
