@@ -87,10 +87,17 @@ class RoadMeasurement:
     at_edge: bool = False  # the consensus lies on the searched range's first or last value
 
 
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 row and column of every pixel, made once per frame size (read-only)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    v.flags.writeable = u.flags.writeable = False
+    return v, u
+
+
 def radial_gradient(gray: np.ndarray, foe_px: np.ndarray) -> np.ndarray:
     """(H, W) float32 gradient of ``gray`` along the lines through ``foe_px`` (tracking pixels)."""
-    h, w = gray.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    v, u = _pixel_grid(*gray.shape)
     ru, rv = u - np.float32(foe_px[0]), v - np.float32(foe_px[1])
     norm = np.sqrt(ru * ru + rv * rv) + np.float32(1e-3)
     blurred = cv2.GaussianBlur(gray.astype(np.float32, copy=False), (3, 3), 0)
@@ -148,10 +155,14 @@ def road_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.cross(normal, ahead), ahead
 
 
-def _homography(camera: CameraIntrinsics, R: np.ndarray, t: np.ndarray, normal: np.ndarray, tau: float):
-    """Pixel homography previous -> current of the road plane for ``tau`` camera heights travelled."""
+def _plane_homographies(camera: CameraIntrinsics, R: np.ndarray, t: np.ndarray, normal: np.ndarray):
+    """The road plane's pixel homographies previous -> current as ``base + tau * rank_one``.
+
+    ``K (R + tau t n^T) K^-1``, split once per search so that each ``tau`` costs one addition.
+    """
     K = camera.K
-    return K @ (R + tau * np.outer(t, normal)) @ np.linalg.inv(K)
+    K_inv = np.linalg.inv(K)
+    return K @ R @ K_inv, np.outer(K @ t, normal @ K_inv)
 
 
 def measure_road(
@@ -210,7 +221,8 @@ def _search(
 ) -> RoadMeasurement | None:
     """The road's reading over the candidate ``taus`` (increasing), or None when too few cells agree."""
     config, camera = footprint.config, footprint.camera
-    taus = taus[_moves_enough(taus, footprint, normal, R, t)]
+    plane = _plane_homographies(camera, R, t, normal)
+    taus = taus[_moves_enough(taus, footprint, plane)]
     if len(taus) < 3:
         return None
     y0, y1 = footprint.band
@@ -219,11 +231,12 @@ def _search(
     # A cell votes only if all of it stays in the current frame over the whole search (the frame
     # is convex, so its corners at the two ends of the search say): a cell that loses pixels at
     # larger tau would lean to the smaller ones.
-    inside = _cell_inside(footprint, normal, R, t, (float(taus[0]), float(taus[-1])), rows=rows, y0=y0)
+    inside = _cell_inside(footprint, plane, (float(taus[0]), float(taus[-1])), rows=rows, y0=y0)
     a = np.where(footprint.mask[y0:y1, : cols * cw], prev_gradient[y0:y1, : cols * cw], 0.0).astype(
         np.float32
     )
     shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(y0)], [0.0, 0.0, 1.0]])  # band pixels -> frame pixels
+    base, rank_one = plane[0] @ shift, plane[1] @ shift
 
     def cell_sum(x: np.ndarray) -> np.ndarray:  # (rows*ch, cols*cw) -> (rows, cols)
         return x.reshape(rows, ch, cols, cw).sum(axis=(1, 3))
@@ -231,9 +244,11 @@ def _search(
     saa = cell_sum(a * a)
     scores = np.empty((len(taus), rows, cols), np.float32)
     for k, tau in enumerate(taus):
-        H = _homography(camera, R, t, normal, float(tau)) @ shift
         b = cv2.warpPerspective(
-            curr_gradient, H, (cols * cw, y1 - y0), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR
+            curr_gradient,
+            base + tau * rank_one,
+            (cols * cw, y1 - y0),
+            flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR,
         )
         scores[k] = cell_sum(a * b) / np.sqrt(saa * cell_sum(b * b) + 1e-6)
     energy = np.sqrt(saa)
@@ -272,30 +287,27 @@ def _search(
     return RoadMeasurement(tau, footprint.cell_centres_px[r, c], cell_taus, inlier, lean, at_edge)
 
 
-def _moves_enough(
-    taus: np.ndarray, footprint: RoadFootprint, normal: np.ndarray, R: np.ndarray, t: np.ndarray
-) -> np.ndarray:
+def _moves_enough(taus: np.ndarray, footprint: RoadFootprint, plane) -> np.ndarray:
     """Which ``taus`` move the footprint's nearest row by at least ``min_motion_px`` (beyond the rotation)."""
-    camera = footprint.camera
-    x = np.array([camera.cx, footprint.bottom_row, 1.0])
-    base = _homography(camera, R, t, normal, 0.0) @ x
-    base = base[:2] / base[2]
-    moved = []
-    for tau in taus:
-        p = _homography(camera, R, t, normal, float(tau)) @ x
-        moved.append(np.linalg.norm(p[:2] / p[2] - base))
-    return np.asarray(moved) >= footprint.config.min_motion_px
+    base, rank_one = plane
+    x = np.array([footprint.camera.cx, footprint.bottom_row, 1.0])
+    still = base @ x
+    moved = still[None] + np.asarray(taus, float)[:, None] * (rank_one @ x)[None]  # (taus, 3)
+    shift = moved[:, :2] / moved[:, 2:3] - still[:2] / still[2]
+    return np.linalg.norm(shift, axis=1) >= footprint.config.min_motion_px
 
 
-def _cell_inside(footprint: RoadFootprint, normal, R, t, tau_range, *, rows: int, y0: int) -> np.ndarray:
+def _cell_inside(footprint: RoadFootprint, plane, tau_range, *, rows: int, y0: int) -> np.ndarray:
     """(rows, cols) bool: every corner of the cell lands inside the current frame at both ends of ``tau_range``."""
     config, camera = footprint.config, footprint.camera
+    base, rank_one = plane
     u = np.arange(footprint.cols + 1) * config.cell_w_px
     v = y0 + np.arange(rows + 1) * config.cell_h_px
     corners = np.stack(np.meshgrid(u, v), -1).reshape(-1, 2).astype(float)  # (rows+1)*(cols+1) grid
+    corners = np.column_stack([corners, np.ones(len(corners))])
     ok = np.ones(len(corners), bool)
     for tau in tau_range:
-        p = np.column_stack([corners, np.ones(len(corners))]) @ _homography(camera, R, t, normal, tau).T
+        p = corners @ (base + tau * rank_one).T
         p = p[:, :2] / p[:, 2:3]
         ok &= (p[:, 0] >= 0) & (p[:, 0] <= camera.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= camera.height - 1)
     ok = ok.reshape(rows + 1, footprint.cols + 1)

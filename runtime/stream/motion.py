@@ -84,24 +84,21 @@ class MotionEstimator:
         self.camera_height_m, self.camera_height_origin = camera_height_m, camera_height_origin
         self.epipolar, self.road = epipolar or EpipolarConfig(), road or RoadConfig()
         self.filter = ScaleFilter()
-        self.attitude = RoadAttitude()
         self.source_camera: CameraIntrinsics | None = None
         self.camera: CameraIntrinsics | None = None  # K (and distortion) at the model's resolution
         self.tracking_camera: CameraIntrinsics | None = None  # pinhole K of the undistorted tracking image
-        self.last_pair: PairDiagnostics | None = None  # what the geometry saw of the latest pair
         self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
-        self._footprint: RoadFootprint | None = None
         self.reset()
 
     def reset(self) -> None:
         """A new stream: forget the previous frame, the scale history and the learnt attitude."""
         self.filter.reset()
         self.attitude = RoadAttitude()
-        self._footprint = None
+        self._footprint: RoadFootprint | None = None  # laid out for the attitude's normal
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # tracking image and its gradient
         self._since_stop: int | None = None  # frames since a standstill without a road scale
         self._since_ground: int | None = None  # pairs since the last road reading the filter took
-        self.last_pair = None
+        self.last_pair: PairDiagnostics | None = None  # what the geometry saw of the latest pair
 
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
@@ -139,11 +136,9 @@ class MotionEstimator:
         if image.shape[::-1] != size:
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         # On the uint8 scale whatever the source's depth, so the correlation's floor means the same.
-        gain = {"u": 255.0 / 65535.0 if image.dtype == np.uint16 else 1.0, "f": 255.0}.get(
-            image.dtype.kind, 1.0
-        )
+        gain = 255.0 / 65535.0 if image.dtype == np.uint16 else 255.0 if image.dtype.kind == "f" else None
         image = image.astype(np.float32)
-        if gain != 1.0:
+        if gain is not None:
             image *= np.float32(gain)
         if self._undistort_maps is not None:
             image = cv2.remap(image, *self._undistort_maps, cv2.INTER_LINEAR, borderValue=-1.0)
