@@ -5,9 +5,9 @@ the ordinary training loop (its own settings, on the bench's synthetic split: tr
 03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
 (../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
 checkpoint's state reset period, frames through the runtime's preprocessing. Beside the head's own
-motions (deepvo), the runtime's hybrid motion (deepvo.runtime.stream.motion.MotionEstimator: rotation
+motions (deepvo), the runtime's hybrid motion (deepvo.runtime.motion.estimator.MotionEstimator: rotation
 and direction from the essential matrix of the DIS flow, the head's motion as the fallback) is scored
-with each scale source: the head's translation norm and the road (runtime/core/road.py). Each prediction
+with each scale source: the head's translation norm and the road (runtime/motion/road.py). Each prediction
 and the two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
 training sequences; zero motion) are scored with deepvo.runtime.evaluation.metrics, unaligned and sim3-aligned.
 
@@ -62,22 +62,22 @@ from common import (
 )
 
 from deepvo.runtime import synth as synth_package
+from deepvo.runtime.camera.intrinsics import read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.camera import read_calibration
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute
-from deepvo.runtime.core.kitti import KittiSequence, is_sequence_dir, open_sequence
-from deepvo.runtime.core.poses_io import read_kitti_poses
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
 from deepvo.runtime.evaluation.metrics import evaluate, format_metric, relative_to_first
-from deepvo.runtime.stream.flow_dis import DisFlow
-from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.scale import KITTI_CAMERA_HEIGHT_M
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import absolute_to_relative, path_length, relative_to_absolute
+from deepvo.runtime.sources.kitti import KittiSequence, is_sequence_dir, open_sequence
 from deepvo.runtime.synth import UDACITY_DISTORTION, DashcamConfig, generate_dataset, render_dashcam
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
@@ -340,7 +340,7 @@ def score_model(
                 "deepvo": "vo-run --motion deepvo: the exported head's motion composed every frame "
                 "(deepvo.runtime.stream.track.track on the sequence folder, CPU)",
                 "hybrid_ground_scale": "vo-run --motion hybrid --scale ground (vo-run's default): rotation and "
-                "direction from the essential matrix of the DIS flow, length from the road (runtime/core/road.py), "
+                "direction from the essential matrix of the DIS flow, length from the road (runtime/motion/road.py), "
                 "the "
                 "head's motion where a pair has no geometry; the sequence's calib.txt as K",
                 "hybrid_head_scale": "vo-run --motion hybrid --scale head: the same with the head's "

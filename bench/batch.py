@@ -24,7 +24,7 @@ from typing import Annotated
 import typer
 from common import command_line, machine, machine_load, write_report
 
-from deepvo.runtime.core.paths import shipped_model_dirs
+from deepvo.runtime.model.locate import shipped_model_dirs
 from deepvo.runtime.synth import generate_dataset
 
 VIDEOS, FRAMES, WIDTH, HEIGHT = 8, 60, 384, 128

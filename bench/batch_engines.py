@@ -29,7 +29,7 @@ import typer
 from common import command_line, machine, machine_load, write_report
 
 from deepvo.runtime.batch.jobs import RunOptions, find_videos, plan_jobs, run_video
-from deepvo.runtime.core.paths import shipped_model_dirs
+from deepvo.runtime.model.locate import shipped_model_dirs
 from deepvo.runtime.synth import generate_dataset
 
 WORKERS = 2
@@ -93,7 +93,7 @@ def _ray(jobs, options, fingerprint) -> dict:
     import ray
     from ray.util import ActorPool
 
-    from deepvo.runtime.stream.session import VisualOdometer
+    from deepvo.runtime.model.session import VisualOdometer
 
     @ray.remote(num_cpus=1)
     class Runner:

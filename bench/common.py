@@ -25,8 +25,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.kitti import list_images
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.sources.kitti import list_images
 from deepvo.runtime.synth import generate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -294,7 +294,7 @@ def export_random_model(
 def int8_copy(export_dir: Path, dest: Path, *, flows: list, source: str) -> Path:
     """A copy of ``export_dir`` with the head quantised as ``vo-export --int8`` does (no gate: random weights)."""
     from deepvo.export.quantize import quantize_export
-    from deepvo.runtime.core.contract import load_manifest
+    from deepvo.runtime.model.contract import load_manifest
 
     shutil.rmtree(dest, ignore_errors=True)
     shutil.copytree(export_dir, dest)

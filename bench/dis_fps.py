@@ -37,9 +37,9 @@ from common import (
     write_report,
 )
 
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.camera import KITTI_INTRINSICS
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.stream.pipeline import STAGES
 from deepvo.training.config import build_model_config, load_preset
 
@@ -63,10 +63,10 @@ CALIBRATION_PAIRS = 8
 
 def calibration_flows(model_dir: Path, seq_dir: Path) -> list:
     """DIS flows of the drive's first pairs, through the runtime's session, to calibrate an int8 head."""
-    from deepvo.runtime.core.kitti import list_images
-    from deepvo.runtime.core.preprocess import preprocess_frame
-    from deepvo.runtime.stream.session import VisualOdometer
-    from deepvo.runtime.stream.sources import read_image
+    from deepvo.runtime.model.preprocess import preprocess_frame
+    from deepvo.runtime.model.session import VisualOdometer
+    from deepvo.runtime.sources.kitti import list_images
+    from deepvo.runtime.sources.readers import read_image
 
     odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
     config = odometer.manifest.model

@@ -36,14 +36,14 @@ from common import (
     write_report,
 )
 
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.camera import KITTI_INTRINSICS
-from deepvo.runtime.core.config import DIS_PRESETS
-from deepvo.runtime.core.contract import HEAD_INPUTS
-from deepvo.runtime.core.io import read_image
-from deepvo.runtime.core.kitti import list_images
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.files import read_image
+from deepvo.runtime.model.config import DIS_PRESETS
+from deepvo.runtime.model.contract import HEAD_INPUTS
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.sources.kitti import list_images
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)

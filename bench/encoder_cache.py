@@ -27,11 +27,11 @@ from common import OtherWork, command_line, describe, machine, machine_load, med
 
 from deepvo.export.exporter import export_model
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.io import read_image
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.files import read_image
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
 
 app = make_app(__doc__)

@@ -25,8 +25,8 @@ import typer
 from common import command_line, describe, machine, machine_load, median, write_report
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.kitti import list_images
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.sources.kitti import list_images
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.config import build_model_config, build_train_config, load_preset
 from deepvo.training.train import train

@@ -46,17 +46,17 @@ from common import (
 )
 
 from deepvo.runtime import synth
+from deepvo.runtime.camera.intrinsics import read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.camera import read_calibration
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.geometry import path_length
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.poses_io import read_kitti_poses
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.evaluation.metrics import evaluate
-from deepvo.runtime.stream.flow_dis import DisFlow
-from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.scale import KITTI_CAMERA_HEIGHT_M
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import path_length
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset, make_path_sequence
 
 app = make_app(__doc__)

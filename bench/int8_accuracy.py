@@ -26,14 +26,14 @@ import typer
 from common import command_line, machine, machine_load, write_report
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
 from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.poses.formats import read_kitti_poses
 
 app = make_app(__doc__)
 BIN = Path(sys.executable).parent
@@ -62,7 +62,7 @@ def checkpoint_from_export(export_dir: Path, path: Path) -> Path:
     import torch
     from onnx import numpy_helper
 
-    from deepvo.runtime.core.contract import load_manifest
+    from deepvo.runtime.model.contract import load_manifest
     from deepvo.training.checkpoint import save_checkpoint
     from deepvo.training.config import TrainConfig
     from deepvo.training.model import DeepVO

@@ -27,7 +27,7 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from deepvo.export.graphs import FlowGraph
 from deepvo.export.parity import FLOAT32, synthetic_frames
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
 from deepvo.training.model import RaftFlow
 
 app = make_app(__doc__)

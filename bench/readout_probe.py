@@ -22,9 +22,9 @@ import typer
 from common import command_line, machine, machine_load, write_report, yaw_gain
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 app = make_app(__doc__)
 LAMBDAS = (10.0, 100.0, 1000.0)

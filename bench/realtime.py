@@ -28,7 +28,7 @@ import typer
 from common import KITTI_CLIP, command_line, machine, machine_load, median, run_vo, write_report
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 
 app = make_app(__doc__)
 DASH = KITTI_CLIP.parent / "video" / "solidWhiteRight.mp4"

@@ -30,13 +30,13 @@ import numpy as np
 import typer
 from common import KITTI_CLIP, SHARED_DATA, command_line, machine, machine_load, write_report
 
+from deepvo.runtime.camera.intrinsics import CameraIntrinsics, read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.camera import CameraIntrinsics, read_calibration
-from deepvo.runtime.core.geometry import invert
-from deepvo.runtime.core.kitti import list_images
-from deepvo.runtime.core.poses_io import read_kitti_poses
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import invert
+from deepvo.runtime.sources.kitti import list_images
 from deepvo.runtime.synth import generate_dataset, load_path
 
 app = make_app(__doc__)

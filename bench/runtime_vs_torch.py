@@ -56,12 +56,12 @@ from common import (
 
 from deepvo.export.exporter import export_model
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.contract import state_reset_due
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.io import read_image
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.session import VisualOdometer
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.files import read_image
+from deepvo.runtime.model.contract import state_reset_due
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.config import build_model_config, load_preset
 

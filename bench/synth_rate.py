@@ -14,7 +14,7 @@ import time
 
 import cv2
 
-from deepvo.runtime.core.camera import KITTI_INTRINSICS
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.synth.city import make_sequence
 from deepvo.runtime.synth.render import Renderer
 

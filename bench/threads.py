@@ -40,7 +40,7 @@ from common import (
 )
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.contract import FLOW_INPUTS, HEAD_INPUTS
+from deepvo.runtime.model.contract import FLOW_INPUTS, HEAD_INPUTS
 from deepvo.training.config import build_model_config, load_preset
 
 app = make_app(__doc__)

@@ -25,11 +25,11 @@ _EXPORTS = {
     "track": "deepvo.runtime.stream.track",
     "track_frames": "deepvo.runtime.stream.track",
     "Track": "deepvo.runtime.stream.track",
-    "PoseRecord": "deepvo.runtime.stream.records",
+    "PoseRecord": "deepvo.runtime.poses.records",
     "RunStats": "deepvo.runtime.stream.pipeline",
-    "DeepVOError": "deepvo.runtime.core.errors",
-    "InputError": "deepvo.runtime.core.errors",
-    "ContractError": "deepvo.runtime.core.errors",
+    "DeepVOError": "deepvo.runtime.errors",
+    "InputError": "deepvo.runtime.errors",
+    "ContractError": "deepvo.runtime.errors",
 }
 __all__ = sorted(_EXPORTS)
 

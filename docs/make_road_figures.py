@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from deepvo import track
-from deepvo.runtime.core.epipolar import estimate_two_view
-from deepvo.runtime.core.road import RoadFootprint, radial_gradient
+from deepvo.runtime.motion.epipolar import estimate_two_view
+from deepvo.runtime.motion.road import RoadFootprint, radial_gradient
 
 DOCS = Path(__file__).resolve().parent
 REPO = DOCS.parent

@@ -30,9 +30,11 @@ import onnxruntime
 import torch
 import torchvision
 
-from deepvo.runtime.core.camera import CameraIntrinsics, read_calibration
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.contract import (
+from deepvo.runtime.camera.intrinsics import CameraIntrinsics, read_calibration
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.files import atomic_write_text, default_file_mode, read_image, umask
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.model.contract import (
     GRAPH_FILES,
     MANIFEST_FILE,
     MANIFEST_FORMAT,
@@ -43,8 +45,6 @@ from deepvo.runtime.core.contract import (
     io_shapes,
     sha256_file,
 )
-from deepvo.runtime.core.errors import ContractError, InputError
-from deepvo.runtime.core.io import atomic_write_text, default_file_mode, read_image, umask
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules

@@ -20,8 +20,8 @@ import typer
 from onnx import TensorProto, helper, numpy_helper
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, load_manifest
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, load_manifest
 
 from .exporter import save_graph, staged_folder, write_manifest
 from .limits import MIN_STEPS

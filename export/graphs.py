@@ -7,8 +7,8 @@ from torch import nn
 from torch.nn import functional as F
 from torchvision.models.optical_flow._utils import make_coords_grid, upsample_flow
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.contract import (
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.model.contract import (
     ENCODER_INPUTS,
     ENCODER_OUTPUTS,
     FLOW_INPUTS,

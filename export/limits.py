@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from deepvo.runtime.core.contract import MAX_OPSET, MIN_OPSET
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.contract import MAX_OPSET, MIN_OPSET
 
 # GridSample (RAFT's correlation lookup) needs 16; 17 is the oldest opset the contract promises
 # (contract.MIN_OPSET), 20 the newest the TorchScript exporter writes (MAX_OPSET).

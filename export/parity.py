@@ -1,6 +1,6 @@
 """Parity of an exported model folder with the PyTorch model it came from.
 
-The ONNX side is the runtime's own :class:`~deepvo.runtime.stream.session.VisualOdometer`, so the check
+The ONNX side is the runtime's own :class:`~deepvo.runtime.model.session.VisualOdometer`, so the check
 covers what vo-run executes: the manifest's flow graph or DIS settings, the head graph with its
 state fed back, and the state reset period the manifest records. Three groups of figures:
 
@@ -24,14 +24,14 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.contract import load_manifest
-from deepvo.runtime.core.errors import ContractError, InputError
-from deepvo.runtime.core.geometry import path_length, relative_to_absolute, rotation_angle
-from deepvo.runtime.core.io import read_image
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.files import read_image
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.model.contract import load_manifest
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.model.session import NonFiniteOutput, VisualOdometer
+from deepvo.runtime.poses.se3 import path_length, relative_to_absolute, rotation_angle
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
 from deepvo.training.model import DeepVO
 from deepvo.training.predict import predict_motions_from_flow

@@ -50,8 +50,8 @@ from onnxruntime.quantization import (
 )
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest, load_manifest
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.model.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest, load_manifest
 
 from .exporter import GRAPH_FILES, save_graph, write_manifest
 
@@ -275,7 +275,7 @@ def add_int8_head(
 
     The gate rolls ``frames`` through the runtime with each graph; a failed gate leaves the folder as it was.
     """
-    from deepvo.runtime.stream.session import VisualOdometer
+    from deepvo.runtime.model.session import VisualOdometer
 
     from .fp16 import float16_weights
     from .parity import ParityReport, int8_gate_figures

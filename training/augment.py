@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
 
 
 @dataclass(frozen=True)

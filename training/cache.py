@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import InputError, OutputError
-from deepvo.runtime.core.io import atomic_write_bytes
+from deepvo.runtime.errors import InputError, OutputError
+from deepvo.runtime.files import atomic_write_bytes
+from deepvo.runtime.model.config import ModelConfig
 
 from .data import read_frame
 from .model import FlowFrontEnd, build_flow

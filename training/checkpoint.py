@@ -16,10 +16,10 @@ from typing import Any
 
 import torch
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.contract import MAX_CAMERA
-from deepvo.runtime.core.errors import ContractError, InputError
-from deepvo.runtime.core.io import atomic_write_bytes
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.files import atomic_write_bytes
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.model.contract import MAX_CAMERA
 
 from .config import TrainConfig
 from .model import DeepVO

@@ -17,8 +17,8 @@ from typing import Annotated, Any
 import typer
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
 
 from .checkpoint import LAST_FILE, load_checkpoint
 from .config import TrainConfig, build_model_config, build_train_config, load_preset

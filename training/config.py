@@ -9,8 +9,8 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig, check_int, check_real
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.model.config import FlowConfig, ModelConfig, check_int, check_real
 
 from .augment import PhotometricAugmentation
 

@@ -16,11 +16,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import absolute_to_relative
-from deepvo.runtime.core.io import read_image
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.files import read_image
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.poses.se3 import absolute_to_relative
+from deepvo.runtime.sources.kitti import open_sequence
 
 from .augment import PhotometricAugmentation, augment_frames, mirror_flow, mirror_frames, mirror_motions
 

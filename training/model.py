@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from deepvo.runtime.core.config import CONV_LAYERS, FlowConfig, ModelConfig
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.config import CONV_LAYERS, FlowConfig, ModelConfig
+from deepvo.runtime.model.flow_dis import DisFlow
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 

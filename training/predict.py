@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable, Iterator
 import numpy as np
 import torch
 
-from deepvo.runtime.core.geometry import path_length
+from deepvo.runtime.poses.se3 import path_length
 
 from .model import DeepVO, DeepVOHead, LSTMState
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.metrics import evaluate
 
 from .checkpoint import BEST_FILE, Checkpoint, load_checkpoint, save_checkpoint

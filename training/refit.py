@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 
 import torch
 
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 
 from .augment import mirror_flow
 from .checkpoint import load_checkpoint

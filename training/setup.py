@@ -15,8 +15,8 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.config import ModelConfig
 
 from .cache import FlowCache
 from .checkpoint import Checkpoint

@@ -24,11 +24,11 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from deepvo.runtime.core.config import ModelConfig
-from deepvo.runtime.core.errors import DeepVOError
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.io import atomic_write_bytes
+from deepvo.runtime.errors import DeepVOError
 from deepvo.runtime.evaluation.metrics import evaluate, format_metric
+from deepvo.runtime.files import atomic_write_bytes
+from deepvo.runtime.model.config import ModelConfig
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 from .cache import FlowCache, quantize_flow
 from .checkpoint import BEST_FILE, LAST_FILE, Checkpoint, save_checkpoint

@@ -22,8 +22,8 @@ import dask
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed, get_worker
 from distributed.scheduler import KilledWorker
 
-from ..core.errors import InputError
-from ..stream.session import VisualOdometer
+from ..errors import InputError
+from ..model.session import VisualOdometer
 from .jobs import Job, RunOptions, VideoResult, run_video
 
 PLUGIN_NAME = "deepvo-odometer"

@@ -29,17 +29,17 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from ..core.contract import MANIFEST_FILE
-from ..core.errors import DeepVOError, InputError
-from ..core.io import atomic_write_bytes, check_output_paths
-from ..stream.geojson import run_properties
-from ..stream.records import PoseRecord
-from ..stream.session import VisualOdometer
+from ..errors import DeepVOError, InputError
+from ..files import atomic_write_bytes, check_output_paths
+from ..model.contract import MANIFEST_FILE
+from ..model.session import VisualOdometer
+from ..outputs.geojson import run_properties
+from ..outputs.writers import OutputPaths, TrajectoryWriters
+from ..poses.records import PoseRecord
 from ..stream.track import track
-from ..stream.writers import OutputPaths, TrajectoryWriters
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".wmv")
-# Next to clip.mp4: clip.calib.yaml, clip.calib.yml or clip.calib.txt (read by core.camera.read_calibration).
+# Next to clip.mp4: clip.calib.yaml, clip.calib.yml or clip.calib.txt (read by camera.intrinsics.read_calibration).
 CALIB_SIDECAR_SUFFIXES = (".calib.yaml", ".calib.yml", ".calib.txt")
 MARKER_SUFFIX = ".done.json"
 MARKER_VERSION = 1

@@ -1,1 +1,1 @@
-"""The runtime's commands (vo-run, vo-eval, vo-synth) and their shared one-line error handling."""
+"""The commands (vo-run, vo-batch, vo-eval, vo-synth) and their shared one-line error handling."""

@@ -24,13 +24,13 @@ from ..batch.jobs import (
     write_all_geojson,
     write_summary,
 )
-from ..core.camera import IntrinsicsSpec, parse_intrinsics
-from ..core.contract import load_manifest
-from ..core.errors import InputError
-from ..core.geodesy import parse_origin
-from ..core.paths import find_model
-from ..stream.motion import MOTION_MODES, SCALE_SOURCES
-from ..stream.session import PROVIDERS, physical_cores
+from ..camera.intrinsics import IntrinsicsSpec, parse_intrinsics
+from ..errors import InputError
+from ..model.contract import load_manifest
+from ..model.locate import find_model
+from ..model.session import PROVIDERS, physical_cores
+from ..motion.estimator import MOTION_MODES, SCALE_SOURCES
+from ..poses.geodesy import parse_origin
 from .common import make_app, reports_errors
 from .run import (
     CALIB_HELP,

@@ -9,7 +9,7 @@ from typing import TypeVar
 
 import typer
 
-from ..core.errors import DeepVOError
+from ..errors import DeepVOError
 
 F = TypeVar("F", bound=Callable)
 

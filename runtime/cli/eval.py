@@ -11,11 +11,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from ..core.errors import InputError
-from ..core.geodesy import CameraGeoreference, GeoOrigin, camera_to_enu, parse_origin
-from ..core.io import atomic_write_text, check_output_paths
-from ..core.poses_io import read_kitti_poses, read_tum_trajectory
-from ..evaluation import maps
+from ..errors import InputError
 from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
 from ..evaluation.metrics import (
     ALIGNMENTS,
@@ -26,7 +22,11 @@ from ..evaluation.metrics import (
     format_metric,
     format_table,
 )
-from ..evaluation.plots import PLOT_FORMATS, plot_format, require_matplotlib, save_evaluation_plot
+from ..files import atomic_write_text, check_output_paths
+from ..outputs import maps
+from ..outputs.plots import PLOT_FORMATS, plot_format, require_matplotlib, save_evaluation_plot
+from ..poses.formats import read_kitti_poses, read_tum_trajectory
+from ..poses.geodesy import CameraGeoreference, GeoOrigin, camera_to_enu, parse_origin
 from .common import make_app, reports_errors
 
 app = make_app("Score a predicted trajectory against its ground truth.")

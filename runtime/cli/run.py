@@ -14,29 +14,28 @@ from typing import Annotated, TextIO
 import cv2
 import typer
 
-from ..core.camera import IntrinsicsSpec, parse_intrinsics
-from ..core.errors import InputError
-from ..core.geodesy import parse_origin
-from ..core.io import check_output_paths
-from ..core.paths import MODEL_ENV, checkout_model_dir, find_model
-from ..core.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
-from ..evaluation import maps, plots
-from ..stream import debug_video, flow_preview
-from ..stream.geojson import MAX_GEOJSON_VERTICES, run_properties
-from ..stream.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
-from ..stream.motion import MOTION_MODES, SCALE_SOURCES
-from ..stream.pipeline import RunStats
-from ..stream.recorder import RecordedTrack, TrackRecorder
-from ..stream.session import (
+from ..camera.intrinsics import IntrinsicsSpec, parse_intrinsics
+from ..errors import InputError
+from ..files import check_output_paths
+from ..model.locate import MODEL_ENV, checkout_model_dir, find_model
+from ..model.session import (
     HEAD_PRECISIONS,
     MAX_DEFAULT_THREADS,
     PROVIDERS,
     VisualOdometer,
     resolve_providers,
 )
-from ..stream.sources import SOURCE_HELP, SourceSpec, VideoSource, parse_source
+from ..motion.estimator import MOTION_MODES, SCALE_SOURCES
+from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
+from ..outputs import debug_video, flow_preview, maps, plots
+from ..outputs.geojson import MAX_GEOJSON_VERTICES, run_properties
+from ..outputs.recorder import RecordedTrack, TrackRecorder
+from ..outputs.writers import OutputPaths, TrajectoryWriters
+from ..poses.geodesy import parse_origin
+from ..sources.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
+from ..sources.readers import SOURCE_HELP, SourceSpec, VideoSource, parse_source
+from ..stream.pipeline import RunStats
 from ..stream.track import Track, track
-from ..stream.writers import OutputPaths, TrajectoryWriters
 from .common import make_app, reports_errors
 
 PROG = "vo-run"

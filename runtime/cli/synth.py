@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from ..core.camera import KITTI_INTRINSICS
-from ..core.errors import InputError
+from ..camera.intrinsics import KITTI_INTRINSICS
+from ..errors import InputError
 from ..synth import generate_dataset, load_path
 from ..synth.dashcam import UDACITY_DISTORTION, VIDEO_CODECS, DashcamConfig, render_dashcam
 from .common import make_app, reports_errors

@@ -1,1 +1,1 @@
-"""Trajectory metrics (KITTI devkit, ATE, RPE), baselines and plots, for vo-eval and the benches."""
+"""Trajectory metrics (KITTI devkit, ATE, RPE) and the baselines vo-eval scores against."""

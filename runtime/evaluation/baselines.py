@@ -6,8 +6,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.geometry import absolute_to_relative, relative_to_absolute
+from ..errors import InputError
+from ..poses.se3 import absolute_to_relative, relative_to_absolute
 
 
 def mean_motion(trajectories_world_cam: Iterable[np.ndarray]) -> np.ndarray:

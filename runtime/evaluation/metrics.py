@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.geometry import invert, path_length, rotation_angle
+from ..errors import InputError
+from ..poses.se3 import invert, path_length, rotation_angle
 
 ALIGNMENTS = ("none", "scale", "se3", "sim3")
 KITTI_SEGMENT_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)

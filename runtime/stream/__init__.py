@@ -1,1 +1,1 @@
-"""The path a frame takes in vo-run: source -> session (flow and head) -> pipeline -> writers."""
+"""A run: the pipeline that turns frames into poses, and the track() API that sets it up."""

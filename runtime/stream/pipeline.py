@@ -33,14 +33,14 @@ from itertools import islice
 
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.geodesy import CameraGeoreference
-from ..core.geometry import PoseIntegrator
-from ..core.preprocess import preprocess_frame
-from .motion import LazyHead, MotionEstimator
-from .records import SCALES, PoseRecord
-from .session import NonFiniteOutput, VisualOdometer
-from .sources import Frame
+from ..errors import InputError
+from ..model.preprocess import preprocess_frame
+from ..model.session import NonFiniteOutput, VisualOdometer
+from ..motion.estimator import LazyHead, MotionEstimator
+from ..poses.geodesy import CameraGeoreference
+from ..poses.records import SCALES, PoseRecord
+from ..poses.se3 import PoseIntegrator
+from ..sources.readers import Frame
 
 STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.

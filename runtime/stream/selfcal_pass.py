@@ -1,10 +1,10 @@
 """The self-calibration pre-pass: a bounded sample of frame pairs of a file source, tracked, and its focal.
 
 Only sources that can be read twice (video files, image folders, globs, KITTI folders) get one:
-the pass opens the source with :func:`~deepvo.runtime.stream.sources.open_source`, keeps the frames
+the pass opens the source with :func:`~deepvo.runtime.sources.readers.open_source`, keeps the frames
 of up to ``MAX_PAIRS`` pairs spread evenly over its first ``MAX_FRAMES`` frames, tracks corners
-between each pair's frames (:func:`~deepvo.runtime.core.selfcal.track_corners`, on frames shrunk to
-``TRACKING_WIDTH_PX``) and hands the tracks to :func:`~deepvo.runtime.core.selfcal.estimate_focal`.
+between each pair's frames (:func:`~deepvo.runtime.camera.selfcal.track_corners`, on frames shrunk to
+``TRACKING_WIDTH_PX``) and hands the tracks to :func:`~deepvo.runtime.camera.selfcal.estimate_focal`.
 The run then opens the source afresh.
 """
 
@@ -16,9 +16,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..core.camera import IntrinsicsSpec, default_intrinsics
-from ..core.selfcal import FocalEstimate, estimate_focal, track_corners
-from .sources import SourceSpec, open_source
+from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics
+from ..camera.selfcal import FocalEstimate, estimate_focal, track_corners
+from ..sources.readers import SourceSpec, open_source
 
 FILE_KINDS = ("video", "images", "glob", "kitti")
 MAX_PAIRS = 30

@@ -8,7 +8,7 @@
 ``track`` opens what vo-run opens (the same source classes, ``VisualOdometer`` and integrator, in
 :func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
 pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
-Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.stream.records.PoseRecord`,
+Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.poses.records.PoseRecord`,
 one per source frame (``motion`` says how its pose came about: one of ``records.MOTIONS``),
 computed only when pulled, in constant memory. ``motion="hybrid"`` (the default, as in vo-run)
 takes each pair's rotation and direction from the essential matrix of the flow and its length from
@@ -25,17 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.camera import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
-from ..core.errors import InputError
-from ..core.geodesy import CameraGeoreference, GeoOrigin
-from ..core.paths import find_model
-from ..core.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
-from .motion import MotionEstimator
+from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
+from ..errors import InputError
+from ..model.locate import find_model
+from ..model.session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
+from ..motion.estimator import MotionEstimator
+from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
+from ..poses.geodesy import CameraGeoreference, GeoOrigin
+from ..poses.records import PoseRecord
+from ..sources.readers import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
 from .pipeline import RunStats, stream_poses
-from .records import PoseRecord
 from .selfcal_pass import FILE_KINDS, calibrate_focal
-from .session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
-from .sources import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
 
 logger = logging.getLogger("deepvo")
 
@@ -148,7 +148,7 @@ def track(
     URLs) drops the frames that arrive while the model is busy. Warnings (no intrinsics given,
     skipped frames, held poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad
     arguments, a missing source and a model that breaks the contract raise
-    :class:`~deepvo.runtime.core.errors.InputError` or ``ContractError`` here, before any frame is read.
+    :class:`~deepvo.runtime.errors.InputError` or ``ContractError`` here, before any frame is read.
 
     ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
     ``--camera-height`` (None: KITTI's 1.65 m for a KITTI sequence folder, else a dashcam's
@@ -231,7 +231,7 @@ def track_frames(
 
     Images may be gray (H, W) or (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4); uint8, uint16, or
     float32/float64 in [0, 1]; at least ``MIN_FRAME_SIDE_PX`` a side and at most
-    ``MAX_FRAME_ASPECT``:1 (core.preprocess). Anything else raises an ``InputError`` naming the frame,
+    ``MAX_FRAME_ASPECT``:1 (model.preprocess). Anything else raises an ``InputError`` naming the frame,
     what came and what was expected, when that frame is pulled; a frame with NaN or infinite pixels
     is a ``skipped`` row, its reason in the warnings. ``colour="rgb"`` takes three- and
     four-channel images as RGB(A) instead. A generator
@@ -340,7 +340,7 @@ def _estimator(
 
 
 def resolve_model_dir(model: str | os.PathLike | None) -> Path:
-    """The model folder to load: ``model`` if given, else vo-run's search (core.paths.find_model)."""
+    """The model folder to load: ``model`` if given, else vo-run's search (model.locate.find_model)."""
     return find_model(Path(model) if model is not None else None).path
 
 

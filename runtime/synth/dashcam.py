@@ -32,11 +32,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.camera import CameraIntrinsics
-from ..core.errors import DeepVOError, InputError
-from ..core.geometry import euler_to_matrix, invert
-from ..core.io import atomic_write_text
-from ..core.poses_io import write_kitti_poses
+from ..camera.intrinsics import CameraIntrinsics
+from ..errors import DeepVOError, InputError
+from ..files import atomic_write_text
+from ..poses.formats import write_kitti_poses
+from ..poses.se3 import euler_to_matrix, invert
 from .city import Scene, walls_from_quads
 from .corridor import CorridorStyle, roadside_quads
 from .dataset import _check_video, _make_dir, _write, check_request

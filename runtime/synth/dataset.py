@@ -26,10 +26,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from ..core.errors import DeepVOError, InputError
-from ..core.geometry import invert
-from ..core.poses_io import read_kitti_poses, write_kitti_poses
+from ..camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
+from ..errors import DeepVOError, InputError
+from ..poses.formats import read_kitti_poses, write_kitti_poses
+from ..poses.se3 import invert
 from .city import make_sequence
 from .corridor import make_path_sequence
 from .flow import flow_from_depth

@@ -21,12 +21,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.camera import CameraIntrinsics
-from ..core.errors import InputError
-from ..core.geometry import euler_to_matrix, invert
-from ..core.io import atomic_write_text
-from ..core.kitti import list_images, read_calib
-from ..core.poses_io import read_kitti_poses, write_kitti_poses
+from ..camera.intrinsics import CameraIntrinsics
+from ..errors import InputError
+from ..files import atomic_write_text
+from ..poses.formats import read_kitti_poses, write_kitti_poses
+from ..poses.se3 import euler_to_matrix, invert
+from ..sources.kitti import list_images, read_calib
 
 
 def mounting_rotation(*, pitch_down_deg: float, roll_deg: float) -> np.ndarray:

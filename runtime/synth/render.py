@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..core.camera import CameraIntrinsics
+from ..camera.intrinsics import CameraIntrinsics
 from .city import Scene
 from .route import GROUND_TEXEL_M, VIEW_RANGE_M
 from .textures import mip_level

@@ -8,8 +8,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from ..core.geometry import euler_to_matrix, invert
-from ..core.scale import KITTI_CAMERA_HEIGHT_M
+from ..motion.scale import KITTI_CAMERA_HEIGHT_M
+from ..poses.se3 import euler_to_matrix, invert
 
 FRAME_RATE_HZ = 10.0
 CAMERA_HEIGHT_M = KITTI_CAMERA_HEIGHT_M  # the synthetic city drives are filmed from KITTI's rig

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.preprocess import preprocess_frame
 
 RAFT_CONFIG = ModelConfig(
     width=384, height=128, flow=FlowConfig(backend="raft_small", iters=2, weights="none"), hidden_size=16

@@ -16,8 +16,8 @@ import stat
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.core.contract import MANIFEST_FILE
-from deepvo.runtime.core.io import umask
+from deepvo.runtime.files import umask
+from deepvo.runtime.model.contract import MANIFEST_FILE
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")

@@ -15,8 +15,9 @@ ort = pytest.importorskip("onnxruntime")
 from deepvo.export.exporter import EXPORTER, EXTERNAL_DATA_THRESHOLD, export_model, staged_folder  # noqa: E402
 from deepvo.export.graphs import graph_modules  # noqa: E402
 from deepvo.export.limits import DEFAULT_OPSET, check_opset  # noqa: E402
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.core.contract import (  # noqa: E402
+from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.contract import (  # noqa: E402
     HEAD_INPUTS,
     MANIFEST_FILE,
     META_FORMAT,
@@ -27,7 +28,6 @@ from deepvo.runtime.core.contract import (  # noqa: E402
     load_manifest,
     sha256_file,
 )
-from deepvo.runtime.core.errors import InputError  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 
 
@@ -77,7 +77,7 @@ def test_each_graph_describes_itself(raft_export, tiny_raft_config):
 
 @pytest.mark.slow
 def test_an_unsplit_export_gives_the_split_exports_flow(raft_export, raft_checkpoint, raft_frames, tmp_path):
-    from deepvo.runtime.stream.session import VisualOdometer
+    from deepvo.runtime.model.session import VisualOdometer
 
     checkpoint = load_checkpoint(raft_checkpoint)
     whole = tmp_path / "whole"
@@ -178,8 +178,8 @@ def test_unwritable_out(tmp_path):
 
 def test_manifest_records_the_training_camera_at_model_resolution(kitti_clip, dis_checkpoint, tmp_path):
     from deepvo.export.exporter import training_intrinsics
-    from deepvo.runtime.core.camera import CameraIntrinsics
-    from deepvo.runtime.core.contract import fallback_intrinsics
+    from deepvo.runtime.camera.intrinsics import CameraIntrinsics
+    from deepvo.runtime.model.contract import fallback_intrinsics
 
     config = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis"))
     # The clip's frames are 384x128 with K = [700 0 192; 0 700 64]: halved at 192x64.

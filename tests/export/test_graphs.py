@@ -14,8 +14,8 @@ from deepvo.export.graphs import (  # noqa: E402
     example_inputs,
     graph_modules,
 )
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.core.contract import (  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.contract import (  # noqa: E402
     ENCODER_INPUTS,
     FLOW_INPUTS,
     HEAD_INPUTS,

@@ -28,10 +28,10 @@ from deepvo.export.parity import (  # noqa: E402
     read_frames,
     trajectory_limit,
 )
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.core.contract import MANIFEST_FILE, sha256_file  # noqa: E402
-from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
-from deepvo.runtime.stream.session import VisualOdometer  # noqa: E402
+from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.contract import MANIFEST_FILE, sha256_file  # noqa: E402
+from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 
 

@@ -20,11 +20,11 @@ from typer.testing import CliRunner  # noqa: E402
 
 from deepvo.export.parity import FLOAT32, trajectory_limit  # noqa: E402
 from deepvo.runtime.cli.run import app  # noqa: E402
-from deepvo.runtime.core.geometry import absolute_to_relative, path_length, relative_to_absolute  # noqa: E402
-from deepvo.runtime.core.io import read_image  # noqa: E402
-from deepvo.runtime.core.kitti import list_images  # noqa: E402
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
-from deepvo.runtime.core.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.files import read_image  # noqa: E402
+from deepvo.runtime.model.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory  # noqa: E402
+from deepvo.runtime.poses.se3 import absolute_to_relative, path_length, relative_to_absolute  # noqa: E402
+from deepvo.runtime.sources.kitti import list_images  # noqa: E402
 from deepvo.runtime.synth import generate_dataset  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 from deepvo.training.predict import predict_motions  # noqa: E402

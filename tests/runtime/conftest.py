@@ -20,8 +20,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, graph_metadata, head_io_shapes
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, graph_metadata, head_io_shapes
 
 CONSTANT_MOTION = (0.01, 0.0, 0.0, 0.0, 0.0, 1.0)  # yaw 0.01 rad and 1 m forward per frame
 TINY_CONFIG = ModelConfig(

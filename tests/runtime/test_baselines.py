@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import absolute_to_relative, relative_to_absolute
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
+from deepvo.runtime.poses.se3 import absolute_to_relative, relative_to_absolute
 
 
 def test_mean_motion_pools_every_step_of_every_trajectory():

@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 
 from deepvo.runtime.batch.jobs import RunOptions, completed, find_videos, plan_jobs
 from deepvo.runtime.cli.run import app as vo_run_app
-from deepvo.runtime.core.paths import shipped_model_dirs
+from deepvo.runtime.model.locate import shipped_model_dirs
 from deepvo.runtime.synth import generate_dataset
 
 VO_BATCH = "from deepvo.runtime.cli.batch import main\nmain()\n"

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import read_calibration
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.errors import InputError
 
 # The Udacity dashcam's chessboard calibration at 1280x720.
 K = np.array([[1157.5, 0.0, 675.4], [0.0, 1151.9, 386.7], [0.0, 0.0, 1.0]])

@@ -6,14 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import (
+from deepvo.runtime.camera.intrinsics import (
     CameraIntrinsics,
     IntrinsicsSpec,
     default_intrinsics,
     parse_intrinsics,
     read_calibration,
 )
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 
 KITTI_LINE = (
     "P0: 707.09 0 601.89 0 0 707.09 183.11 0 0 0 1 0\nP1: 707.09 0 601.89 -379.8 0 707.09 183.11 0 0 0 1 0\n"

@@ -6,7 +6,7 @@ import pytest
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.common import make_app, reports_errors
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
 
 
 def build(exc: Exception):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig, conv_output_size
-from deepvo.runtime.core.errors import ContractError, InputError
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.model.config import FlowConfig, ModelConfig, conv_output_size
 
 
 def test_seed_feature_size_is_30720():

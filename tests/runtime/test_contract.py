@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig
-from deepvo.runtime.core.contract import (
+from deepvo.runtime.errors import ContractError, InputError
+from deepvo.runtime.model.config import FlowConfig, ModelConfig
+from deepvo.runtime.model.contract import (
     ENCODER_GRAPH_FILE,
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
@@ -25,7 +26,6 @@ from deepvo.runtime.core.contract import (
     load_manifest,
     sha256_file,
 )
-from deepvo.runtime.core.errors import ContractError, InputError
 
 RAFT = ModelConfig(width=384, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=16)
 DIS = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16)
@@ -424,7 +424,7 @@ def test_malformed_alternatives(tmp_path, edit, message):
 
 
 def test_training_camera_is_recorded_and_older_manifests_fall_back(tmp_path):
-    from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
+    from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
 
     written = write_folder(tmp_path, DIS)
     camera = CameraIntrinsics(200.0, 210.0, 96.0, 32.0, DIS.width, DIS.height)

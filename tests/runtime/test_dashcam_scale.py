@@ -14,11 +14,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import IntrinsicsSpec
-from deepvo.runtime.core.epipolar import TwoViewMotion
-from deepvo.runtime.core.road import RoadMeasurement
-from deepvo.runtime.stream import motion as motion_module
-from deepvo.runtime.stream.motion import CARRY_FRAMES, STOP_HOLD_FRAMES, MotionEstimator
+from deepvo.runtime.camera.intrinsics import IntrinsicsSpec
+from deepvo.runtime.motion import estimator as motion_module
+from deepvo.runtime.motion.epipolar import TwoViewMotion
+from deepvo.runtime.motion.estimator import CARRY_FRAMES, STOP_HOLD_FRAMES, MotionEstimator
+from deepvo.runtime.motion.road import RoadMeasurement
 from deepvo.runtime.stream.track import camera_height, track, track_frames
 
 HEAD = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.6])  # the head's motion: 0.6 m, never the road's

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.stream.debug_video import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.outputs.debug_video import (
     HORIZON_BGR,
     INLIER_BGR,
     OUTLIER_BGR,
@@ -17,8 +17,8 @@ from deepvo.runtime.stream.debug_video import (
     draw_pair,
     status_text,
 )
-from deepvo.runtime.stream.records import PairDiagnostics, PoseRecord
-from deepvo.runtime.stream.sources import Frame
+from deepvo.runtime.poses.records import PairDiagnostics, PoseRecord
+from deepvo.runtime.sources.readers import Frame
 
 PAIR = PairDiagnostics(
     road_prev_px=np.array([[100.0, 150.0], [200.0, 160.0], [300.0, 170.0]]),

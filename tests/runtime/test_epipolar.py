@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.core.epipolar import estimate_two_view, percentile, rotation_only
-from deepvo.runtime.core.geometry import euler_to_matrix, invert
-from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
+from deepvo.runtime.motion.epipolar import estimate_two_view, percentile, rotation_only
+from deepvo.runtime.poses.se3 import euler_to_matrix, invert
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
 
 WIDTH, HEIGHT = 384, 128

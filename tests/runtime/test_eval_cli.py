@@ -13,14 +13,14 @@ import pytest
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.eval import app
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import (
+from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.poses.formats import (
     format_kitti_row,
     read_kitti_poses,
     write_kitti_poses,
     write_tum_trajectory,
 )
-from deepvo.runtime.evaluation.metrics import evaluate
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 
 def drive(n_frames: int, *, yaw_rate: float, step_m: float) -> np.ndarray:

@@ -7,9 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import euler_to_matrix, relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.metrics import (
     ALIGNMENTS,
     KITTI_SEGMENT_LENGTHS_M,
@@ -21,6 +19,8 @@ from deepvo.runtime.evaluation.metrics import (
     rpe,
     umeyama_alignment,
 )
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import euler_to_matrix, relative_to_absolute
 
 
 def straight_line(n_frames: int, *, step_m: float = 1.0) -> np.ndarray:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.flow_dis import DisFlow, gray_u8
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.flow_dis import DisFlow, gray_u8
+from deepvo.runtime.model.preprocess import preprocess_frame
 
 
 def textured(height: int, width: int, seed: int = 0) -> np.ndarray:

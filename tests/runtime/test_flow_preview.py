@@ -6,16 +6,16 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.stream.flow_preview import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.outputs.flow_preview import (
     FlowSampler,
     colour_wheel,
     flow_to_colour,
     save_flow_preview,
     source_flow,
 )
-from deepvo.runtime.stream.records import PoseRecord
-from deepvo.runtime.stream.sources import Frame
+from deepvo.runtime.poses.records import PoseRecord
+from deepvo.runtime.sources.readers import Frame
 
 
 def record(frame: int) -> PoseRecord:

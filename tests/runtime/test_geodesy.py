@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geodesy import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses.geodesy import (
     WGS84_A,
     WGS84_E2,
     CameraGeoreference,

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from deepvo.runtime.core import geometry as g
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses import se3 as g
+from deepvo.runtime.poses.formats import read_kitti_poses
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:

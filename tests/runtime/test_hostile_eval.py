@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import write_kitti_poses
+from deepvo.runtime.poses.formats import write_kitti_poses
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 # ---------------------------------------------------------------- vo-eval
 

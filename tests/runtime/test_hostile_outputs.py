@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.stream import writers as writers_module
+from deepvo.runtime.outputs import writers as writers_module
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 
 pytest.importorskip("onnx")
 HAVE_FOLIUM = importlib.util.find_spec("folium") is not None

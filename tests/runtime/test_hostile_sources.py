@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory, write_kitti_poses
-from deepvo.runtime.stream.live import LiveSource
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory, write_kitti_poses
+from deepvo.runtime.poses.se3 import relative_to_absolute
+from deepvo.runtime.sources.live import LiveSource
 
 pytest.importorskip("onnx")
 
@@ -298,7 +298,7 @@ class BrokenClockCapture:
 
 
 def test_a_broken_video_clock_is_repaired_counted_and_reported(work):
-    from deepvo.runtime.stream.sources import VideoSource
+    from deepvo.runtime.sources.readers import VideoSource
 
     source = VideoSource(path=work / "in.avi")
     source.capture = BrokenClockCapture(source.capture, [0.0, 100.0, 100.0, 50.0, float("nan"), 500.0])
@@ -349,7 +349,7 @@ def damaged_container(monkeypatch):
 
     The source reads the replaced rate and count when it opens, as it would from a real container.
     """
-    from deepvo.runtime.stream import sources
+    from deepvo.runtime.sources import readers as sources
 
     real_capture = cv2.VideoCapture
 
@@ -364,7 +364,7 @@ def damaged_container(monkeypatch):
 @pytest.fixture()
 def video_rows(damaged_container):
     """``video_rows(path, clock_ms, source_fps=None, **options)`` -> (source, [(index, time_s, skipped)])."""
-    from deepvo.runtime.stream.sources import VideoSource
+    from deepvo.runtime.sources.readers import VideoSource
 
     def rows(path, clock_ms, *, source_fps=None, **options):
         damaged_container(clock_ms, **options)
@@ -414,7 +414,7 @@ def test_a_clock_jump_past_the_announced_length_is_no_loss(work, video_rows):
 def test_bad_frames_at_the_start_keep_their_own_times(work, video_writer, make_frames, monkeypatch):
     # Input: a 10 fps video whose reads of frames 0-2 fail. Expected: rows 0-2 skipped at 0.0, 0.1,
     # 0.2 s (they once all took frame 3's time), then frames 3-9 at their clock.
-    from deepvo.runtime.stream import sources
+    from deepvo.runtime.sources import readers as sources
 
     real_capture = cv2.VideoCapture
 
@@ -583,8 +583,8 @@ def test_dev_null_is_no_camera_but_a_video4linux_device_is(tmp_path):
     import os
     import stat
 
-    from deepvo.runtime.core.errors import InputError
-    from deepvo.runtime.stream.sources import parse_source
+    from deepvo.runtime.errors import InputError
+    from deepvo.runtime.sources.readers import parse_source
 
     with pytest.raises(InputError, match=r"/dev/null is a character device but not a video4linux camera"):
         parse_source("/dev/null")

@@ -10,9 +10,9 @@ import threading
 import numpy as np
 import pytest
 
-from deepvo.runtime.core import io
-from deepvo.runtime.core.errors import InputError, OutputError
-from deepvo.runtime.stream.geojson import geojson_document, split_at_antimeridian
+from deepvo.runtime import files as io
+from deepvo.runtime.errors import InputError, OutputError
+from deepvo.runtime.outputs.geojson import geojson_document, split_at_antimeridian
 
 
 def test_atomic_write_replaces_whole_with_the_usual_mode(tmp_path):
@@ -85,8 +85,8 @@ def test_the_antimeridian_splits_a_line_into_pieces_that_meet_at_180():
 
 
 def test_a_geojson_link_is_written_through(tmp_path):
-    from deepvo.runtime.stream.geojson import GeoJsonWriter
-    from deepvo.runtime.stream.records import PoseRecord
+    from deepvo.runtime.outputs.geojson import GeoJsonWriter
+    from deepvo.runtime.poses.records import PoseRecord
 
     target = tmp_path / "real.geojson"
     target.write_text("{}")

@@ -7,9 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.kitti import camera_offset, is_sequence_dir, open_sequence, read_calib
-from deepvo.runtime.core.poses_io import write_kitti_poses
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses.formats import write_kitti_poses
+from deepvo.runtime.sources.kitti import camera_offset, is_sequence_dir, open_sequence, read_calib
 
 FX = 700.0
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.contract import state_reset_due
-from deepvo.runtime.core.geometry import PoseIntegrator, euler_to_matrix
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.stream.motion import LazyHead
-from deepvo.runtime.stream.session import NonFiniteOutput, VisualOdometer
-from deepvo.runtime.stream.sources import ArraySource
+from deepvo.runtime.model.contract import state_reset_due
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.model.session import NonFiniteOutput, VisualOdometer
+from deepvo.runtime.motion.estimator import LazyHead
+from deepvo.runtime.poses.se3 import PoseIntegrator, euler_to_matrix
+from deepvo.runtime.sources.readers import ArraySource
 from deepvo.runtime.stream.track import track_frames
 
 

@@ -24,10 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.eval import app as vo_eval
-from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin, geodetic_to_ecef
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses, write_kitti_poses
-from deepvo.runtime.evaluation.maps import (
+from deepvo.runtime.outputs.maps import (
     END_CLASS,
     GT_CLASS,
     POPUP_CLASS,
@@ -35,6 +32,9 @@ from deepvo.runtime.evaluation.maps import (
     TRACK_CLASS,
     save_run_map,
 )
+from deepvo.runtime.poses.formats import read_kitti_poses, write_kitti_poses
+from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin, geodetic_to_ecef
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 pytest.importorskip("folium")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

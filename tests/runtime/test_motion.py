@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import KITTI_INTRINSICS, IntrinsicsSpec
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import euler_to_matrix, matrix_to_euler
-from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, IntrinsicsSpec
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.poses.se3 import euler_to_matrix, matrix_to_euler
 
 HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
 K = KITTI_INTRINSICS
@@ -80,7 +80,7 @@ def test_options_are_checked():
 def test_a_turn_about_the_road_normal_is_kept_and_pitch_and_roll_to_it_are_dropped():
     import cv2
 
-    from deepvo.runtime.stream.motion import turn_about
+    from deepvo.runtime.motion.estimator import turn_about
 
     normal = np.array([0.02, 0.996, 0.08])
     normal /= np.linalg.norm(normal)

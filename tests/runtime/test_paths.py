@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from deepvo.runtime.core import paths
-from deepvo.runtime.core.contract import MANIFEST_FILE
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.paths import MODEL_ENV, find_model
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model import locate as paths
+from deepvo.runtime.model.contract import MANIFEST_FILE
+from deepvo.runtime.model.locate import MODEL_ENV, find_model
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -9,14 +9,14 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
-from deepvo.runtime.core.geometry import absolute_to_relative, relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
+from deepvo.runtime.poses.se3 import absolute_to_relative, relative_to_absolute
+from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.stream.pipeline import STAGES, RunStats, stream_poses
-from deepvo.runtime.stream.session import VisualOdometer
-from deepvo.runtime.stream.sources import Frame
-from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
 
 pytest.importorskip("onnx")
 
@@ -209,11 +209,11 @@ RSS_SCRIPT = """
 import ctypes, os, sys
 from pathlib import Path
 
-from deepvo.runtime.core.geodesy import CameraGeoreference, GeoOrigin
+from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
-from deepvo.runtime.stream.session import VisualOdometer
-from deepvo.runtime.stream.sources import Frame
-from deepvo.runtime.stream.writers import OutputPaths, TrajectoryWriters
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 import numpy as np
 
 model, out, leak_bytes = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])

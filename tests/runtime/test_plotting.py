@@ -7,10 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import relative_to_absolute
+from deepvo.runtime.errors import InputError
 from deepvo.runtime.evaluation.metrics import aligned_positions, evaluate
-from deepvo.runtime.evaluation.plots import (
+from deepvo.runtime.outputs.plots import (
     GT_COLOUR,
     PRED_COLOUR,
     run_figure,
@@ -18,6 +17,7 @@ from deepvo.runtime.evaluation.plots import (
     save_run_plot,
     segment_speeds,
 )
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

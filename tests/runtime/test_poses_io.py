@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses.formats import (
     read_kitti_poses,
     read_tum_trajectory,
     write_kitti_poses,
     write_tum_trajectory,
 )
+from deepvo.runtime.poses.se3 import relative_to_absolute
 
 
 @pytest.fixture

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.preprocess import preprocess_frame
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.preprocess import preprocess_frame
 
 
 def test_bgr_becomes_rgb_in_minus_one_to_one():

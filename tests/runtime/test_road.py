@@ -1,4 +1,4 @@
-"""The road scale (core.road): tau from an exact two-view road, lane lines that give nothing, the learnt attitude.
+"""The road scale (motion.road): tau from an exact two-view road, lane lines that give nothing, the learnt attitude.
 
 The pairs are ray-cast: a textured road plane under a pinhole camera pitched down, seen from two
 poses a known distance apart, so the truth does not come from the code's own homography.
@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core import road as road_module
-from deepvo.runtime.core.camera import CameraIntrinsics
-from deepvo.runtime.core.geometry import euler_to_matrix
-from deepvo.runtime.core.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
+from deepvo.runtime.camera.intrinsics import CameraIntrinsics
+from deepvo.runtime.motion import road as road_module
+from deepvo.runtime.motion.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
+from deepvo.runtime.poses.se3 import euler_to_matrix
 
 WIDTH, HEIGHT = 480, 270  # RoadConfig's tracking width, 16:9
 HFOV_DEG = 58.0

@@ -24,13 +24,13 @@ import pytest
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.run import ProgressLine, app
-from deepvo.runtime.core.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
-from deepvo.runtime.core.geodesy import WGS84_A, WGS84_E2
-from deepvo.runtime.core.geometry import relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.outputs.writers import CSV_COLUMNS, OUTPUT_SUFFIXES
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.poses.geodesy import WGS84_A, WGS84_E2
+from deepvo.runtime.poses.records import MOTIONS
+from deepvo.runtime.poses.se3 import relative_to_absolute
 from deepvo.runtime.stream.pipeline import RunStats
-from deepvo.runtime.stream.records import MOTIONS
-from deepvo.runtime.stream.writers import CSV_COLUMNS, OUTPUT_SUFFIXES
 
 pytest.importorskip("onnx")
 
@@ -148,7 +148,7 @@ def test_bare_dash_video_on_a_clean_clone_runs_the_shipped_model_into_four_files
     video = tmp_path / DASH.name
     video.symlink_to(shared_data / DASH)  # the outputs go beside the source: here, not into shared data
     no_default = (
-        "from deepvo.runtime.core import paths\n"
+        "from deepvo.runtime.model import locate as paths\n"
         f"paths.checkout_model_dir = lambda: paths.Path({str(tmp_path / 'no-default')!r})\n"
     )
     result = torch_free.run(
@@ -415,7 +415,7 @@ def test_progress_line_redraws_in_place(tmp_path):
 
 
 def test_without_a_model_default_the_shipped_model_runs(tmp_path, make_frames, monkeypatch, video_writer):
-    from deepvo.runtime.core import paths
+    from deepvo.runtime.model import locate as paths
 
     shipped = paths.shipped_model_dirs()
     assert shipped and (shipped[0] / MANIFEST_FILE).is_file(), "no shipped model in models/pretrained"

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.evaluation.maps import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.outputs.maps import (
     POPUP_CLASS,
     leaflet_assets,
     popup_rows,
@@ -160,7 +160,7 @@ def test_the_page_links_no_cdn_asset_and_carries_leaflet_unmodified():
     assert addresses - in_leaflet == {"https://tile.openstreetmap.org", "https://www.openstreetmap.org"}
     assert leaflet_js in page and leaflet_css in page
     # The vendored files are the npm package's, as recorded beside them.
-    readme = (files("deepvo.runtime.evaluation.leaflet") / "README.md").read_text()
+    readme = (files("deepvo.runtime.outputs.leaflet") / "README.md").read_text()
     for name, text in (("leaflet.js", leaflet_js), ("leaflet.css", leaflet_css)):
         digest = hashlib.sha256(text.encode()).hexdigest()
         assert f"| {name} | {digest} |" in readme
@@ -195,8 +195,8 @@ def test_bad_tracks_are_input_errors():
 
 
 def test_the_recorder_keeps_the_track_bounded_and_the_held_frames():
-    from deepvo.runtime.stream.recorder import TrackRecorder
-    from deepvo.runtime.stream.records import PoseRecord
+    from deepvo.runtime.outputs.recorder import TrackRecorder
+    from deepvo.runtime.poses.records import PoseRecord
 
     recorder = TrackRecorder(max_rows=16)
     for k in range(100):
@@ -254,8 +254,8 @@ def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frame
 
 def test_an_unwritable_map_is_one_error(tmp_path):
     pytest.importorskip("folium")
-    from deepvo.runtime.core.errors import DeepVOError
-    from deepvo.runtime.evaluation.maps import save_run_map
+    from deepvo.runtime.errors import DeepVOError
+    from deepvo.runtime.outputs.maps import save_run_map
 
     (tmp_path / "file").write_text("x")
     with pytest.raises(DeepVOError, match="cannot write"):

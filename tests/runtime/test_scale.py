@@ -6,13 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import read_calibration
-from deepvo.runtime.core.geometry import invert
-from deepvo.runtime.core.kitti import open_sequence
-from deepvo.runtime.core.preprocess import preprocess_frame
-from deepvo.runtime.core.scale import ScaleFilter
-from deepvo.runtime.stream.flow_dis import DisFlow
-from deepvo.runtime.stream.motion import MotionEstimator
+from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.scale import ScaleFilter
+from deepvo.runtime.poses.se3 import invert
+from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
 
 

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.selfcal import estimate_focal, focal_from_hfov
+from deepvo.runtime.camera.selfcal import estimate_focal, focal_from_hfov
+from deepvo.runtime.sources.readers import parse_source
 from deepvo.runtime.stream.selfcal_pass import calibrate_focal
-from deepvo.runtime.stream.sources import parse_source
 
 WIDTH, HEIGHT, FOCAL = 1226, 370, 707.0
 

@@ -15,8 +15,9 @@ import pytest
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper  # noqa: E402
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.core.contract import (  # noqa: E402
+from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.contract import (  # noqa: E402
     ENCODER_GRAPH_FILE,
     FLOW_GRAPH_FILE,
     HEAD_GRAPH_FILE,
@@ -26,15 +27,14 @@ from deepvo.runtime.core.contract import (  # noqa: E402
     head_io_shapes,
     io_shapes,
 )
-from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
-from deepvo.runtime.stream import session as session_module  # noqa: E402
-from deepvo.runtime.stream.flow_dis import DisFlow  # noqa: E402
-from deepvo.runtime.stream.session import (  # noqa: E402
+from deepvo.runtime.model.flow_dis import DisFlow  # noqa: E402
+from deepvo.runtime.model.session import (  # noqa: E402
     GraphSession,
     NonFiniteOutput,
     VisualOdometer,
     resolve_providers,
 )
+from deepvo.runtime.model import session as session_module  # noqa: E402
 
 RAFT = ModelConfig(width=128, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=4)
 DIS = ModelConfig(width=64, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=4)
@@ -411,7 +411,7 @@ def test_cpu_flags_reads_the_flags_line(tmp_path):
 
 
 def test_the_shipped_model_runs_either_head_and_they_agree(tmp_path):
-    from deepvo.runtime.core.paths import shipped_model_dirs
+    from deepvo.runtime.model.locate import shipped_model_dirs
 
     model = shipped_model_dirs()[0]
     rng = np.random.default_rng(0)

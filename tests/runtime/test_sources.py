@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.stream.frames import Frame, ReadAhead
-from deepvo.runtime.stream.live import CameraSource
-from deepvo.runtime.stream.sources import (
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.sources.frames import Frame, ReadAhead
+from deepvo.runtime.sources.live import CameraSource
+from deepvo.runtime.sources.readers import (
     ImageSequenceSource,
     VideoSource,
     open_source,
@@ -200,7 +200,7 @@ class FakeCapture:
 
 @pytest.mark.parametrize("fps", [None, 5.0])
 def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkeypatch, make_frames):
-    from deepvo.runtime.stream import sources
+    from deepvo.runtime.sources import readers as sources
 
     images = make_frames(3)
     # A frame, one failed read, two frames; then the camera goes quiet (every read fails).

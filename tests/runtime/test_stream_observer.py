@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
-from deepvo.runtime.stream.session import VisualOdometer
-from deepvo.runtime.stream.sources import Frame
 
 pytest.importorskip("onnx")
 

@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.camera import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import invert, matrix_to_euler, relative_motions, rotation_angle
-from deepvo.runtime.core.kitti import camera_offset, open_sequence, read_calib, read_times
-from deepvo.runtime.core.poses_io import read_kitti_poses
-from deepvo.runtime.stream.flow_dis import DisFlow
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.model.flow_dis import DisFlow
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import invert, matrix_to_euler, relative_motions, rotation_angle
+from deepvo.runtime.sources.kitti import camera_offset, open_sequence, read_calib, read_times
 from deepvo.runtime.synth import (
     CAMERA_HEIGHT_M,
     FRAME_RATE_HZ,

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.synth import app, parse_sequences
-from deepvo.runtime.core.kitti import open_sequence
+from deepvo.runtime.sources.kitti import open_sequence
 
 
 def test_writes_layout_and_readable_video(tmp_path):

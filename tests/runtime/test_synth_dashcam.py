@@ -12,8 +12,8 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.synth import app
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.poses_io import read_kitti_poses
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.synth.dashcam import DashcamConfig
 
 DASH_CYCLE_M, DASH_M, LINE_M = 3.048 + 9.144, 3.048, 3.6576 / 2  # US lines, either side of the lane centre

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.cli.synth import app
-from deepvo.runtime.core.camera import KITTI_INTRINSICS
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geometry import invert
-from deepvo.runtime.core.poses_io import read_kitti_poses, write_kitti_poses
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.poses.formats import read_kitti_poses, write_kitti_poses
+from deepvo.runtime.poses.se3 import invert
 from deepvo.runtime.synth import (
     flow_from_depth,
     generate_dataset,

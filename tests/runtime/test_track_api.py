@@ -16,9 +16,9 @@ import pytest
 
 import deepvo
 from deepvo import InputError, PoseRecord, Track, track, track_frames
-from deepvo.runtime.core.camera import KITTI_INTRINSICS
-from deepvo.runtime.core.poses_io import format_kitti_row
-from deepvo.runtime.stream.sources import VideoSource
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
+from deepvo.runtime.poses.formats import format_kitti_row
+from deepvo.runtime.sources.readers import VideoSource
 
 pytest.importorskip("onnx")
 

@@ -8,14 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
-from deepvo.runtime.core.geodesy import NULL_ISLAND_LAT_LON, WGS84_A, WGS84_E2, CameraGeoreference, GeoOrigin
-from deepvo.runtime.core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
-from deepvo.runtime.core.poses_io import read_kitti_poses, read_tum_trajectory
-from deepvo.runtime.stream import writers as writers_module
-from deepvo.runtime.stream.geojson import DecimatedPath, GeoJsonWriter, geojson_document
-from deepvo.runtime.stream.records import PoseRecord
-from deepvo.runtime.stream.writers import CSV_COLUMNS, KittiWriter, OutputPaths, TrajectoryWriters
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.outputs import writers as writers_module
+from deepvo.runtime.outputs.geojson import DecimatedPath, GeoJsonWriter, geojson_document
+from deepvo.runtime.outputs.writers import CSV_COLUMNS, KittiWriter, OutputPaths, TrajectoryWriters
+from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
+from deepvo.runtime.poses.geodesy import NULL_ISLAND_LAT_LON, WGS84_A, WGS84_E2, CameraGeoreference, GeoOrigin
+from deepvo.runtime.poses.records import PoseRecord
+from deepvo.runtime.poses.se3 import matrix_to_euler, matrix_to_quaternion_wxyz, relative_to_absolute
 
 ORIGIN = (49.049526, 8.396598)
 

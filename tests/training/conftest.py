@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.training.config import TrainConfig  # noqa: E402
 
 # 13 frames = 3 chunks of 5 frames with overlap 1: enough for batches, streams and a trajectory.

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from deepvo.runtime.core.errors import InputError
+from deepvo.runtime.errors import InputError
 from deepvo.training.augment import PhotometricAugmentation, augment_frames
 from deepvo.training.config import TrainConfig
 
@@ -102,7 +102,7 @@ def test_augmented_training_bypasses_the_cache_and_validation_stays_plain(
 
 
 def test_mirrored_motion_is_the_motion_seen_in_a_mirror():
-    from deepvo.runtime.core.geometry import pose_to_vec6, vec6_to_pose
+    from deepvo.runtime.poses.se3 import pose_to_vec6, vec6_to_pose
     from deepvo.training.augment import mirror_motions
 
     rng = np.random.default_rng(4)
@@ -115,8 +115,8 @@ def test_mirrored_motion_is_the_motion_seen_in_a_mirror():
 
 def _plane_flow(motion_6: np.ndarray, *, width: int, height: int, focal: float, depth: float) -> np.ndarray:
     """(2, H, W) exact flow, prev to curr, of a fronto-parallel plane for a camera moving by T_prev_curr."""
-    from deepvo.runtime.core.camera import CameraIntrinsics
-    from deepvo.runtime.core.geometry import invert, vec6_to_pose
+    from deepvo.runtime.camera.intrinsics import CameraIntrinsics
+    from deepvo.runtime.poses.se3 import invert, vec6_to_pose
     from deepvo.runtime.synth.flow import flow_from_depth
 
     # The principal point on the centre line, where mirroring is exact.

@@ -9,8 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from deepvo.runtime.core.config import FlowConfig  # noqa: E402
-from deepvo.runtime.core.errors import InputError  # noqa: E402
+from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig  # noqa: E402
 from deepvo.training.cache import FlowCache, flow_fingerprint, pair_key  # noqa: E402
 from deepvo.training.data import open_sequences  # noqa: E402
 from deepvo.training.model import DeepVO  # noqa: E402

@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint  # noqa: E402
 from deepvo.training.config import TrainConfig  # noqa: E402
 from deepvo.training.model import DeepVO  # noqa: E402

@@ -30,7 +30,7 @@ def test_every_config_field_is_a_flag_showing_the_dataclass_default():
 
     import typer.main
 
-    from deepvo.runtime.core.config import ModelConfig
+    from deepvo.runtime.model.config import ModelConfig
     from deepvo.training.config import TrainConfig
 
     options = {p.name: p for p in typer.main.get_command(app).params}

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from deepvo.runtime.core.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
 from deepvo.training.config import (  # noqa: E402
     TrainConfig,
     available_presets,

@@ -8,10 +8,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from deepvo.runtime.core.errors import InputError  # noqa: E402
-from deepvo.runtime.core.geometry import absolute_to_relative  # noqa: E402
-from deepvo.runtime.core.poses_io import read_kitti_poses  # noqa: E402
-from deepvo.runtime.core.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.model.preprocess import preprocess_frame  # noqa: E402
+from deepvo.runtime.poses.formats import read_kitti_poses  # noqa: E402
+from deepvo.runtime.poses.se3 import absolute_to_relative  # noqa: E402
 from deepvo.training.cache import FlowCache  # noqa: E402
 from deepvo.training.data import ChunkDataset, StreamSampler, chunk_starts, open_sequences  # noqa: E402
 from deepvo.training.model import DeepVO  # noqa: E402

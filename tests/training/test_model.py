@@ -9,9 +9,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from deepvo.runtime.core.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.core.errors import InputError  # noqa: E402
-from deepvo.runtime.stream.flow_dis import DisFlow  # noqa: E402
+from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
+from deepvo.runtime.model.flow_dis import DisFlow  # noqa: E402
 from deepvo.training.model import DeepVO, DisTorchFlow, RaftFlow, build_flow  # noqa: E402
 
 

@@ -11,8 +11,8 @@ torch = pytest.importorskip("torch")
 
 import numpy as np  # noqa: E402
 
-from deepvo.runtime.core.errors import InputError  # noqa: E402
-from deepvo.runtime.core.geometry import relative_to_absolute  # noqa: E402
+from deepvo.runtime.errors import InputError  # noqa: E402
+from deepvo.runtime.poses.se3 import relative_to_absolute  # noqa: E402
 from deepvo.training import train as train_module  # noqa: E402
 from deepvo.training.cache import FlowCache, quantize_flow  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import matrix_to_quaternion_wxyz, orthonormalize, quaternion_wxyz_to_matrix
+from ..errors import InputError
+from .se3 import matrix_to_quaternion_wxyz, orthonormalize, quaternion_wxyz_to_matrix
 
 # KITTI's files round entries to ~7 significant digits, so R^T R deviates from I by ~1e-6.
 ORTHONORMAL_TOL = 1e-4

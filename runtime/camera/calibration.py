@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 YAML_SUFFIXES = (".yaml", ".yml")
 # The first key found wins: OpenCV / ROS camera_calibration_parsers names, then the CameraInfo message's.

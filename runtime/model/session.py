@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from ..core.contract import (
+from ..errors import ContractError, InputError
+from .contract import (
     ENCODER_INPUTS,
     FLOW_INPUTS,
     HEAD_INPUTS,
@@ -26,7 +27,6 @@ from ..core.contract import (
     load_manifest,
     state_reset_due,
 )
-from ..core.errors import ContractError, InputError
 from .flow_dis import DisFlow
 
 PROVIDERS = ("auto", "cpu", "cuda")

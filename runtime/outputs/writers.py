@@ -44,13 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import InputError, OutputError
-from ..core.geodesy import CameraGeoreference
-from ..core.geometry import matrix_to_euler, matrix_to_quaternion_wxyz
-from ..core.io import default_file_mode, is_regular_fd, output_error, sync_fd, write_all
-from ..core.poses_io import format_kitti_row, format_tum_row
+from ..errors import InputError, OutputError
+from ..files import default_file_mode, is_regular_fd, output_error, sync_fd, write_all
+from ..poses.formats import format_kitti_row, format_tum_row
+from ..poses.geodesy import CameraGeoreference
+from ..poses.records import PoseRecord
+from ..poses.se3 import matrix_to_euler, matrix_to_quaternion_wxyz
 from .geojson import MAX_GEOJSON_VERTICES, GeoJsonWriter
-from .records import PoseRecord
 
 CSV_COLUMNS = (
     "frame", "time_s", "x", "y", "z", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll", "motion", "scale"

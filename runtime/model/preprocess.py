@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 # What a source frame may be: the layouts and depths below, and a shape some camera could have.
 FRAME_DTYPES = ("uint8", "uint16", "float32", "float64")

@@ -4,16 +4,16 @@ Modes (``vo-run --motion``):
 
 * ``deepvo``: the head's motion, composed as it comes (the seed's model, exactly);
 * ``hybrid``: rotation and translation direction from the essential matrix of the flow
-  (:mod:`deepvo.runtime.core.epipolar`), the translation's length from the scale source
+  (:mod:`deepvo.runtime.motion.epipolar`), the translation's length from the scale source
   (``--scale``): ``ground``, the road under a camera of known height
-  (:mod:`deepvo.runtime.core.road`), or ``head``, the head's translation norm, both through the
-  same temporal filter (:class:`~deepvo.runtime.core.scale.ScaleFilter`). A standstill is zero
+  (:mod:`deepvo.runtime.motion.road`), or ``head``, the head's translation norm, both through the
+  same temporal filter (:class:`~deepvo.runtime.motion.scale.ScaleFilter`). A standstill is zero
   motion; a pair with too little parallax (a car at walking pace or standing, or only turning)
   keeps the rotation, fit alone, and does not move; a pair with too few inliers takes the head's
   motion.
 
 Each row says where its translation's length came from (the CSV's ``scale`` column,
-:data:`~deepvo.runtime.stream.records.SCALES`): ``ground`` where the road measured it, ``carried``
+:data:`~deepvo.runtime.poses.records.SCALES`): ``ground`` where the road measured it, ``carried``
 where the filter carried a road scale over at most ``CARRY_FRAMES`` pairs without one, ``head``
 where the head's norm stood in, ``none`` where the row does not move. The head runs only when its
 output is used (:class:`LazyHead`).
@@ -31,15 +31,15 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from ..core.camera import CameraIntrinsics, IntrinsicsSpec
-from ..core.epipolar import EpipolarConfig, estimate_two_view
-from ..core.errors import InputError
-from ..core.geometry import matrix_to_euler
-from ..core.road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
-from ..core.scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
-from .flow_dis import gray_u8
-from .records import PairDiagnostics
-from .session import NonFiniteOutput
+from ..camera.intrinsics import CameraIntrinsics, IntrinsicsSpec
+from ..errors import InputError
+from ..model.flow_dis import gray_u8
+from ..model.session import NonFiniteOutput
+from ..poses.records import PairDiagnostics
+from ..poses.se3 import matrix_to_euler
+from .epipolar import EpipolarConfig, estimate_two_view
+from .road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
+from .scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
 
 MOTION_MODES = ("deepvo", "hybrid")
 SCALE_SOURCES = ("ground", "head")

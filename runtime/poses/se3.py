@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import InputError
+from ..errors import InputError
 
 EULER_ORDER = "YXZ"
 ANGLE_NAMES = ("yaw", "pitch", "roll")

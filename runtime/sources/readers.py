@@ -44,11 +44,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.io import read_image
-from ..core.kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
-from ..core.preprocess import UnusableFrame, check_source_image
+from ..errors import InputError
+from ..files import read_image
+from ..model.preprocess import UnusableFrame, check_source_image
 from .frames import Frame, FrameSource, ReadAheadSource, skipped_frames
+from .kitti import IMAGE_SUFFIXES, is_sequence_dir, list_images, sequence_times
 from .live import CameraSource, StreamSource
 
 SOURCE_KINDS = ("camera", "stream", "video", "images", "kitti", "glob")

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 # WGS84 defining constants and the derived ones the conversions use.
 WGS84_A = 6378137.0

@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..core.errors import InputError, OutputError
-from ..core.geodesy import camera_to_enu
-from ..core.io import atomic_write_bytes
-from .metrics import EvaluationResult
+from ..errors import InputError, OutputError
+from ..evaluation.metrics import EvaluationResult
+from ..files import atomic_write_bytes
+from ..poses.geodesy import camera_to_enu
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

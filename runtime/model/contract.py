@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from .camera import KITTI_INTRINSICS, CameraIntrinsics
+from ..camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
+from ..errors import ContractError, InputError
 from .config import RAFT_MULTIPLE, ModelConfig
-from .errors import ContractError, InputError
 from .onnx_scan import GraphScan, scan_graph
 
 MANIFEST_FILE = "manifest.json"
@@ -65,7 +65,7 @@ META_PRECISION = "deepvo_precision"
 # "quantization", with the data it was calibrated on.
 PRECISIONS = ("fp32", "int8")
 # A graph may ship beside its alternative in the other precision ("alternatives": {role: {precision:
-# entry}}), so the runtime picks per CPU (runtime/stream/session.choose_precision) from one folder.
+# entry}}), so the runtime picks per CPU (runtime/model/session.choose_precision) from one folder.
 
 # The opsets the exporter writes and the runtime promises to run.
 MIN_OPSET, MAX_OPSET = 17, 20
@@ -93,7 +93,7 @@ def state_reset_due(*, steps_since_reset: int, period: int) -> bool:
 
 
 PREPROCESSING = {
-    "function": "deepvo.runtime.core.preprocess.preprocess_frame",
+    "function": "deepvo.runtime.model.preprocess.preprocess_frame",
     "color": "RGB",
     "layout": "CHW",
     "range": [-1.0, 1.0],

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.io import atomic_write_text
+from ..errors import InputError
+from ..files import atomic_write_text
 
 LEAFLET_VERSION = "1.9.4"
 # Class names on the SVG paths, for styling and for the browser test to find them.
@@ -59,7 +59,7 @@ def require_folium():
 
 def leaflet_assets() -> tuple[str, str]:
     """The vendored Leaflet (JavaScript, CSS) as text."""
-    folder = files("deepvo.runtime.evaluation.leaflet")
+    folder = files("deepvo.runtime.outputs.leaflet")
     # Bytes, decoded: read_text would turn the CSS's CRLF line ends into LF, and the copy would differ.
     return (folder / "leaflet.js").read_bytes().decode("utf-8"), (folder / "leaflet.css").read_bytes().decode(
         "utf-8"

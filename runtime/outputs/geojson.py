@@ -6,7 +6,7 @@ monocular camera's height is too uncertain to map), split into a MultiLineString
 the antimeridian (RFC 7946 section 3.1.9). Memory stays bounded on any stream: the vertices are
 kept at full rate up to ``max_vertices``, then every 2nd, 4th, ... frame (the latest position is
 always the last vertex); ``properties.decimation`` says which. A run with no known origin is drawn
-from Null Island (:data:`~deepvo.runtime.core.geodesy.NULL_ISLAND_LAT_LON`) by a ``placement``, and
+from Null Island (:data:`~deepvo.runtime.poses.geodesy.NULL_ISLAND_LAT_LON`) by a ``placement``, and
 its properties say ``georeferenced: false``.
 """
 
@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import InputError, OutputError
-from ..core.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin
-from ..core.io import default_file_mode, output_error, write_all
-from .records import SCALES, PoseRecord
+from ..errors import InputError, OutputError
+from ..files import default_file_mode, output_error, write_all
+from ..poses.geodesy import NULL_ISLAND_LAT_LON, CameraGeoreference, GeoOrigin
+from ..poses.records import SCALES, PoseRecord
 
 MAX_GEOJSON_VERTICES = 65536  # 1 MiB of float64 lon/lat pairs
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import CameraIntrinsics
+from ..camera.intrinsics import CameraIntrinsics
 
 STATUSES = ("essential", "static", "few_inliers", "low_parallax")
 

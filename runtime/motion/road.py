@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import CameraIntrinsics
+from ..camera.intrinsics import CameraIntrinsics
 
 
 @dataclass(frozen=True)

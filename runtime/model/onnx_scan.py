@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import ContractError
+from ..errors import ContractError
 
 _VARINT, _FIXED64, _BYTES, _FIXED32 = 0, 1, 2, 5
 # Nesting deeper than this (subgraphs in subgraphs ...) is not a graph anyone exports.

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import ContractError, InputError
+from ..errors import ContractError, InputError
 
 FLOW_BACKENDS = ("raft_large", "raft_small", "dis")
 RAFT_BACKENDS = ("raft_large", "raft_small")

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..poses.records import PoseRecord
 from .geojson import MAX_GEOJSON_VERTICES, DecimatedPath
-from .records import PoseRecord
 
 # frame, time_s, x, y, z, distance_m, lat, lon
 _COLUMNS = 8

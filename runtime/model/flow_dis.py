@@ -5,10 +5,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..core.config import DIS_PRESETS
-from ..core.errors import InputError
+from ..errors import InputError
+from .config import DIS_PRESETS
 
-# The presets a model config may name (core.config.DIS_PRESETS) -> OpenCV's constants of the same name.
+# The presets a model config may name (model.config.DIS_PRESETS) -> OpenCV's constants of the same name.
 _PRESETS = {name: getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{name.upper()}") for name in DIS_PRESETS}
 # ITU-R BT.601 luma, the weights OpenCV's own RGB->gray conversion uses.
 _LUMA_RGB = np.array([0.299, 0.587, 0.114], dtype=np.float32)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import cv2
 
-from ..core.errors import InputError
+from ..errors import InputError
 from .frames import Frame, FrameSource, skipped_frames
 
 # A camera that fails this many reads in a row is taken as unplugged.

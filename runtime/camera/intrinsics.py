@@ -24,8 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from .calibration import read_calibration_file
-from .errors import InputError
 
 # OpenCV's order: k1, k2, p1, p2[, k3[, k4, k5, k6]] (radial k, tangential p; k4..k6 the rational model's denominator).
 DISTORTION_LENGTHS = (4, 5, 8)

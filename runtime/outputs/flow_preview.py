@@ -20,10 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.errors import InputError
-from ..core.io import atomic_write_bytes
-from .records import PoseRecord
-from .sources import Frame
+from ..errors import InputError
+from ..files import atomic_write_bytes
+from ..poses.records import PoseRecord
+from ..sources.readers import Frame
 
 DEFAULT_ROWS = 5
 # Kept pairs per grid row, at most: picking rows from 2-4x as many keeps their spacing within 1.5x.

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from ..errors import InputError
 from .contract import MANIFEST_FILE
-from .errors import InputError
 
 MODEL_ENV = "DEEPVO_MODEL"
 MODELS_PACKAGE = "deepvo.models"

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration import read_kitti_calib as read_calib
-from .errors import InputError
-from .geometry import change_camera_frame
-from .poses_io import read_kitti_poses
+from ..camera.calibration import read_kitti_calib as read_calib
+from ..errors import InputError
+from ..poses.formats import read_kitti_poses
+from ..poses.se3 import change_camera_frame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 

@@ -4,7 +4,7 @@ Drawn on each frame: the road tracks the ground scale was fitted to (from their 
 previous frame to where they went; inliers of the road-plane fit green, outliers red), the
 estimated horizon (cyan, across the frame), and a line of text: frame, motion, scale source,
 speed and distance so far. The tracks and horizon come from the estimator's ``last_pair`` (a
-:class:`~deepvo.runtime.stream.records.PairDiagnostics`, or None: then only the text is drawn).
+:class:`~deepvo.runtime.poses.records.PairDiagnostics`, or None: then only the text is drawn).
 
 The video is written by OpenCV as the run goes, one frame at a time, so memory stays constant. It
 goes to a temporary name beside the target (with the target's extension, which picks OpenCV's
@@ -20,10 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.errors import InputError, OutputError
+from ..errors import InputError, OutputError
+from ..poses.records import PairDiagnostics, PoseRecord
+from ..sources.readers import Frame
 from .flow_preview import as_bgr
-from .records import PairDiagnostics, PoseRecord
-from .sources import Frame
 
 INLIER_BGR = (60, 200, 60)
 OUTLIER_BGR = (40, 40, 230)

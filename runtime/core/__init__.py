@@ -1,1 +1,0 @@
-"""Pure numpy/OpenCV foundations: errors, config, geometry, pose files, geodesy, preprocessing, the model contract."""

@@ -1,0 +1,1 @@
+"""The exported model: its contract and manifest, ONNX sessions, the DIS flow and frame preprocessing."""
