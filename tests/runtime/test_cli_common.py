@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from deepvo.runtime.cli.common import make_app, reports_errors
@@ -32,3 +35,38 @@ def test_known_errors_are_one_line_exit_1(exc):
 def test_unknown_errors_propagate():
     result = CliRunner().invoke(build(RuntimeError("boom")), [])
     assert result.exit_code == 1 and isinstance(result.exception, RuntimeError)
+
+
+def test_help_shows_square_brackets_as_written():
+    app = make_app("test app")
+
+    @app.command()
+    def main(
+        where: str = typer.Option("", help="Needs pip install 'deepvo[map]'; holds \\[lon, lat] and [0, 1)."),
+    ) -> None:
+        """Writes [default] files."""
+
+    text = " ".join(CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"}).output.split())
+    assert "pip install 'deepvo[map]'" in text and "holds [lon, lat] and [0, 1)" in text
+    assert "Writes [default] files." in text and "\\" not in text
+
+
+@pytest.mark.parametrize(
+    ("module", "phrase"),
+    [
+        ("deepvo.runtime.cli.run", "pip install 'deepvo[map]'"),
+        ("deepvo.runtime.cli.eval", "pip install 'deepvo[map]'"),
+        ("deepvo.runtime.cli.batch", "deepvo[batch]"),
+        ("deepvo.runtime.cli.synth", "--sequences"),
+        ("deepvo.training.cli", "--preset"),
+        ("deepvo.export.cli", "--check-parity"),
+    ],
+)
+def test_every_command_help_renders_with_its_brackets(module, phrase):
+    if not module.startswith("deepvo.runtime."):
+        pytest.importorskip("torch")
+    app = importlib.import_module(module).app
+    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "400"})
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert phrase in text and "\\[" not in text
