@@ -103,3 +103,20 @@ def test_rerun_with_fewer_frames_leaves_a_consistent_layout(tmp_path):
 
 def test_parse_sequences():
     assert parse_sequences("00, 01,10") == ["00", "01", "10"]
+
+
+def test_help_shows_every_default():
+    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    help_text = " ".join(result.stdout.split())
+    for default in (
+        "[default: 00; with --poses the file's name]",
+        "[default: 300; with --poses all from --start]",
+        "[default: 1241; --dashcam 960]",
+        "[default: 376; --dashcam 540]",
+        "[default: 0]",
+        "[default: 25.0]",
+        "[default: 0.0,0.0,0.0]",
+        "[default: h264]",
+    ):
+        assert default in help_text, default
