@@ -1,10 +1,10 @@
 """Metric scale from the road: align the road of two frames through the plane-induced homography.
 
-Two-view geometry gives a pair's rotation ``R`` and the direction ``t`` of its translation. The
-road is a plane ``n . X = h`` under the camera (``n`` the unit normal pointing down, ``h`` the
-camera height); a road pixel ``x`` of the previous frame then lands at ``x' ~ (R + tau t n^T) x``
-in the current one, with ``tau = |t| / h`` the distance driven in camera heights. Everything but
-``tau`` is known, so the scale is a one-dimensional search: :func:`measure_road` warps the current
+Two-view geometry gives a pair's rotation ``R`` and the direction ``t`` of its translation, taken
+as a car's on its road (:func:`on_road`). The road is a plane ``n . X = h`` under the camera (``n``
+the unit normal pointing down, ``h`` the camera height); a road pixel ``x`` of the previous frame
+lands at ``x' ~ (R + tau t n^T) x`` in the current one, ``tau = |t| / h`` the distance driven in
+camera heights. So the scale is a one-dimensional search: :func:`measure_road` warps the current
 frame back through the homography of each candidate ``tau`` and scores it against the previous
 one by normalised cross-correlation, cell by cell over the road's footprint.
 
@@ -17,12 +17,9 @@ the footprint votes with its own best ``tau`` (refined by a parabola), weighted 
 the cells that agree with the weighted consensus are the inliers, and a car or a wall, whose
 pixels are not on the plane, votes elsewhere and drops out.
 
-The same cells measure the road's attitude: with a normal that is off by ``dn`` (a small vector
-across ``n``), a cell at footprint point ``P`` (camera heights, ``n . P = 1``) reads ``tau (1 +
-dn . P)``. :class:`RoadAttitude` takes the camera's pitch from the direction of travel (a car
-drives along its road, ``n . t = 0``) and its roll from the slope of the cells' readings across
-the road, each a running median, so a dashcam that is pitched or rolled on its mount is learnt
-from the video rather than assumed level.
+The same cells measure the road's attitude: with a normal off by ``dn`` (a small vector across
+``n``), a cell at footprint point ``P`` (camera heights, ``n . P = 1``) reads ``tau (1 + dn . P)``,
+from which :class:`RoadAttitude` learns how a dashcam is pitched and rolled on its mount.
 """
 
 from __future__ import annotations
@@ -127,13 +124,8 @@ class RoadFootprint:
         cr = (np.arange(self.rows) + 0.5) * config.cell_h_px
         cc = (np.arange(self.cols) + 0.5) * config.cell_w_px
         self.cell_centres_px = np.stack(np.meshgrid(cc, cr), -1)  # (rows, cols, 2)
-        centre_rays = np.concatenate(
-            [
-                (self.cell_centres_px - [camera.cx, camera.cy]) / [camera.fx, camera.fy],
-                np.ones((self.rows, self.cols, 1)),
-            ],
-            axis=-1,
-        )
+        centre_xy = (self.cell_centres_px - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+        centre_rays = np.concatenate([centre_xy, np.ones((self.rows, self.cols, 1))], axis=-1)
         with np.errstate(divide="ignore", invalid="ignore"):
             centre_points = centre_rays / (centre_rays @ self.normal)[..., None]
         self.cell_points = np.stack([centre_points @ lateral_axis, centre_points @ ahead_axis], -1)
@@ -178,11 +170,11 @@ def measure_road(
     """The pair's ``tau`` from the road, or None when too few cells agree.
 
     ``R`` and unit ``t`` map the previous camera to the current one (``X_curr = R X_prev + t``),
-    ``normal`` is the road's (the footprint's cells may have been laid out for a slightly older one);
-    the gradients are :func:`radial_gradient` of the two tracking images. The current one is warped
-    as a gradient: the homography slides the road along the lines through the focus of expansion,
-    which keeps a radial gradient radial, so within a cell it differs from the warped image's own
-    only by a factor, which the correlation does not see.
+    taken :func:`on_road`; ``normal`` is the road's (the footprint's cells may have been laid out
+    for a slightly older one); the gradients are :func:`radial_gradient` of the two tracking images.
+    The current one is warped as a gradient: the homography slides the road along the lines through
+    the focus of expansion, which keeps a radial gradient radial, so within a cell it differs from
+    the warped image's own only by a factor, which the correlation does not see.
 
     With a prior the search spans ``prior_span`` either side of it. No reading there, or a
     consensus at the edge of that span, is a prior that may exclude the truth, so the search
@@ -193,20 +185,30 @@ def measure_road(
     if footprint.band is None:
         return None
     config = footprint.config
+    R, t = on_road(R, t, normal)
     search = functools.partial(
         _search, prev_gradient, curr_gradient, footprint=footprint, normal=normal, R=R, t=t
     )
+    span = np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps)
     if prior_tau is not None and prior_tau > 0:
-        reading = search(
-            prior_tau * np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps)
-        )
+        reading = search(prior_tau * span)
         if reading is None or not reading.at_edge:
             return reading
     coarse = search(np.linspace(0.0, config.max_tau, config.coarse_steps))
     if coarse is None or coarse.at_edge:
         return None
-    fine = search(coarse.tau * np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps))
+    fine = search(coarse.tau * span)
     return None if fine is None or fine.at_edge else fine
+
+
+def on_road(R: np.ndarray, t: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R`` and unit ``t`` as a car's on the road under ``normal``: turning about it, moving along it."""
+    # The essential matrix's pitch rate is biased (-0.04 deg a frame on synthetic dashcam drives), its
+    # travel tilted into the road: that moves the far road's pixels by much of their motion, a bias
+    # the learnt lean took for a pitched road (0.4-0.8 deg short), reading the distance 0.4-2.4 % long.
+    rotvec = cv2.Rodrigues(R)[0].ravel()
+    along = t - (t @ normal) * normal
+    return cv2.Rodrigues((rotvec @ normal) * normal)[0], along / max(float(np.linalg.norm(along)), 1e-12)
 
 
 def _search(
@@ -232,9 +234,8 @@ def _search(
     # is convex, so its corners at the two ends of the search say): a cell that loses pixels at
     # larger tau would lean to the smaller ones.
     inside = _cell_inside(footprint, plane, (float(taus[0]), float(taus[-1])), rows=rows, y0=y0)
-    a = np.where(footprint.mask[y0:y1, : cols * cw], prev_gradient[y0:y1, : cols * cw], 0.0).astype(
-        np.float32
-    )
+    band = np.s_[y0:y1, : cols * cw]
+    a = np.where(footprint.mask[band], prev_gradient[band], 0.0).astype(np.float32)
     shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(y0)], [0.0, 0.0, 1.0]])  # band pixels -> frame pixels
     base, rank_one = plane[0] @ shift, plane[1] @ shift
 
@@ -361,9 +362,8 @@ class RoadAttitude:
 
     def add_lean(self, lean: np.ndarray) -> None:
         """Take a road reading's residual lean (radians across, ahead) measured against the current normal."""
-        self._leans.append(
-            np.clip(self._lean + np.asarray(lean, float), -self.max_lean_rad, self.max_lean_rad)
-        )
+        lean = np.clip(self._lean + np.asarray(lean, float), -self.max_lean_rad, self.max_lean_rad)
+        self._leans.append(lean)
         if len(self._leans) >= 5:  # a few readings before one can move the normal
             self._lean = np.median(np.asarray(self._leans), axis=0)
 
@@ -397,5 +397,4 @@ class RoadAttitude:
     @property
     def roll_deg(self) -> float:
         """Camera roll relative to the road, degrees, positive when the road normal leans to the camera's +x."""
-        n = self.normal
-        return float(np.degrees(np.arctan2(n[0], n[1])))
+        return float(np.degrees(np.arctan2(*self.normal[:2])))
