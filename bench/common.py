@@ -294,7 +294,7 @@ def export_random_model(
 def int8_copy(export_dir: Path, dest: Path, *, flows: list, source: str) -> Path:
     """A copy of ``export_dir`` with the head quantised as ``vo-export --int8`` does (no gate: random weights)."""
     from deepvo.export.quantize import quantize_export
-    from deepvo.runtime.model.contract import load_manifest
+    from deepvo.runtime.model.folder import load_manifest
 
     shutil.rmtree(dest, ignore_errors=True)
     shutil.copytree(export_dir, dest)

@@ -62,7 +62,7 @@ def checkpoint_from_export(export_dir: Path, path: Path) -> Path:
     import torch
     from onnx import numpy_helper
 
-    from deepvo.runtime.model.contract import load_manifest
+    from deepvo.runtime.model.folder import load_manifest
     from deepvo.training.checkpoint import save_checkpoint
     from deepvo.training.config import TrainConfig
     from deepvo.training.model import DeepVO

@@ -95,7 +95,7 @@ def vo_export(
         raise InputError("--check-only checks the export in --out as it is (int8 or not); drop --int8")
     parity_wanted = parity_flag or check_only or int8
     _require_export_stack()
-    from deepvo.runtime.model.contract import load_manifest
+    from deepvo.runtime.model.folder import load_manifest
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
     from .exporter import (

@@ -38,13 +38,12 @@ from deepvo.runtime.model.contract import (
     GRAPH_FILES,
     MANIFEST_FILE,
     MANIFEST_FORMAT,
-    GraphEntry,
-    Manifest,
     fallback_intrinsics,
     graph_metadata,
     io_shapes,
-    sha256_file,
 )
+from deepvo.runtime.model.folder import sha256_file
+from deepvo.runtime.model.manifest import GraphEntry, Manifest
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules

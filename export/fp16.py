@@ -21,7 +21,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, load_manifest
+from deepvo.runtime.model.contract import HEAD_GRAPH_FILE
+from deepvo.runtime.model.folder import load_manifest
 
 from .exporter import save_graph, staged_folder, write_manifest
 from .limits import MIN_STEPS

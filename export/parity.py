@@ -27,7 +27,7 @@ import torch
 from deepvo.runtime.errors import ContractError, InputError
 from deepvo.runtime.files import read_image
 from deepvo.runtime.model.config import ModelConfig
-from deepvo.runtime.model.contract import load_manifest
+from deepvo.runtime.model.folder import load_manifest
 from deepvo.runtime.model.preprocess import preprocess_frame
 from deepvo.runtime.model.session import NonFiniteOutput, VisualOdometer
 from deepvo.runtime.poses.se3 import path_length, relative_to_absolute, rotation_angle

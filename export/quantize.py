@@ -51,7 +51,9 @@ from onnxruntime.quantization import (
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.model.contract import HEAD_INPUTS, META_PRECISION, GraphEntry, Manifest, load_manifest
+from deepvo.runtime.model.contract import HEAD_INPUTS, META_PRECISION
+from deepvo.runtime.model.folder import load_manifest
+from deepvo.runtime.model.manifest import GraphEntry, Manifest
 
 from .exporter import GRAPH_FILES, save_graph, write_manifest
 

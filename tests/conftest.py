@@ -150,7 +150,8 @@ def write_model_folder(
     ``files`` maps a role ("head", "flow", "encoder", "update") to {file name: content}; the contents may be real ONNX
     graphs or stand-in bytes (load_manifest checks hashes, not graphs). Returns the Manifest.
     """
-    from deepvo.runtime.model.contract import MANIFEST_FILE, GraphEntry, Manifest, io_shapes
+    from deepvo.runtime.model.contract import MANIFEST_FILE, io_shapes
+    from deepvo.runtime.model.manifest import GraphEntry, Manifest
 
     folder.mkdir(parents=True, exist_ok=True)
     graphs = {}

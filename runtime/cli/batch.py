@@ -26,7 +26,7 @@ from ..batch.jobs import (
 )
 from ..camera.intrinsics import IntrinsicsSpec, parse_intrinsics
 from ..errors import InputError
-from ..model.contract import load_manifest
+from ..model.folder import load_manifest
 from ..model.locate import find_model
 from ..model.session import PROVIDERS, physical_cores
 from ..motion.estimator import MOTION_MODES, SCALE_SOURCES

@@ -18,16 +18,10 @@ import numpy as np
 import onnxruntime as ort
 
 from ..errors import ContractError, InputError
-from .contract import (
-    ENCODER_INPUTS,
-    FLOW_INPUTS,
-    HEAD_INPUTS,
-    UPDATE_INPUTS,
-    Manifest,
-    load_manifest,
-    state_reset_due,
-)
+from .contract import ENCODER_INPUTS, FLOW_INPUTS, HEAD_INPUTS, UPDATE_INPUTS, state_reset_due
 from .flow_dis import DisFlow
+from .folder import load_manifest
+from .manifest import Manifest
 
 PROVIDERS = ("auto", "cpu", "cuda")
 _ORT_PROVIDERS = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}

@@ -18,7 +18,8 @@ from onnx import numpy_helper  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from deepvo.export import cli, parity  # noqa: E402
-from deepvo.runtime.model.contract import MANIFEST_FILE, load_manifest, sha256_file  # noqa: E402
+from deepvo.runtime.model.contract import MANIFEST_FILE  # noqa: E402
+from deepvo.runtime.model.folder import load_manifest, sha256_file  # noqa: E402
 from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 
 

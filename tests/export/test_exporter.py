@@ -25,9 +25,8 @@ from deepvo.runtime.model.contract import (  # noqa: E402
     META_ROLE,
     META_STATE_RESET,
     META_VERSION,
-    load_manifest,
-    sha256_file,
 )
+from deepvo.runtime.model.folder import load_manifest, sha256_file  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 
 

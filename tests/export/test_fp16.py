@@ -12,7 +12,7 @@ onnx = pytest.importorskip("onnx")
 
 from deepvo.export.fp16 import FLOAT16_WEIGHTS, app, convert  # noqa: E402
 from deepvo.export.parity import check_parity  # noqa: E402
-from deepvo.runtime.model.contract import load_manifest  # noqa: E402
+from deepvo.runtime.model.folder import load_manifest  # noqa: E402
 from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 

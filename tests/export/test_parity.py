@@ -30,7 +30,8 @@ from deepvo.export.parity import (  # noqa: E402
 )
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
 from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
-from deepvo.runtime.model.contract import MANIFEST_FILE, sha256_file  # noqa: E402
+from deepvo.runtime.model.contract import MANIFEST_FILE  # noqa: E402
+from deepvo.runtime.model.folder import sha256_file  # noqa: E402
 from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint  # noqa: E402
 

@@ -15,7 +15,8 @@ from typer.testing import CliRunner  # noqa: E402
 
 from deepvo.export import cli, parity, quantize  # noqa: E402
 from deepvo.runtime.errors import InputError  # noqa: E402
-from deepvo.runtime.model.contract import MANIFEST_FILE, META_PRECISION, load_manifest  # noqa: E402
+from deepvo.runtime.model.contract import MANIFEST_FILE, META_PRECISION  # noqa: E402
+from deepvo.runtime.model.folder import load_manifest  # noqa: E402
 from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 
 
@@ -150,7 +151,7 @@ def edited_output_copy(model_dir, dest, output: str, op: str, value: list[float]
     """A copy of an export whose head applies ``op`` (Add or Mul) with ``value`` to its ``output`` (1, 3)."""
     from onnx import helper, numpy_helper
 
-    from deepvo.runtime.model.contract import sha256_file
+    from deepvo.runtime.model.folder import sha256_file
 
     shutil.copytree(model_dir, dest)
     graph = onnx.load(str(dest / "head.onnx"))

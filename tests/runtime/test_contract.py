@@ -17,15 +17,13 @@ from deepvo.runtime.model.contract import (
     HEAD_GRAPH_FILE,
     MANIFEST_FILE,
     UPDATE_GRAPH_FILE,
-    GraphEntry,
-    Manifest,
     flow_io_shapes,
     graph_metadata,
     head_io_shapes,
     io_shapes,
-    load_manifest,
-    sha256_file,
 )
+from deepvo.runtime.model.folder import load_manifest, sha256_file
+from deepvo.runtime.model.manifest import GraphEntry, Manifest
 
 RAFT = ModelConfig(width=384, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=16)
 DIS = ModelConfig(width=192, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=16)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE, sha256_file
+from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
+from deepvo.runtime.model.folder import sha256_file
 
 pytest.importorskip("onnx")
 
