@@ -12,7 +12,7 @@ import numpy as np
 import typer
 
 from ..errors import InputError
-from ..evaluation.baselines import constant_motion_trajectory, mean_motion, zero_motion_trajectory
+from ..evaluation.baselines import baseline_table, score_with_baselines
 from ..evaluation.metrics import (
     ALIGNMENTS,
     EvaluationResult,
@@ -56,14 +56,26 @@ ALIGN_HELP = (
     "from. For a scale-free monocular method, pass sim3 (or scale); the estimated scale then also applies to "
     "t_rel and RPE."
 )
-
-
+FORMAT_HELP = (
+    "kitti: 12 numbers per line, one line per frame, equal counts. "
+    "tum: 't tx ty tz qx qy qz qw', associated by timestamp."
+)
+T_TOL_HELP = "TUM only: largest timestamp difference (s) to associate."
+PLOT_HELP = (
+    f"Write the plot (top-down x-z view and errors per length) as {', '.join(PLOT_FORMATS)}, "
+    "chosen by the file's extension."
+)
 MAP_HELP = (
     "Write an offline HTML map (the map extra: pip install 'deepvo[map]'; needs --origin): the ground truth "
     "(blue) and the prediction as scored, after --align (red), start and end markers, ATE and t_rel."
 )
 ORIGIN_HELP = "LAT,LON (WGS84 decimal degrees) of the first pose, for --map."
 HEADING_HELP = "Compass heading of the first pose's forward axis, degrees clockwise from north, for --map."
+BASELINES_HELP = (
+    "KITTI pose file of a training sequence (repeatable): also score zero motion and constant "
+    "velocity (the mean per-frame motion of these files, the best a model blind to its images can "
+    "learn) on the same ground truth, and print the three side by side."
+)
 
 
 def _lat_lon(positions_xyz: np.ndarray, origin: GeoOrigin) -> np.ndarray:
@@ -94,20 +106,45 @@ def _read_pair(gt: Path, pred: Path, pose_format: PoseFormat, t_tol: float) -> t
     return gt_poses[gt_idx], pred_poses[pred_idx]
 
 
-def _check_tolerance(t_tol: float) -> None:
+def _check_options(
+    *, t_tol: float, outputs: dict[str, Path | None], inputs: list[Path], origin: str | None, heading: float
+) -> GeoOrigin | None:
+    """Refuse unusable options and outputs before any work, so a bad one is the only line printed.
+
+    -> where --map puts the first pose, when there is a map to draw.
+    """
     if not (math.isfinite(t_tol) and t_tol >= 0):
         raise InputError(f"expected --t-tol to be a finite number of seconds >= 0, got {t_tol}")
+    geo = None
+    if outputs["--map"] is not None:
+        if origin is None:
+            raise InputError("--map needs --origin LAT,LON: a map shows where the trajectory is on the globe")
+        if not math.isfinite(heading):
+            raise InputError(f"--heading must be a finite number of degrees, got {heading}")
+        geo = GeoOrigin(*parse_origin(origin), heading_deg=heading)
+        maps.require_folium()
+    given = [(option, path) for option, path in outputs.items() if path is not None]
+    for option, path in given:
+        if not path.parent.is_dir():
+            raise InputError(f"{option} {path}: expected an existing folder to write into, got {path.parent}")
+        if path.is_dir():
+            raise InputError(f"{option} {path}: expected a file name, got an existing folder")
+    check_output_paths(given, protected_files=inputs)
+    if outputs["--plot"] is not None:
+        plot_format(outputs["--plot"])
+        require_matplotlib()
+    return geo
 
 
-def baseline_table(rows: dict[str, EvaluationResult]) -> str:
-    """One line per method: the headline metrics side by side."""
-    lines = [f"{'method':<20} {'t_rel_%':>9} {'r_rel_deg/100m':>15} {'ATE_m':>9} {'RPE_m':>9} {'RPE_deg':>9}"]
-    for name, r in rows.items():
-        lines.append(
-            f"{name:<20} {format_metric(r.t_rel_pct, '9.2f'):>9} {format_metric(r.r_rel_deg_per_100m, '15.2f'):>15} "
-            f"{format_metric(r.ate_rmse_m, '9.3f'):>9} {format_metric(r.rpe_trans_m, '9.4f'):>9} {format_metric(r.rpe_rot_deg, '9.4f'):>9}"
-        )
-    return "\n".join(lines)
+def _map_lines(result: EvaluationResult, shown_align: str) -> tuple[str, ...]:
+    """The map's caption: ATE and t_rel as scored, why either is missing, and the alignment shown."""
+    ate, t_rel = result.ate_rmse_m, result.t_rel_pct
+    return (
+        f"ATE {format_metric(ate, '.3f', null='n/a')}" + (" m" if ate is not None else ""),
+        f"t_rel {format_metric(t_rel, '.2f', null='n/a')}" + (" %" if t_rel is not None else ""),
+        *(result.reasons[key] for key in ("ate_rmse_m", "t_rel_pct") if key in result.reasons),
+        f"{result.frames} poses, align {shown_align}",
+    )
 
 
 @app.command(help=COMMAND_HELP)
@@ -115,77 +152,32 @@ def baseline_table(rows: dict[str, EvaluationResult]) -> str:
 def vo_eval(
     gt: Annotated[Path, typer.Option("--gt", help="Ground-truth trajectory file.")],
     pred: Annotated[Path, typer.Option("--pred", help="Predicted trajectory file.")],
-    pose_format: Annotated[
-        PoseFormat,
-        typer.Option(
-            "--format",
-            help="kitti: 12 numbers per line, one line per frame, equal counts. "
-            "tum: 't tx ty tz qx qy qz qw', associated by timestamp.",
-        ),
-    ] = PoseFormat.kitti,
+    pose_format: Annotated[PoseFormat, typer.Option("--format", help=FORMAT_HELP)] = PoseFormat.kitti,
     align: Annotated[Align, typer.Option("--align", help=ALIGN_HELP)] = Align["none"],
-    t_tol: Annotated[
-        float, typer.Option("--t-tol", help="TUM only: largest timestamp difference (s) to associate.")
-    ] = 0.02,
-    plot: Annotated[
-        Path | None,
-        typer.Option(
-            "--plot",
-            help=f"Write the plot (top-down x-z view and errors per length) as {', '.join(PLOT_FORMATS)}, "
-            "chosen by the file's extension.",
-        ),
-    ] = None,
+    t_tol: Annotated[float, typer.Option("--t-tol", help=T_TOL_HELP)] = 0.02,
+    plot: Annotated[Path | None, typer.Option("--plot", help=PLOT_HELP)] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics as JSON here.")] = None,
     map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
     origin: Annotated[str | None, typer.Option("--origin", help=ORIGIN_HELP, show_default=False)] = None,
     heading: Annotated[float, typer.Option("--heading", help=HEADING_HELP)] = 0.0,
     baselines_from: Annotated[
-        list[Path] | None,
-        typer.Option(
-            "--baselines-from",
-            help="KITTI pose file of a training sequence (repeatable): also score zero motion and constant "
-            "velocity (the mean per-frame motion of these files, the best a model blind to its images can "
-            "learn) on the same ground truth, and print the three side by side.",
-        ),
+        list[Path] | None, typer.Option("--baselines-from", help=BASELINES_HELP)
     ] = None,
 ) -> None:
     """Print the metrics table; optionally write the JSON report and the plot."""
-    # Refuse unusable options and outputs before any work, so a bad one is the only line printed.
-    _check_tolerance(t_tol)
-    geo = None
-    if map_path is not None:
-        if origin is None:
-            raise InputError("--map needs --origin LAT,LON: a map shows where the trajectory is on the globe")
-        if not math.isfinite(heading):
-            raise InputError(f"--heading must be a finite number of degrees, got {heading}")
-        geo = GeoOrigin(*parse_origin(origin), heading_deg=heading)
-        maps.require_folium()
-    outputs = [
-        (option, path)
-        for option, path in (("--json", json_out), ("--plot", plot), ("--map", map_path))
-        if path is not None
-    ]
-    for option, path in outputs:
-        if not path.parent.is_dir():
-            raise InputError(f"{option} {path}: expected an existing folder to write into, got {path.parent}")
-        if path.is_dir():
-            raise InputError(f"{option} {path}: expected a file name, got an existing folder")
-    check_output_paths(outputs, protected_files=[gt, pred, *(baselines_from or [])])
-    if plot is not None:
-        plot_format(plot)
-        require_matplotlib()
+    outputs = {"--json": json_out, "--plot": plot, "--map": map_path}
+    inputs = [gt, pred, *(baselines_from or [])]
+    geo = _check_options(t_tol=t_tol, outputs=outputs, inputs=inputs, origin=origin, heading=heading)
     gt_poses, pred_poses = _read_pair(gt, pred, pose_format, t_tol)
     result = evaluate(gt_poses, pred_poses, align=align.value)
     typer.echo(format_table(result))
     if baselines_from:
-        velocity = mean_motion(read_kitti_poses(path) for path in baselines_from)
-        rows = {
-            "model": result,
-            "constant velocity": evaluate(
-                gt_poses, constant_motion_trajectory(velocity, len(gt_poses)), align=align.value
-            ),
-            "zero motion": evaluate(gt_poses, zero_motion_trajectory(len(gt_poses)), align=align.value),
-        }
+        rows = score_with_baselines(
+            gt_poses,
+            result,
+            training_trajectories_world_cam=(read_kitti_poses(path) for path in baselines_from),
+            align=align.value,
+        )
         typer.echo(f"\nagainst baselines (align {align.value}):\n{baseline_table(rows)}")
     if json_out is not None:
         # allow_nan=False: to_json_dict has already turned every non-finite value into null with a reason.
@@ -199,19 +191,12 @@ def vo_eval(
         save_evaluation_plot(plot, gt_positions_xyz=gt_xyz, pred_positions_xyz=pred_xyz, result=result)
         typer.echo(f"wrote {plot}")
     if map_path is not None:
-        ate, t_rel = result.ate_rmse_m, result.t_rel_pct
-        lines = (
-            f"ATE {format_metric(ate, '.3f', null='n/a')}" + (" m" if ate is not None else ""),
-            f"t_rel {format_metric(t_rel, '.2f', null='n/a')}" + (" %" if t_rel is not None else ""),
-            *(result.reasons[key] for key in ("ate_rmse_m", "t_rel_pct") if key in result.reasons),
-            f"{result.frames} poses, align {shown_align}",
-        )
         maps.save_eval_map(
             map_path,
             gt_lat_lon=_lat_lon(gt_xyz, geo),
             pred_lat_lon=_lat_lon(pred_xyz, geo),
             title=f"deepvo: {pred.name} against {gt.name}",
-            lines=lines,
+            lines=_map_lines(result, shown_align),
         )
         typer.echo(f"wrote {map_path}")
 
