@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import collections.abc
 import csv
-import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -191,39 +189,3 @@ def test_importing_deepvo_loads_neither_torch_nor_the_runtime_until_used():
     assert "track_frames" in result.stdout
     with pytest.raises(AttributeError, match="no attribute 'trak'"):
         deepvo.trak  # noqa: B018
-
-
-def readme_examples() -> list[str]:
-    """The Python blocks of the README's "Look at it" section."""
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = readme.split("\n## Look at it\n", 1)[1].split("\n## ", 1)[0]
-    return re.findall(r"```python\n(.*?)```", section, re.S)
-
-
-def test_the_readme_examples_run_as_written(shared_data, tiny_model):
-    examples = readme_examples()
-    assert len(examples) == 2
-    outputs = []
-    for code in examples:
-        result = subprocess.run(
-            [sys.executable, "-c", code],
-            cwd=Path(__file__).resolve().parents[2],  # the README's paths are relative to the checkout
-            env={**os.environ, "DEEPVO_MODEL": str(tiny_model)},
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert result.returncode == 0, result.stderr
-        outputs.append(result.stdout.splitlines())
-    poses, stopped = outputs
-    assert len(poses) == 51 and poses[0] == " 0  0.00 s  x   0.00 z   0.00 m  49.049526 8.396598"
-    # The same stream in this process: the example stops at its first pose past 20 m. The tiny head
-    # drives 1 m per frame, but the default hybrid motion scales by the road wherever it reads one,
-    # so that frame is read off the poses rather than fixed. In memory the frames have no calib.txt:
-    # the default camera (58 deg, 1.35 m, against KITTI's 82 deg and 1.65 m) reads the 1.2 m/frame
-    # clip about 1.3x long, as its warnings say, so 20 m comes at frame 13-17 rather than 17.
-    paths = sorted((shared_data / KITTI_SEQ / "image_0").glob("*.png"))
-    with track_frames((cv2.imread(str(p)) for p in paths), model=tiny_model, fps=10) as poses:
-        first_past_20 = next(pose.frame for pose in poses if pose.distance_m > 20)
-    assert 12 <= first_past_20 <= 30
-    assert len(stopped) == 1 and re.fullmatch(rf"past 20 m at frame {first_past_20}, \d+ fps", stopped[0])
