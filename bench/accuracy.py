@@ -64,12 +64,13 @@ from common import (
 from deepvo.runtime import synth as synth_package
 from deepvo.runtime.camera.intrinsics import read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.evaluation.alignment import relative_to_first
 from deepvo.runtime.evaluation.baselines import (
     constant_motion_trajectory,
     mean_motion,
     zero_motion_trajectory,
 )
-from deepvo.runtime.evaluation.metrics import evaluate, format_metric, relative_to_first
+from deepvo.runtime.evaluation.metrics import evaluate, format_metric
 from deepvo.runtime.model.config import ModelConfig
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame

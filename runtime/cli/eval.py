@@ -12,16 +12,9 @@ import numpy as np
 import typer
 
 from ..errors import InputError
+from ..evaluation.alignment import ALIGNMENTS, aligned_positions
 from ..evaluation.baselines import baseline_table, score_with_baselines
-from ..evaluation.metrics import (
-    ALIGNMENTS,
-    EvaluationResult,
-    aligned_positions,
-    associate_timestamps,
-    evaluate,
-    format_metric,
-    format_table,
-)
+from ..evaluation.metrics import EvaluationResult, associate_timestamps, evaluate, format_metric, format_table
 from ..files import atomic_write_text, check_output_paths
 from ..outputs import maps
 from ..outputs.plots import PLOT_FORMATS, plot_format, require_matplotlib, save_evaluation_plot

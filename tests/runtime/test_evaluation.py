@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.errors import InputError
+from deepvo.runtime.evaluation.alignment import ALIGNMENTS, umeyama_alignment
 from deepvo.runtime.evaluation.metrics import (
-    ALIGNMENTS,
     KITTI_SEGMENT_LENGTHS_M,
     associate_timestamps,
     ate_rmse,
@@ -17,7 +17,6 @@ from deepvo.runtime.evaluation.metrics import (
     format_table,
     kitti_segment_errors,
     rpe,
-    umeyama_alignment,
 )
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import euler_to_matrix, relative_to_absolute

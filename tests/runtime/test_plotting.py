@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.errors import InputError
-from deepvo.runtime.evaluation.metrics import aligned_positions, evaluate
+from deepvo.runtime.evaluation.alignment import aligned_positions
+from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.outputs.plots import (
     GT_COLOUR,
     PRED_COLOUR,
