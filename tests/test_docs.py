@@ -1,0 +1,276 @@
+"""The README's and docs/'s figures are the recorded bench JSON's, their links resolve, and the bench
+commands they show never overwrite the committed records."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "bench" / "results"
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+
+
+def read(name: str) -> str:
+    return (REPO / name).read_text()
+
+
+def record(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
+
+
+def table_after(text: str, header_start: str) -> list[dict[str, str]]:
+    """The markdown table whose header row starts with ``header_start``, as dicts; blank first cells
+    carry the row above's (the docs' way of grouping rows)."""
+    start = text.index(header_start)
+    lines = []
+    for line in text[start:].splitlines():
+        if not line.startswith("|"):
+            break
+        lines.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+    header, rows = lines[0], lines[2:]
+    out, first = [], ""
+    for cells in rows:
+        first = cells[0] or first
+        out.append(dict(zip(header, [first, *cells[1:]], strict=True)))
+    return out
+
+
+def json_tables(markdown: list[str]) -> dict[str, dict[str, dict[str, str]]]:
+    """A bench's ``tables_markdown`` -> {sequence: {method: {column: cell}}}."""
+    tables = {}
+    for block in markdown:
+        sequence = re.match(r"### (\S+)", block)[1]
+        rows = table_after(block, "| method |")
+        tables[sequence] = {row["method"]: row for row in rows}
+    return tables
+
+
+def number(cell: str) -> float | None:
+    """The first number of a cell (bold and parenthesised extras ignored); None for null and dashes."""
+    cell = cell.replace("**", "").strip()
+    if cell in ("null", "–", "-"):
+        return None
+    return float(re.match(r"-?[0-9.]+", cell)[0])
+
+
+def decimals(cell: str) -> int:
+    match = re.match(r"-?[0-9]+\.([0-9]+)", cell.replace("**", "").strip())
+    return len(match[1]) if match else 0
+
+
+def assert_same(page_cell: str, json_cell: str, where: str) -> None:
+    if page_cell == "":
+        return
+    shown, recorded = number(page_cell), number(json_cell)
+    assert (shown is None) == (recorded is None), f"{where}: {page_cell!r} against {json_cell!r}"
+    if shown is not None:
+        # Half a unit of the page's last digit, plus the JSON table's own rounding (4 decimals).
+        assert abs(shown - recorded) <= 0.5 * 10 ** -decimals(page_cell) + 5e-5 + 1e-9, (
+            f"{where}: {page_cell!r} against {json_cell!r}"
+        )
+
+
+def check_table(rows, recorded, sequence_of, method_of, columns=None):
+    for row in rows:
+        sequence, method = sequence_of(row), method_of(row)
+        json_row = recorded[sequence][method]
+        for column in columns or [c for c in row if c in json_row and c != "method"]:
+            page_column, json_column = column if isinstance(column, tuple) else (column, column)
+            assert_same(row[page_column], json_row[json_column], f"{sequence} {method} {page_column}")
+
+
+def sequence_by_number(row: dict) -> str:
+    first = next(iter(row.values()))
+    if "KITTI 06 clip" in first:
+        return "kitti_06"
+    return re.search(r"\b(h?\d\d)\b", first)[1]
+
+
+def test_accuracy_table_is_the_record():
+    rows = table_after(read("docs/results.md"), "| test drive | method | t_rel % (none) | t_rel % (sim3) |")
+    assert len(rows) == 12
+    names = {"DeepVO quickstart": "deepvo (quickstart)", "DeepVO dis": "deepvo (dis)"}
+    check_table(
+        rows,
+        json_tables(record("accuracy.json")["tables_markdown"]),
+        sequence_by_number,
+        lambda row: names.get(row["method"], row["method"]),
+    )
+
+
+def test_hybrid_table_is_the_record():
+    rows = table_after(read("docs/results.md"), "| test drive | method | t_rel % (none) | ATE m (none) |")
+    assert len(rows) == 15
+    names = {
+        "DeepVO head alone": "deepvo (quickstart)",
+        "hybrid, head scale": "hybrid head scale (quickstart)",
+        "hybrid, ground scale (vo-run's default)": "hybrid ground scale (quickstart)",
+    }
+    check_table(
+        rows,
+        json_tables(record("accuracy_hybrid.json")["tables_markdown"]),
+        sequence_by_number,
+        lambda row: names.get(row["method"], row["method"]),
+    )
+
+
+def test_shipped_model_table_is_the_record():
+    rows = table_after(read("docs/results.md"), "| test | method | ATE m (none) | distance ratio |")
+    assert len(rows) == 15
+    names = {
+        "DeepVO (pure, `--motion deepvo`)": "deepvo",
+        "hybrid, ground scale (vo-run's default)": "hybrid ground scale",
+        "hybrid, head scale": "hybrid head scale",
+    }
+    check_table(
+        rows,
+        json_tables(record("pretrained_accuracy.json")["tables_markdown"]),
+        sequence_by_number,
+        lambda row: names.get(row["method"], row["method"]),
+    )
+
+
+def test_quickstart_rows_recorded_by_the_bench_are_its_figures():
+    # The baselines depend only on the seeded drives, so they are every machine's; the bench's own
+    # quickstart model is the Xeon row. The other machines' rows were printed by make demo, not recorded.
+    rows = table_after(read("docs/results.md"), "| method | t_rel % | r_rel deg/100m | ATE m |")
+    recorded = json_tables(record("accuracy.json")["tables_markdown"])["04"]
+    names = {
+        "DeepVO (quickstart preset), `accuracy.json`'s Xeon": "deepvo (quickstart)",
+        "constant velocity (mean training motion), every machine": "constant velocity",
+        "zero motion, every machine": "zero motion",
+    }
+    columns = [
+        ("t_rel %", "t_rel % (none)"),
+        ("r_rel deg/100m", "r_rel deg/100m"),
+        ("ATE m", "ATE m (none)"),
+        ("RPE m/frame", "RPE m/frame"),
+        ("RPE deg/frame", "RPE deg/frame"),
+    ]
+    checked = [row for row in rows if row["method"] in names]
+    assert len(checked) == 3
+    check_table(checked, {"04": recorded}, lambda row: "04", lambda row: names[row["method"]], columns)
+    # The README's range is the table's.
+    model_rows = [row for row in rows if row["method"].startswith("DeepVO")]
+    t_rel = [number(row["t_rel %"]) for row in model_rows]
+    ate = [number(row["ATE m"]) for row in model_rows]
+    assert f"t_rel {min(t_rel):.1f}–{max(t_rel):.1f} % and ATE {min(ate):.1f}–{max(ate):.1f} m" in " ".join(
+        read("README.md").split()
+    )
+
+
+def test_geometry_table_and_cost_are_the_record():
+    results = read("docs/results.md")
+    geometry = record("geometry.json")
+    recorded = table_after(geometry["table_markdown"], "| model | source | motion |")
+    keys = ("ATE m", "RPE m/frame", "RPE deg/frame", "distance ratio")
+    recorded_rows = {tuple(row[k] for k in keys) for row in recorded}
+    rows = table_after(results, "| model | source | ATE m | RPE m/frame |")
+    assert len(rows) == 12
+    for row in rows[:-1]:  # the last is constant velocity, from accuracy.json
+        shown = (
+            row["ATE m"].replace("**", "").split(" (")[0],
+            *(row[k].replace("**", "") for k in keys[1:3]),
+        )
+        shown += (row["distance / truth"].replace("**", ""),)
+        assert shown in recorded_rows, row
+    timing = geometry["geometry_timing_ms"]
+    text = " ".join(results.split())
+    assert (
+        f"median {timing['384x128']['median_ms']:.1f} ms per pair alone at 384×128 "
+        f"(p90 {timing['384x128']['p90_ms']:.1f}) and {timing['640x192']['median_ms']:.1f} ms at 640×192"
+    ) in text
+    inside = [float(row["geometry ms"]) for row in recorded if row["model"] == "384x128"]
+    assert f"{min(inside):.1f}–{max(inside):.1f} ms inside vo-run" in text
+    assert geometry["machine"]["cpu_family_model"] == ["25", "1"] and "Zen 3 (family 25, model 1)" in text
+
+
+def test_real_footage_summary_is_the_record():
+    footage = record("real_footage.json")
+    row = {r["run"]: r for r in table_after(read("docs/results.md"), "| footage | run | distance / truth |")}
+    drives = footage["dashcam_synthetic"].values()
+    for run, json_run in (
+        ("`--calib` YAML, `--camera-height`", "vo-run, --calib YAML and --camera-height"),
+        ("nothing given (58°, 1.35 m)", "vo-run, no calibration (default camera)"),
+    ):
+        ratios = [d["rows"][json_run]["distance_m"] / d["true_length_m"] for d in drives]
+        digits = 3 if run.startswith("`") else 2
+        assert row[run]["distance / truth"] == f"{min(ratios):.{digits}f}-{max(ratios):.{digits}f}"
+        shares = [100 * d["rows"][json_run]["road_scaled_share"] for d in drives]
+        low, high = row[run]["moving rows ground or carried"].rstrip(" %").split("-")
+        assert float(low) <= min(shares) and max(shares) <= float(high)
+
+
+def test_machine_table_is_each_records_machine():
+    rows = table_after(read("docs/speed.md"), "| JSON | CPU | family/model |")
+    assert {row["JSON"].strip("`") for row in rows} == {p.name for p in RESULTS.glob("*.json")}
+    for row in rows:
+        machine = record(row["JSON"].strip("`"))["machine"]
+        assert row["CPU"] == machine["cpu"]
+        family = machine.get("cpu_family_model")
+        assert row["family/model"].split(" ")[0] == ("/".join(family) if family else "not")
+        flags = [f for f in machine.get("cpu_flags", []) if f != "hypervisor"]
+        assert row["CPU flags recorded"] == (", ".join(flags) if flags else "not recorded")
+
+
+def test_threads_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| graph | machine | 1 thread |")
+    recorded = record("threads.json")["results"]
+    graphs = {
+        "raft_small flow (one graph), 640×192, 6 iters": "raft_small flow",
+        "DIS head, 640×192, hidden 128": "dis head (hidden 128)",
+    }
+    sessions = {
+        "1 thread": "1 thread",
+        "2 threads, spinning (onnxruntime's default)": "2 threads, spinning",
+        "2 threads, sleeping (the runtime's)": "2 threads, no spinning",
+    }
+    assert len(rows) == 4
+    for row in rows:
+        for column, session in sessions.items():
+            median_ms = 1000 * recorded[graphs[row["graph"]]][row["machine"]][session]["median"]
+            assert row[column].replace("**", "") == f"{median_ms:.0f} ms", (
+                row["graph"],
+                row["machine"],
+                column,
+            )
+
+
+def links(page: Path) -> list[str]:
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    return re.findall(r"\]\(([^)\s]+)\)", text)
+
+
+def anchors(page: Path) -> set[str]:
+    """GitHub's heading anchors: lower case, punctuation dropped, spaces to hyphens."""
+    headings = re.findall(r"^#+ (.+)$", re.sub(r"```.*?```", "", page.read_text(), flags=re.S), re.M)
+    return {re.sub(r"[^\w\- ]", "", h.lower()).replace(" ", "-") for h in headings}
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_links_resolve(page):
+    for link in links(page):
+        if re.match(r"[a-z]+://", link):
+            continue
+        target, _, anchor = link.partition("#")
+        path = (page.parent / target).resolve() if target else page
+        assert path.exists(), f"{page.name}: {link}"
+        if anchor and path.suffix == ".md":
+            assert anchor in anchors(path), f"{page.name}: {link}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_bench_commands_shown_leave_the_records_alone(page):
+    text = " ".join(page.read_text().split())
+    for script, arguments in re.findall(r"python bench/(\w+)\.py([^`]*)`", text):
+        out = re.search(r"--out (\S+)", arguments)
+        if out:
+            assert out[1].startswith("build/"), f"{page.name}: bench/{script}.py --out {out[1]}"
+        else:
+            # No --out: the bench must not default to a committed record.
+            default = re.search(r'Path\(\s*"bench/results', read(f"bench/{script}.py"))
+            assert default is None, f"{page.name}: bench/{script}.py writes bench/results by default"
