@@ -240,6 +240,28 @@ def test_threads_table_is_the_record():
             )
 
 
+def test_realtime_table_and_the_readme_speed_are_the_record():
+    rows = table_after(read("docs/speed.md"), "| source | `--motion` | threads |")
+    recorded = {
+        (r["source"], r["motion"], r["threads"], r["precision"]): r
+        for r in record("realtime.json")["results"]
+    }
+    assert len(rows) == 8
+    for row in rows:
+        source = "dash" if row["source"].startswith("dash video") else "kitti_clip"
+        auto, fp32 = (recorded[source, row["`--motion`"], int(row["threads"]), p] for p in ("auto", "fp32"))
+        fps = [f"{r['fps_median']:.1f} ({r['fps_best']:.1f})" for r in (auto, fp32)]
+        assert row["fps"].replace("**", "").split(" / ") == fps, (source, row["`--motion`"], row["threads"])
+        for stage in ("preprocess", "flow", "head", "geometry"):
+            if row[stage] != "–":
+                shown = row[stage].replace("**", "").split(" / ")
+                assert shown == [f"{r['stage_ms_median'][stage]:.2f}" for r in (auto, fp32)], (source, stage)
+    default = recorded["dash", "hybrid", 2, "auto"]
+    assert f"dash video at {default['fps_median']:.1f} fps (median) on 2 threads" in " ".join(
+        read("README.md").split()
+    )
+
+
 def links(page: Path) -> list[str]:
     text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
     return re.findall(r"\]\(([^)\s]+)\)", text)
