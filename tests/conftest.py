@@ -1,4 +1,5 @@
-"""What every test folder shares: the real data, the one torch blocker, model-folder and video writers.
+"""What every test folder shares: the real data, the one torch blocker, model-folder and video writers,
+and the checks of a refused command (one error line, nothing else changed).
 
 Helpers are handed out as fixtures (``--import-mode=importlib`` makes conftest unimportable).
 """
@@ -78,15 +79,31 @@ def pytest_configure(config) -> None:
     config.addinivalue_line("markers", "slow: takes more than a few seconds; `make test-fast` leaves it out")
 
 
+def _missing_data(message: str) -> None:
+    if os.environ.get(REQUIRE_DATA_ENV) == "1":
+        pytest.fail(f"{message}, and {REQUIRE_DATA_ENV}=1 requires it")
+    pytest.skip(message)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The real test data beside the checkout (`../shared/data`): skips where a clone has none, fails in CI."""
     if not SHARED_DATA.is_dir():
-        message = f"real test data not present at {SHARED_DATA}"
-        if os.environ.get(REQUIRE_DATA_ENV) == "1":
-            pytest.fail(f"{message}, and {REQUIRE_DATA_ENV}=1 requires it")
-        pytest.skip(message)
+        _missing_data(f"real test data not present at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def shared_file(shared_data) -> Callable[[str], Path]:
+    """``shared_file("video/x.mp4")`` -> that file of the real data; skips where it is missing, fails in CI."""
+
+    def find(relative: str) -> Path:
+        path = shared_data / relative
+        if not path.is_file():
+            _missing_data(f"{path} is not in the real test data")
+        return path
+
+    return find
 
 
 @dataclass(frozen=True)
@@ -115,6 +132,62 @@ class TorchFree:
 @pytest.fixture(scope="session")
 def torch_free() -> TorchFree:
     return TorchFree()
+
+
+# ------------------------------------------------------- a refused command: its one error line, nothing else changed
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, str]]:
+    """Every file under ``root``: (size, sha256), keyed by relative path (links by their target text)."""
+    files = {}
+    for path in sorted(root.rglob("*")):
+        rel = str(path.relative_to(root))
+        if path.is_symlink():
+            files[rel] = (0, "link:" + os.readlink(path))
+        elif path.is_file():
+            files[rel] = (path.stat().st_size, hashlib.sha256(path.read_bytes()).hexdigest())
+        elif path.is_dir():
+            files[rel + "/"] = (0, "dir")
+    return files
+
+
+@pytest.fixture(scope="session")
+def snapshot() -> Callable[[Path], dict]:
+    """``snapshot(root)`` -> every file under ``root`` as (size, sha256), to compare with a later one."""
+    return _snapshot
+
+
+@pytest.fixture(scope="session")
+def assert_only_changed() -> Callable[..., None]:
+    """``assert_only_changed(before, root, allowed)``: nothing under ``root`` changed but ``allowed``."""
+
+    def assert_only_changed(before: dict, root: Path, allowed: set[str] = frozenset()) -> None:
+        after = _snapshot(root)
+        changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
+        assert changed <= set(allowed), f"unexpected changes: {sorted(changed - set(allowed))}"
+
+    return assert_only_changed
+
+
+@pytest.fixture(scope="session")
+def assert_one_line_error() -> Callable[..., str]:
+    """``assert_one_line_error(result, prog, *fragments)``: exit 1 and one ``prog: error:`` line holding them.
+
+    ``result`` is a CliRunner result or (returncode, stderr).
+    """
+
+    def assert_one_line_error(result, prog: str, *fragments: str) -> str:
+        code, stderr = (result.exit_code, result.stderr) if hasattr(result, "exit_code") else result
+        assert code == 1, stderr
+        assert "Traceback" not in stderr, stderr
+        lines = stderr.strip().splitlines()
+        assert len(lines) == 1, stderr
+        assert lines[0].startswith(f"{prog}: error: "), stderr
+        for fragment in fragments:
+            assert fragment in lines[0], stderr
+        return lines[0]
+
+    return assert_one_line_error
 
 
 def write_video(path: Path, frames: list, *, fourcc: str = "mp4v", fps: float = 10.0) -> Path:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch")
+pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 REPO = Path(__file__).resolve().parents[1]
 
 

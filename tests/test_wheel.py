@@ -18,10 +18,14 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("onnx")
+pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
+pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 # The wheel is built with this environment's setuptools (no build isolation, no download).
-pytest.importorskip("setuptools", minversion="77")
+pytest.importorskip(
+    "setuptools",
+    minversion="77",
+    reason="builds the wheel without build isolation: needs setuptools>=77 here (pip install 'setuptools>=77')",
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = "deepvo-dis-384x128"  # models/pretrained/

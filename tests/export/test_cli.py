@@ -1,4 +1,4 @@
-"""vo-export end to end: run folders export and pass parity; broken graphs and bad input exit 1 in one line."""
+"""vo-export end to end: exports pass parity; broken graphs, bad input and an --out not ours exit 1 in one line."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
+onnx = pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 
 from onnx import numpy_helper  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
@@ -23,8 +23,13 @@ from deepvo.runtime.model.folder import load_manifest, sha256_file  # noqa: E402
 from deepvo.runtime.model.session import VisualOdometer  # noqa: E402
 
 
+def invoke(*args):
+    """vo-export's CliRunner result, with stdout and stderr apart."""
+    return CliRunner().invoke(cli.app, [str(a) for a in args])
+
+
 def vo_export(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(cli.app, [str(a) for a in args])
+    result = invoke(*args)
     # Known errors exit through SystemExit; anything else is a bug the output should show.
     assert result.exception is None or isinstance(result.exception, SystemExit), result.output
     return result.exit_code, result.output
@@ -35,6 +40,16 @@ def assert_one_line_error(code: int, output: str, message: str) -> None:
     assert "Traceback" not in output
     last = output.strip().splitlines()[-1]
     assert last.startswith("vo-export: error: ") and message in last, output
+
+
+def assert_refused(result, *fragments: str) -> None:
+    """Exit 1, nothing on stdout and one ``vo-export: error:`` line on stderr, holding ``fragments``."""
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output and result.stdout == "", result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vo-export: error: "), result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], result.stderr
 
 
 def run_folder(checkpoint: Path, tmp_path: Path) -> Path:
@@ -96,6 +111,20 @@ def test_export_without_parity_replaces_an_earlier_export(dis_checkpoint, dis_ex
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"]  # the old one moved aside, then removed
 
 
+def test_an_export_replaces_only_an_earlier_export(dis_checkpoint, dis_export, tmp_path):
+    out = tmp_path / "onnx"
+    shutil.copytree(dis_export, out)
+    result = invoke(dis_checkpoint, "--out", out)
+    assert result.exit_code == 0, result.output
+    listed = {MANIFEST_FILE} | {
+        name
+        for entry in json.loads((out / MANIFEST_FILE).read_text())["graphs"].values()
+        for name in entry["sha256"]
+    }
+    assert {p.name for p in out.iterdir()} == listed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"]
+
+
 @pytest.mark.slow
 def test_perturbed_graph_fails_the_parity_check(dis_checkpoint, dis_export, tmp_path):
     out = tmp_path / "onnx"
@@ -151,6 +180,35 @@ def test_checkpoint_without_its_config(tmp_path):
     assert_one_line_error(code, output, "lacks model_config, train_config")
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "fragment"),
+    [
+        ("camera", "left", "camera must be an integer from 0 to 3, got 'left'"),
+        ("camera", 9, "camera must be an integer from 0 to 3, got 9"),
+        ("epoch", -1, "epoch must be an integer >= 0"),
+        ("state_reset_period", 2.5, "state_reset_period must be an integer >= 0"),
+    ],
+)
+def test_a_checkpoint_with_wrong_field_types_is_one_line(
+    dis_checkpoint, tmp_path, key, value, fragment, snapshot, assert_only_changed
+):
+    data = torch.load(dis_checkpoint, weights_only=True)
+    data[key] = value
+    bad = tmp_path / "bad.pt"
+    torch.save(data, bad)
+    before = snapshot(tmp_path)
+    assert_refused(invoke(bad, "--out", tmp_path / "onnx"), fragment)
+    assert_only_changed(before, tmp_path)
+
+
+def test_a_checkpoint_with_a_wrongly_typed_model_config_is_one_line(dis_checkpoint, tmp_path):
+    data = torch.load(dis_checkpoint, weights_only=True)
+    data["model_config"]["hidden_size"] = 16.0
+    bad = tmp_path / "bad.pt"
+    torch.save(data, bad)
+    assert_refused(invoke(bad, "--out", tmp_path / "onnx"), "hidden_size must be int")
+
+
 def test_unwritable_out(dis_checkpoint, tmp_path):
     (tmp_path / "file").write_text("")
     code, output = vo_export(dis_checkpoint, "--out", tmp_path / "file" / "onnx")
@@ -162,6 +220,44 @@ def test_out_that_is_not_an_export(dis_checkpoint, tmp_path):
     code, output = vo_export(dis_checkpoint, "--out", tmp_path)
     assert_one_line_error(code, output, "is not a deepvo export (it holds notes.txt")
     assert (tmp_path / "notes.txt").read_text() == "keep"
+
+
+def test_a_foreign_folder_with_a_manifest_json_is_never_replaced(
+    dis_checkpoint, tmp_path, snapshot, assert_only_changed
+):
+    app = tmp_path / "x" / "app"
+    (app / "src").mkdir(parents=True)
+    (app / MANIFEST_FILE).write_text('{"name":"app"}')
+    (app / "src" / "index.js").write_text("keep")
+    before = snapshot(tmp_path)
+    result = invoke(dis_checkpoint, "--out", app)
+    assert_refused(result, "is not a deepvo export", "src")
+    assert_only_changed(before, tmp_path)
+
+
+def test_an_export_with_files_its_manifest_does_not_list_is_not_ours(
+    dis_checkpoint, dis_export, tmp_path, snapshot, assert_only_changed
+):
+    out = tmp_path / "onnx"
+    shutil.copytree(dis_export, out)
+    (out / "notes.txt").write_text("mine")
+    before = snapshot(tmp_path)
+    assert_refused(invoke(dis_checkpoint, "--out", out), "notes.txt")
+    assert_only_changed(before, tmp_path)
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink"])
+def test_an_out_that_is_not_a_folder_is_refused(
+    dis_checkpoint, dis_export, tmp_path, kind, snapshot, assert_only_changed
+):
+    out = tmp_path / "onnx"
+    if kind == "file":
+        out.write_text("a file")
+    else:
+        out.symlink_to(dis_export)
+    before = snapshot(tmp_path)
+    assert_refused(invoke(dis_checkpoint, "--out", out), "is not a folder")
+    assert_only_changed(before, tmp_path)
 
 
 def test_onnx_not_installed(dis_checkpoint, tmp_path, monkeypatch):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from torchvision.models.optical_flow import raft_large, raft_small  # noqa: E402
 from torchvision.models.optical_flow.raft import CorrBlock  # noqa: E402

@@ -6,11 +6,11 @@ import json
 import shutil
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 
-torch = pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
-ort = pytest.importorskip("onnxruntime")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
+onnx = pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 
 from deepvo.export.exporter import EXPORTER, EXTERNAL_DATA_THRESHOLD, export_model, staged_folder  # noqa: E402
 from deepvo.export.graphs import graph_modules  # noqa: E402

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
+pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
+onnx = pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 
 from deepvo.export.fp16 import FLOAT16_WEIGHTS, app, convert  # noqa: E402
 from deepvo.export.parity import check_parity  # noqa: E402

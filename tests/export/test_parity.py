@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
+onnx = pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 
 from onnx import numpy_helper  # noqa: E402
 

@@ -83,7 +83,9 @@ def make_model(tmp_path_factory, model_folder_writer) -> Callable[..., Path]:
     Options: ``config``, ``motion``, ``state_reset_period``, ``state_gain``, ``nan_at``, ``flow_gain``
     and ``camera``, as described at the top of this file.
     """
-    onnx = pytest.importorskip("onnx")
+    onnx = pytest.importorskip(
+        "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+    )
 
     def make(
         *,
@@ -166,65 +168,6 @@ def wait_for_rows():
         pytest.fail(f"{path} did not reach {rows} rows in {timeout_s} s")
 
     return wait_for_rows
-
-
-# ---------------------------------------------------------------- the hostile-input suites (test_hostile_*.py)
-
-
-def _snapshot(root: Path) -> dict[str, tuple[int, str]]:
-    """Every file under ``root``: (size, sha256), keyed by relative path (links by their target text)."""
-    import hashlib
-    import os
-
-    files = {}
-    for path in sorted(root.rglob("*")):
-        rel = str(path.relative_to(root))
-        if path.is_symlink():
-            files[rel] = (0, "link:" + os.readlink(path))
-        elif path.is_file():
-            files[rel] = (path.stat().st_size, hashlib.sha256(path.read_bytes()).hexdigest())
-        elif path.is_dir():
-            files[rel + "/"] = (0, "dir")
-    return files
-
-
-@pytest.fixture(scope="session")
-def snapshot() -> Callable[[Path], dict]:
-    """``snapshot(root)`` -> every file under ``root`` as (size, sha256), to compare with a later one."""
-    return _snapshot
-
-
-@pytest.fixture(scope="session")
-def assert_only_changed() -> Callable[..., None]:
-    """``assert_only_changed(before, root, allowed)``: nothing under ``root`` changed but ``allowed``."""
-
-    def assert_only_changed(before: dict, root: Path, allowed: set[str] = frozenset()) -> None:
-        after = _snapshot(root)
-        changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
-        assert changed <= set(allowed), f"unexpected changes: {sorted(changed - set(allowed))}"
-
-    return assert_only_changed
-
-
-@pytest.fixture(scope="session")
-def assert_one_line_error() -> Callable[..., str]:
-    """``assert_one_line_error(result, prog, *fragments)``: exit 1 and one ``prog: error:`` line holding them.
-
-    ``result`` is a CliRunner result or (returncode, stderr).
-    """
-
-    def assert_one_line_error(result, prog: str, *fragments: str) -> str:
-        code, stderr = (result.exit_code, result.stderr) if hasattr(result, "exit_code") else result
-        assert code == 1, stderr
-        assert "Traceback" not in stderr, stderr
-        lines = stderr.strip().splitlines()
-        assert len(lines) == 1, stderr
-        assert lines[0].startswith(f"{prog}: error: "), stderr
-        for fragment in fragments:
-            assert fragment in lines[0], stderr
-        return lines[0]
-
-    return assert_one_line_error
 
 
 @pytest.fixture(scope="session")

@@ -64,7 +64,7 @@ def test_help_shows_square_brackets_as_written():
 )
 def test_every_command_help_renders_with_its_brackets(module, phrase):
     if not module.startswith("deepvo.runtime."):
-        pytest.importorskip("torch")
+        pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
     app = importlib.import_module(module).app
     result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "400"})
     assert result.exit_code == 0, result.output

@@ -38,7 +38,9 @@ def stand_in_graph(path: Path, role: str, config: ModelConfig, *, metadata: dict
     load_manifest reads a graph's external-data locations and metadata, not its computation, so
     the graph need not compute the real thing (onnxruntime's own checks are the session's job).
     """
-    onnx = pytest.importorskip("onnx")
+    onnx = pytest.importorskip(
+        "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+    )
     from onnx import TensorProto, helper, numpy_helper
 
     weight = numpy_helper.from_array(np.arange(64, dtype=np.float32).reshape(8, 8), "weight")

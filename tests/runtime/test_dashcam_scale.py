@@ -262,18 +262,14 @@ def test_dashcam_distance_scales_with_the_camera_height(dashcam):
 # ------------------------------------------------------------------------------------ the real dash video
 
 
-def dash_video(shared_data):
-    path = shared_data / "video" / "solidWhiteRight.mp4"
-    if not path.is_file():
-        pytest.skip(f"{path} is not in the shared data")
-    return path
+DASH_VIDEO = "video/solidWhiteRight.mp4"
 
 
 @pytest.mark.slow
-def test_dash_video_default_run(shared_data):
+def test_dash_video_default_run(shared_file):
     # The done-when bar: no option but the video. The truth is 220-270 m (lane dashes, 25-30 m/s).
     warnings: list[str] = []
-    with track(dash_video(shared_data), on_warning=warnings.append) as poses:
+    with track(shared_file(DASH_VIDEO), on_warning=warnings.append) as poses:
         records = list(poses)
     counts = scales_of(records)
     assert 190.0 <= records[-1].distance_m <= 300.0, (records[-1].distance_m, counts)
@@ -284,7 +280,7 @@ def test_dash_video_default_run(shared_data):
 
 
 @pytest.mark.slow
-def test_dash_video_top_crop_has_no_road_and_says_so(shared_data, tmp_path):
+def test_dash_video_top_crop_has_no_road_and_says_so(shared_file, tmp_path):
     # The upper 58 % of the frame: the horizon is at 54 %, so hardly any road is left.
     if shutil.which("ffmpeg") is None:
         pytest.skip("cropping the dash video needs the ffmpeg binary (apt install ffmpeg)")
@@ -296,7 +292,7 @@ def test_dash_video_top_crop_has_no_road_and_says_so(shared_data, tmp_path):
             "error",
             "-y",
             "-i",
-            str(dash_video(shared_data)),
+            str(shared_file(DASH_VIDEO)),
             "-vf",
             "crop=960:314:0:0",
             "-an",

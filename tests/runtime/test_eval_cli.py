@@ -56,6 +56,7 @@ def assert_one_line_error(result, *fragments: str) -> None:
 
 @pytest.mark.parametrize("align", ["none", "sim3"])
 def test_kitti_files_give_table_json_and_plot(eval_json_keys, tmp_path, kitti_pair, align):
+    pytest.importorskip("matplotlib", reason="needs the plot extra: pip install 'deepvo[plot]'")
     gt_path, pred_path, gt, pred = kitti_pair
     json_path, plot_path = tmp_path / "metrics.json", tmp_path / "eval.png"
     result = run(
@@ -212,7 +213,7 @@ def test_baselines_from_training_poses_are_printed_beside_the_model(tmp_path):
     [((), "--map needs --origin"), (("--origin", "49,8", "--heading", "nan"), "--heading must be a finite")],
 )
 def test_a_map_without_a_usable_origin_is_one_line_and_writes_nothing(tmp_path, kitti_pair, extra, fragment):
-    pytest.importorskip("folium")
+    pytest.importorskip("folium", reason="needs the map extra: pip install 'deepvo[map]'")
     gt_path, pred_path, _, _ = kitti_pair
     page = tmp_path / "m.html"
     assert_one_line_error(run("--gt", gt_path, "--pred", pred_path, "--map", page, *extra), fragment)

@@ -21,6 +21,8 @@ from deepvo.runtime.evaluation.metrics import (
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import euler_to_matrix, relative_to_absolute
 
+EVO = "compares with evo, from the dev extra: pip install 'deepvo[dev]'"
+
 
 def straight_line(n_frames: int, *, step_m: float = 1.0) -> np.ndarray:
     """(N, 4, 4) poses driving forward along z, ``step_m`` per frame, without turning."""
@@ -260,8 +262,8 @@ def test_associate_timestamps_nearest_within_tolerance():
 
 @pytest.mark.parametrize("align", ["se3", "sim3"])
 def test_ate_agrees_with_evo(align):
-    evo_metrics = pytest.importorskip("evo.core.metrics")
-    evo_trajectory = pytest.importorskip("evo.core.trajectory")
+    evo_metrics = pytest.importorskip("evo.core.metrics", reason=EVO)
+    evo_trajectory = pytest.importorskip("evo.core.trajectory", reason=EVO)
     gt = winding_drive(400, seed=8)
     pred = rigid(0.3, 0.0, 0.0, (2.0, 0.0, -1.0)) @ perturbed(gt, seed=9, rot_sigma=2e-3, trans_sigma=0.05)
     pred[:, :3, 3] *= 1.3
@@ -277,8 +279,8 @@ def test_ate_agrees_with_evo(align):
 
 
 def test_rpe_agrees_with_evo():
-    evo_metrics = pytest.importorskip("evo.core.metrics")
-    evo_trajectory = pytest.importorskip("evo.core.trajectory")
+    evo_metrics = pytest.importorskip("evo.core.metrics", reason=EVO)
+    evo_trajectory = pytest.importorskip("evo.core.trajectory", reason=EVO)
     gt = winding_drive(300, seed=10)
     pred = perturbed(gt, seed=11, rot_sigma=3e-3, trans_sigma=0.05)
     pair = (evo_trajectory.PosePath3D(poses_se3=list(gt)), evo_trajectory.PosePath3D(poses_se3=list(pred)))

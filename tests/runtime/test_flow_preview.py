@@ -23,8 +23,12 @@ def record(frame: int) -> PoseRecord:
 
 
 def test_the_colours_are_torchvisions_flow_to_image():
-    torch = pytest.importorskip("torch", reason="comparing with torchvision needs the train extra")
-    flow_to_image = pytest.importorskip("torchvision.utils").flow_to_image
+    torch = pytest.importorskip(
+        "torch", reason="compares with torchvision, from the train extra: pip install 'deepvo[train]'"
+    )
+    flow_to_image = pytest.importorskip(
+        "torchvision.utils", reason="needs the train extra: pip install 'deepvo[train]'"
+    ).flow_to_image
     rng = np.random.default_rng(0)
     flow = (rng.normal(size=(2, 30, 50)) * 4).astype(np.float32)
     expected = flow_to_image(torch.from_numpy(flow)).numpy().transpose(1, 2, 0)

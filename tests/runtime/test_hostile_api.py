@@ -13,7 +13,9 @@ from typer.testing import CliRunner
 from deepvo import InputError, track_frames
 from deepvo.runtime.cli.synth import app as synth_app
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 
 # ---------------------------------------------------------------- vo-run: options and sources

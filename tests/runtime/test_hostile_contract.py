@@ -14,7 +14,9 @@ import pytest
 from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
 from deepvo.runtime.model.folder import sha256_file
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 
 # ---------------------------------------------------------------- vo-run: malformed models

@@ -59,7 +59,7 @@ def test_scale_alignment_against_a_static_ground_truth_is_degenerate(tmp_path, a
 
 @pytest.mark.parametrize(("suffix", "magic"), [("png", b"\x89PNG"), ("pdf", b"%PDF"), ("svg", b"<?xml")])
 def test_eval_plot_honours_the_extension(tmp_path, pair, suffix, magic, vo_eval):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason="needs the plot extra: pip install 'deepvo[plot]'")
     plot = tmp_path / f"plot.{suffix}"
     result = vo_eval("--gt", pair[0], "--pred", pair[1], "--plot", plot)
     assert result.exit_code == 0, result.output

@@ -16,7 +16,9 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 if not Path("/proc/self/status").exists():
     pytest.skip("reads the data size from Linux's /proc/self/status", allow_module_level=True)
 

@@ -21,7 +21,9 @@ import pytest
 from deepvo.runtime.outputs import writers as writers_module
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 HAVE_FOLIUM = importlib.util.find_spec("folium") is not None
 
 RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"

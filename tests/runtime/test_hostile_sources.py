@@ -22,7 +22,9 @@ from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory, 
 from deepvo.runtime.poses.se3 import relative_to_absolute
 from deepvo.runtime.sources.live import LiveSource
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"
 ORIGIN = ("--origin", "49.0,8.4")

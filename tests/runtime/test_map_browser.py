@@ -36,7 +36,7 @@ from deepvo.runtime.poses.formats import read_kitti_poses, write_kitti_poses
 from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin, geodetic_to_ecef
 from deepvo.runtime.poses.se3 import relative_to_absolute
 
-pytest.importorskip("folium")
+pytest.importorskip("folium", reason="needs the map extra: pip install 'deepvo[map]'")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)"

@@ -18,7 +18,9 @@ from deepvo.runtime.poses.se3 import absolute_to_relative, relative_to_absolute
 from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.stream.pipeline import STAGES, RunStats, stream_poses
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 CONSTANT = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 1.0])
 

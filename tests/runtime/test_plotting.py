@@ -20,6 +20,8 @@ from deepvo.runtime.outputs.plots import (
 )
 from deepvo.runtime.poses.se3 import relative_to_absolute
 
+PLOT_EXTRA = "needs the plot extra: pip install 'deepvo[plot]'"
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -40,7 +42,7 @@ def colour_pixels(image_rgba: np.ndarray, hex_colour: str) -> int:
 
 @pytest.mark.parametrize("n_frames", [400, 60])
 def test_plot_is_a_png_with_both_trajectories(tmp_path, n_frames):
-    matplotlib_image = pytest.importorskip("matplotlib.image")
+    matplotlib_image = pytest.importorskip("matplotlib.image", reason=PLOT_EXTRA)
     gt, pred = drive_and_prediction(n_frames)
     result = evaluate(gt, pred)
     gt_xyz, pred_xyz = aligned_positions(gt, pred)
@@ -58,7 +60,7 @@ def test_plot_is_a_png_with_both_trajectories(tmp_path, n_frames):
 
 
 def test_unwritable_plot_path_is_an_input_error(tmp_path):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     gt, pred = drive_and_prediction(30)
     gt_xyz, pred_xyz = aligned_positions(gt, pred)
     with pytest.raises(InputError, match="cannot write the plot"):
@@ -100,7 +102,7 @@ def test_segment_speeds_are_metres_per_second_and_nan_where_time_stands_still():
 
 
 def test_run_plot_is_north_up_with_an_origin_and_camera_x_z_without():
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     run = straight_run(50)
     camera_view = run_figure(**run).axes[0]
     east_view = run_figure(**run, heading_deg=90.0).axes[0]  # the camera looked east at frame 0
@@ -118,7 +120,7 @@ def test_run_plot_is_north_up_with_an_origin_and_camera_x_z_without():
 
 
 def test_run_plot_marks_held_and_skipped_frames():
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     run = straight_run(30)
     marks = {"held": run["positions_xyz"][[5, 6]], "skipped": run["positions_xyz"][[20]]}
     ax = run_figure(**run, marks=marks, title="drive.mp4").axes[0]
@@ -129,14 +131,14 @@ def test_run_plot_marks_held_and_skipped_frames():
 
 @pytest.mark.parametrize("suffix", [".png", ".svg", ".pdf"])
 def test_run_plot_is_written_in_the_format_its_suffix_names(tmp_path, suffix):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     out = save_run_plot(tmp_path / f"run{suffix}", **straight_run(20))
     head = out.read_bytes()[:8]
     assert {".png": head == PNG_SIGNATURE, ".svg": b"<?xml" in head, ".pdf": head.startswith(b"%PDF")}[suffix]
 
 
 def test_a_run_plot_of_one_frame_or_a_bad_suffix(tmp_path):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     assert save_run_plot(tmp_path / "one.png", **straight_run(1)).read_bytes()[:8] == PNG_SIGNATURE
     with pytest.raises(InputError, match=r"expected a file ending in \.png, \.pdf, \.svg, got \.jpg"):
         save_run_plot(tmp_path / "run.jpg", **straight_run(5))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import cv2
 import pytest
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 
 def read_video(path) -> list:

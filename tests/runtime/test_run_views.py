@@ -22,7 +22,12 @@ from deepvo.runtime.outputs.maps import (
     render_run_map,
 )
 
-pytest.importorskip("onnx")
+MAP_EXTRA = "needs the map extra: pip install 'deepvo[map]'"
+PLOT_EXTRA = "needs the plot extra: pip install 'deepvo[plot]'"
+
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 ORIGIN = ["--origin", "49.049526,8.396598", "--heading", "350"]
@@ -56,8 +61,8 @@ def map_coordinates(page: str) -> np.ndarray:
 
 
 def test_kitti_clip_map_and_plot(shared_data, tiny_model, tmp_path):
-    pytest.importorskip("folium")
-    matplotlib_image = pytest.importorskip("matplotlib.image")
+    pytest.importorskip("folium", reason=MAP_EXTRA)
+    matplotlib_image = pytest.importorskip("matplotlib.image", reason=PLOT_EXTRA)
     result = vo_run(
         shared_data / KITTI_SEQ,
         "--model",
@@ -88,7 +93,7 @@ def test_kitti_clip_map_and_plot(shared_data, tiny_model, tmp_path):
 
 
 def test_the_map_is_a_default_output_with_an_origin(tiny_model, tmp_path, make_frames):
-    pytest.importorskip("folium")
+    pytest.importorskip("folium", reason=MAP_EXTRA)
     import cv2
 
     folder = tmp_path / "frames"
@@ -150,7 +155,7 @@ def track(n: int) -> dict:
 
 
 def test_the_page_links_no_cdn_asset_and_carries_leaflet_unmodified():
-    pytest.importorskip("folium")
+    pytest.importorskip("folium", reason=MAP_EXTRA)
     page = render_run_map(**track(5), title="<b>x</b> & y")
     assert re.findall(r"<script[^>]*\ssrc=", page) == [] and "<link" not in page
     # The only network addresses left are the tile template and the attribution links.
@@ -185,7 +190,7 @@ def test_popup_spacing_and_rows():
 
 
 def test_bad_tracks_are_input_errors():
-    pytest.importorskip("folium")
+    pytest.importorskip("folium", reason=MAP_EXTRA)
     with pytest.raises(InputError, match=r"\(N, 2\)"):
         render_run_map(**{**track(3), "lat_lon": np.zeros((0, 2))})
     with pytest.raises(InputError, match="one frame, time and distance per position"):
@@ -215,7 +220,7 @@ def test_the_recorder_keeps_the_track_bounded_and_the_held_frames():
 
 
 def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frames, monkeypatch):
-    pytest.importorskip("matplotlib")
+    pytest.importorskip("matplotlib", reason=PLOT_EXTRA)
     import cv2
     from typer.testing import CliRunner
 
@@ -253,7 +258,7 @@ def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frame
 
 
 def test_an_unwritable_map_is_one_error(tmp_path):
-    pytest.importorskip("folium")
+    pytest.importorskip("folium", reason=MAP_EXTRA)
     from deepvo.runtime.errors import DeepVOError
     from deepvo.runtime.outputs.maps import save_run_map
 

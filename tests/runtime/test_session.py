@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-onnx = pytest.importorskip("onnx")
+onnx = pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 from onnx import TensorProto, helper  # noqa: E402
 
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402

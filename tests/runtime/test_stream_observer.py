@@ -8,7 +8,9 @@ from deepvo.runtime.model.session import VisualOdometer
 from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 
 def test_the_observer_sees_every_row_with_its_frame_and_flow(tiny_model, make_frames):

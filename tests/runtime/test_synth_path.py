@@ -26,7 +26,6 @@ from deepvo.runtime.synth.look import NEUTRAL, Look
 from deepvo.runtime.synth.render import Renderer
 
 SMALL = KITTI_INTRINSICS.scaled(width=384, height=128)
-KITTI_05 = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_gt_poses" / "05.txt"
 
 
 @pytest.fixture(scope="module")
@@ -201,11 +200,11 @@ def test_cli_drives_a_pose_file_and_names_the_sequence_after_it(pose_file, tmp_p
     assert beyond.exit_code == 1 and "--start 95 out of range" in beyond.output
 
 
-@pytest.mark.skipif(not KITTI_05.is_file(), reason="needs ../shared/data/kitti_gt_poses")
-def test_a_real_kitti_trajectory_renders_with_its_poses_exact(tmp_path):
-    poses = load_path(KITTI_05, start=1200, frames=25)
+def test_a_real_kitti_trajectory_renders_with_its_poses_exact(tmp_path, shared_file):
+    kitti_05 = shared_file("kitti_gt_poses/05.txt")
+    poses = load_path(kitti_05, start=1200, frames=25)
     generate_dataset(tmp_path, sequences=["05"], frames=0, seed=0, width=96, height=32, path_poses=poses)
-    raw = read_kitti_poses(KITTI_05)
+    raw = read_kitti_poses(kitti_05)
     assert (
         np.abs(read_kitti_poses(tmp_path / "poses" / "05.txt") - invert(raw[1200]) @ raw[1200:1225]).max()
         < 1e-9

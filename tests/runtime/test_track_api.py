@@ -18,7 +18,9 @@ from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.poses.formats import format_kitti_row
 from deepvo.runtime.sources.readers import VideoSource
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 ORIGIN = (49.049526, 8.396598)

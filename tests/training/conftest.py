@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.training.config import TrainConfig  # noqa: E402

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.runtime.errors import InputError  # noqa: E402
 from deepvo.runtime.model.config import FlowConfig  # noqa: E402

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.files import umask  # noqa: E402
 from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint  # noqa: E402
 from deepvo.training.config import TrainConfig  # noqa: E402
 from deepvo.training.model import DeepVO  # noqa: E402
@@ -118,3 +122,11 @@ def test_a_version_1_checkpoint_with_its_duplicated_fields_still_loads(tmp_path,
     torch.save({**old, "camera": 1}, tmp_path / "inconsistent.pt")
     with pytest.raises(ContractError, match="camera 1 disagrees"):
         load_checkpoint(tmp_path / "inconsistent.pt")
+
+
+def test_checkpoints_get_the_usual_file_mode_not_0600(tmp_path, dis_config):
+    model = DeepVO(config=dis_config(), load_flow_weights=False)
+    path = save_checkpoint(tmp_path / "run" / "last.pt", model=model, train_config=TrainConfig(), epoch=0)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask()
+    assert load_checkpoint(path).epoch == 0
+    assert sorted(os.listdir(path.parent)) == ["last.pt"]  # no temporary file left

@@ -1,4 +1,4 @@
-"""vo-train's command line: presets and flags, one-line errors for bad input, torchrun with DDP on CPU."""
+"""vo-train's command line: presets and flags, one-line errors for bad input and divergence, DDP on CPU."""
 
 from __future__ import annotations
 
@@ -7,10 +7,11 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from typer.testing import CliRunner  # noqa: E402
 
@@ -19,10 +20,35 @@ from deepvo.training.cli import app  # noqa: E402
 
 TINY_DIS = ["--preset", "dis", "--width", "192", "--height", "64", "--hidden-size", "16"]
 QUICK = ["--max-epochs", "1", "--workers", "0", "--batch-size", "2", "--device", "cpu"]
+NAMED_OUTPUTS = {"config.json", "last.pt", "best.pt", "metrics.csv"}
 
 
 def run_cli(*args: str):
     return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def vo_train(*args) -> tuple[int, list[str]]:
+    result = run_cli(*args)
+    return result.exit_code, result.stderr.strip().splitlines()
+
+
+def assert_one_error_line(code: int, lines: list[str], *expected: str, after: tuple[str, ...] = ()) -> None:
+    """Exit 1 and one error line, the last; before it only progress lines starting with ``after``."""
+    assert code == 1, lines
+    assert lines and lines[-1].startswith("vo-train: error: "), lines
+    assert all(line.startswith(after) for line in lines[:-1]) if after else len(lines) == 1, lines
+    for text in expected:
+        assert text in lines[-1], lines[-1]
+
+
+def file_states(*roots: Path) -> dict[Path, tuple[int, int, bytes]]:
+    """Every file under the roots with its size, mtime and content."""
+    return {
+        p: (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+        for root in roots
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_every_config_field_is_a_flag_showing_the_dataclass_default():
@@ -161,6 +187,77 @@ def test_bad_input_is_one_line_and_exit_1(
     assert len(lines) == 1 and lines[0].startswith("vo-train: error: "), result.stderr
     assert expected in lines[0]
     assert "Traceback" not in result.output
+
+
+@pytest.fixture
+def run_args(tmp_path, synth_data):
+    return [
+        "--data",
+        synth_data,
+        "--train-seqs",
+        "00",
+        "--val-seqs",
+        "01",
+        *TINY_DIS,
+        *QUICK,
+        "--out",
+        tmp_path / "run",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        (["--angle-weight", "nan"], "angle_weight must be a finite number >= 0, got nan"),
+        (["--lr", "nan"], "lr must be a finite number > 0, got nan"),
+        (["--lr", "0"], "lr must be a finite number > 0, got 0.0"),
+        (["--lr", "inf"], "lr must be a finite number > 0, got inf"),
+        (["--angle-weight", "-1"], "angle_weight must be a finite number >= 0, got -1.0"),
+        (["--translation-weight", "-0.5"], "translation_weight must be a finite number >= 0"),
+        (["--angle-weight", "0", "--translation-weight", "0"], "both 0"),
+        (["--workers", "100000"], "workers must be an integer in [0, 256]"),
+        (["--batch-size", "0"], "batch_size must be an integer in [1, 65536]"),
+        (["--max-epochs", "0"], "max_epochs must be an integer in [1, 1000000]"),
+        (["--seed", "-1"], "seed must be an integer in [0, 4294967295]"),
+        (["--dropout", "nan"], "dropout must be a finite number in [0, 1)"),
+        (["--flow-iters", "0"], "flow iterations must be an integer in [1, 1000]"),
+        (["--hidden-size", "1000000000"], "hidden_size must be an integer in [1, 65536]"),
+    ],
+)
+def test_a_bad_number_is_refused_before_anything_is_written(flags, expected, run_args, tmp_path, synth_data):
+    before = file_states(tmp_path, synth_data)
+    assert_one_error_line(*vo_train(*run_args, *flags), expected)
+    assert file_states(tmp_path, synth_data) == before
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_diverging_run_stops_at_the_batch_that_went_non_finite(run_args, tmp_path, synth_data):
+    before = file_states(tmp_path, synth_data)
+    # One Adam step moves every weight by about the rate: the second batch's loss overflows.
+    code, lines = vo_train(*run_args, "--lr", "1e30")
+    assert_one_error_line(code, lines, "non-finite loss", "epoch 1/1 train, batch 2/2", "nothing was saved")
+    assert "Traceback" not in "\n".join(lines)
+    after = file_states(tmp_path, synth_data)
+    changed = {p for p in after if before.get(p) != after[p]} | (set(before) - set(after))
+    assert {p.relative_to(tmp_path) for p in changed} == {Path("run/config.json")}
+
+
+def test_divergence_after_a_finite_epoch_keeps_that_epochs_checkpoints(run_args, tmp_path, synth_data):
+    run = tmp_path / "run"
+    assert vo_train(*run_args)[0] == 0
+    before = file_states(tmp_path, synth_data)
+    code, lines = vo_train("--out", run, "--resume", "--max-epochs", "2", "--lr", "1e30")
+    expected = ("epoch 2/2 train, batch 2/2", f"{run / 'last.pt'} holds epoch 1")
+    assert_one_error_line(code, lines, *expected, after=("resuming ",))
+    after = file_states(tmp_path, synth_data)
+    changed = {p for p in after if before.get(p) != after[p]} | (set(before) - set(after))
+    assert {p.name for p in changed} <= NAMED_OUTPUTS and {p.parent for p in changed} <= {run}
+    # The checkpoints and metrics of the finite epoch are untouched; only config.json records the new rate.
+    assert {p.name for p in changed} == {"config.json"}
+    assert load_checkpoint(run / "last.pt").epoch == 1
+    assert torch.isfinite(
+        torch.cat([t.flatten().float() for t in load_checkpoint(run / "last.pt").model.state_dict().values()])
+    ).all()
 
 
 @pytest.mark.slow

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-pytest.importorskip("torch")
+pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
 from deepvo.training.config import (  # noqa: E402

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.runtime.errors import InputError  # noqa: E402
 from deepvo.runtime.model.preprocess import preprocess_frame  # noqa: E402

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 
 from deepvo.training.model import DeepVO  # noqa: E402
 from deepvo.training.predict import endpoint_drift_pct, predict_motions, predict_motions_from_flow  # noqa: E402
