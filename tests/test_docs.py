@@ -262,6 +262,40 @@ def test_realtime_table_and_the_readme_speed_are_the_record():
     )
 
 
+def test_memory_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| source | peak RSS, 300 frames |")
+    recorded = record("memory.json")["results"]
+    keys = {"KITTI-layout image folder": "kitti_folder", "mp4 video": "video"}
+    assert [row["source"] for row in rows] == list(keys)
+    for row in rows:
+        run = recorded[keys[row["source"]]]
+        assert row["peak RSS, 300 frames"] == f"{run['peak_rss_mib']['300']:.1f} MiB"
+        assert row["peak RSS, 3000 frames"] == f"{run['peak_rss_mib']['3000']:.1f} MiB"
+        assert row["growth"] == f"{run['growth_mib']:.2f} MiB ({run['growth_pct']:.2f} %)"
+
+
+def test_road_flow_table_is_the_record():
+    rows = table_after(read("docs/results.md"), "| road | pairs | step m (median) |")
+    recorded = record("road_flow.json")["results"]
+    roads = [("real KITTI 06 clip", recorded["real"])]
+    drive = re.compile(r"t\d\d_\d{4}")
+    roads += [("synthetic " + drive.search(r["source"])[0], r) for r in recorded["synthetic"]]
+    assert [row["road"] for row in rows] == [name for name, _ in roads]
+    for row, (_, road) in zip(rows, roads, strict=True):
+        low, high = road["dis_over_true_p25_p75"]
+        assert [
+            row["pairs"],
+            row["step m (median)"],
+            row["DIS ÷ true road flow (median)"],
+            row["p25-p75"],
+        ] == [
+            str(road["pairs"]),
+            f"{road['step_m_median']:.2f}",
+            f"{road['dis_over_true_median']:.3f}",
+            f"{low:.3f}-{high:.3f}",
+        ]
+
+
 def links(page: Path) -> list[str]:
     text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
     return re.findall(r"\]\(([^)\s]+)\)", text)
