@@ -262,6 +262,37 @@ def test_realtime_table_and_the_readme_speed_are_the_record():
     )
 
 
+def test_int8_accuracy_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| sequence | model | t_rel % |")
+    recorded = record("int8_accuracy.json")["results"]
+    sequences = {"h07": "data/h07", "h10": "data/h10", "kitti_06": "kitti_clip/06"}
+    models = {
+        "fp32 head": "fp32",
+        "int8 head": "int8",
+        "fp32, hybrid": "fp32 hybrid",
+        "int8, hybrid": "int8 hybrid",
+    }
+    columns = {
+        "t_rel %": ("none", "t_rel_pct"),
+        "r_rel deg/100 m": ("none", "r_rel_deg_per_100m"),
+        "ATE m (none)": ("none", "ate_rmse_m"),
+        "ATE m (sim3)": ("sim3", "ate_rmse_m"),
+        "RPE m": ("none", "rpe_trans_m"),
+        "RPE deg": ("none", "rpe_rot_deg"),
+    }
+    assert len(rows) == 18
+    for row in rows:
+        model = row["model"].replace("**", "")
+        scores = recorded[sequences[sequence_by_number(row)]][models.get(model, model)]
+        for column, (align, key) in columns.items():
+            value = scores[align][key]
+            assert_same(
+                row[column],
+                "null" if value is None else f"{value:.6f}",
+                f"{row['sequence']} {model} {column}",
+            )
+
+
 def test_memory_table_is_the_record():
     rows = table_after(read("docs/speed.md"), "| source | peak RSS, 300 frames |")
     recorded = record("memory.json")["results"]
