@@ -32,6 +32,9 @@ def table_after(text: str, header_start: str) -> list[dict[str, str]]:
             break
         lines.append([cell.strip() for cell in line.strip().strip("|").split("|")])
     header, rows = lines[0], lines[2:]
+    header = [
+        name if name not in header[:i] else f"{name} 2" for i, name in enumerate(header)
+    ]  # a repeated name
     out, first = [], ""
     for cells in rows:
         first = cells[0] or first
@@ -291,6 +294,42 @@ def test_int8_accuracy_table_is_the_record():
                 "null" if value is None else f"{value:.6f}",
                 f"{row['sequence']} {model} {column}",
             )
+
+
+def test_dis_end_to_end_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| head | source | threads | fps | decode |")
+    recorded = record("dis_fps.json")["results"]
+    models = {"fp32": "640x192_h128", "int8": "640x192_h128_int8"}
+    sources = {
+        "synthetic mp4 (100 frames)": "synthetic_mp4",
+        "synthetic KITTI folder": "synthetic_kitti",
+        "real KITTI 06 clip (51 frames)": "kitti_06",
+    }
+    assert len(rows) == len(recorded) == 12
+    for row in rows:
+        run = recorded[f"{models[row['head'].strip('*')]}/{sources[row['source']]}/threads{row['threads']}"]
+        assert row["fps"] == f"{run['fps']:.1f}", row
+        for stage, ms in run["stage_ms"].items():
+            assert row["head 2" if stage == "head" else stage] == f"{ms:.1f} ms", (row, stage)
+
+
+def test_flow_cache_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| backend | epoch, warm cache |")
+    recorded = {**record("flow_cache.json")["results"], **record("flow_cache_raft_large.json")["results"]}
+    backends = {
+        "DIS medium": "dis",
+        "raft_small, 6 iters": "raft_small",
+        "raft_large, 12 iters": "raft_large",
+    }
+    assert [row["backend"] for row in rows] == list(backends)
+    for row in rows:
+        epochs = recorded[backends[row["backend"]]]["epoch_s"]
+        warm, cold = epochs["warm_cache"]["median"], epochs["no_cache"]["median"]
+        assert [row["epoch, warm cache"], row["epoch, recomputing flow"], row["speed-up"]] == [
+            f"{warm:.1f} s",
+            f"{cold:.1f} s",
+            f"{cold / warm:.1f}×",
+        ]
 
 
 def test_memory_table_is_the_record():
