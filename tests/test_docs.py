@@ -332,6 +332,43 @@ def test_flow_cache_table_is_the_record():
         ]
 
 
+def assert_numbers(cell: str, expected: list[float], where: str) -> None:
+    """Every number in ``cell`` is the expected one, to the digits the cell shows."""
+    shown = re.findall(r"-?\d+(?:\.(\d+))?", cell)
+    values = [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", cell)]
+    assert len(values) == len(expected), f"{where}: {cell!r}"
+    for value, digits, want in zip(values, shown, expected, strict=True):
+        assert abs(value - want) <= 0.5 * 10 ** -len(digits) + 1e-9, f"{where}: {cell!r} against {expected}"
+
+
+def test_runtime_against_pytorch_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| backend (head) | ORT flow |")
+    recorded = record("runtime_vs_torch.json")["results"]
+    assert [row["backend (head)"].split(",")[0].split(" ")[0] for row in rows] == [
+        "raft_small",
+        "raft_large",
+        "DIS",
+    ]
+    for row, key in zip(rows, ("raft_small/cpu", "raft_large/cpu", "dis/cpu"), strict=True):
+        run = recorded[key]
+        ort, int8, torch, passive = (
+            run[s] for s in ("onnxruntime", "onnxruntime_int8", "torch", "torch_passive")
+        )
+        ms = lambda side, part: 1000 * side[part]["median"]  # noqa: E731
+        expected = {
+            "ORT flow": [ms(ort, "flow_s")],
+            "ORT head fp32 / int8": [ms(ort, "head_s"), ms(int8, "head_s")],
+            "ORT fps fp32 / int8": [ort["fps"], int8["fps"]],
+            "PyTorch flow": [ms(torch, "flow_s"), ms(passive, "flow_s")],
+            "PyTorch head": [ms(torch, "head_s"), ms(passive, "head_s")],
+            "PyTorch fps": [torch["fps"], passive["fps"]],
+            "ORT/PyTorch fps, fp32 head": [ort["fps"] / torch["fps"], ort["fps"] / passive["fps"]],
+            "int8 head": [int8["fps"] / torch["fps"], int8["fps"] / passive["fps"]],
+        }
+        for column, values in expected.items():
+            assert_numbers(row[column], values, f"{key} {column}")
+
+
 def test_memory_table_is_the_record():
     rows = table_after(read("docs/speed.md"), "| source | peak RSS, 300 frames |")
     recorded = record("memory.json")["results"]
