@@ -25,16 +25,15 @@ from typer.testing import CliRunner
 
 from deepvo.runtime.cli.run import ProgressLine, app
 from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
-from deepvo.runtime.outputs.writers import CSV_COLUMNS, OUTPUT_SUFFIXES
+from deepvo.runtime.outputs.lines import CSV_COLUMNS
+from deepvo.runtime.outputs.writers import OUTPUT_SUFFIXES
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.poses.geodesy import WGS84_A, WGS84_E2
 from deepvo.runtime.poses.records import MOTIONS
 from deepvo.runtime.poses.se3 import relative_to_absolute
 from deepvo.runtime.stream.pipeline import RunStats
 
-pytest.importorskip(
-    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
-)
+pytest.importorskip("onnx")
 
 DASH = Path("video") / "solidWhiteRight.mp4"
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"

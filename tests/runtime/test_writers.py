@@ -11,7 +11,8 @@ import pytest
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.outputs import writers as writers_module
 from deepvo.runtime.outputs.geojson import DecimatedPath, GeoJsonWriter, geojson_document
-from deepvo.runtime.outputs.writers import CSV_COLUMNS, KittiWriter, OutputPaths, TrajectoryWriters
+from deepvo.runtime.outputs.lines import CSV_COLUMNS, KittiWriter
+from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.poses.geodesy import NULL_ISLAND_LAT_LON, WGS84_A, WGS84_E2, CameraGeoreference, GeoOrigin
 from deepvo.runtime.poses.records import PoseRecord
@@ -122,9 +123,7 @@ def test_kitti_and_tum_read_back_exactly(tmp_path):
 
 
 def test_evo_reads_kitti_and_tum(tmp_path):
-    file_interface = pytest.importorskip(
-        "evo.tools.file_interface", reason="compares with evo, from the dev extra: pip install 'deepvo[dev]'"
-    )
+    file_interface = pytest.importorskip("evo.tools.file_interface")
     poses = trajectory()
     paths = write_all(tmp_path, poses, geo=False)
     kitti = file_interface.read_kitti_poses_file(str(paths.kitti))
