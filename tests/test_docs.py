@@ -369,6 +369,22 @@ def test_runtime_against_pytorch_table_is_the_record():
             assert_numbers(row[column], values, f"{key} {column}")
 
 
+def test_encoder_cache_table_is_the_record():
+    rows = table_after(read("docs/speed.md"), "| model | one flow graph | split graphs |")
+    recorded = record("encoder_cache.json")["results"]
+    assert [row["model"].split(",")[0] for row in rows] == list(recorded)
+    for row, run in zip(rows, recorded.values(), strict=True):
+        expected = {
+            "one flow graph": [1000 * run["unsplit_flow_s"]["median"]],
+            "split graphs": [1000 * run["split_flow_s"]["median"]],
+            "speed-up, median of per-round ratios": [run["speedup_median_of_ratios"]],
+            "saving": [100 * run["saving_fraction"]],
+            "flows differ by": [run["max_abs_flow_difference_px"]],
+        }
+        for column, values in expected.items():
+            assert_numbers(row[column], values, f"{row['model']} {column}")
+
+
 def test_memory_table_is_the_record():
     rows = table_after(read("docs/speed.md"), "| source | peak RSS, 300 frames |")
     recorded = record("memory.json")["results"]
