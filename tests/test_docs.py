@@ -385,6 +385,36 @@ def test_encoder_cache_table_is_the_record():
             assert_numbers(row[column], values, f"{row['model']} {column}")
 
 
+def test_dis_profile_table_is_the_record():
+    rows = {row["stage (640×192)"]: row for row in table_after(read("docs/speed.md"), "| stage (640×192) |")}
+    profile = record("dis_profile.json")
+    ms = {name: part["ms"] for name, part in profile["results"].items()}
+    kernels = profile["head_kernel_ms_by_operator"]
+    dis = "DIS ultrafast / fast / medium (OpenCV threads)"
+    expected = {
+        ("decode (1241×376 gray PNG)", "1 thread"): [ms["decode png"]],
+        ("preprocess", "1 thread"): [ms["preprocess"]],
+        (dis, "1 thread"): [ms[f"DIS {p}, 1 OpenCV threads"] for p in ("ultrafast", "fast", "medium")],
+        (dis, "2 threads"): [ms[f"DIS {p}, 2 OpenCV threads"] for p in ("ultrafast", "fast", "medium")],
+        ("head fp32 (onnxruntime threads)", "1 thread"): [ms["head fp32, 1 onnxruntime threads"]],
+        ("head int8 (conv 2–5 int8)", "1 thread"): [ms["head int8, 1 onnxruntime threads"]],
+    }
+    for (stage, column), values in expected.items():
+        assert_numbers(rows[stage][column], values, f"{stage} {column}")
+    fp32_2 = kernels["head fp32, 2 onnxruntime threads"]
+    int8_2 = kernels["head int8, 2 onnxruntime threads"]
+    assert_numbers(
+        rows["head fp32 (onnxruntime threads)"]["2 threads"],
+        [ms["head fp32, 2 onnxruntime threads"], fp32_2["Conv"], fp32_2["LSTM"]],
+        "head fp32 2 threads",
+    )
+    assert_numbers(
+        rows["head int8 (conv 2–5 int8)"]["2 threads"].replace("conv 1 ", "conv_one "),
+        [ms["head int8, 2 onnxruntime threads"], int8_2["QLinearConv"], int8_2["LSTM"], int8_2["Conv"]],
+        "head int8 2 threads",
+    )
+
+
 def test_memory_table_is_the_record():
     rows = table_after(read("docs/speed.md"), "| source | peak RSS, 300 frames |")
     recorded = record("memory.json")["results"]
