@@ -21,7 +21,9 @@ import pytest
 from deepvo.runtime.outputs import lines as lines_module
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 HAVE_FOLIUM = importlib.util.find_spec("folium") is not None
 
 RUN_MAIN = "from deepvo.runtime.cli.run import main; main()"
@@ -170,22 +172,33 @@ def test_a_second_run_on_the_same_prefix_is_refused_while_the_first_runs(
     assert not list(tmp_path.glob(".*tmp")) and not list(tmp_path.glob("*.part"))
 
 
-def mount_tmpfs(path: Path, size: str) -> bool:
+def mount_tmpfs(path: Path, size_bytes: int) -> str | None:
+    """Mount a tmpfs of ``size_bytes`` at ``path``: None once done, else why this machine cannot."""
     path.mkdir()
     if os.geteuid() != 0 or shutil.which("mount") is None:
-        return False
+        return "mounting a tmpfs needs root and mount(8)"
     done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+        ["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs", str(path)],
+        capture_output=True,
+        text=True,
     )
-    return done.returncode == 0
+    if done.returncode != 0:
+        return f"mount -t tmpfs failed: {done.stderr.strip()}"
+    # Some sandboxes accept the mount but not its size: that disk never fills. Page rounding stays under 2x.
+    stats = os.statvfs(path)
+    if stats.f_blocks * stats.f_frsize > 2 * size_bytes:
+        subprocess.run(["umount", str(path)], check=False)
+        return f"the tmpfs ignores size={size_bytes} (it holds {stats.f_blocks * stats.f_frsize} bytes)"
+    return None
 
 
 def test_a_full_disk_is_one_line_with_every_part_cut_to_its_last_row(
     tmp_path, tiny_model, long_folder, assert_one_line_error, vo_run_process
 ):
     disk = tmp_path / "disk"
-    if not mount_tmpfs(disk, "200k"):
-        pytest.skip("cannot mount a tmpfs here (needs root); the injected-error test covers the logic")
+    why = mount_tmpfs(disk, 200 * 1024)
+    if why is not None:
+        pytest.skip(f"cannot make a 200 KB disk here ({why}); the injected-error test covers the logic")
     try:
         prefix = disk / "run"
         # --motion deepvo: no intrinsics warning for the uncalibrated folder, and the disk fills fast.

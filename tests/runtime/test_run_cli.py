@@ -33,7 +33,9 @@ from deepvo.runtime.poses.records import MOTIONS
 from deepvo.runtime.poses.se3 import relative_to_absolute
 from deepvo.runtime.stream.pipeline import RunStats
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 DASH = Path("video") / "solidWhiteRight.mp4"
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"

@@ -123,7 +123,9 @@ def test_kitti_and_tum_read_back_exactly(tmp_path):
 
 
 def test_evo_reads_kitti_and_tum(tmp_path):
-    file_interface = pytest.importorskip("evo.tools.file_interface")
+    file_interface = pytest.importorskip(
+        "evo.tools.file_interface", reason="compares with evo, from the dev extra: pip install 'deepvo[dev]'"
+    )
     poses = trajectory()
     paths = write_all(tmp_path, poses, geo=False)
     kitti = file_interface.read_kitti_poses_file(str(paths.kitti))
