@@ -15,6 +15,9 @@ import numpy as np
 # at 640x192 (int8 head, 2-core EPYC) rose 1.12x, the median of 10 alternating pairs. Two frames
 # bound the memory at any resolution.
 READ_AHEAD_FRAMES = 2
+# Frame rates a source or --fps may have: a frame an hour to a high-speed camera. Outside, a rate is
+# garbage from a broken container (1e-320, 1e308), and times written to the microsecond would collapse.
+MIN_FPS, MAX_FPS = 1.0 / 3600.0, 100_000.0
 
 
 @dataclass(frozen=True)

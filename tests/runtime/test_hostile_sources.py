@@ -300,7 +300,7 @@ class BrokenClockCapture:
 
 
 def test_a_broken_video_clock_is_repaired_counted_and_reported(work):
-    from deepvo.runtime.sources.readers import VideoSource
+    from deepvo.runtime.sources.video import VideoSource
 
     source = VideoSource(path=work / "in.avi")
     source.capture = BrokenClockCapture(source.capture, [0.0, 100.0, 100.0, 50.0, float("nan"), 500.0])
@@ -351,7 +351,7 @@ def damaged_container(monkeypatch):
 
     The source reads the replaced rate and count when it opens, as it would from a real container.
     """
-    from deepvo.runtime.sources import readers as sources
+    from deepvo.runtime.sources import video as sources
 
     real_capture = cv2.VideoCapture
 
@@ -366,7 +366,7 @@ def damaged_container(monkeypatch):
 @pytest.fixture()
 def video_rows(damaged_container):
     """``video_rows(path, clock_ms, source_fps=None, **options)`` -> (source, [(index, time_s, skipped)])."""
-    from deepvo.runtime.sources.readers import VideoSource
+    from deepvo.runtime.sources.video import VideoSource
 
     def rows(path, clock_ms, *, source_fps=None, **options):
         damaged_container(clock_ms, **options)
@@ -416,7 +416,7 @@ def test_a_clock_jump_past_the_announced_length_is_no_loss(work, video_rows):
 def test_bad_frames_at_the_start_keep_their_own_times(work, video_writer, make_frames, monkeypatch):
     # Input: a 10 fps video whose reads of frames 0-2 fail. Expected: rows 0-2 skipped at 0.0, 0.1,
     # 0.2 s (they once all took frame 3's time), then frames 3-9 at their clock.
-    from deepvo.runtime.sources import readers as sources
+    from deepvo.runtime.sources import video as sources
 
     real_capture = cv2.VideoCapture
 

@@ -12,12 +12,8 @@ import pytest
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.sources.frames import Frame, ReadAhead
 from deepvo.runtime.sources.live import CameraSource
-from deepvo.runtime.sources.readers import (
-    ImageSequenceSource,
-    VideoSource,
-    open_source,
-    parse_source,
-)
+from deepvo.runtime.sources.readers import ImageSequenceSource, open_source, parse_source
+from deepvo.runtime.sources.video import VideoSource
 
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 DASH = Path("video") / "solidWhiteRight.mp4"
@@ -200,7 +196,7 @@ class FakeCapture:
 
 @pytest.mark.parametrize("fps", [None, 5.0])
 def test_camera_source_reports_failed_reads_and_stops_after_too_many(fps, monkeypatch, make_frames):
-    from deepvo.runtime.sources import readers as sources
+    from deepvo.runtime.sources import live as sources
 
     images = make_frames(3)
     # A frame, one failed read, two frames; then the camera goes quiet (every read fails).

@@ -16,7 +16,7 @@ import deepvo
 from deepvo import InputError, PoseRecord, Track, track, track_frames
 from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS
 from deepvo.runtime.poses.formats import format_kitti_row
-from deepvo.runtime.sources.readers import VideoSource
+from deepvo.runtime.sources.video import VideoSource
 
 pytest.importorskip(
     "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
