@@ -473,6 +473,22 @@ def test_links_resolve(page):
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_the_code_named_exists(page):
+    # `runtime/motion/road.py`, `runtime/poses/records.PairDiagnostics`: the file, and the name in it.
+    for path in re.findall(
+        r"`((?:runtime|training|export|bench|docs|tests|models)/[\w./-]+)`", page.read_text()
+    ):
+        path = path.rstrip("/")
+        if (REPO / path).exists() or "NAME" in path or path.startswith("models/default"):
+            continue
+        module, _, name = path.rpartition(".")
+        source = REPO / f"{module}.py"
+        assert source.is_file() and re.search(rf"^(class|def) {name}\b", source.read_text(), re.M), (
+            f"{page.name}: {path}"
+        )
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
 def test_bench_commands_shown_leave_the_records_alone(page):
     text = " ".join(page.read_text().split())
     for script, arguments in re.findall(r"python bench/(\w+)\.py([^`]*)`", text):
