@@ -5,7 +5,7 @@ the ordinary training loop (its own settings, on the bench's synthetic split: tr
 03), then predicts held-out synthetic sequences (04, 05) and the real KITTI 06 clip beside the repo
 (../shared/data/kitti_clip, when present) the way the runtime does: deepvo.training.predict with the
 checkpoint's state reset period, frames through the runtime's preprocessing. Beside the head's own
-motions (deepvo), the runtime's hybrid motion (deepvo.runtime.motion.estimator.MotionEstimator: rotation
+motions (deepvo), the runtime's hybrid motion (deepvo.runtime.motion.hybrid.HybridMotion: rotation
 and direction from the essential matrix of the DIS flow, the head's motion as the fallback) is scored
 with each scale source: the head's translation norm and the road (runtime/motion/road.py). Each prediction
 and the two baselines of deepvo.runtime.evaluation.baselines (constant velocity: the mean motion of the synthetic
@@ -74,7 +74,7 @@ from deepvo.runtime.evaluation.metrics import evaluate, format_metric
 from deepvo.runtime.model.config import ModelConfig
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame
-from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.hybrid import HybridMotion
 from deepvo.runtime.motion.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import absolute_to_relative, path_length, relative_to_absolute
@@ -134,7 +134,9 @@ def hybrid_motions(
     sequence's own calib.txt, and the road is tracked on the source frames, as vo-run does.
     """
     spec = read_calibration(seq.root / "sequences" / seq.sequence / "calib.txt", camera=seq.camera)
-    estimator = MotionEstimator(intrinsics=spec, width=config.width, height=config.height, scale=scale)
+    estimator = HybridMotion(
+        odometer=None, intrinsics=spec, width=config.width, height=config.height, scale=scale
+    )
     dis = DisFlow(preset=config.flow.dis_preset)
     motions, labels, scales = [], {}, {}
     prev = None
@@ -144,10 +146,10 @@ def hybrid_motions(
         estimator.set_source_size(width=image.shape[1], height=image.shape[0])
         gray = dis.gray(chw)
         if prev is None:
-            estimator.prime(chw, image)
+            estimator.start(chw, image)
         else:
             head = head_motions[k - 1]
-            motion, label, scale_label = estimator.estimate(
+            motion, label, scale_label = estimator.pair_motion(
                 chw, dis.flow_gray(prev, gray)[None], lambda head=head: head, image
             )
             motions.append(motion)

@@ -10,7 +10,7 @@ synthetic drives at KITTI's size along held-out KITTI trajectories (one with a s
 vo-run's defaults too, told each drive's camera height (drawn per drive, 1.57-1.73 m). Every
 trajectory is scored with ``vo-eval``'s metrics, unaligned, against the clip's ground truth; the
 distance ratio is the predicted path length over the true one. The geometry stage is timed twice:
-vo-run's own latency line, and ``MotionEstimator.estimate`` alone over the clip's pairs, the two
+vo-run's own latency line, and ``HybridMotion.pair_motion`` alone over the clip's pairs, the two
 resolutions alternating pair by pair (medians). With ``$DEEPVO_BENCH_PAUSE_PGID_FILE`` another
 job is stopped while the vo-run cases and that timing run (bench/README.md). The clip is a test:
 nothing here tunes anything. Without ``--out`` the report goes to build/bench/geometry.json::
@@ -52,7 +52,7 @@ from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.model.config import FlowConfig, ModelConfig
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame
-from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.hybrid import HybridMotion
 from deepvo.runtime.motion.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import path_length
@@ -216,23 +216,23 @@ def write_mp4(paths: list[Path], out: Path) -> Path:
 
 
 def time_geometry(seq_dir: Path, paths: list[Path]) -> dict[str, Any]:
-    """Median ms of MotionEstimator.estimate per pair at each size, the sizes alternating pair by pair."""
+    """Median ms of HybridMotion.pair_motion per pair at each size, the sizes alternating pair by pair."""
     spec = read_calibration(seq_dir / "calib.txt", camera=0)
     images = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in paths]
     state = {}
     for w, h in SIZES:
-        estimator = MotionEstimator(intrinsics=spec, width=w, height=h)
+        estimator = HybridMotion(odometer=None, intrinsics=spec, width=w, height=h)
         estimator.set_source_size(width=images[0].shape[1], height=images[0].shape[0])
         chws = [preprocess_frame(im, width=w, height=h) for im in images]
         dis = DisFlow(preset="medium")
         grays = [dis.gray(c) for c in chws]
         flows = [dis.flow_gray(a, b)[None] for a, b in zip(grays, grays[1:])]
-        estimator.prime(chws[0], images[0])
+        estimator.start(chws[0], images[0])
         state[f"{w}x{h}"] = (estimator, chws, flows, [])
     for k in range(1, len(images)):
         for estimator, chws, flows, times in state.values():
             start = time.perf_counter()
-            estimator.estimate(chws[k], flows[k - 1], lambda: np.zeros(6), images[k])
+            estimator.pair_motion(chws[k], flows[k - 1], lambda: np.zeros(6), images[k])
             times.append(1000.0 * (time.perf_counter() - start))
     return {
         size: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)), "pairs": len(t)}

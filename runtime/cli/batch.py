@@ -29,7 +29,8 @@ from ..errors import InputError
 from ..model.folder import load_manifest
 from ..model.locate import find_model
 from ..model.session import PROVIDERS, physical_cores
-from ..motion.estimator import MOTION_MODES, SCALE_SOURCES
+from ..motion.hybrid import SCALE_SOURCES
+from ..motion.modes import MOTION_MODES
 from ..poses.geodesy import parse_origin
 from .common import make_app, reports_errors
 from .run import (

@@ -25,7 +25,8 @@ from ..model.session import (
     VisualOdometer,
     resolve_providers,
 )
-from ..motion.estimator import MOTION_MODES, SCALE_SOURCES
+from ..motion.hybrid import SCALE_SOURCES
+from ..motion.modes import MOTION_MODES
 from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from ..outputs import debug_video, flow_preview, maps, plots
 from ..outputs.geojson import MAX_GEOJSON_VERTICES, run_properties

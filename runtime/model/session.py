@@ -1,17 +1,19 @@
 """onnxruntime sessions for an exported model, checked against the contract, and the rolling step.
 
-``VisualOdometer`` is the one place that turns consecutive preprocessed frames into relative
-motions: flow (ONNX graphs or DIS, as the manifest says), one head step with the LSTM state fed
-back, and the state reset the model was trained with. A split RAFT export encodes each frame once
-(encoder graph) and keeps the previous frame's encodings for the next pair (update graph). vo-run
-streams through it, and vo-export's parity check rolls a sequence through it, so the check covers
-exactly what users run.
+``VisualOdometer`` is the one place that turns preprocessed frames into relative motions: each
+frame's flow input, the flow of a pair (ONNX graphs or DIS, as the manifest says), and one head
+step with an LSTM state (:class:`HeadState`) fed back, reset with the period the model was trained
+with. A split RAFT export encodes each frame once (encoder graph) and pairs the encodings of two
+frames (update graph). vo-run's motion strategies (:mod:`deepvo.runtime.motion.strategy`) keep
+their own previous frame and head state and call these, and vo-export's parity check rolls a
+sequence through the odometer's own (``prime``, ``step``), so the check covers the code users run.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +124,21 @@ class NonFiniteOutput(ContractError):
     """The head returned NaN or infinity; the state was reset and the step must be held."""
 
 
+@dataclass
+class HeadState:
+    """The head's LSTM state in one stream and the steps it has taken since its last reset."""
+
+    h: np.ndarray  # (layers, 1, hidden) float32
+    c: np.ndarray
+    steps_since_reset: int = 0
+
+    def clear(self) -> None:
+        """Zero the state, as at the start of a stream and at each periodic reset."""
+        self.h.fill(0.0)
+        self.c.fill(0.0)
+        self.steps_since_reset = 0
+
+
 class GraphSession:
     """One onnxruntime session whose input and output names and shapes match the contract."""
 
@@ -167,7 +184,12 @@ class GraphSession:
 
 
 class VisualOdometer:
-    """Consecutive preprocessed frames -> motions ``[yaw, pitch, roll, tx, ty, tz]`` (T_prev_curr)."""
+    """Preprocessed frames -> flow and head motions ``[yaw, pitch, roll, tx, ty, tz]`` (T_prev_curr).
+
+    ``flow_input``, ``flow`` and ``head_step`` with a caller's :class:`HeadState` keep nothing of a
+    stream; ``prime`` and ``step`` roll one sequence through the odometer's own previous frame and
+    state (``state``).
+    """
 
     def __init__(
         self,
@@ -223,26 +245,39 @@ class VisualOdometer:
     def providers(self) -> list[str]:
         return self.head_session.providers
 
+    def new_head_state(self) -> HeadState:
+        """A zero LSTM state for a new stream."""
+        return HeadState(np.zeros(self._state_shape, np.float32), np.zeros(self._state_shape, np.float32))
+
+    @property
+    def h(self) -> np.ndarray:
+        return self.state.h
+
+    @property
+    def c(self) -> np.ndarray:
+        return self.state.c
+
+    @property
+    def steps_since_reset(self) -> int:
+        return self.state.steps_since_reset
+
     def reset(self) -> None:
-        """Zero the LSTM state and forget the previous frame (a new stream)."""
-        self.h = np.zeros(self._state_shape, np.float32)
-        self.c = np.zeros(self._state_shape, np.float32)
-        self.steps_since_reset = 0
+        """Zero the odometer's own LSTM state and forget its previous frame (a new sequence)."""
+        self.state = self.new_head_state()
         self._prev: np.ndarray | tuple[np.ndarray, ...] | None = None
 
     def reset_state(self) -> None:
-        """Zero the LSTM state but keep the previous frame, so the next step still has a pair."""
-        self.h.fill(0.0)
-        self.c.fill(0.0)
-        self.steps_since_reset = 0
+        """Zero the odometer's own LSTM state but keep its previous frame, so the next step still has a pair."""
+        self.state.clear()
 
     def prime(self, frame_chw: np.ndarray) -> None:
-        """Take the first frame of a stream (or a new previous frame after a skipped one)."""
-        self._prev = self._flow_input(frame_chw)
+        """Take the first frame of a sequence (or a new previous frame after a skipped one)."""
+        self._prev = self.flow_input(frame_chw)
 
-    def _flow_input(self, frame_chw: np.ndarray):
-        # What each frame contributes to both of its pairs, computed once: DIS's gray image, or the
-        # split RAFT's (features, context); the whole-RAFT graph takes the frame itself.
+    def flow_input(self, frame_chw: np.ndarray):
+        """What a preprocessed (3, H, W) frame contributes to both of its pairs, computed once."""
+        # DIS's gray image, or the split RAFT's (features, context); the whole-RAFT graph takes the
+        # frame itself.
         if self.dis is not None:
             return self.dis.gray(frame_chw)
         if self.encoder_session is not None:
@@ -250,7 +285,7 @@ class VisualOdometer:
         return frame_chw[None]  # (1, 3, H, W)
 
     def flow(self, prev, curr) -> np.ndarray:
-        """Flow between two flow inputs (from ``_flow_input``) -> (1, 2, H, W) float32."""
+        """Flow between two flow inputs (from :meth:`flow_input`) -> (1, 2, H, W) float32."""
         if self.dis is not None:
             return self.dis.flow_gray(prev, curr)[None]
         if self.update_session is not None:
@@ -258,38 +293,34 @@ class VisualOdometer:
             return self.update_session.run(dict(zip(UPDATE_INPUTS, (features1, features2, context1))))[0]
         return self.flow_session.run(dict(zip(FLOW_INPUTS, (prev, curr))))[0]
 
-    def head_step(self, flow: np.ndarray) -> np.ndarray:
-        """One head step with the rolling state and the trained reset period -> (6,) motion."""
-        if state_reset_due(steps_since_reset=self.steps_since_reset, period=self.reset_period):
-            self.reset_state()
-        angles, translations, h, c = self.head_session.run(dict(zip(HEAD_INPUTS, (flow, self.h, self.c))))
+    def head_step(self, flow: np.ndarray, state: HeadState | None = None) -> np.ndarray:
+        """One head step on ``state`` (None: the odometer's own), reset with the trained period -> (6,) motion."""
+        state = self.state if state is None else state
+        if state_reset_due(steps_since_reset=state.steps_since_reset, period=self.reset_period):
+            state.clear()
+        angles, translations, h, c = self.head_session.run(dict(zip(HEAD_INPUTS, (flow, state.h, state.c))))
         motion = np.concatenate([angles[0], translations[0]]).astype(np.float64)
         if not np.all(np.isfinite(motion)) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(c))):
             # A non-finite output must never reach a trajectory: drop the poisoned state and report it.
-            steps = self.steps_since_reset
-            self.reset_state()
+            steps = state.steps_since_reset
+            state.clear()
             raise NonFiniteOutput(
                 f"head produced a non-finite output after {steps} steps since the last reset"
             )
-        self.h, self.c = h, c
-        self.steps_since_reset += 1
+        state.h, state.c = h, c
+        state.steps_since_reset += 1
         return motion
-
-    def flow_step(self, frame_chw: np.ndarray) -> np.ndarray:
-        """Next preprocessed (3, H, W) frame -> (1, 2, H, W) flow from the previous frame; the head is not run."""
-        if self._prev is None:
-            raise InputError("VisualOdometer.step needs a previous frame: call prime() with the first frame")
-        start = time.perf_counter()
-        curr = self._flow_input(frame_chw)
-        flow = self.flow(self._prev, curr)
-        self._prev = curr
-        self.last_step_s["flow"] = time.perf_counter() - start
-        return flow
 
     def step(self, frame_chw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Next preprocessed (3, H, W) frame -> ((6,) motion from the previous frame, (1, 2, H, W) flow)."""
-        flow = self.flow_step(frame_chw)
+        if self._prev is None:
+            raise InputError("VisualOdometer.step needs a previous frame: call prime() with the first frame")
+        start = time.perf_counter()
+        curr = self.flow_input(frame_chw)
+        flow = self.flow(self._prev, curr)
+        self._prev = curr
         flow_done = time.perf_counter()
+        self.last_step_s["flow"] = flow_done - start
         try:
             return self.head_step(flow), flow
         finally:

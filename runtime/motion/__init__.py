@@ -1,1 +1,1 @@
-"""Motion geometry: the essential matrix, the road-plane scale and the estimators that turn flow into a step."""
+"""Motion: the essential matrix, the road-plane scale, and the strategies (head, hybrid) that make each pair's step."""

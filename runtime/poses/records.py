@@ -26,7 +26,7 @@ MOTIONS = {
 SCALES = {
     "ground": "the road measured this pair's distance (--scale ground)",
     "carried": "no road reading this pair: the scale filter carried a recent one forward (at most "
-    "motion.CARRY_FRAMES pairs)",
+    "motion.hybrid.CARRY_FRAMES pairs)",
     "head": "the DeepVO head's translation norm stood in",
     "none": "the row does not move (start, static, rotation, held, skipped, or a stop's hold)",
 }

@@ -1,22 +1,22 @@
 """The streaming loop as a generator: frames in, one pose per source frame out, in constant memory.
 
-Per frame: decode (the source), ``preprocess_frame`` once, flow of (previous, current) and one
-head step with the rolling LSTM state (``VisualOdometer``, which also applies the trained state
-reset period), the pair's motion (``MotionEstimator``: the head's, or two-view geometry with a
-metric scale), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
+Per frame: decode (the source), ``preprocess_frame`` once, then the motion strategy's step from the
+previous usable frame (:class:`~deepvo.runtime.motion.strategy.MotionStrategy`: the pair's flow,
+the head's or the geometry's motion, the head's LSTM state and its trained reset period, all of
+them its own), then ``T_world_curr = T_world_prev @ T_prev_curr`` (``PoseIntegrator``). The first
 decoded frame is the identity pose. Only running totals are kept (distance, counts, stage
 seconds), so memory does not grow with the stream; the GeoJSON writer bounds its own vertices.
 
 Every source frame gets one row, so the outputs line up with the source's frame numbering; the
-CSV's ``motion`` column says how each pose came about (writers.MOTIONS). Failures never end the
+CSV's ``motion`` column says how each pose came about (records.MOTIONS). Failures never end the
 trajectory silently:
 
 * an undecodable frame is skipped and counted; its row holds the previous pose (``skipped``), and
   the next good frame pairs with the last good one. That pair spans a longer interval, and its flow
   shows the longer motion, so the step still covers the gap; starting over from the new frame
   instead would drop the gap's motion;
-* a non-finite head output is never written: the odometer has already reset its state, the pose
-  is held (``held``: that frame's row repeats the previous pose) and a warning names the frame;
+* a non-finite head output is never written: the strategy has already reset the head's state, the
+  pose is held (``held``: that frame's row repeats the previous pose) and a warning names the frame;
 * a timestamp that is not finite or goes backwards (a source's clock, not ``times.txt``, which the
   source refuses) is repaired to the previous row's time, counted and reported, so the TUM file's
   stamps never decrease.
@@ -35,8 +35,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model.preprocess import preprocess_frame
-from ..model.session import NonFiniteOutput, VisualOdometer
-from ..motion.estimator import LazyHead, MotionEstimator
+from ..motion.strategy import MotionStep, MotionStrategy
 from ..poses.geodesy import CameraGeoreference
 from ..poses.records import SCALES, PoseRecord
 from ..poses.se3 import PoseIntegrator
@@ -121,54 +120,29 @@ class _Warnings:
             )
 
 
-def stream_poses(
-    *,
-    frames: Iterable[Frame],
-    odometer: VisualOdometer,
-    stats: RunStats,
-    estimator: MotionEstimator | None = None,
-    georef: CameraGeoreference | None = None,
-    max_frames: int | None = None,
-    warn: Callable[[str], None] = lambda message: None,
-    observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
-) -> Iterator[PoseRecord]:
-    """Yield the pose row of each source frame of ``frames`` (at most ``max_frames`` of them), as it comes.
+class _Trajectory:
+    """The poses integrated so far, and each row made from them: repaired time, distance, position on the map."""
 
-    ``stats`` is updated before each row is yielded, so a consumer may read it between rows; the
-    time the consumer keeps the generator waiting (vo-run: writing the files) is the ``write``
-    stage. A consumer that stops early (``close()``), or a KeyboardInterrupt while a frame is being
-    worked on, leaves ``stats.interrupted`` set; the interrupt propagates. A stream that ends
-    without one usable frame is an :class:`InputError`. ``estimator`` picks each pair's motion from
-    the head's and the flow (None: the head's, as ``MotionEstimator(mode="deepvo")`` would).
-    ``observer`` sees each row before it is yielded, with its source frame and the pair's (1, 2, H, W)
-    model-resolution flow (None on a row without a pair); its time counts as the ``write`` stage.
-    """
-    warnings = _Warnings(warn)
-    integrator = PoseIntegrator()
-    odometer.reset()
-    if estimator is not None:
-        estimator.reset()
-    position = np.zeros(3)
-    last_time_s = -math.inf
-    width, height = odometer.width, odometer.height
-    stage = stats.stage_s
-    head = LazyHead(step=odometer.head_step, reset=odometer.reset_state, period=odometer.reset_period)
+    def __init__(self, *, stats: RunStats, georef: CameraGeoreference | None, warnings: _Warnings) -> None:
+        self.stats, self.georef, self.warnings = stats, georef, warnings
+        self.integrator = PoseIntegrator()
+        self.position = np.zeros(3)
+        self.last_time_s = -math.inf
 
-    def row(frame: Frame, motion: str, scale: str) -> PoseRecord:
-        nonlocal position, last_time_s
-        time_s = frame.time_s
-        if not time_s >= last_time_s:  # NaN, infinity or a step back
+    def row(self, frame: Frame, motion: str, scale: str) -> PoseRecord:
+        stats, time_s = self.stats, frame.time_s
+        if not time_s >= self.last_time_s:  # NaN, infinity or a step back
             stats.repaired_times += 1
-            warnings(
+            self.warnings(
                 "time",
                 f"frame {frame.index}: timestamp {time_s} is not finite or goes back; using the previous",
             )
-            time_s = last_time_s if math.isfinite(last_time_s) else 0.0
-        last_time_s = time_s
-        T_world_cam = integrator.T_world_cam.copy()
-        stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - position))
-        position = T_world_cam[:3, 3].copy()
-        lat_lon = georef.lat_lon(position) if georef is not None else None
+            time_s = self.last_time_s if math.isfinite(self.last_time_s) else 0.0
+        self.last_time_s = time_s
+        T_world_cam = self.integrator.T_world_cam.copy()
+        stats.distance_m += float(np.linalg.norm(T_world_cam[:3, 3] - self.position))
+        self.position = T_world_cam[:3, 3].copy()
+        lat_lon = self.georef.lat_lon(self.position) if self.georef is not None else None
         stats.frames += 1
         stats.motions[motion] = stats.motions.get(motion, 0) + 1
         stats.scales[scale] = stats.scales.get(scale, 0) + 1
@@ -182,6 +156,43 @@ def stream_poses(
             lat_lon=lat_lon,
         )
 
+
+def _preprocessed(frame: Frame, *, width: int, height: int) -> tuple[Frame, np.ndarray | None]:
+    """The frame and its (3, H, W) model input; an unusable one comes back without an image, saying why."""
+    if frame.image is None:
+        return frame, None
+    try:
+        return frame, preprocess_frame(frame.image, width=width, height=height)
+    except InputError as exc:
+        return Frame(frame.index, frame.time_s, None, f"frame {frame.index}: {exc}"), None
+
+
+def stream_poses(
+    *,
+    frames: Iterable[Frame],
+    estimator: MotionStrategy,
+    stats: RunStats,
+    georef: CameraGeoreference | None = None,
+    max_frames: int | None = None,
+    warn: Callable[[str], None] = lambda message: None,
+    observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
+) -> Iterator[PoseRecord]:
+    """Yield the pose row of each source frame of ``frames`` (at most ``max_frames`` of them), as it comes.
+
+    ``estimator`` gives each pair's step (it is reset first, so it may be reused stream after
+    stream). ``stats`` is updated before each row is yielded, so a consumer may read it between
+    rows; the time the consumer keeps the generator waiting (vo-run: writing the files) is the
+    ``write`` stage. A consumer that stops early (``close()``), or a KeyboardInterrupt while a frame
+    is being worked on, leaves ``stats.interrupted`` set; the interrupt propagates. A stream that
+    ends without one usable frame is an :class:`InputError`. ``observer`` sees each row before it
+    is yielded, with its source frame and the pair's (1, 2, H, W) model-resolution flow (None on a
+    row without a pair); its time counts as the ``write`` stage.
+    """
+    warnings = _Warnings(warn)
+    trajectory = _Trajectory(stats=stats, georef=georef, warnings=warnings)
+    estimator.reset()
+    size = {"width": estimator.odometer.width, "height": estimator.odometer.height}
+    stage = stats.stage_s
     start = tick = time.perf_counter()
     try:
         # islice takes a C ssize_t: a larger limit is no limit on any stream.
@@ -189,58 +200,29 @@ def stream_poses(
         for frame in islice(frames, limit):
             now = time.perf_counter()
             stage["decode"] += now - tick
-            chw = flow = None
-            if frame.image is not None:
-                try:
-                    chw = preprocess_frame(frame.image, width=width, height=height)
-                except InputError as exc:
-                    frame = Frame(frame.index, frame.time_s, None, f"frame {frame.index}: {exc}")
+            frame, chw = _preprocessed(frame, **size)
+            tick = time.perf_counter()
+            stage["preprocess"] += tick - now
+            step = None
             if chw is None:
                 stats.skipped += 1
                 stats.first_problem = stats.first_problem or frame.problem
                 warnings("skip", f"skipped {frame.problem}")
-                tick = time.perf_counter()
-                stage["preprocess"] += tick - now
-                now = tick
-                record = row(frame, "skipped", "none")
+                motion, scale = "skipped", "none"
             else:
-                tick = time.perf_counter()
-                stage["preprocess"] += tick - now
-                if estimator is not None:
-                    estimator.set_source_size(width=frame.image.shape[1], height=frame.image.shape[0])
-                if stats.decoded == 0:
-                    odometer.prime(chw)
-                    if estimator is not None:
-                        estimator.prime(chw, frame.image)
+                step = estimator.step(chw, frame.image)
+                stats.decoded += 1
+                if step is None:
                     motion, scale = "start", "none"
                 else:
-                    stats.steps += 1
-                    motion, scale = "head", "head"
-                    head_s = head.seconds
-                    try:
-                        flow = odometer.flow_step(chw)
-                        stage["flow"] += odometer.last_step_s["flow"]
-                        run_head = head.new_pair(flow)
-                        geometry_start = time.perf_counter()
-                        if estimator is not None:
-                            step, motion, scale = estimator.estimate(chw, flow, run_head, frame.image)
-                        else:
-                            step = run_head()
-                        stage["geometry"] += time.perf_counter() - geometry_start - (head.seconds - head_s)
-                        integrator.step(step)
-                    except NonFiniteOutput as exc:
-                        stats.held += 1
-                        motion, scale = "held", "none"
-                        if estimator is not None:
-                            estimator.prime(chw, frame.image)  # the odometer moved on to this frame too
-                        warnings("non-finite", f"frame {frame.index}: {exc}; LSTM state reset, pose held")
-                    stage["head"] += head.seconds - head_s
-                stats.decoded += 1
-                now = time.perf_counter()
-                record = row(frame, motion, scale)
+                    motion, scale = _take(step, trajectory, frame, warnings)
+                    for name, seconds in estimator.last_step_s.items():
+                        stage[name] += seconds
+            now = time.perf_counter()
+            record = trajectory.row(frame, motion, scale)
             stats.elapsed_s = now - start
             if observer is not None:
-                observer(frame, record, flow)
+                observer(frame, record, None if step is None else step.flow)
             yield record
             tick = time.perf_counter()
             stage["write"] += tick - now
@@ -252,3 +234,14 @@ def stream_poses(
     if stats.decoded == 0:
         detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
         raise InputError(f"no usable frame in the source{detail}")
+
+
+def _take(step: MotionStep, trajectory: _Trajectory, frame: Frame, warnings: _Warnings) -> tuple[str, str]:
+    """Integrate a pair's step (a held one holds the pose) -> its row's motion and scale labels."""
+    trajectory.stats.steps += 1
+    if step.motion_6 is None:
+        trajectory.stats.held += 1
+        warnings("non-finite", f"frame {frame.index}: {step.problem}; LSTM state reset, pose held")
+    else:
+        trajectory.integrator.step(step.motion_6)
+    return step.motion, step.scale

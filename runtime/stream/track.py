@@ -29,8 +29,9 @@ from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics, parse_intrin
 from ..errors import InputError
 from ..model.locate import find_model
 from ..model.session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
-from ..motion.estimator import MotionEstimator
+from ..motion.modes import motion_strategy
 from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
+from ..motion.strategy import MotionStrategy
 from ..poses.geodesy import CameraGeoreference, GeoOrigin
 from ..poses.records import PoseRecord
 from ..sources.readers import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
@@ -54,7 +55,7 @@ class Track(Generator[PoseRecord, None, None]):
         *,
         source: FrameSource,
         odometer: VisualOdometer,
-        estimator: MotionEstimator,
+        estimator: MotionStrategy,
         georef: CameraGeoreference | None = None,
         max_frames: int | None = None,
         on_warning: Callable[[str], None] | None = None,
@@ -75,7 +76,6 @@ class Track(Generator[PoseRecord, None, None]):
                 warn(note)
             yield from stream_poses(
                 frames=self.source,
-                odometer=self.odometer,
                 stats=self.stats,
                 estimator=self.estimator,
                 georef=self.georef,
@@ -324,15 +324,13 @@ def _estimator(
     scale: str,
     height: tuple[float, str],
     defaulted: bool | None = None,
-) -> MotionEstimator:
+) -> MotionStrategy:
     """The per-pair motion of ``motion`` mode; an unknown camera gets a typical dashcam's field of view."""
-    manifest = odometer.manifest
-    return MotionEstimator(
-        mode=motion,
+    return motion_strategy(
+        motion,
+        odometer=odometer,
         intrinsics=camera if camera is not None else default_intrinsics(),
         intrinsics_defaulted=camera is None if defaulted is None else defaulted,
-        width=manifest.model.width,
-        height=manifest.model.height,
         scale=scale,
         camera_height_m=height[0],
         camera_height_origin=height[1],

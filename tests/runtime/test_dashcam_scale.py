@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.camera.intrinsics import IntrinsicsSpec
-from deepvo.runtime.motion import estimator as motion_module
+from deepvo.runtime.motion import hybrid as motion_module
 from deepvo.runtime.motion.epipolar import TwoViewMotion
-from deepvo.runtime.motion.estimator import CARRY_FRAMES, STOP_HOLD_FRAMES, MotionEstimator
+from deepvo.runtime.motion.head import HeadMotion
+from deepvo.runtime.motion.hybrid import CARRY_FRAMES, STOP_HOLD_FRAMES, HybridMotion
 from deepvo.runtime.motion.road import RoadMeasurement
 from deepvo.runtime.stream.track import camera_height, track, track_frames
 
@@ -55,7 +56,8 @@ def run_script(monkeypatch, steps, **options) -> tuple[list[str], list[float], i
     script = Script(steps)
     monkeypatch.setattr(motion_module, "estimate_two_view", script.two_view)
     monkeypatch.setattr(motion_module, "measure_road", script.road)
-    estimator = MotionEstimator(
+    estimator = HybridMotion(
+        odometer=None,
         intrinsics=IntrinsicsSpec("test", hfov_deg=58.0),
         width=192,
         height=64,
@@ -64,7 +66,7 @@ def run_script(monkeypatch, steps, **options) -> tuple[list[str], list[float], i
     )
     estimator.set_source_size(width=480, height=270)
     rng = np.random.default_rng(0)
-    estimator.prime(rng.uniform(-1, 1, (3, 64, 192)).astype(np.float32))
+    estimator.start(rng.uniform(-1, 1, (3, 64, 192)).astype(np.float32))
     calls = []
 
     def head():
@@ -74,7 +76,9 @@ def run_script(monkeypatch, steps, **options) -> tuple[list[str], list[float], i
     labels, lengths = [], []
     flow = np.zeros((1, 2, 64, 192), np.float32)
     for _ in steps:
-        motion, _, label = estimator.estimate(rng.uniform(-1, 1, (3, 64, 192)).astype(np.float32), flow, head)
+        motion, _, label = estimator.pair_motion(
+            rng.uniform(-1, 1, (3, 64, 192)).astype(np.float32), flow, head
+        )
         labels.append(label)
         lengths.append(float(np.linalg.norm(motion[3:])))
     return labels, lengths, len(calls)
@@ -146,20 +150,20 @@ def test_a_failed_fit_takes_the_head_and_ages_the_carry(monkeypatch):
 
 
 def test_scale_warning_under_half_only():
-    estimator = MotionEstimator(intrinsics=IntrinsicsSpec("test", hfov_deg=58.0), width=192, height=64)
+    estimator = HybridMotion(
+        odometer=None, intrinsics=IntrinsicsSpec("test", hfov_deg=58.0), width=192, height=64
+    )
     for share in (0.0, 0.2, 0.499):
         note = estimator.scale_warning(share)
         assert note is not None and f"{100 * share:.0f} %" in note
         assert "--calib" in note and "--camera-height" in note
     for share in (0.5, 0.51, 1.0, None):
         assert estimator.scale_warning(share) is None, share
-    head_scaled = MotionEstimator(
-        intrinsics=IntrinsicsSpec("test", hfov_deg=58.0), width=192, height=64, scale="head"
+    head_scaled = HybridMotion(
+        odometer=None, intrinsics=IntrinsicsSpec("test", hfov_deg=58.0), width=192, height=64, scale="head"
     )
     assert head_scaled.scale_warning(0.0) is None  # asked for the head's scale: nothing to warn of
-    deepvo = MotionEstimator(
-        mode="deepvo", intrinsics=IntrinsicsSpec("test", hfov_deg=58.0), width=192, height=64
-    )
+    deepvo = HeadMotion(odometer=None)
     assert deepvo.scale_warning(0.0) is None
 
 

@@ -8,7 +8,7 @@ import pytest
 from deepvo.runtime.model.contract import state_reset_due
 from deepvo.runtime.model.preprocess import preprocess_frame
 from deepvo.runtime.model.session import NonFiniteOutput, VisualOdometer
-from deepvo.runtime.motion.estimator import LazyHead
+from deepvo.runtime.motion.lazy_head import LazyHead
 from deepvo.runtime.poses.se3 import PoseIntegrator, euler_to_matrix
 from deepvo.runtime.sources.readers import ArraySource
 from deepvo.runtime.stream.track import track_frames

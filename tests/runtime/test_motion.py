@@ -1,4 +1,4 @@
-"""MotionEstimator: the per-pair choice between the head's motion, geometry and standstill."""
+"""The motion strategies: the per-pair choice between the head's motion, geometry and standstill, and their state."""
 
 from __future__ import annotations
 
@@ -7,7 +7,11 @@ import pytest
 
 from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, IntrinsicsSpec
 from deepvo.runtime.errors import InputError
-from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.motion.head import HeadMotion
+from deepvo.runtime.motion.hybrid import HybridMotion, turn_about
+from deepvo.runtime.motion.modes import MOTION_MODES, motion_strategy
 from deepvo.runtime.poses.se3 import euler_to_matrix, matrix_to_euler
 
 HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
@@ -15,8 +19,8 @@ K = KITTI_INTRINSICS
 SPEC = IntrinsicsSpec("test", fx_fy_cx_cy=(K.fx, K.fy, K.cx, K.cy))
 
 
-def estimator(**options) -> MotionEstimator:
-    motion = MotionEstimator(intrinsics=SPEC, width=192, height=64, **options)
+def estimator(**options) -> HybridMotion:
+    motion = HybridMotion(odometer=None, intrinsics=SPEC, width=192, height=64, **options)
     motion.set_source_size(width=K.width, height=K.height)
     return motion
 
@@ -30,19 +34,19 @@ def head() -> np.ndarray:
 
 
 def test_deepvo_mode_is_the_head_exactly():
-    motion = estimator(mode="deepvo")
-    motion.prime(frame())
-    out, label, scale = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
+    motion = HeadMotion(odometer=None)
+    motion.start(frame())
+    out, label, scale = motion.pair_motion(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
     assert (label, scale) == ("head", "head") and out is HEAD
 
 
 def test_standstill_is_zero_motion_and_noise_falls_back_to_the_head():
     motion = estimator()
-    motion.prime(frame())
-    out, label, scale = motion.estimate(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
+    motion.start(frame())
+    out, label, scale = motion.pair_motion(frame(1), np.zeros((1, 2, 64, 192), np.float32), head)
     assert (label, scale) == ("static", "none") and not out.any()
     noise = np.random.default_rng(2).normal(0, 5, (1, 2, 64, 192)).astype(np.float32)
-    out, label, scale = motion.estimate(frame(2), noise, head)  # no camera motion explains random flow
+    out, label, scale = motion.pair_motion(frame(2), noise, head)  # no camera motion explains random flow
     assert (label, scale) == ("head", "head")
     np.testing.assert_array_equal(out, HEAD)
 
@@ -61,8 +65,8 @@ def test_too_little_parallax_keeps_the_rotation_and_does_not_move():
             camera.fy * turned[..., 1] / turned[..., 2] + camera.cy - v,
         ]
     )[None].astype(np.float32)
-    motion.prime(frame())
-    out, label, scale = motion.estimate(frame(1), flow, head)
+    motion.start(frame())
+    out, label, scale = motion.pair_motion(frame(1), flow, head)
     assert (label, scale) == ("rotation", "none")
     np.testing.assert_allclose(out[:3], matrix_to_euler(R_prev_curr), atol=1e-4)
     assert not out[3:].any()
@@ -70,7 +74,7 @@ def test_too_little_parallax_keeps_the_rotation_and_does_not_move():
 
 def test_options_are_checked():
     with pytest.raises(InputError, match="motion mode"):
-        estimator(mode="magic")
+        motion_strategy("magic", odometer=None, intrinsics=SPEC)
     with pytest.raises(InputError, match="scale source"):
         estimator(scale="gps")
     with pytest.raises(InputError, match="camera height"):
@@ -79,8 +83,6 @@ def test_options_are_checked():
 
 def test_a_turn_about_the_road_normal_is_kept_and_pitch_and_roll_to_it_are_dropped():
     import cv2
-
-    from deepvo.runtime.motion.estimator import turn_about
 
     normal = np.array([0.02, 0.996, 0.08])
     normal /= np.linalg.norm(normal)
@@ -91,3 +93,73 @@ def test_a_turn_about_the_road_normal_is_kept_and_pitch_and_roll_to_it_are_dropp
     np.testing.assert_allclose(turn_about(cv2.Rodrigues(0.01 * across)[0], normal), np.eye(3), atol=1e-12)
     both = cv2.Rodrigues(0.03 * normal + 0.002 * across)[0]
     assert np.degrees(np.arccos((np.trace(turn_about(both, normal).T @ yaw) - 1) / 2)) < 0.01
+
+
+# ------------------------------------------------------------ each strategy owns its stream's state
+
+
+@pytest.fixture(scope="module")
+def stateful_model(make_model):
+    # The head's output shows its LSTM state and the flow, so a shared state or frame would show too.
+    return make_model(state_reset_period=3, state_gain=0.25, flow_gain=0.5)
+
+
+def strategy(mode: str, odometer):
+    return motion_strategy(mode, odometer=odometer, intrinsics=IntrinsicsSpec("test", hfov_deg=60.0))
+
+
+def pairs(motion, images) -> list[tuple[np.ndarray, str, str]]:
+    """(motion_6, motion label, scale label) of each pair the strategy is stepped through."""
+    out = []
+    for image in images:
+        chw = preprocess_frame(image, width=motion.odometer.width, height=motion.odometer.height)
+        step = motion.step(chw, image)
+        if step is not None:
+            out.append((step.motion_6, step.motion, step.scale))
+    return out
+
+
+def assert_same_pairs(got, expected) -> None:
+    assert [label for _, *label in got] == [label for _, *label in expected]
+    np.testing.assert_array_equal(np.stack([m for m, *_ in got]), np.stack([m for m, *_ in expected]))
+
+
+@pytest.mark.parametrize("mode", MOTION_MODES)
+def test_two_strategies_on_one_odometer_keep_their_own_frames_and_head_state(
+    stateful_model, make_frames, mode
+):
+    odometer = VisualOdometer(model_dir=stateful_model, provider="cpu", threads=1)
+    streams = (make_frames(9, shift_px=3, seed=1), make_frames(9, shift_px=1, seed=2))
+    alone = [pairs(strategy(mode, odometer), images) for images in streams]
+    assert not np.array_equal(alone[0][-1][0], alone[1][-1][0])  # the two streams move differently
+    both = [strategy(mode, odometer), strategy(mode, odometer)]
+    interleaved = ([], [])
+    for frames in zip(*streams):
+        for motion, image, out in zip(both, frames, interleaved):
+            out.extend(pairs(motion, [image]))
+    for got, expected in zip(interleaved, alone):
+        assert_same_pairs(got, expected)
+
+
+@pytest.mark.parametrize("mode", MOTION_MODES)
+def test_reset_forgets_the_previous_frame_the_head_state_and_what_the_mode_learnt(
+    stateful_model, make_frames, mode
+):
+    odometer = VisualOdometer(model_dir=stateful_model, provider="cpu", threads=1)
+    first, second = make_frames(8, shift_px=2, seed=4), make_frames(8, shift_px=3, seed=5)
+    fresh = strategy(mode, odometer)
+    expected = pairs(fresh, second)
+    used = strategy(mode, odometer)
+    pairs(used, first)
+    used.reset()
+    # Without a previous frame the second stream's first frame makes no pair: as many pairs as fresh.
+    assert_same_pairs(pairs(used, second), expected)
+    if mode == "hybrid":
+        assert used.attitude.readings == fresh.attitude.readings
+        assert used.filter.value == fresh.filter.value
+
+
+def test_deepvo_mode_checks_the_scale_options_too():
+    with pytest.raises(InputError, match="scale source"):
+        motion_strategy("deepvo", odometer=None, intrinsics=SPEC, scale="gps")
+    assert isinstance(motion_strategy("deepvo", odometer=None, intrinsics=SPEC), HeadMotion)

@@ -11,6 +11,7 @@ import pytest
 
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
@@ -40,7 +41,12 @@ def run(tmp_path, model_dir, frames, *, georef=None, **options):
     stats = RunStats()
     with TrajectoryWriters(paths=paths, geo_properties=properties) as writers:
         for record in stream_poses(
-            frames=frames, odometer=odometer, stats=stats, georef=georef, warn=warnings.append, **options
+            frames=frames,
+            estimator=HeadMotion(odometer=odometer),
+            stats=stats,
+            georef=georef,
+            warn=warnings.append,
+            **options,
         ):
             writers.write(record)
     return stats, paths, warnings
@@ -130,6 +136,25 @@ def test_no_usable_frame_is_an_input_error(tmp_path, tiny_model):
         run(tmp_path, tiny_model, frames)
 
 
+def test_the_stream_keeps_no_frame_or_state_of_its_own(make_model, make_frames):
+    # Two streams through one odometer, a row of each in turn: each strategy holds its stream's
+    # previous frame and head state, so each trajectory is what it is alone.
+    model = make_model(state_reset_period=3, state_gain=0.25, flow_gain=0.5)
+    odometer = VisualOdometer(model_dir=model, provider="cpu")
+    sources = (make_frames(8, shift_px=3, seed=1), make_frames(8, shift_px=1, seed=2))
+
+    def poses(images):
+        return stream_poses(
+            frames=as_stream(images), estimator=HeadMotion(odometer=odometer), stats=RunStats()
+        )
+
+    alone = [np.stack([r.T_world_cam for r in poses(images)]) for images in sources]
+    assert not np.array_equal(alone[0], alone[1])
+    interleaved = list(zip(*(poses(images) for images in sources)))
+    for k, expected in enumerate(alone):
+        np.testing.assert_array_equal(np.stack([rows[k].T_world_cam for rows in interleaved]), expected)
+
+
 def test_ctrl_c_propagates_and_marks_the_stream_interrupted(tiny_model, make_frames):
     images = make_frames(10)
 
@@ -140,7 +165,9 @@ def test_ctrl_c_propagates_and_marks_the_stream_interrupted(tiny_model, make_fra
     stats, poses = RunStats(), []
     odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
     with pytest.raises(KeyboardInterrupt):
-        for record in stream_poses(frames=interrupted(), odometer=odometer, stats=stats):
+        for record in stream_poses(
+            frames=interrupted(), estimator=HeadMotion(odometer=odometer), stats=stats
+        ):
             poses.append(record)
     assert stats.interrupted and stats.frames == len(poses) == 4
 
@@ -148,7 +175,9 @@ def test_ctrl_c_propagates_and_marks_the_stream_interrupted(tiny_model, make_fra
 def test_closing_the_stream_early_marks_it_interrupted(tiny_model, make_frames):
     stats = RunStats()
     odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
-    poses = stream_poses(frames=as_stream(make_frames(10)), odometer=odometer, stats=stats)
+    poses = stream_poses(
+        frames=as_stream(make_frames(10)), estimator=HeadMotion(odometer=odometer), stats=stats
+    )
     first = [next(poses) for _ in range(3)]
     poses.close()
     assert stats.interrupted and stats.frames == 3 and [p.frame for p in first] == [0, 1, 2]
@@ -158,7 +187,7 @@ def test_stats_are_current_when_each_pose_arrives(tiny_model, make_frames):
     stats = RunStats()
     odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
     for k, record in enumerate(
-        stream_poses(frames=as_stream(make_frames(5)), odometer=odometer, stats=stats)
+        stream_poses(frames=as_stream(make_frames(5)), estimator=HeadMotion(odometer=odometer), stats=stats)
     ):
         assert stats.frames == k + 1 and stats.distance_m == pytest.approx(
             record.distance_m
@@ -194,7 +223,9 @@ def test_memory_stays_flat_over_the_stream(tmp_path, tiny_model, make_frames):
         with TrajectoryWriters(paths=paths, geo_properties={}, max_vertices=32) as writers:
             georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
             tracemalloc.start()
-            for record in stream_poses(frames=stream(n), odometer=odometer, stats=RunStats(), georef=georef):
+            for record in stream_poses(
+                frames=stream(n), estimator=HeadMotion(odometer=odometer), stats=RunStats(), georef=georef
+            ):
                 writers.write(record)
             gc.collect()  # count what is kept, not garbage a collection happened to leave behind
             current, _ = tracemalloc.get_traced_memory()
@@ -214,6 +245,7 @@ from pathlib import Path
 from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 import numpy as np
@@ -240,7 +272,7 @@ def run(n: int, name: str) -> int:
     frames = (Frame(k, 0.1 * k, images[k % 4]) for k in range(n))
     with TrajectoryWriters(paths=OutputPaths.from_prefix(out / name), geo_properties={}, max_vertices=32) as w:
         georef = CameraGeoreference(origin=GeoOrigin(lat_deg=49.0, lon_deg=8.0))
-        for pose in stream_poses(frames=frames, odometer=odometer, stats=RunStats(), georef=georef):
+        for pose in stream_poses(frames=frames, estimator=HeadMotion(odometer=odometer), stats=RunStats(), georef=georef):
             w.write(pose)
             leak()
     return rss_bytes()

@@ -9,7 +9,7 @@ import pytest
 from deepvo.runtime.camera.intrinsics import read_calibration
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame
-from deepvo.runtime.motion.estimator import MotionEstimator
+from deepvo.runtime.motion.hybrid import HybridMotion
 from deepvo.runtime.motion.scale import ScaleFilter
 from deepvo.runtime.poses.se3 import invert
 from deepvo.runtime.sources.kitti import open_sequence
@@ -68,7 +68,7 @@ def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
     # 384x128 model: the distance that geometry alone gives matches the true one.
     sequence = open_sequence(drive, "14")
     spec = read_calibration(drive / "sequences" / "14" / "calib.txt", camera=0)
-    estimator = MotionEstimator(intrinsics=spec, width=384, height=128)
+    estimator = HybridMotion(odometer=None, intrinsics=spec, width=384, height=128)
     dis = DisFlow(preset="medium")
     measured, true = [], []
     prev = None
@@ -78,11 +78,11 @@ def test_ground_plane_scale_on_a_synthetic_drive_is_within_5_percent(drive):
         estimator.set_source_size(width=image.shape[1], height=image.shape[0])
         gray = dis.gray(chw)
         if prev is None:
-            estimator.prime(chw, image)
+            estimator.start(chw, image)
         else:
             flow = dis.flow_gray(prev, gray)[None]
             # The head's motion is zero: any length below comes from the road.
-            motion, label, scale = estimator.estimate(chw, flow, lambda: np.zeros(6), image)
+            motion, label, scale = estimator.pair_motion(chw, flow, lambda: np.zeros(6), image)
             T = invert(sequence.poses_world_cam[k - 1]) @ sequence.poses_world_cam[k]
             if scale == "ground":
                 measured.append(np.linalg.norm(motion[3:]))

@@ -18,6 +18,7 @@ onnx = pytest.importorskip(
 from onnx import TensorProto, helper  # noqa: E402
 
 from deepvo.runtime.errors import ContractError, InputError  # noqa: E402
+from deepvo.runtime.model import session as session_module  # noqa: E402
 from deepvo.runtime.model.config import FlowConfig, ModelConfig  # noqa: E402
 from deepvo.runtime.model.contract import (  # noqa: E402
     ENCODER_GRAPH_FILE,
@@ -36,7 +37,6 @@ from deepvo.runtime.model.session import (  # noqa: E402
     VisualOdometer,
     resolve_providers,
 )
-from deepvo.runtime.model import session as session_module  # noqa: E402
 
 RAFT = ModelConfig(width=128, height=128, flow=FlowConfig(backend="raft_small", iters=2), hidden_size=4)
 DIS = ModelConfig(width=64, height=64, flow=FlowConfig(backend="dis", dis_preset="fast"), hidden_size=4)
@@ -298,6 +298,19 @@ def test_no_reset_without_a_period(write_model, tmp_path):
     odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=0), provider="cpu")
     flow = np.zeros((1, 2, DIS.height, DIS.width), np.float32)
     assert [odometer.head_step(flow)[0] for _ in range(5)] == [1, 2, 3, 4, 5]
+
+
+def test_a_callers_head_state_is_its_own(write_model, tmp_path):
+    odometer = VisualOdometer(model_dir=write_model(tmp_path, DIS, state_reset_period=3), provider="cpu")
+    flow = np.ones((1, 2, DIS.height, DIS.width), np.float32)
+    a, b = odometer.new_head_state(), odometer.new_head_state()
+    assert [odometer.head_step(flow, a)[0] for _ in range(2)] == [1, 2]
+    # Another state and the odometer's own start from zero; a goes on, reset after its period.
+    assert odometer.head_step(flow, b)[0] == 1 and odometer.head_step(flow)[0] == 1
+    assert [odometer.head_step(flow, a)[0] for _ in range(2)] == [3, 1]
+    assert (a.steps_since_reset, b.steps_since_reset, odometer.steps_since_reset) == (1, 1, 1)
+    a.clear()
+    assert a.steps_since_reset == 0 and not a.h.any() and not a.c.any()
 
 
 def test_reset_keeps_the_previous_frame_only_when_asked(write_model, tmp_path):

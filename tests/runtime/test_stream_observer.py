@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.sources.readers import Frame
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 
@@ -23,7 +24,9 @@ def test_the_observer_sees_every_row_with_its_frame_and_flow(tiny_model, make_fr
         seen.append((frame.index, record.frame, record.motion, None if flow is None else flow.shape))
 
     yielded = []
-    for record in stream_poses(frames=frames, odometer=odometer, stats=RunStats(), observer=observer):
+    for record in stream_poses(
+        frames=frames, estimator=HeadMotion(odometer=odometer), stats=RunStats(), observer=observer
+    ):
         yielded.append(record.frame)
         assert seen[-1][1] == record.frame  # observed before it reached the consumer
     flow_shape = (1, 2, odometer.height, odometer.width)

@@ -1,22 +1,19 @@
-"""Per-pair motion for the stream: the DeepVO head's, or two-view geometry with a metric scale.
+"""``--motion hybrid``: two-view geometry of the flow with a metric scale, the head where geometry cannot say.
 
-Modes (``vo-run --motion``):
-
-* ``deepvo``: the head's motion, composed as it comes (the seed's model, exactly);
-* ``hybrid``: rotation and translation direction from the essential matrix of the flow
-  (:mod:`deepvo.runtime.motion.epipolar`), the translation's length from the scale source
-  (``--scale``): ``ground``, the road under a camera of known height
-  (:mod:`deepvo.runtime.motion.road`), or ``head``, the head's translation norm, both through the
-  same temporal filter (:class:`~deepvo.runtime.motion.scale.ScaleFilter`). A standstill is zero
-  motion; a pair with too little parallax (a car at walking pace or standing, or only turning)
-  keeps the rotation, fit alone, and does not move; a pair with too few inliers takes the head's
-  motion.
+Rotation and translation direction come from the essential matrix of the flow
+(:mod:`deepvo.runtime.motion.epipolar`), the translation's length from the scale source
+(``--scale``): ``ground``, the road under a camera of known height
+(:mod:`deepvo.runtime.motion.road`), or ``head``, the head's translation norm, both through the
+same temporal filter (:class:`~deepvo.runtime.motion.scale.ScaleFilter`). A standstill is zero
+motion; a pair with too little parallax (a car at walking pace or standing, or only turning)
+keeps the rotation, fit alone, and does not move; a pair with too few inliers takes the head's
+motion.
 
 Each row says where its translation's length came from (the CSV's ``scale`` column,
 :data:`~deepvo.runtime.poses.records.SCALES`): ``ground`` where the road measured it, ``carried``
 where the filter carried a road scale over at most ``CARRY_FRAMES`` pairs without one, ``head``
 where the head's norm stood in, ``none`` where the row does not move. The head runs only when its
-output is used (:class:`LazyHead`).
+output is used.
 
 The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.tracking_width_px``:
 at the model's 384x128 a 16:9 frame is squashed to a quarter of its rows, and the asphalt's grain
@@ -25,7 +22,6 @@ with them.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import cv2
@@ -34,14 +30,14 @@ import numpy as np
 from ..camera.intrinsics import CameraIntrinsics, IntrinsicsSpec
 from ..errors import InputError
 from ..model.flow_dis import gray_u8
-from ..model.session import NonFiniteOutput
+from ..model.session import VisualOdometer
 from ..poses.records import PairDiagnostics
 from ..poses.se3 import matrix_to_euler
 from .epipolar import EpipolarConfig, estimate_two_view
 from .road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
 from .scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
+from .strategy import MotionStep, MotionStrategy
 
-MOTION_MODES = ("deepvo", "hybrid")
 SCALE_SOURCES = ("ground", "head")
 # After a standstill, at most this many frames move by nothing while the road has no scale yet.
 STOP_HOLD_FRAMES = 9
@@ -54,13 +50,27 @@ ROAD_LOCK_READINGS = 5
 FOOTPRINT_REBUILD_DEG = 0.25
 
 
-class MotionEstimator:
-    """Flow and frames of one pair -> ``(motion [yaw, pitch, roll, tx, ty, tz], motion label, scale label)``."""
+def check_scale_options(*, scale: str, camera_height_m: float) -> None:
+    """An :class:`InputError` for a scale source or camera height the hybrid cannot use."""
+    if scale not in SCALE_SOURCES:
+        raise InputError(f"unknown scale source {scale!r}; expected one of {', '.join(SCALE_SOURCES)}")
+    if not (np.isfinite(camera_height_m) and camera_height_m > 0):
+        raise InputError(f"camera height must be a positive number of metres, got {camera_height_m}")
+
+
+class HybridMotion(MotionStrategy):
+    """Each pair's rotation and direction from the essential matrix, its length from the road or the head.
+
+    Besides the previous frame and the head's state it keeps the previous tracking image and its
+    gradient, the scale filter, the learnt road attitude and the stop and carry counters.
+    ``width`` and ``height`` are the model's input size (the flow's); source frames' K comes from
+    ``intrinsics`` at their own size (:meth:`set_source_size`).
+    """
 
     def __init__(
         self,
         *,
-        mode: str = "hybrid",
+        odometer: VisualOdometer | None,
         intrinsics: IntrinsicsSpec,
         intrinsics_defaulted: bool = False,
         width: int,
@@ -71,13 +81,8 @@ class MotionEstimator:
         epipolar: EpipolarConfig | None = None,
         road: RoadConfig | None = None,
     ) -> None:
-        if mode not in MOTION_MODES:
-            raise InputError(f"unknown motion mode {mode!r}; expected one of {', '.join(MOTION_MODES)}")
-        if scale not in SCALE_SOURCES:
-            raise InputError(f"unknown scale source {scale!r}; expected one of {', '.join(SCALE_SOURCES)}")
-        if not (np.isfinite(camera_height_m) and camera_height_m > 0):
-            raise InputError(f"camera height must be a positive number of metres, got {camera_height_m}")
-        self.mode, self.intrinsics, self.scale_source = mode, intrinsics, scale
+        check_scale_options(scale=scale, camera_height_m=camera_height_m)
+        self.intrinsics, self.scale_source = intrinsics, scale
         # True when nobody said what the camera is: vo-run warns that a default K is in use.
         self.intrinsics_defaulted = intrinsics_defaulted
         self.width, self.height = width, height
@@ -88,22 +93,20 @@ class MotionEstimator:
         self.camera: CameraIntrinsics | None = None  # K (and distortion) at the model's resolution
         self.tracking_camera: CameraIntrinsics | None = None  # pinhole K of the undistorted tracking image
         self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
-        self.reset()
+        super().__init__(odometer=odometer)
 
     def reset(self) -> None:
-        """A new stream: forget the previous frame, the scale history and the learnt attitude."""
+        """A new stream: forget the previous frame, the head's state, the scale history and the learnt attitude."""
+        super().reset()
         self.filter.reset()
         self.attitude = RoadAttitude()
         self._footprint: RoadFootprint | None = None  # laid out for the attitude's normal
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # tracking image and its gradient
         self._since_stop: int | None = None  # frames since a standstill without a road scale
         self._since_ground: int | None = None  # pairs since the last road reading the filter took
-        self.last_pair: PairDiagnostics | None = None  # what the geometry saw of the latest pair
 
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
-        if self.mode == "deepvo":
-            return
         if self.source_camera is not None and (self.source_camera.width, self.source_camera.height) == (
             width,
             height,
@@ -148,15 +151,23 @@ class MotionEstimator:
         foe = self.tracking_camera.K @ self.attitude.travel_direction
         return radial_gradient(image, foe[:2] / foe[2])
 
-    def prime(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
-        """Take the first (or, after a gap, the new previous) preprocessed frame and its source image."""
-        if self.mode == "hybrid":
-            if self.camera is None:
-                raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-            image = self._tracking_image(frame_chw, source_image)
-            self._prev = (image, self._gradient(image))
+    def step(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> MotionStep | None:
+        """:meth:`MotionStrategy.step`, with K resolved for the source frame's size first."""
+        if source_image is not None:
+            self.set_source_size(width=source_image.shape[1], height=source_image.shape[0])
+        return super().step(frame_chw, source_image)
 
-    def estimate(
+    def start(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
+        """Take this frame and its source image (None: the road on the model's frame) as the previous one."""
+        image = self._checked_tracking_image(frame_chw, source_image)
+        self._prev = (image, self._gradient(image))
+
+    def _checked_tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
+        if self.camera is None:
+            raise InputError("HybridMotion needs the source frame size: call set_source_size() first")
+        return self._tracking_image(frame_chw, source_image)
+
+    def pair_motion(
         self,
         frame_chw: np.ndarray,
         flow: np.ndarray,
@@ -167,13 +178,9 @@ class MotionEstimator:
 
         ``head()`` returns the DeepVO head's motion for the pair; it is called only when that motion
         or its norm is used. ``source_image`` is the decoded frame that ``frame_chw`` was made from
-        (None: score the road on the model-resolution frame); pass the same kind to :meth:`prime`.
+        (None: score the road on the model-resolution frame); pass the same kind to :meth:`start`.
         """
-        if self.mode == "deepvo":
-            return head(), "head", "head"
-        if self.camera is None:
-            raise InputError("MotionEstimator needs the source frame size: call set_source_size() first")
-        image = self._tracking_image(frame_chw, source_image)
+        image = self._checked_tracking_image(frame_chw, source_image)
         prev, self._prev = self._prev, (image, self._gradient(image))
         self.last_pair = None
         pair = estimate_two_view(flow[0], self.camera, self.epipolar)
@@ -226,8 +233,6 @@ class MotionEstimator:
 
     def assumptions(self) -> list[str]:
         """Warnings, before the run, about what the metric scale rests on that nobody said."""
-        if self.mode != "hybrid":
-            return []
         notes = []
         if self.intrinsics_defaulted:
             notes.append(
@@ -243,7 +248,7 @@ class MotionEstimator:
 
     def scale_warning(self, road_share: float | None) -> str | None:
         """The end-of-run warning when fewer than half of the moving rows have a road scale, else None."""
-        if self.mode != "hybrid" or self.scale_source != "ground" or road_share is None or road_share >= 0.5:
+        if self.scale_source != "ground" or road_share is None or road_share >= 0.5:
             return None
         return (
             f"only {100 * road_share:.0f} % of the moving rows have a scale from the road: the other distances are "
@@ -253,7 +258,7 @@ class MotionEstimator:
 
     def report(self) -> list[str]:
         """The camera and road summary of a hybrid run, one line each."""
-        if self.mode != "hybrid" or self.source_camera is None:
+        if self.source_camera is None:
             return []
         camera = self.source_camera
         lines = [
@@ -358,75 +363,3 @@ def turn_about(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """The part of rotation ``R`` about the unit ``axis``: its rotation vector projected onto the axis."""
     rotvec = cv2.Rodrigues(R)[0].ravel()
     return cv2.Rodrigues((rotvec @ axis) * axis)[0]
-
-
-class LazyHead:
-    """The head's motion for each pair, run only when asked, with the state an always-running head would have.
-
-    The head's LSTM state is reset every ``period`` steps (the manifest's ``state_reset_period``),
-    so what it says of a pair depends on the pairs since the last reset alone. Pairs whose head
-    output nobody asks for are kept, not run; when one is asked, the kept pairs since that reset
-    are run first, so the answer is the one an always-running head gives, exactly. A model without
-    a reset period (``period`` 0) keeps the last ``warmup`` pairs instead: its state is then
-    rebuilt from those, an approximation.
-    """
-
-    def __init__(
-        self,
-        *,
-        step: Callable[[np.ndarray], np.ndarray],
-        reset: Callable[[], None],
-        period: int,
-        warmup: int = 8,
-    ) -> None:
-        self._step, self._reset, self.period, self.warmup = step, reset, period, warmup
-        self._pending: list[np.ndarray] = []  # flows since the state was last brought up to date
-        self._since_reset = 0  # steps an always-running head would have taken since its last reset
-        self._stale = False  # the real state is not that of the always-running head at the pending pairs
-        self._pairs = 0  # pairs taken: a pair's callable answers only while its pair is the newest
-        self.steps = 0  # head steps run, replays included
-        self.seconds = 0.0
-
-    def new_pair(self, flow: np.ndarray) -> Callable[[], np.ndarray]:
-        """Take this pair's (1, 2, H, W) flow and return the callable that runs the head on it, once."""
-        if self.period > 0 and self._since_reset >= self.period:
-            self._pending.clear()  # the always-running head resets here: nothing before counts
-            self._stale, self._since_reset = True, 0
-        self._pending.append(flow)
-        self._since_reset += 1
-        if self.period == 0 and len(self._pending) > self.warmup + 1:
-            del self._pending[0]
-            self._stale = True
-        self._pairs += 1
-        pair = self._pairs
-        answer: list[np.ndarray] = []
-
-        def run() -> np.ndarray:
-            if answer:
-                return answer[0]
-            if pair != self._pairs:
-                raise RuntimeError(
-                    "LazyHead: a pair's head motion can only be asked while it is the newest pair"
-                )
-            start = time.perf_counter()
-            try:
-                if self._stale:
-                    self._reset()
-                self._stale = False
-                pending, self._pending = self._pending, []
-                for k, past in enumerate(pending):
-                    self.steps += 1
-                    try:
-                        motion = self._step(past)
-                    except NonFiniteOutput:
-                        # The odometer has reset itself, as an always-running head would have at
-                        # that pair; the pairs after it step on from there.
-                        self._since_reset = len(pending) - 1 - k
-                        if k == len(pending) - 1:
-                            raise
-                answer.append(motion)
-            finally:
-                self.seconds += time.perf_counter() - start
-            return answer[0]
-
-        return run
