@@ -9,9 +9,12 @@ from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, IntrinsicsSpec
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.preprocess import preprocess_frame
 from deepvo.runtime.model.session import VisualOdometer
+from deepvo.runtime.motion import hybrid as hybrid_module
+from deepvo.runtime.motion.epipolar import TwoViewMotion
 from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.motion.hybrid import HybridMotion, turn_about
 from deepvo.runtime.motion.modes import MOTION_MODES, motion_strategy
+from deepvo.runtime.motion.road import RoadMeasurement
 from deepvo.runtime.poses.se3 import euler_to_matrix, matrix_to_euler
 
 HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
@@ -163,3 +166,35 @@ def test_deepvo_mode_checks_the_scale_options_too():
     with pytest.raises(InputError, match="scale source"):
         motion_strategy("deepvo", odometer=None, intrinsics=SPEC, scale="gps")
     assert isinstance(motion_strategy("deepvo", odometer=None, intrinsics=SPEC), HeadMotion)
+
+
+def test_hybrid_reset_forgets_the_scale_and_the_road(monkeypatch, tiny_model, make_frames):
+    # The geometry is scripted (a forward pair, a road reading while `road` has one), so the hybrid
+    # learns a scale and an attitude in the first stream; a second one after reset() has neither.
+    forward = np.array([0.0, -np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])
+    road = {"tau": 0.8}
+
+    def two_view(flow, camera, config):
+        return TwoViewMotion(
+            "essential", np.eye(3), forward.copy(), np.zeros((0, 2)), np.zeros((0, 2)), 99, 99, 5.0
+        )
+
+    def measure(*args, **kwargs):
+        tau = road["tau"]
+        return (
+            None
+            if tau is None
+            else RoadMeasurement(tau, np.zeros((8, 2)), np.full(8, tau), np.ones(8, bool), np.zeros(2))
+        )
+
+    monkeypatch.setattr(hybrid_module, "estimate_two_view", two_view)
+    monkeypatch.setattr(hybrid_module, "measure_road", measure)
+    motion = strategy("hybrid", VisualOdometer(model_dir=tiny_model, provider="cpu"))
+    images = make_frames(8)
+    assert [scale for *_, scale in pairs(motion, images)] == ["ground"] * 7
+    assert motion.attitude.readings == 7 and motion.filter.value is not None and motion.last_pair is not None
+    motion.reset()
+    assert motion.attitude.readings == 0 and motion.filter.value is None and motion.last_pair is None
+    road["tau"] = None
+    # No road now, and no scale of the stream before to carry: the head's norm from the first pair.
+    assert [scale for *_, scale in pairs(motion, images[:4])] == ["head"] * 3
