@@ -62,7 +62,7 @@ from common import (
 )
 
 from deepvo.runtime import synth as synth_package
-from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.evaluation.alignment import relative_to_first
 from deepvo.runtime.evaluation.baselines import (

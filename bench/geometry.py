@@ -46,7 +46,7 @@ from common import (
 )
 
 from deepvo.runtime import synth
-from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.model.config import FlowConfig, ModelConfig

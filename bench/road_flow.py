@@ -30,10 +30,12 @@ import numpy as np
 import typer
 from common import KITTI_CLIP, SHARED_DATA, command_line, machine, machine_load, write_report
 
-from deepvo.runtime.camera.intrinsics import CameraIntrinsics, read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
+from deepvo.runtime.camera.intrinsics import CameraIntrinsics
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.motion.scale import KITTI_CAMERA_HEIGHT_M
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import invert
 from deepvo.runtime.sources.kitti import list_images
@@ -42,7 +44,6 @@ from deepvo.runtime.synth import generate_dataset, load_path
 app = make_app(__doc__)
 WIDTH, HEIGHT = 384, 128  # the shipped model's
 ROWS, COLS = slice(104, 128), slice(100, 284)  # the road just ahead of the car
-KITTI_HEIGHT_M = 1.65
 MOVING_M = 0.3  # pairs that move less are left out: their road flow is a few tenths of a pixel
 # The recipe's first stretch of four training trajectories: name -> (trajectory, first pose).
 TRAINING_DRIVES = {
@@ -107,7 +108,7 @@ def real_clip() -> dict[str, Any]:
         if step < MOVING_M:
             continue
         flow = dis.flow_gray(grays[k], grays[k + 1])
-        ratios.append(dis_over_true(flow, plane_flow(T_curr_prev, camera, KITTI_HEIGHT_M)))
+        ratios.append(dis_over_true(flow, plane_flow(T_curr_prev, camera, KITTI_CAMERA_HEIGHT_M)))
         speeds.append(step)
     return {"source": "KITTI 06 clip, camera 0, frames 0-50", **summarise(ratios, speeds)}
 

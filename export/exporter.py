@@ -30,7 +30,8 @@ import onnxruntime
 import torch
 import torchvision
 
-from deepvo.runtime.camera.intrinsics import CameraIntrinsics, read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
+from deepvo.runtime.camera.intrinsics import CameraIntrinsics
 from deepvo.runtime.errors import ContractError, InputError
 from deepvo.runtime.files import atomic_write_text, default_file_mode, read_image, umask
 from deepvo.runtime.model.config import ModelConfig

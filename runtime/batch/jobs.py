@@ -39,7 +39,7 @@ from ..poses.records import PoseRecord
 from ..stream.track import track
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".wmv")
-# Next to clip.mp4: clip.calib.yaml, clip.calib.yml or clip.calib.txt (read by camera.intrinsics.read_calibration).
+# Next to clip.mp4: clip.calib.yaml, clip.calib.yml or clip.calib.txt (read by camera.calibration.read_calibration).
 CALIB_SIDECAR_SUFFIXES = (".calib.yaml", ".calib.yml", ".calib.txt")
 MARKER_SUFFIX = ".done.json"
 MARKER_VERSION = 1

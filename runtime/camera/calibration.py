@@ -1,7 +1,12 @@
 """Calibration files: a KITTI ``calib.txt``, a plain 3x3 K, and OpenCV or ROS ``camera_info`` YAML.
 
-All of them become one :class:`Calibration`: K in the file's pixels, the distortion in OpenCV's
-order (k1, k2, p1, p2[, k3[, k4, k5, k6]]) and the image size the file states, if it does.
+:func:`read_calibration` is the one reader, for ``vo-run --calib``, a KITTI sequence's own file, the
+exporter and the benches: each format becomes a :class:`Calibration` (K in the file's pixels, the
+distortion in OpenCV's order k1, k2, p1, p2[, k3[, k4, k5, k6]], and the image size the file states,
+if it does), returned as the :class:`~.intrinsics.IntrinsicsSpec` the pipeline resolves per frame
+size. :func:`read_kitti_calib` gives a KITTI file's whole projection matrices, for the offsets
+between its cameras.
+
 YAML goes through ``cv2.FileStorage``, which reads both the ``!!opencv-matrix`` form that OpenCV
 writes and the plain ``rows``/``cols``/``data`` maps and lists of ROS, so no YAML library is needed.
 """
@@ -17,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .intrinsics import DISTORTION_LENGTHS, IntrinsicsSpec
 
 YAML_SUFFIXES = (".yaml", ".yml")
 # The first key found wins: OpenCV / ROS camera_calibration_parsers names, then the CameraInfo message's.
@@ -36,7 +42,25 @@ class Calibration:
     size: tuple[int, int] | None = None
 
 
-def read_calibration_file(path: str | Path, *, camera: int) -> Calibration:
+def read_calibration(path: str | Path, *, camera: int) -> IntrinsicsSpec:
+    """The spec a calibration file gives: its KITTI ``P<camera>`` line, its 3x3 K, or its OpenCV or ROS YAML.
+
+    A file that states its image size is checked whole (principal point, distortion) against it now.
+    """
+    calibration = _read_file(path, camera=camera)
+    K = calibration.K
+    spec = IntrinsicsSpec(
+        str(path),
+        fx_fy_cx_cy=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+        distortion=calibration.distortion,
+        size=calibration.size,
+    )
+    if calibration.size is not None:
+        spec.resolve(width=calibration.size[0], height=calibration.size[1])
+    return spec
+
+
+def _read_file(path: str | Path, *, camera: int) -> Calibration:
     """Read any supported calibration file; ``camera`` picks a KITTI file's ``P<camera>`` line."""
     path = Path(path)
     text = _read_text(path)
@@ -140,7 +164,7 @@ def _read_yaml(path: Path, text: str) -> Calibration:
             )
         lengths = DISTORTION_MODELS[model]
     else:
-        model, lengths = "OpenCV's", (4, 5, 8)
+        model, lengths = "OpenCV's", DISTORTION_LENGTHS
     distortion = distortion or []
     if distortion and len(distortion) not in lengths:
         raise InputError(

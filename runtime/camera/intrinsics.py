@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
-from .calibration import read_calibration_file
 
 # OpenCV's order: k1, k2, p1, p2[, k3[, k4, k5, k6]] (radial k, tangential p; k4..k6 the rational model's denominator).
 DISTORTION_LENGTHS = (4, 5, 8)
@@ -243,24 +241,6 @@ def parse_intrinsics(text: str) -> IntrinsicsSpec:
                 f"--intrinsics: focal length {name} must be a positive number of pixels, got {value}"
             )
     return IntrinsicsSpec("--intrinsics", fx_fy_cx_cy=values)
-
-
-def read_calibration(path: str | Path, *, camera: int) -> IntrinsicsSpec:
-    """The spec a calibration file gives (:mod:`.calibration`: KITTI ``P<camera>`` line, 3x3 K, OpenCV or ROS YAML).
-
-    A file that states its image size is checked whole (principal point, distortion) against it now.
-    """
-    calibration = read_calibration_file(path, camera=camera)
-    K = calibration.K
-    spec = IntrinsicsSpec(
-        str(path),
-        fx_fy_cx_cy=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-        distortion=calibration.distortion,
-        size=calibration.size,
-    )
-    if calibration.size is not None:
-        spec.resolve(width=calibration.size[0], height=calibration.size[1])
-    return spec
 
 
 # A windscreen dashcam or phone records 50-65 degrees across; the middle of that is the guess for a

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera.calibration import read_kitti_calib as read_calib
+from ..camera.calibration import read_kitti_calib
 from ..errors import InputError
 from ..poses.formats import read_kitti_poses
 from ..poses.se3 import change_camera_frame
@@ -126,7 +126,7 @@ def open_sequence(
     image_paths = list_images(seq_dir / f"image_{camera}")
     if not image_paths:
         raise InputError(f"{seq_dir / f'image_{camera}'}: no images")
-    T_cam0_cam = camera_offset(read_calib(seq_dir / "calib.txt"), camera)
+    T_cam0_cam = camera_offset(read_kitti_calib(seq_dir / "calib.txt"), camera)
     times = sequence_times(seq_dir, len(image_paths))
     poses_path = root / "poses" / f"{sequence}.txt"
     poses = None

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics, parse_intrinsics, read_calibration
+from ..camera.calibration import read_calibration
+from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics, parse_intrinsics
 from ..errors import InputError
 from ..model.locate import find_model
 from ..model.session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers

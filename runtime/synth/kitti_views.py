@@ -21,12 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..camera.calibration import read_kitti_calib
 from ..camera.intrinsics import CameraIntrinsics
 from ..errors import InputError
 from ..files import atomic_write_text
 from ..poses.formats import read_kitti_poses, write_kitti_poses
 from ..poses.se3 import euler_to_matrix, invert
-from ..sources.kitti import list_images, read_calib
+from ..sources.kitti import list_images
 
 
 def mounting_rotation(*, pitch_down_deg: float, roll_deg: float) -> np.ndarray:
@@ -66,7 +67,7 @@ def derive_kitti_view(
     """
     src_dir = Path(source) / "sequences" / sequence
     images = list_images(src_dir / "image_0")
-    P0 = read_calib(src_dir / "calib.txt")["P0"]
+    P0 = read_kitti_calib(src_dir / "calib.txt")["P0"]
     if np.any(np.abs(P0[:, 3]) > 1e-9):
         raise InputError(f"{src_dir / 'calib.txt'}: expected P0 = [K | 0] for camera 0, got {P0.tolist()}")
     first = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)

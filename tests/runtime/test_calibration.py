@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.errors import InputError
 
 # The Udacity dashcam's chessboard calibration at 1280x720.

@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.camera.intrinsics import (
     CameraIntrinsics,
     IntrinsicsSpec,
     default_intrinsics,
     parse_intrinsics,
-    read_calibration,
 )
 from deepvo.runtime.errors import InputError
 

@@ -7,9 +7,10 @@ import shutil
 import numpy as np
 import pytest
 
+from deepvo.runtime.camera.calibration import read_kitti_calib
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.poses.formats import write_kitti_poses
-from deepvo.runtime.sources.kitti import camera_offset, is_sequence_dir, open_sequence, read_calib
+from deepvo.runtime.sources.kitti import camera_offset, is_sequence_dir, open_sequence
 
 FX = 700.0
 
@@ -41,7 +42,7 @@ def test_real_clip(shared_data):
 
 
 def test_real_calib_baseline(shared_data):
-    calib = read_calib(shared_data / "kitti_clip" / "sequences" / "06" / "calib.txt")
+    calib = read_kitti_calib(shared_data / "kitti_clip" / "sequences" / "06" / "calib.txt")
     T = camera_offset(calib, 1)
     # KITTI's stereo baseline is 0.54 m with camera 1 to the right of camera 0.
     assert T[0, 3] == pytest.approx(0.537, abs=0.005)
@@ -107,4 +108,4 @@ def test_malformed_calib(tmp_path):
     path = tmp_path / "calib.txt"
     path.write_text("P0: 1 2 3\n")
     with pytest.raises(InputError, match="expected 12 numbers for P0, got 3"):
-        read_calib(path)
+        read_kitti_calib(path)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.synth.kitti_views import derive_kitti_view

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from deepvo.runtime.camera.intrinsics import read_calibration
+from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.model.preprocess import preprocess_frame
 from deepvo.runtime.motion.hybrid import HybridMotion

@@ -6,12 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
+from deepvo.runtime.camera.calibration import read_kitti_calib
 from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.flow_dis import DisFlow
 from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import invert, matrix_to_euler, relative_motions, rotation_angle
-from deepvo.runtime.sources.kitti import camera_offset, open_sequence, read_calib, read_times
+from deepvo.runtime.sources.kitti import camera_offset, open_sequence, read_times
 from deepvo.runtime.synth import (
     CAMERA_HEIGHT_M,
     FRAME_RATE_HZ,
@@ -46,7 +47,7 @@ def test_calib_has_kitti_intrinsics_and_stereo_offsets(tmp_path):
     path = tmp_path / "calib.txt"
     path.write_text(format_calib(KITTI_INTRINSICS))
     assert [line.split(":")[0] for line in path.read_text().splitlines()] == ["P0", "P1", "P2", "P3"]
-    calib = read_calib(path)
+    calib = read_kitti_calib(path)
     np.testing.assert_allclose(calib["P0"][:, :3], [[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1]])
     baseline = camera_offset(calib, 1)[0, 3]
     assert 0.53 < baseline < 0.55
@@ -63,7 +64,7 @@ def test_calib_has_kitti_intrinsics_and_stereo_offsets(tmp_path):
 def read_calib_text(folder, text):
     path = folder / "calib_small.txt"
     path.write_text(text)
-    return read_calib(path)
+    return read_kitti_calib(path)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -247,7 +248,7 @@ def test_dataset_layout_opens_as_kitti_for_both_cameras(dataset):
 def test_saved_images_are_the_renders_of_the_saved_poses(dataset):
     out, _ = dataset
     seq = make_sequence(seed=5, sequence="01", frames=6)
-    calib = read_calib(out / "sequences" / "01" / "calib.txt")
+    calib = read_kitti_calib(out / "sequences" / "01" / "calib.txt")
     K = calib["P0"][:, :3]
     intrinsics = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 192, 64)
     renderer = Renderer(scene=seq.scene, intrinsics=intrinsics)
