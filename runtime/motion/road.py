@@ -1,12 +1,11 @@
 """Metric scale from the road: align the road of two frames through the plane-induced homography.
 
-Two-view geometry gives a pair's rotation ``R`` and the direction ``t`` of its translation, taken
-as a car's on its road (:func:`on_road`). The road is a plane ``n . X = h`` under the camera (``n``
-the unit normal pointing down, ``h`` the camera height); a road pixel ``x`` of the previous frame
-lands at ``x' ~ (R + tau t n^T) x`` in the current one, ``tau = |t| / h`` the distance driven in
-camera heights. So the scale is a one-dimensional search: :func:`measure_road` warps the current
-frame back through the homography of each candidate ``tau`` and scores it against the previous
-one by normalised cross-correlation, cell by cell over the road's footprint.
+Two-view geometry gives a pair's rotation ``R`` and the direction ``t`` of its translation. The
+road is a plane ``n . X = h`` under the camera (``n`` the unit normal pointing down, ``h`` the
+camera height); a road pixel ``x`` of the previous frame lands at ``x' ~ (R + tau t n^T) x`` in the
+current one, ``tau = |t| / h`` the distance driven in camera heights. So the scale is a 1-D search:
+:func:`measure_road` warps the current frame back through the homography of each candidate ``tau``
+and scores it against the previous one by normalised cross-correlation, cell by cell over the road.
 
 What is scored is the image gradient along the lines through the focus of expansion. A forward
 move slides the road along those lines, so a lane line, the road's edge or a crash barrier,
@@ -170,11 +169,11 @@ def measure_road(
     """The pair's ``tau`` from the road, or None when too few cells agree.
 
     ``R`` and unit ``t`` map the previous camera to the current one (``X_curr = R X_prev + t``),
-    taken :func:`on_road`; ``normal`` is the road's (the footprint's cells may have been laid out
-    for a slightly older one); the gradients are :func:`radial_gradient` of the two tracking images.
-    The current one is warped as a gradient: the homography slides the road along the lines through
-    the focus of expansion, which keeps a radial gradient radial, so within a cell it differs from
-    the warped image's own only by a factor, which the correlation does not see.
+    less their bias (:meth:`RoadAttitude.on_road`); ``normal`` is the road's (the footprint may be
+    laid out for a slightly older one); the gradients are :func:`radial_gradient` of the two tracking
+    images. The current one is warped as a gradient: the homography slides the road along the lines
+    through the focus of expansion, which keeps a radial gradient radial, so within a cell it differs
+    from the warped image's own only by a factor, which the correlation does not see.
 
     With a prior the search spans ``prior_span`` either side of it. No reading there, or a
     consensus at the edge of that span, is a prior that may exclude the truth, so the search
@@ -185,7 +184,6 @@ def measure_road(
     if footprint.band is None:
         return None
     config = footprint.config
-    R, t = on_road(R, t, normal)
     search = functools.partial(
         _search, prev_gradient, curr_gradient, footprint=footprint, normal=normal, R=R, t=t
     )
@@ -199,16 +197,6 @@ def measure_road(
         return None
     fine = search(coarse.tau * span)
     return None if fine is None or fine.at_edge else fine
-
-
-def on_road(R: np.ndarray, t: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``R`` and unit ``t`` as a car's on the road under ``normal``: turning about it, moving along it."""
-    # The essential matrix's pitch rate is biased (-0.04 deg a frame on synthetic dashcam drives), its
-    # travel tilted into the road: that moves the far road's pixels by much of their motion, a bias
-    # the learnt lean took for a pitched road (0.4-0.8 deg short), reading the distance 0.4-2.4 % long.
-    rotvec = cv2.Rodrigues(R)[0].ravel()
-    along = t - (t @ normal) * normal
-    return cv2.Rodrigues((rotvec @ normal) * normal)[0], along / max(float(np.linalg.norm(along)), 1e-12)
 
 
 def _search(
@@ -346,6 +334,7 @@ class RoadAttitude:
         self.max_lean_rad = np.radians(max_lean_deg)
         self._directions: deque[np.ndarray] = deque(maxlen=window)
         self._leans: deque[np.ndarray] = deque(maxlen=window)
+        self._tilts: deque[np.ndarray] = deque(maxlen=window)  # (4,) pitch/roll rotation vector, t . n
         self._lean = np.zeros(2)  # radians about the travel axis (roll) and the lateral axis (pitch)
 
     def add_direction(self, t_unit: np.ndarray) -> bool:
@@ -366,6 +355,17 @@ class RoadAttitude:
         self._leans.append(lean)
         if len(self._leans) >= 5:  # a few readings before one can move the normal
             self._lean = np.median(np.asarray(self._leans), axis=0)
+
+    def on_road(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Take a pair's ``R`` and unit ``t`` (``X_curr = R X_prev + t``); return them less the run's median tilt."""
+        # On its road a camera pitches, rolls and travels into the road by nothing on average; the essential
+        # matrix does (-0.04 deg a frame of pitch on synthetic dashcam drives), which shifts the far road by
+        # much of its motion: the lean took it for a pitched road, the distance read long. A bump stays.
+        n, rotvec = self.normal, cv2.Rodrigues(np.asarray(R, float))[0].ravel()
+        self._tilts.append(np.append(rotvec - (rotvec @ n) * n, t @ n))
+        bias = np.median(np.asarray(self._tilts), axis=0)
+        t = t - bias[3] * n
+        return cv2.Rodrigues(rotvec - (bias[:3] - (bias[:3] @ n) * n))[0], t / np.linalg.norm(t)
 
     @property
     def readings(self) -> int:
