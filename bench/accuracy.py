@@ -373,8 +373,9 @@ DASH_VIDEO = SHARED_DATA / "video" / "solidWhiteRight.mp4"
 # cycle is 10 + 30 ft (12.2 m, US) or 12 + 36 ft (14.6 m, California).
 DASH_CYCLE_FRAMES = 12
 DASH_CYCLE_M = {"us_12.2m": 12.192, "california_14.6m": 14.6304}
-# Dashcam-like drives, standing in for real dashcam footage: 960x540 at 25 fps, H.264, the Udacity dashcam's barrel
-# distortion, pitched down and rolled, at a car's camera height and highway speed. Fixed here, never tuned.
+# Dashcam-like drives, standing in for real dashcam footage: 960x540 at 25 fps, H.264, the Udacity
+# dashcam's barrel distortion, pitched down and rolled, at a car's camera height and highway speed.
+# Fixed here, never tuned.
 DASHCAM_DRIVES = {
     "dash58_p4.5_r1.5_h1.35_27mps": DashcamConfig(
         frames=150,
