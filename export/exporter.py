@@ -1,4 +1,5 @@
-"""Write an exported model folder: the ONNX graphs, their external data and ``manifest.json``.
+"""Write an exported model folder (the ONNX graphs, their external data and ``manifest.json``) from a
+checkpoint, checked against it before it replaces ``--out``: parity, and the int8 head's gate.
 
 The exporter is pinned to TorchScript (``torch.onnx.export(..., dynamo=False)``), tried against
 the dynamo exporter on torch 2.14: the dynamo exporter translates at opset 18 and its down-conversion
@@ -17,8 +18,9 @@ import tempfile
 import time
 import uuid
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -45,10 +47,20 @@ from deepvo.runtime.model.contract import (
 )
 from deepvo.runtime.model.folder import sha256_file
 from deepvo.runtime.model.manifest import GraphEntry, Manifest
+from deepvo.training.checkpoint import Checkpoint
 from deepvo.training.model import DeepVO
 
 from .graphs import example_inputs, graph_modules
-from .limits import DEFAULT_OPSET, check_opset
+from .limits import DEFAULT_OPSET, CheckOptions, check_opset
+from .parity import (
+    ParityError,
+    ParityReport,
+    check_int8_gate,
+    check_parity,
+    read_frames,
+    synthetic_frames,
+    torch_flows,
+)
 
 EXPORTER = "torch.onnx.export(dynamo=False)"
 # Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
@@ -313,3 +325,151 @@ def staged_folder(out: str | Path) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def format_bytes(size: int) -> str:
+    return f"{size / 1e6:.1f} MB" if size >= 1e5 else f"{size / 1e3:.1f} kB"
+
+
+@dataclass(frozen=True)
+class CheckFrames:
+    """The frames a check rolls and the int8 head's calibration frames, each with where it came from."""
+
+    frames: list[np.ndarray]
+    source: str
+    calibration: list[np.ndarray]
+    calibration_source: str
+
+
+def check_frames(checkpoint: Checkpoint, options: CheckOptions, *, gated: bool, int8: bool) -> CheckFrames:
+    """Frames to check ``checkpoint``'s export on, read before minutes of export so bad ``data`` fails first.
+
+    ``gated``: the int8 gate runs, which rolls more steps than parity (a long run's drift). ``int8``:
+    the head is calibrated on frames the gate does not see: those after the gate's, or another drive.
+    """
+    from .quantize import INT8_GATE
+
+    config, camera = checkpoint.model_config, checkpoint.camera
+    rolled = max(options.steps, INT8_GATE.steps) if gated else options.steps
+    pairs = options.calibration_pairs
+    if options.data is not None:
+        count = rolled + 1 + (pairs + 1 if int8 else 0)
+        frames = read_frames(options.data, options.sequence, camera=camera, count=count, config=config)
+        source = f"{options.data} sequence {options.sequence} camera {camera}"
+        calibration_source = f"{source}, frames {rolled + 1} to {count - 1}"
+        return CheckFrames(frames[: rolled + 1], source, frames[rolled + 1 :], calibration_source)
+    frames = synthetic_frames(count=rolled + 1, config=config, camera=camera)
+    source = "synthetic drive (deepvo.runtime.synth)"
+    if not int8:
+        return CheckFrames(frames, source, [], "")
+    calibration = synthetic_frames(count=pairs + 1, config=config, camera=camera, seed=1)
+    return CheckFrames(
+        frames, source, calibration, f"synthetic drive (deepvo.runtime.synth, seed 1), {pairs + 1} frames"
+    )
+
+
+def _parity(checkpoint: Checkpoint, folder: Path, frames: CheckFrames, *, steps: int, echo) -> ParityReport:
+    report = check_parity(
+        checkpoint.model,
+        folder,
+        frames=frames.frames[: steps + 1],
+        frames_source=frames.source,
+        state_reset_period=checkpoint.state_reset_period,
+        camera=checkpoint.camera,
+    )
+    echo(report.table())
+    return report
+
+
+def _int8_gate(checkpoint: Checkpoint, folder: Path, frames: CheckFrames, *, echo) -> ParityReport:
+    report = check_int8_gate(
+        checkpoint.model,
+        folder,
+        frames=frames.frames,
+        frames_source=frames.source,
+        state_reset_period=checkpoint.state_reset_period,
+        camera=checkpoint.camera,
+    )
+    echo(report.table().replace("parity:", "int8 gate:"))
+    return report
+
+
+def _failed(report: ParityReport, what: str) -> ParityError:
+    figures = "; ".join(f.describe() for f in report.failures)
+    return ParityError(f"parity failed: {figures}; {what}")
+
+
+def check_export(
+    checkpoint: Checkpoint,
+    folder: Path,
+    frames: CheckFrames,
+    *,
+    steps: int,
+    gated: bool,
+    echo: Callable[[str], None],
+) -> None:
+    """Check the export in ``folder`` against ``checkpoint`` as it is: its int8 gate if ``gated``, else parity."""
+    report = (
+        _int8_gate(checkpoint, folder, frames, echo=echo)
+        if gated
+        else _parity(checkpoint, folder, frames, steps=steps, echo=echo)
+    )
+    if not report.passed:
+        raise _failed(report, f"the export in {folder} does not match {checkpoint.path}")
+
+
+def export_checkpoint(
+    checkpoint: Checkpoint,
+    out: Path,
+    *,
+    opset: int,
+    frames: CheckFrames | None,
+    steps: int,
+    int8: bool,
+    echo: Callable[[str], None],
+) -> None:
+    """Export ``checkpoint`` to ``out``; with ``frames``, check its parity, and with ``int8``, quantise its
+    head behind the int8 gate. Nothing is written to ``out`` unless every check passes."""
+    from .quantize import quantize_export
+
+    with staged_folder(out) as staging:
+        manifest = export_model(
+            checkpoint.model,
+            staging,
+            camera=checkpoint.camera,
+            state_reset_period=checkpoint.state_reset_period,
+            opset=opset,
+            source={"checkpoint": str(checkpoint.path.resolve()), "epoch": checkpoint.epoch},
+            intrinsics=training_intrinsics(
+                data=checkpoint.train_config.data,
+                sequences=checkpoint.train_config.train_seqs,
+                camera=checkpoint.camera,
+                config=checkpoint.model_config,
+            ),
+        )
+        for role, entry in manifest.graphs.items():
+            sizes = manifest.export["bytes"]
+            files = ", ".join(f"{name} {format_bytes(sizes[name])}" for name in entry.sha256)
+            echo(f"exported {role} graph in {manifest.export['seconds'][role]:.2f} s: {files}")
+        if frames is not None:
+            report = _parity(checkpoint, staging, frames, steps=steps, echo=echo)
+            manifest = replace(manifest, parity=report.to_dict())
+            write_manifest(staging, manifest)
+            if not report.passed:
+                raise _failed(report, f"nothing was written to {out}")
+        if int8:
+            # The gate runs the folder through the runtime's own session, so the manifest describes the
+            # int8 graph before the gate runs; the gate's report is added to it after.
+            flows = torch_flows(checkpoint.model, frames.calibration)
+            manifest, sizes = quantize_export(
+                staging, manifest, flows=flows, calibration_source=frames.calibration_source
+            )
+            echo(
+                f"quantised the head to int8 on {len(flows)} flow fields: "
+                + ", ".join(f"{name} {format_bytes(size)}" for name, size in sizes.items())
+            )
+            report = _int8_gate(checkpoint, staging, frames, echo=echo)
+            manifest.quantization["head"]["gate"] = report.to_dict()
+            write_manifest(staging, manifest)
+            if not report.passed:
+                raise _failed(report, f"the int8 head misses its accuracy gate; nothing was written to {out}")

@@ -155,6 +155,18 @@ def conv_nodes(graph: onnx.ModelProto) -> list[str]:
     return [node.name for node in graph.graph.node if node.op_type == "Conv"]
 
 
+def _quantization_info(
+    graph: onnx.ModelProto, *, first_conv: str, source: str, flows: list[np.ndarray]
+) -> dict[str, Any]:
+    """The manifest's record of how ``graph`` was quantised and on what."""
+    return {
+        "method": METHOD,
+        "float32_conv_nodes": [first_conv],
+        "ops": sorted({node.op_type for node in graph.graph.node}),
+        "calibration": {"source": source, "flow_fields": len(flows)},
+    }
+
+
 def quantize_head(
     folder: Path, *, config, flows: list[np.ndarray], calibration_source: str
 ) -> tuple[GraphEntry, dict[str, int], dict[str, Any]]:
@@ -183,14 +195,11 @@ def quantize_head(
     props = {p.key: p.value for p in fp32.metadata_props}
     onnx.helper.set_model_props(graph, {**props, META_PRECISION: "int8"})
     entry, sizes = save_graph(graph, folder, role="head", config=config)
-    ops = sorted({node.op_type for node in graph.graph.node})
-    info = {
-        "method": METHOD,
-        "float32_conv_nodes": [convs[0]],
-        "ops": ops,
-        "calibration": {"source": calibration_source, "flow_fields": len(flows)},
-    }
-    return entry, sizes, info
+    return (
+        entry,
+        sizes,
+        _quantization_info(graph, first_conv=convs[0], source=calibration_source, flows=flows),
+    )
 
 
 def quantize_export(
@@ -264,6 +273,74 @@ def roll(odometer, frames: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarr
     return [flow[0] for _, flow in steps], np.stack([motion for motion, _ in steps])
 
 
+def _int8_graph(
+    folder: Path, manifest: Manifest, work: Path, *, flows: list[np.ndarray], float16_stored: bool
+) -> tuple[onnx.ModelProto, str]:
+    """``folder``'s float32 head with convolutions 2-5 in int8, calibrated on ``flows``; -> it and conv 1."""
+    from .fp16 import float16_weights
+
+    with _quiet_quantizer():
+        source = float32_initializers(onnx.load(str(folder / manifest.graphs["head"].file)))
+        onnx.save_model(
+            source, str(work / "fp32.onnx"), save_as_external_data=True, location="fp32.onnx.data"
+        )
+        convs = conv_nodes(source)
+        _quantize_convs(
+            str(work / "fp32.onnx"),
+            work / "int8.onnx",
+            flows,
+            state_shape=(manifest.model.num_layers, 1, manifest.model.hidden_size),
+            first_conv=convs[0],
+        )
+        graph = onnx.load(str(work / "int8.onnx"))
+    onnx.helper.set_model_props(
+        graph, {**{p.key: p.value for p in source.metadata_props}, META_PRECISION: "int8"}
+    )
+    if float16_stored:
+        # What stays float32 (conv 1, the LSTM, the output layers) is stored as the float32 graph stores it.
+        graph, _ = float16_weights(graph)
+    return graph, convs[0]
+
+
+def _stage_int8_head(
+    folder: Path, manifest: Manifest, graph: onnx.ModelProto, staging: Path, *, info: dict[str, Any]
+) -> tuple[GraphEntry, dict[str, int], dict[str, Any]]:
+    """Write ``graph`` into the new folder ``staging`` as the main head of a model folder of its own, which
+    is how the gate runs it; -> its entry, {file: bytes} and ``info`` with the float32 head's file it shares."""
+    staging.mkdir()
+    shared = share_weights(graph, folder, manifest.graphs["head"])
+    if shared is not None:
+        # The graph reads it from beside itself (a copy: onnx's checker refuses hard links).
+        shutil.copyfile(folder / shared, staging / shared)
+    entry, sizes = save_graph(graph, staging, role="head", config=manifest.model, file=INT8_HEAD_FILE)
+    if shared is not None:
+        entry = replace(entry, sha256={**entry.sha256, shared: manifest.graphs["head"].sha256[shared]})
+    info = {**info, "shares": shared}
+    write_manifest(
+        staging,
+        replace(manifest, graphs={"head": entry}, precision={"head": "int8"}, quantization={"head": info}),
+    )
+    return entry, sizes, info
+
+
+def _ship_int8_head(
+    folder: Path, staging: Path, manifest: Manifest, entry: GraphEntry, sizes: dict[str, int], info: dict
+) -> None:
+    """Move the staged int8 head beside ``folder``'s float32 one and list it as the head's int8 alternative."""
+    for name in entry.sha256:
+        if name != info["shares"]:
+            (staging / name).replace(folder / name)
+    write_manifest(
+        folder,
+        replace(
+            manifest,
+            alternatives={"head": {"int8": entry}},
+            quantization={"head": info},
+            export={**manifest.export, "bytes": {**manifest.export.get("bytes", {}), **sizes}},
+        ),
+    )
+
+
 def add_int8_head(
     folder: Path,
     *,
@@ -279,7 +356,6 @@ def add_int8_head(
     """
     from deepvo.runtime.model.session import VisualOdometer
 
-    from .fp16 import float16_weights
     from .parity import ParityReport, int8_gate_figures
 
     manifest = load_manifest(folder)
@@ -294,54 +370,16 @@ def add_int8_head(
     float16_stored = manifest.export.get("weights", {}).get("storage") == "float16"
     work = Path(tempfile.mkdtemp(prefix=".head-int8-", dir=folder))
     try:
-        with _quiet_quantizer():
-            source = float32_initializers(onnx.load(str(folder / manifest.graphs["head"].file)))
-            onnx.save_model(
-                source, str(work / "fp32.onnx"), save_as_external_data=True, location="fp32.onnx.data"
-            )
-            convs = conv_nodes(source)
-            _quantize_convs(
-                str(work / "fp32.onnx"),
-                work / "int8.onnx",
-                flows,
-                state_shape=(manifest.model.num_layers, 1, manifest.model.hidden_size),
-                first_conv=convs[0],
-            )
-            graph = onnx.load(str(work / "int8.onnx"))
-        onnx.helper.set_model_props(
-            graph, {**{p.key: p.value for p in source.metadata_props}, META_PRECISION: "int8"}
-        )
-        if float16_stored:
-            # What stays float32 (conv 1, the LSTM, the output layers) is stored as the float32 graph stores it.
-            graph, _ = float16_weights(graph)
-        staging = work / "staging"
-        staging.mkdir()
-        shared = share_weights(graph, folder, manifest.graphs["head"])
-        if shared is not None:
-            # The graph reads it from beside itself (a copy: onnx's checker refuses hard links).
-            shutil.copyfile(folder / shared, staging / shared)
-        entry, sizes = save_graph(graph, staging, role="head", config=manifest.model, file=INT8_HEAD_FILE)
-        if shared is not None:
-            entry = replace(entry, sha256={**entry.sha256, shared: manifest.graphs["head"].sha256[shared]})
+        graph, first_conv = _int8_graph(folder, manifest, work, flows=flows, float16_stored=float16_stored)
         info = {
-            "method": METHOD,
-            "float32_conv_nodes": [convs[0]],
-            "ops": sorted({node.op_type for node in graph.graph.node}),
-            "calibration": {"source": calibration_source, "flow_fields": len(flows)},
+            **_quantization_info(graph, first_conv=first_conv, source=calibration_source, flows=flows),
             "weights": "float16 storage for the float32 parts" if float16_stored else "float32",
-            "shares": shared,
         }
-        # The gate runs the int8 graph through the runtime as a folder of its own, where it is the main head.
-        write_manifest(
-            staging,
-            replace(
-                manifest, graphs={"head": entry}, precision={"head": "int8"}, quantization={"head": info}
-            ),
-        )
+        staging = work / "staging"
+        entry, sizes, info = _stage_int8_head(folder, manifest, graph, staging, info=info)
         int8 = VisualOdometer(model_dir=staging, provider="cpu", precision="int8")
-        figures = int8_gate_figures(roll(fp32, frames)[1], roll(int8, frames)[1], gate=gate)
         report = ParityReport(
-            figures=tuple(figures),
+            figures=tuple(int8_gate_figures(roll(fp32, frames)[1], roll(int8, frames)[1], gate=gate)),
             frames=frames_source,
             steps=len(frames) - 1,
             head_steps=len(frames) - 1,
@@ -349,19 +387,7 @@ def add_int8_head(
             notes=("reference: this folder's float32 head graph (its parity with PyTorch: manifest parity)",),
         )
         if report.passed:
-            for name in entry.sha256:
-                if name != shared:
-                    (staging / name).replace(folder / name)
-            info["gate"] = report.to_dict()
-            write_manifest(
-                folder,
-                replace(
-                    manifest,
-                    alternatives={"head": {"int8": entry}},
-                    quantization={"head": info},
-                    export={**manifest.export, "bytes": {**manifest.export.get("bytes", {}), **sizes}},
-                ),
-            )
+            _ship_int8_head(folder, staging, manifest, entry, sizes, {**info, "gate": report.to_dict()})
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return report
