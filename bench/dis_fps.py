@@ -63,10 +63,10 @@ CALIBRATION_PAIRS = 8
 
 def calibration_flows(model_dir: Path, seq_dir: Path) -> list:
     """DIS flows of the drive's first pairs, through the runtime's session, to calibrate an int8 head."""
+    from deepvo.runtime.files import read_image
     from deepvo.runtime.model.preprocess import preprocess_frame
     from deepvo.runtime.model.session import VisualOdometer
     from deepvo.runtime.sources.kitti import list_images
-    from deepvo.runtime.sources.readers import read_image
 
     odometer = VisualOdometer(model_dir=model_dir, provider="cpu")
     config = odometer.manifest.model

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import InputError, OutputError
 from ..poses.records import PairDiagnostics, PoseRecord
-from ..sources.readers import Frame
+from ..sources.frames import Frame
 from .flow_preview import as_bgr
 
 INLIER_BGR = (60, 200, 60)

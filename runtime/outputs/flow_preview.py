@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import InputError
 from ..files import atomic_write_bytes
 from ..poses.records import PoseRecord
-from ..sources.readers import Frame
+from ..sources.frames import Frame
 
 DEFAULT_ROWS = 5
 # Kept pairs per grid row, at most: picking rows from 2-4x as many keeps their spacing within 1.5x.

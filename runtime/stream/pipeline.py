@@ -39,7 +39,7 @@ from ..motion.strategy import MotionStep, MotionStrategy
 from ..poses.geodesy import CameraGeoreference
 from ..poses.records import SCALES, PoseRecord
 from ..poses.se3 import PoseIntegrator
-from ..sources.readers import Frame
+from ..sources.frames import Frame
 
 STAGES = ("decode", "preprocess", "flow", "head", "geometry", "write")
 # Past this many warnings of one kind, only the final count is reported.

@@ -35,7 +35,8 @@ from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from ..motion.strategy import MotionStrategy
 from ..poses.geodesy import CameraGeoreference, GeoOrigin
 from ..poses.records import PoseRecord
-from ..sources.readers import ArraySource, Frame, FrameSource, SourceSpec, open_source, parse_source
+from ..sources.frames import Frame, FrameSource
+from ..sources.readers import ArraySource, SourceSpec, open_source, parse_source
 from .pipeline import RunStats, stream_poses
 from .selfcal_pass import FILE_KINDS, calibrate_focal
 

@@ -18,7 +18,7 @@ from deepvo.runtime.outputs.debug_video import (
     status_text,
 )
 from deepvo.runtime.poses.records import PairDiagnostics, PoseRecord
-from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.sources.frames import Frame
 
 PAIR = PairDiagnostics(
     road_prev_px=np.array([[100.0, 150.0], [200.0, 160.0], [300.0, 170.0]]),

@@ -15,7 +15,7 @@ from deepvo.runtime.outputs.flow_preview import (
     source_flow,
 )
 from deepvo.runtime.poses.records import PoseRecord
-from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.sources.frames import Frame
 
 
 def record(frame: int) -> PoseRecord:

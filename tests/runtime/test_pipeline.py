@@ -16,7 +16,7 @@ from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 from deepvo.runtime.poses.formats import read_kitti_poses, read_tum_trajectory
 from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
 from deepvo.runtime.poses.se3 import absolute_to_relative, relative_to_absolute
-from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.sources.frames import Frame
 from deepvo.runtime.stream.pipeline import STAGES, RunStats, stream_poses
 
 pytest.importorskip(
@@ -246,7 +246,7 @@ from deepvo.runtime.poses.geodesy import CameraGeoreference, GeoOrigin
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 from deepvo.runtime.model.session import VisualOdometer
 from deepvo.runtime.motion.head import HeadMotion
-from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.sources.frames import Frame
 from deepvo.runtime.outputs.writers import OutputPaths, TrajectoryWriters
 import numpy as np
 

@@ -6,7 +6,7 @@ import pytest
 
 from deepvo.runtime.model.session import VisualOdometer
 from deepvo.runtime.motion.head import HeadMotion
-from deepvo.runtime.sources.readers import Frame
+from deepvo.runtime.sources.frames import Frame
 from deepvo.runtime.stream.pipeline import RunStats, stream_poses
 
 pytest.importorskip(
