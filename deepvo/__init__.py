@@ -8,7 +8,8 @@
 * :func:`track` streams the poses of anything vo-run reads (video, camera, image folder, glob,
   KITTI sequence); :func:`track_frames` those of numpy images already in memory. Both return a
   :class:`Track`, a generator of :class:`PoseRecord` (one per source frame) with running
-  :class:`RunStats`, and vo-run itself is a loop over it.
+  :class:`RunStats`, and vo-run itself is a loop over it. Their options (model, camera, motion)
+  are a :class:`TrackOptions`, given as keywords or as one object.
 * Errors: :class:`DeepVOError`, subclassed by :class:`InputError` (bad input) and
   :class:`ContractError` (a model that breaks the export contract).
 
@@ -25,6 +26,7 @@ _EXPORTS = {
     "track": "deepvo.runtime.stream.track",
     "track_frames": "deepvo.runtime.stream.track",
     "Track": "deepvo.runtime.stream.track",
+    "TrackOptions": "deepvo.runtime.stream.options",
     "PoseRecord": "deepvo.runtime.poses.records",
     "RunStats": "deepvo.runtime.stream.pipeline",
     "DeepVOError": "deepvo.runtime.errors",

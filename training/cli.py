@@ -6,17 +6,15 @@ shown default come from the dataclass, so the command line cannot drift from the
 
 from __future__ import annotations
 
-import dataclasses
-import inspect
 import os
 import sys
-import typing
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from deepvo.runtime.cli.common import make_app, reports_errors
+from deepvo.runtime.cli.options import Flag, given_flags, with_flags
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.config import FlowConfig, ModelConfig
 
@@ -26,24 +24,38 @@ from .train import train
 
 app = make_app(__doc__.splitlines()[0])
 
-# Flag name -> (config class, field, help). Model flags go to ModelConfig, or to FlowConfig for its fields.
-MODEL_FLAGS: dict[str, tuple[type, str, str]] = {
-    "width": (ModelConfig, "width", "Model input width."),
-    "height": (ModelConfig, "height", "Model input height."),
-    "backend": (FlowConfig, "backend", "Flow front-end: raft_large, raft_small or dis."),
-    "raft_weights": (FlowConfig, "weights", "RAFT weights: default (pretrained), none (random) or PATH."),
-    "flow_iters": (FlowConfig, "iters", "RAFT flow refinement iterations."),
-    "dis_preset": (FlowConfig, "dis_preset", "DIS preset: ultrafast, fast or medium."),
-    "hidden_size": (ModelConfig, "hidden_size", "LSTM hidden size."),
-    "dropout": (ModelConfig, "dropout", "Dropout after the LSTM."),
-    "conv_norm": (ModelConfig, "conv_norm", "Conv stack normalisation: none (the seed's) or batch."),
-    "feature_norm": (
+# Model flags go to ModelConfig, or to FlowConfig for its fields.
+MODEL_FLAGS = [
+    Flag("width", ModelConfig, "width", "Model input width.", panel="Model"),
+    Flag("height", ModelConfig, "height", "Model input height.", panel="Model"),
+    Flag("backend", FlowConfig, "backend", "Flow front-end: raft_large, raft_small or dis.", panel="Model"),
+    Flag(
+        "raft_weights",
+        FlowConfig,
+        "weights",
+        "RAFT weights: default (pretrained), none (random) or PATH.",
+        panel="Model",
+    ),
+    Flag("flow_iters", FlowConfig, "iters", "RAFT flow refinement iterations.", panel="Model"),
+    Flag("dis_preset", FlowConfig, "dis_preset", "DIS preset: ultrafast, fast or medium.", panel="Model"),
+    Flag("hidden_size", ModelConfig, "hidden_size", "LSTM hidden size.", panel="Model"),
+    Flag("dropout", ModelConfig, "dropout", "Dropout after the LSTM.", panel="Model"),
+    Flag(
+        "conv_norm",
+        ModelConfig,
+        "conv_norm",
+        "Conv stack normalisation: none (the seed's) or batch.",
+        panel="Model",
+    ),
+    Flag(
+        "feature_norm",
         ModelConfig,
         "feature_norm",
         "LSTM input: none, or standardize (less the conv features' mean, over their deviation times "
         "sqrt(feature count), measured on the training flows).",
+        panel="Model",
     ),
-}
+]
 TRAIN_HELP = {
     "data": "KITTI odometry folder (sequences/XX, poses/XX.txt).",
     "train_seqs": "Comma-separated training sequences.",
@@ -71,49 +83,56 @@ TRAIN_HELP = {
     "init_from": "Checkpoint whose conv encoder starts a new run (same size, flow and conv_norm); the rest starts fresh.",
     "freeze_encoder": "Keep the conv encoder as it starts; train the LSTM and output layers only.",
 }
-TRAIN_FLAGS = {name: (TrainConfig, name, text) for name, text in TRAIN_HELP.items()}
-
-
-def _shown(value: Any) -> str:
-    if isinstance(value, tuple):
-        return ",".join(value)
-    if isinstance(value, bool):
-        return "on" if value else "off"
-    return "" if value in (None, "") else str(value)
-
-
-def _flag_parameter(name: str, config: type, field_name: str, text: str) -> inspect.Parameter:
-    """A keyword parameter typer turns into ``--name``: the field's type (sequences as one string), None if not given."""
-    field = next(f for f in dataclasses.fields(config) if f.name == field_name)
-    kind = typing.get_type_hints(config)[field_name]
-    kind = next((a for a in typing.get_args(kind) if a is not type(None)), kind)  # X | None -> X
-    if typing.get_origin(kind) is tuple:
-        kind = str  # "00,02"
-    default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-    declaration = f"--{name.replace('_', '-')}"
-    if kind is bool:
-        declaration += f"/--no-{name.replace('_', '-')}"
-    option = typer.Option(declaration, help=text, show_default=_shown(default) or False)
-    return inspect.Parameter(
-        name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[kind | None, option]
-    )
+SEQUENCE_FIELDS = ("train_seqs", "val_seqs")
 
 
 def _seqs(value: str) -> tuple[str, ...]:
     return tuple(s.strip() for s in value.split(",") if s.strip())
 
 
-def _settings(flags: dict[str, tuple[type, str, str]], given: dict[str, Any]) -> dict[str, Any]:
-    """Field name -> value of the flags given on the command line."""
-    out = {}
-    for name, (_, field_name, _) in flags.items():
-        value = given.get(name)
-        if value is not None:
-            out[field_name] = _seqs(value) if field_name in ("train_seqs", "val_seqs") else value
-    return out
+# --help's panels (the rest is under Options): narrower tables than one of every flag, which would
+# cut the longest names short on an 80-column terminal.
+PANELS = {
+    "Data": (
+        "train_seqs",
+        "val_seqs",
+        "camera",
+        "chunk_frames",
+        "overlap",
+        "stateful",
+        "batch_size",
+        "mirror",
+    ),
+    "Optimisation": (
+        "lr",
+        "max_epochs",
+        "lr_patience",
+        "early_stop_patience",
+        "angle_weight",
+        "translation_weight",
+        "best_metric",
+        "limit_train_batches",
+        "limit_val_batches",
+    ),
+    "Model": ("init_from", "freeze_encoder"),
+}
+PANEL_OF = {name: panel for panel, names in PANELS.items() for name in names}
+# Train settings first, as --help lists them.
+TRAIN_FLAGS = [
+    Flag(
+        name,
+        TrainConfig,
+        name,
+        text,
+        parse=_seqs if name in SEQUENCE_FIELDS else None,
+        panel=PANEL_OF.get(name),
+    )
+    for name, text in TRAIN_HELP.items()
+]
 
 
 def vo_train(
+    context: typer.Context,
     out: Annotated[
         Path, typer.Option("--out", help="Run folder: config.json, best.pt, last.pt, metrics.csv.")
     ],
@@ -126,8 +145,9 @@ def vo_train(
     **flags: Any,
 ) -> None:
     """Train a DeepVO model: frozen optical flow, conv + LSTM head, relative-motion targets."""
-    model_flags = _settings(MODEL_FLAGS, flags)
-    train_flags = _settings(TRAIN_FLAGS, flags)
+    # Only the flags typed on the command line override the preset or the resumed run.
+    model_flags = given_flags(MODEL_FLAGS, flags, context)
+    train_flags = given_flags(TRAIN_FLAGS, flags, context)
     checkpoint = None
     if resume:
         if preset is not None:
@@ -164,20 +184,9 @@ def vo_train(
         )
 
 
-def _command_signature() -> inspect.Signature:
-    """vo_train's own options, then one per config field flag (train settings first, as --help lists them)."""
-    own = [p for p in inspect.signature(vo_train, eval_str=True).parameters.values() if p.name != "flags"]
-    made = [_flag_parameter(name, *spec) for name, spec in {**TRAIN_FLAGS, **MODEL_FLAGS}.items()]
-    return inspect.Signature(
-        [own[0].replace(kind=inspect.Parameter.KEYWORD_ONLY)]
-        + made
-        + [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own[1:]]
-    )
-
-
-vo_train.__signature__ = _command_signature()
-vo_train.__annotations__ = {p.name: p.annotation for p in vo_train.__signature__.parameters.values()}
-command = app.command()(reports_errors("vo-train")(vo_train))
+command = app.command()(
+    reports_errors("vo-train")(with_flags(vo_train, [*TRAIN_FLAGS, *MODEL_FLAGS], after="out"))
+)
 
 
 def main() -> None:

@@ -25,7 +25,7 @@ import re
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from ..model.session import VisualOdometer
 from ..outputs.geojson import run_properties
 from ..outputs.writers import OutputPaths, TrajectoryWriters
 from ..poses.records import PoseRecord
+from ..stream.options import TrackOptions
 from ..stream.track import track
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".wmv")
@@ -147,28 +148,36 @@ def plan_jobs(videos: Sequence[Path], out_dir: Path) -> list[Job]:
     return jobs
 
 
+# The options that change a video's files, as the resume markers record them.
+FINGERPRINT_OPTIONS = (
+    "provider",
+    "fps",
+    "max_frames",
+    "motion",
+    "scale",
+    "camera_height_m",
+    "calib",
+    "intrinsics",
+    "hfov_deg",
+    "origin",
+    "heading",
+)
+
+
 @dataclass(frozen=True)
 class RunOptions:
-    """vo-run's options that apply to every video of a batch (the camera ones yield to a sidecar)."""
+    """What every video of a batch runs with: the model folder and vo-run's options (a sidecar is a video's camera)."""
 
     model_dir: Path
-    provider: str = "auto"
-    fps: float | None = None
-    max_frames: int | None = None
-    motion: str = "hybrid"
-    scale: str = "ground"
-    camera_height_m: float | None = None  # None: what vo-run assumes for the source
-    calib: Path | None = None
-    intrinsics: str | None = None
-    hfov_deg: float | None = None
-    origin: tuple[float, float] | None = None
-    heading: float = 0.0
+    track: TrackOptions = TrackOptions()
 
     def fingerprint(self) -> dict[str, Any]:
         """What changes a video's files: these options and the model's manifest (which hashes its graphs)."""
-        options = {f.name: getattr(self, f.name) for f in fields(self)}
+        options = {"model_dir": self.model_dir} | {
+            key: getattr(self.track, key) for key in FINGERPRINT_OPTIONS
+        }
         options = {k: (str(v) if isinstance(v, Path) else v) for k, v in options.items()}
-        options["origin"] = list(self.origin) if self.origin is not None else None
+        options["origin"] = list(self.track.origin) if self.track.origin is not None else None
         manifest = (self.model_dir / MANIFEST_FILE).read_bytes()
         return options | {"manifest_sha256": hashlib.sha256(manifest).hexdigest()}
 
@@ -332,28 +341,21 @@ def _write_outputs(
     paths = job.paths
     check_output_paths([(f"--{key}", path) for key, path in paths.items()], protected_files=[job.source])
     # A sidecar is this video's own camera: it replaces the batch's --calib, --intrinsics or --hfov.
-    camera = (
-        {"calib": job.calib}
-        if job.calib is not None
-        else {"calib": options.calib, "intrinsics": options.intrinsics, "hfov_deg": options.hfov_deg}
-    )
+    camera = {"calib": job.calib, "intrinsics": None, "hfov_deg": None} if job.calib is not None else {}
+    track_options = options.track
     properties, placement = run_properties(
-        source=str(job.source), model_dir=options.model_dir, lat_lon=options.origin, heading=options.heading
+        source=str(job.source),
+        model_dir=options.model_dir,
+        lat_lon=track_options.origin,
+        heading=track_options.heading,
     )
     figures = Figures()
     with track(
         str(job.source),
+        track_options,
         model=options.model_dir,
         odometer=odometer,
-        origin=options.origin,
-        heading=options.heading,
-        fps=options.fps,
-        max_frames=options.max_frames,
-        provider=options.provider,
         on_warning=on_warning,
-        motion=options.motion,
-        scale=options.scale,
-        camera_height_m=options.camera_height_m,
         **camera,
     ) as poses:
         with TrajectoryWriters(paths=paths, geo_properties=properties, placement=placement) as writers:

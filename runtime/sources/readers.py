@@ -96,7 +96,7 @@ class SourceSpec:
         return [], []
 
     def default_prefix(self) -> Path:
-        """Where outputs go when no --out is given: beside the source, named after it."""
+        """Where outputs go when no --out is given: the current folder, named after the source."""
         if self.kind == "stream":
             host = re.sub(r"[^A-Za-z0-9.-]+", "-", self.text.split("://", 1)[1].split("/", 1)[0]).strip("-")
             return Path(f"stream-{host or 'url'}")
@@ -106,9 +106,8 @@ class SourceSpec:
             number = re.fullmatch(r"video(\d+)", self.path.name)
             return Path(f"camera{number.group(1)}" if number else f"camera-{self.path.name}")
         if self.kind == "video":
-            return self.path.with_suffix("")
-        folder = self.path.resolve()
-        return folder.parent / folder.name
+            return Path(self.path.stem)
+        return Path(self.path.resolve().name)
 
 
 def parse_source(text: str) -> SourceSpec:

@@ -17,26 +17,30 @@ the ground plane (or the head); ``motion="deepvo"`` composes the head's motions 
 
 from __future__ import annotations
 
+import inspect
 import logging
-import math
 import os
 from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..camera.calibration import read_calibration
-from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics, parse_intrinsics
+from ..camera.intrinsics import IntrinsicsSpec, default_intrinsics
 from ..errors import InputError
-from ..model.locate import find_model
-from ..model.session import HEAD_PRECISIONS, VisualOdometer, default_threads, resolve_providers
+from ..model.locate import ModelChoice, find_model
+from ..model.session import VisualOdometer, default_threads
 from ..motion.modes import motion_strategy
 from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from ..motion.strategy import MotionStrategy
 from ..poses.geodesy import CameraGeoreference, GeoOrigin
 from ..poses.records import PoseRecord
 from ..sources.frames import Frame, FrameSource
+from ..sources.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
 from ..sources.readers import ArraySource, SourceSpec, open_source, parse_source
+from ..sources.video import VideoSource
+from .options import TrackOptions, option_keywords
 from .pipeline import RunStats, stream_poses
 from .selfcal_pass import FILE_KINDS, calibrate_focal
 
@@ -63,8 +67,12 @@ class Track(Generator[PoseRecord, None, None]):
         on_warning: Callable[[str], None] | None = None,
         spec: SourceSpec | None = None,
         observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
+        model: ModelChoice | None = None,
+        options: TrackOptions | None = None,
     ) -> None:
         self.source = source
+        self.model = model
+        self.options = options if options is not None else TrackOptions()
         self.odometer = odometer
         self.estimator = estimator
         self.georef = georef
@@ -95,6 +103,45 @@ class Track(Generator[PoseRecord, None, None]):
     def origin(self) -> GeoOrigin | None:
         return self.georef.origin if self.georef is not None else None
 
+    def describe(self) -> str:
+        """vo-run's first line: the model (where from, flow, size, precision, providers), the source, the motion."""
+        odometer, estimator = self.odometer, self.estimator
+        config, manifest = odometer.manifest.model, odometer.manifest
+        flows = [f"{role} {manifest.precision_of(role)}" for role in manifest.graphs if role != "head"]
+        precision = ", ".join([*flows, f"head {odometer.head_precision} ({odometer.precision_reason})"])
+        where = f"{self.model.path} ({self.model.origin}; " if self.model is not None else "("
+        line = (
+            f"model {where}{config.flow.backend} {config.width}x{config.height}, {precision}, "
+            f"{', '.join(odometer.providers)}); {self.source.description}; motion {self.options.motion}"
+        )
+        if self.options.motion == "hybrid":
+            line += f" ({self.options.scale} scale, camera {estimator.intrinsics.origin})"
+        return line
+
+    def source_notes(self) -> list[str]:
+        """What the source repaired, dropped or lost, for the end-of-run report."""
+        frames, notes = self.source, []
+        if isinstance(frames, VideoSource) and frames.missing_at_end:
+            notes.append(
+                f"the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
+            )
+        if isinstance(frames, VideoSource) and frames.repaired_times:
+            notes.append(
+                f"{frames.repaired_times} video timestamps were missing or not increasing; each was set one "
+                "frame period after the previous"
+            )
+        if isinstance(frames, CameraSource) and frames.stopped:
+            notes.append(
+                f"{frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
+            )
+        if isinstance(frames, StreamSource) and frames.stopped:
+            notes.append(
+                f"stream {frames.url} ended or dropped the connection after {frames.frames_read} frames"
+            )
+        if isinstance(frames, LiveSource) and frames.dropped:
+            notes.append(f"--realtime dropped {frames.dropped} frames to keep up")
+        return notes
+
     def send(self, value: None) -> PoseRecord:
         return self._poses.send(value)
 
@@ -117,117 +164,88 @@ class Track(Generator[PoseRecord, None, None]):
 
 def track(
     source: str | os.PathLike | int,
+    options: TrackOptions | None = None,
+    /,
     *,
-    model: str | os.PathLike | None = None,
-    origin: tuple[float, float] | None = None,
-    heading: float = 0.0,
-    fps: float | None = None,
-    max_frames: int | None = None,
-    realtime: bool = False,
-    provider: str = "auto",
-    threads: int | None = None,
-    precision: str = "auto",
     on_warning: Callable[[str], None] | None = None,
-    motion: str = "hybrid",
-    scale: str = "ground",
-    camera_height_m: float | None = None,
-    calib: str | os.PathLike | None = None,
-    intrinsics: str | None = None,
-    hfov_deg: float | None = None,
     observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
     odometer: VisualOdometer | None = None,
-    self_calibrate: bool = True,
+    **keywords: Any,
 ) -> Track:
     """Open ``source`` with an exported model and return the generator of its poses.
 
     ``source`` is what vo-run takes: a video file, a camera index or device, a stream URL, an
-    image folder, a glob or a KITTI sequence folder. ``model`` is an exported model folder (default:
-    vo-run's search: ``$DEEPVO_MODEL``, the checkout's ``models/default``, the shipped model). With ``origin=(lat, lon)``, the
-    WGS84 degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its
-    forward axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's
-    clock; ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's
-    (the physical cores, at most ``MAX_DEFAULT_THREADS``); ``realtime`` (cameras and stream
-    URLs) drops the frames that arrive while the model is busy. Warnings (no intrinsics given,
-    skipped frames, held poses) go to ``on_warning``, by default the ``deepvo`` logger. Bad
-    arguments, a missing source and a model that breaks the contract raise
-    :class:`~deepvo.runtime.errors.InputError` or ``ContractError`` here, before any frame is read.
+    image folder, a glob or a KITTI sequence folder. The run's options are a :class:`TrackOptions`,
+    ``options`` or the defaults, with any of its fields given as keywords over it (vo-run's flags):
+
+    ``model`` is an exported model folder (default: vo-run's search: ``$DEEPVO_MODEL``, the
+    checkout's ``models/default``, the shipped model). With ``origin=(lat, lon)``, the WGS84
+    degrees of the frame-0 camera, and ``heading`` (degrees clockwise from north of its forward
+    axis), each pose also carries ``lat`` and ``lon``. ``fps`` overrides the source's clock;
+    ``max_frames`` stops after that many source frames; ``threads`` defaults to vo-run's (the
+    physical cores, at most ``MAX_DEFAULT_THREADS``); ``realtime`` (cameras and stream URLs) drops
+    the frames that arrive while the model is busy. ``precision`` is the head graph to run where
+    the model ships more than one (``"auto"``, ``"fp32"`` or ``"int8"``;
+    ``Track.odometer.precision_reason`` says why auto chose).
 
     ``motion``, ``scale`` and ``camera_height_m`` are vo-run's ``--motion``, ``--scale`` and
     ``--camera-height`` (None: KITTI's 1.65 m for a KITTI sequence folder, else a dashcam's
-    ``DEFAULT_CAMERA_HEIGHT_M``, with a warning). The source camera's intrinsics, in source pixels, come from at most one of
-    ``calib`` (a KITTI calib.txt, a 3x3 K file or an OpenCV / ROS camera_info YAML), ``intrinsics``
-    ("FX,FY,CX,CY") and ``hfov_deg``;
-    a KITTI sequence folder reads its own calib.txt. With none of these, a hybrid run on a file source
-    (``self_calibrate``) first estimates the focal from a sample of its frame pairs
-    (docs/self_calibration.md); where that is not confident, or for a live source, the camera gets
-    ``camera.DEFAULT_HFOV_DEG``, centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
-    ``observer(frame, pose, flow)`` sees each pose with its source frame and the pair's
-    model-resolution flow (stream_poses).
-    ``odometer``: sessions already loaded from ``model``, reused (a caller running many sources loads
-    the model once; each stream resets their state); ``provider``, ``threads`` and ``precision`` were then its own.
-    ``precision`` is vo-run's ``--precision``: the head graph to run where the model ships more than one
-    (``"auto"``, ``"fp32"`` or ``"int8"``; ``Track.odometer.precision_reason`` says why auto chose).
+    ``DEFAULT_CAMERA_HEIGHT_M``, with a warning). The source camera's intrinsics, in source pixels,
+    come from at most one of ``calib`` (a KITTI calib.txt, a 3x3 K file or an OpenCV / ROS
+    camera_info YAML), ``intrinsics`` ("FX,FY,CX,CY") and ``hfov_deg``; a KITTI sequence folder
+    reads its own calib.txt. With none of these, a hybrid run on a file source (``self_calibrate``)
+    first estimates the focal from a sample of its frame pairs (docs/self_calibration.md); where
+    that is not confident, or for a live source, the camera gets ``camera.DEFAULT_HFOV_DEG``,
+    centred, with a warning (``Track.estimator.intrinsics_defaulted`` is then True).
+
+    The options are checked before the model loads: a bad one, a missing source and a model that
+    breaks the contract raise :class:`~deepvo.runtime.errors.InputError` or ``ContractError`` here,
+    before any frame is read. Warnings (no intrinsics given, skipped frames, held poses) go to
+    ``on_warning``, by default the ``deepvo`` logger. ``observer(frame, pose, flow)`` sees each pose
+    with its source frame and the pair's model-resolution flow (stream_poses). ``odometer``:
+    sessions already loaded from the model, reused (a caller running many sources loads the model
+    once; each stream resets their state); ``provider``, ``threads`` and ``precision`` were then its own.
     """
-    georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
-    _check_count("max_frames", max_frames)
-    _check_count("threads", threads)
-    _check_precision(precision)
+    options = TrackOptions.from_keywords(options, keywords, caller="track")
     spec = parse_source(str(source))
+    model = find_model(options.model)
     if odometer is None:
-        odometer = VisualOdometer(
-            model_dir=model_dir, provider=provider, threads=threads or default_threads(), precision=precision
-        )
-    camera = source_intrinsics(
-        spec, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
-    )
+        odometer = _odometer(model.path, options)
+    camera = source_intrinsics(spec, options, camera=odometer.manifest.camera)
     camera, defaulted = _self_calibrated(
         spec,
         camera,
-        enabled=self_calibrate and motion == "hybrid",
+        enabled=options.self_calibrate and options.motion == "hybrid",
         model_camera=odometer.manifest.camera,
-        fps=fps,
+        fps=options.fps,
     )
     estimator = _estimator(
-        odometer,
-        camera,
-        motion=motion,
-        scale=scale,
-        height=camera_height(camera_height_m, spec),
-        defaulted=defaulted,
+        odometer, camera, options, height=camera_height(options.camera_height_m, spec), defaulted=defaulted
     )
-    frames = open_source(spec, camera=odometer.manifest.camera, fps=fps, realtime=realtime)
+    frames = open_source(spec, camera=odometer.manifest.camera, fps=options.fps, realtime=options.realtime)
     return Track(
         source=frames,
         odometer=odometer,
         estimator=estimator,
-        georef=georef,
-        max_frames=max_frames,
+        georef=options.georeference(),
+        max_frames=options.max_frames,
         on_warning=on_warning,
         spec=spec,
         observer=observer,
+        model=model,
+        options=options,
     )
 
 
 def track_frames(
     frames: Iterable[np.ndarray],
+    options: TrackOptions | None = None,
+    /,
     *,
-    model: str | os.PathLike | None = None,
-    fps: float | None = None,
     colour: str = "bgr",
-    origin: tuple[float, float] | None = None,
-    heading: float = 0.0,
-    max_frames: int | None = None,
-    provider: str = "auto",
-    threads: int | None = None,
-    precision: str = "auto",
     on_warning: Callable[[str], None] | None = None,
-    motion: str = "hybrid",
-    scale: str = "ground",
-    camera_height_m: float | None = None,
-    calib: str | os.PathLike | None = None,
-    intrinsics: str | None = None,
-    hfov_deg: float | None = None,
     observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
+    **keywords: Any,
 ) -> Track:
     """:func:`track` for images already in memory: any iterable of numpy arrays, pulled one at a time.
 
@@ -238,59 +256,54 @@ def track_frames(
     is a ``skipped`` row, its reason in the warnings. ``colour="rgb"`` takes three- and
     four-channel images as RGB(A) instead. A generator
     passed as ``frames`` is closed when the track is. Timestamps are ``index / fps`` (the index
-    without ``fps``). The motion and camera arguments are :func:`track`'s.
+    without ``fps``). The options are :func:`track`'s (``realtime`` is for live sources only).
     """
-    georef, model_dir = _check_common(origin=origin, heading=heading, model=model, provider=provider)
-    _check_count("max_frames", max_frames)
-    _check_count("threads", threads)
-    _check_precision(precision)
-    odometer = VisualOdometer(
-        model_dir=model_dir, provider=provider, threads=threads or default_threads(), precision=precision
-    )
-    camera = source_intrinsics(
-        None, calib=calib, intrinsics=intrinsics, hfov_deg=hfov_deg, camera=odometer.manifest.camera
-    )
-    estimator = _estimator(
-        odometer, camera, motion=motion, scale=scale, height=camera_height(camera_height_m, None)
-    )
-    source = ArraySource(frames=frames, fps=fps, colour=colour)
+    options = TrackOptions.from_keywords(options, keywords, caller="track_frames")
+    if options.realtime:
+        raise InputError(
+            "realtime applies to live sources (a camera or a stream URL), not to frames in memory"
+        )
+    model = find_model(options.model)
+    odometer = _odometer(model.path, options)
+    camera = source_intrinsics(None, options, camera=odometer.manifest.camera)
+    estimator = _estimator(odometer, camera, options, height=camera_height(options.camera_height_m, None))
+    source = ArraySource(frames=frames, fps=options.fps, colour=colour)
     return Track(
         source=source,
         odometer=odometer,
         estimator=estimator,
-        georef=georef,
-        max_frames=max_frames,
+        georef=options.georeference(),
+        max_frames=options.max_frames,
         on_warning=on_warning,
         observer=observer,
+        model=model,
+        options=options,
+    )
+
+
+track.__signature__ = option_keywords(inspect.signature(track))
+track_frames.__signature__ = option_keywords(inspect.signature(track_frames))
+
+
+def _odometer(model_dir: Path, options: TrackOptions) -> VisualOdometer:
+    threads = options.threads or default_threads()
+    return VisualOdometer(
+        model_dir=model_dir, provider=options.provider, threads=threads, precision=options.precision
     )
 
 
 def source_intrinsics(
-    spec: SourceSpec | None,
-    *,
-    calib: str | os.PathLike | None = None,
-    intrinsics: str | None = None,
-    hfov_deg: float | None = None,
-    camera: int = 0,
+    spec: SourceSpec | None, options: TrackOptions, *, camera: int = 0
 ) -> IntrinsicsSpec | None:
-    """The source camera's K as given (at most one of the three) or as a KITTI folder's calib.txt says.
+    """The source camera's K as the options give it or as a KITTI folder's calib.txt says.
 
     None: nothing is known, and the caller falls back to the training camera's field of view.
     ``camera`` is the calib.txt line (``P<camera>``) to read: the model's camera.
     """
-    given = [
-        name
-        for name, value in (("calib", calib), ("intrinsics", intrinsics), ("hfov", hfov_deg))
-        if value is not None
-    ]
-    if len(given) > 1:
-        raise InputError(f"give at most one of --calib, --intrinsics and --hfov, got {' and '.join(given)}")
-    if calib is not None:
-        return read_calibration(Path(calib), camera=camera)
-    if intrinsics is not None:
-        return parse_intrinsics(intrinsics)
-    if hfov_deg is not None:
-        return IntrinsicsSpec("--hfov", hfov_deg=hfov_deg)
+    if options.calib is not None:
+        return read_calibration(options.calib, camera=camera)
+    if options.camera is not None:
+        return options.camera
     if spec is not None and spec.kind == "kitti" and (spec.path / "calib.txt").is_file():
         return read_calibration(spec.path / "calib.txt", camera=camera)
     return None
@@ -321,48 +334,18 @@ def _self_calibrated(
 def _estimator(
     odometer: VisualOdometer,
     camera: IntrinsicsSpec | None,
+    options: TrackOptions,
     *,
-    motion: str,
-    scale: str,
     height: tuple[float, str],
     defaulted: bool | None = None,
 ) -> MotionStrategy:
-    """The per-pair motion of ``motion`` mode; an unknown camera gets a typical dashcam's field of view."""
+    """The per-pair motion of the options' mode; an unknown camera gets a typical dashcam's field of view."""
     return motion_strategy(
-        motion,
+        options.motion,
         odometer=odometer,
         intrinsics=camera if camera is not None else default_intrinsics(),
         intrinsics_defaulted=camera is None if defaulted is None else defaulted,
-        scale=scale,
+        scale=options.scale,
         camera_height_m=height[0],
         camera_height_origin=height[1],
     )
-
-
-def resolve_model_dir(model: str | os.PathLike | None) -> Path:
-    """The model folder to load: ``model`` if given, else vo-run's search (model.locate.find_model)."""
-    return find_model(Path(model) if model is not None else None).path
-
-
-def _check_common(*, origin, heading: float, model, provider: str) -> tuple[CameraGeoreference | None, Path]:
-    georef = None
-    if origin is not None:
-        try:
-            lat, lon = (float(v) for v in origin)
-        except (TypeError, ValueError):
-            raise InputError(f"origin must be (latitude, longitude) in degrees, got {origin!r}") from None
-        georef = CameraGeoreference(origin=GeoOrigin(lat, lon, heading_deg=float(heading)))
-    elif not math.isfinite(heading):
-        raise InputError(f"heading must be a finite number of degrees, got {heading}")
-    resolve_providers(provider)
-    return georef, resolve_model_dir(model)
-
-
-def _check_precision(precision: str) -> None:
-    if precision not in HEAD_PRECISIONS:
-        raise InputError(f"precision must be one of {', '.join(HEAD_PRECISIONS)}, got {precision!r}")
-
-
-def _check_count(name: str, value: int | None) -> None:
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-        raise InputError(f"{name} must be a positive whole number, got {value!r}")

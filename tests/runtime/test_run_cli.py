@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from deepvo.runtime.cli.run import ProgressLine, app
+from deepvo.runtime.cli.progress import ProgressLine, run_status
+from deepvo.runtime.cli.run import app
 from deepvo.runtime.model.contract import HEAD_GRAPH_FILE, MANIFEST_FILE
 from deepvo.runtime.outputs.lines import CSV_COLUMNS
 from deepvo.runtime.outputs.writers import OUTPUT_SUFFIXES
@@ -40,6 +41,11 @@ pytest.importorskip(
 DASH = Path("video") / "solidWhiteRight.mp4"
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 ORIGIN = ["--origin", "49.049526,8.396598", "--heading", "350"]
+
+
+def in_folder(folder: Path) -> str:
+    """Code for torch_free.run: vo-run's main with ``folder`` as the current directory."""
+    return f"import os\nos.chdir({str(folder)!r})\nfrom deepvo.runtime.cli.run import main\nmain()\n"
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -148,33 +154,33 @@ def test_bare_dash_video_on_a_clean_clone_runs_the_shipped_model_into_four_files
     torch_free, shared_data, tmp_path
 ):
     # The README's first command: no --model, no $DEEPVO_MODEL, no models/default, no --origin.
-    video = tmp_path / DASH.name
-    video.symlink_to(shared_data / DASH)  # the outputs go beside the source: here, not into shared data
+    video = shared_data / DASH
     no_default = (
         "from deepvo.runtime.model import locate as paths\n"
         f"paths.checkout_model_dir = lambda: paths.Path({str(tmp_path / 'no-default')!r})\n"
     )
-    result = torch_free.run(
-        video, code=no_default + "from deepvo.runtime.cli.run import main\nmain()\n", timeout=300
-    )
+    result = torch_free.run(video, code=no_default + in_folder(tmp_path), timeout=300)
     assert result.returncode == 0, result.stderr
     assert "(the shipped pretrained model;" in result.stderr
     # The shipped model has both heads; which one ran, and why, is on the first line.
     assert re.search(r"head (int8|fp32) \(auto: ", result.stderr.splitlines()[0]), result.stderr
     n_frames = int(cv2.VideoCapture(str(shared_data / DASH)).get(cv2.CAP_PROP_FRAME_COUNT))
     check_outputs(tmp_path / video.stem, n_frames, geo=False)
+    # Without --out the files go into the current folder, named after the source, never into the data.
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        [video.name] + [f"{video.stem}{suffix}" for suffix in OUTPUT_SUFFIXES.values()]
+        [f"{video.stem}{suffix}" for suffix in OUTPUT_SUFFIXES.values()]
     )
 
 
 def test_synthetic_mp4_default_prefix_and_model_from_env(
     video_writer, torch_free, tiny_model, tmp_path, make_frames
 ):
-    video = video_writer(tmp_path / "drive.mp4", make_frames(12, height=48, width=80))
-    result = torch_free.run(video, env={"DEEPVO_MODEL": str(tiny_model)})
+    (tmp_path / "videos").mkdir()
+    video = video_writer(tmp_path / "videos" / "drive.mp4", make_frames(12, height=48, width=80))
+    result = torch_free.run(video, env={"DEEPVO_MODEL": str(tiny_model)}, code=in_folder(tmp_path))
     assert result.returncode == 0, result.stderr
     check_outputs(tmp_path / "drive", 12, geo=False)
+    assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == ["drive.mp4"]
     assert "GeoJSON starts at 0,0 (Null Island)" in " ".join(result.stderr.split())
 
 
@@ -224,7 +230,7 @@ def test_kitti_sequence_uses_times_txt(shared_data, tiny_model, tmp_path):
     np.testing.assert_allclose(stamps, np.loadtxt(seq / "times.txt")[:6], atol=1e-6)
 
 
-def test_gray_16bit_odd_size_folder_and_single_path_overrides(tiny_model, tmp_path, make_frames):
+def test_gray_16bit_odd_size_folder_and_single_path_overrides(tiny_model, tmp_path, make_frames, monkeypatch):
     folder = tmp_path / "frames"
     folder.mkdir()
     for k, frame in enumerate(make_frames(5, height=37, width=53)):
@@ -233,9 +239,10 @@ def test_gray_16bit_odd_size_folder_and_single_path_overrides(tiny_model, tmp_pa
         )
     other = tmp_path / "elsewhere" / "poses.txt"
     args = [str(folder), "--model", str(tiny_model), "--kitti", str(other), "--fps", "5", *ORIGIN]
+    monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
-    # Default prefix for a folder: FOLDER/../FOLDERNAME.
+    # Default prefix for a folder: ./FOLDERNAME.
     assert read_kitti_poses(other).shape == (5, 4, 4)
     assert not (tmp_path / "frames.kitti.txt").exists()
     assert len(read_csv(tmp_path / "frames.csv")) == 5
@@ -244,13 +251,14 @@ def test_gray_16bit_odd_size_folder_and_single_path_overrides(tiny_model, tmp_pa
     assert json.loads((tmp_path / "frames.geojson").read_text())["features"][0]["properties"]["frames"] == 5
 
 
-def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames):
+def test_skipped_frames_are_reported(tiny_model, tmp_path, make_frames, monkeypatch):
     folder = tmp_path / "frames"
     folder.mkdir()
     for k, frame in enumerate(make_frames(5)):
         cv2.imwrite(str(folder / f"{k:04d}.png"), frame)
     (folder / "0002.png").write_bytes(b"broken")
     # --motion deepvo: every usable pair's row is then the head's (hybrid labels are tested apart).
+    monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, [str(folder), "--model", str(tiny_model), "--motion", "deepvo"])
     assert result.exit_code == 0, result.output
     assert "skipped 0002.png: cannot decode" in result.output
@@ -401,17 +409,17 @@ def test_bad_input_is_one_line_and_exit_1(torch_free, case, bad_input_targets, t
 
 def test_progress_bar_and_live_status_line():
     stats = RunStats(frames=50, distance_m=12.5, elapsed_s=2.0)
-    bar = ProgressLine(stream=sys.stderr, total=200, enabled=False).render(stats, 49)
+    bar = run_status(stats, 49, total=200)
     assert bar.startswith("[" + "#" * 8 + "." * 22 + "] 50/200") and "25.0 fps" in bar and "12.5 m" in bar
-    status = ProgressLine(stream=sys.stderr, total=None, enabled=False).render(stats, 49)
+    status = run_status(stats, 49, total=None)
     assert status.startswith("frame 49") and "25.0 fps" in status
 
 
 def test_progress_line_redraws_in_place(tmp_path):
     with open(tmp_path / "tty.txt", "w") as stream:
-        line = ProgressLine(stream=stream, total=None, enabled=True, interval_s=0.0)
-        line.update(RunStats(frames=1, elapsed_s=1.0), 0)
-        line.update(RunStats(frames=2, elapsed_s=1.0), 1)
+        line = ProgressLine(stream=stream, enabled=True, interval_s=0.0)
+        line.update(run_status(RunStats(frames=1, elapsed_s=1.0), 0, total=None))
+        line.update(run_status(RunStats(frames=2, elapsed_s=1.0), 1, total=None))
         line.clear()
     text = (tmp_path / "tty.txt").read_bytes().decode()
     assert "\n" not in text and text.count("\r") == 4 and "frame 1" in text

@@ -56,14 +56,14 @@ def test_parse_source_rejects_missing_sources(text, message):
         parse_source(text)
 
 
-def test_default_prefix_sits_beside_the_source(video_writer, tmp_path, make_frames):
+def test_default_prefix_is_the_sources_name_in_the_current_folder(video_writer, tmp_path, make_frames):
     video = video_writer(tmp_path / "clip.avi", make_frames(2), fourcc="MJPG")
     (tmp_path / "frames").mkdir()
     cv2.imwrite(str(tmp_path / "frames" / "0.png"), make_frames(1)[0])
-    assert parse_source(str(video)).default_prefix() == tmp_path / "clip"
-    assert parse_source(str(tmp_path / "frames")).default_prefix() == tmp_path / "frames"
-    assert parse_source(str(tmp_path / "frames") + "/").default_prefix() == tmp_path / "frames"
-    assert parse_source(str(tmp_path / "frames" / "*.png")).default_prefix() == tmp_path / "frames"
+    assert parse_source(str(video)).default_prefix() == Path("clip")
+    assert parse_source(str(tmp_path / "frames")).default_prefix() == Path("frames")
+    assert parse_source(str(tmp_path / "frames") + "/").default_prefix() == Path("frames")
+    assert parse_source(str(tmp_path / "frames" / "*.png")).default_prefix() == Path("frames")
     assert parse_source("0").default_prefix() == Path("camera0")
     assert parse_source("3").default_prefix() == Path("camera3")
 

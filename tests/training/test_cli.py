@@ -66,8 +66,26 @@ def test_every_config_field_is_a_flag_showing_the_dataclass_default():
     model = {f.name for f in dataclasses.fields(ModelConfig)} - {"flow", "num_layers"}
     assert model | {"backend", "raft_weights", "flow_iters", "dis_preset"} <= set(options)
     defaults = TrainConfig()
-    assert options["lr"].show_default == str(defaults.lr)
-    assert options["train_seqs"].show_default == ",".join(defaults.train_seqs)
+    assert options["lr"].default == defaults.lr and options["lr"].show_default is True
+    assert options["train_seqs"].default == ",".join(defaults.train_seqs)
+
+
+def test_help_fits_80_columns_and_shows_defaults_as_the_other_commands():
+    # Rich cuts an option name short ("--early-stop-pati…") when one table cannot fit them all, and a
+    # default given as text prints in parentheses ("[default: (0.0001)]"), unlike vo-run's "[default: auto]".
+    from deepvo.training.config import TrainConfig
+
+    text = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "80"}).output
+    assert "…" not in text and "[default: (" not in text
+    for flag in (
+        "--early-stop-patience",
+        "--translation-weight",
+        "--limit-train-batches",
+        "--freeze-encoder",
+    ):
+        assert flag in text
+    joined = " ".join(text.split())
+    assert f"[default: {TrainConfig().lr}]" in joined and "[default: 00,02,08,09]" in joined
 
 
 def test_preset_with_flag_overrides_writes_the_run(tmp_path, synth_data):
