@@ -45,7 +45,7 @@ def pair_scores(video: Path, pair: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     # The run's own camera, learnt road normal and this pair's rotation and direction.
     estimator = poses.estimator
     camera, attitude = estimator.tracking_camera, estimator.attitude
-    images = [estimator._tracking_image(None, captured[k][0]) for k in (pair - 1, pair)]
+    images = [estimator.tracking.image(None, captured[k][0]) for k in (pair - 1, pair)]
     footprint = RoadFootprint(camera=camera, normal=attitude.normal, config=estimator.road)
     two_view = estimate_two_view(captured[pair][1][0], estimator.camera)
     R = two_view.R_prev_curr.T  # X_curr = R X_prev + t

@@ -15,9 +15,8 @@ where the filter carried a road scale over at most ``CARRY_FRAMES`` pairs withou
 where the head's norm stood in, ``none`` where the row does not move. The head runs only when its
 output is used.
 
-The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.tracking_width_px``:
-at the model's 384x128 a 16:9 frame is squashed to a quarter of its rows, and the asphalt's grain
-with them.
+The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.tracking_width_px``
+(:class:`~deepvo.runtime.motion.tracking.TrackingView`).
 """
 
 from __future__ import annotations
@@ -29,7 +28,6 @@ import numpy as np
 
 from ..camera.intrinsics import CameraIntrinsics, IntrinsicsSpec
 from ..errors import InputError
-from ..model.flow_dis import gray_u8
 from ..model.session import VisualOdometer
 from ..poses.records import PairDiagnostics
 from ..poses.se3 import matrix_to_euler
@@ -37,6 +35,7 @@ from .epipolar import EpipolarConfig, estimate_two_view
 from .road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
 from .scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
 from .strategy import MotionStep, MotionStrategy
+from .tracking import TrackingView
 
 SCALE_SOURCES = ("ground", "head")
 # After a standstill, at most this many frames move by nothing while the road has no scale yet.
@@ -89,10 +88,8 @@ class HybridMotion(MotionStrategy):
         self.camera_height_m, self.camera_height_origin = camera_height_m, camera_height_origin
         self.epipolar, self.road = epipolar or EpipolarConfig(), road or RoadConfig()
         self.filter = ScaleFilter()
-        self.source_camera: CameraIntrinsics | None = None
         self.camera: CameraIntrinsics | None = None  # K (and distortion) at the model's resolution
-        self.tracking_camera: CameraIntrinsics | None = None  # pinhole K of the undistorted tracking image
-        self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
+        self.tracking: TrackingView | None = None  # the source frames' size: the road's image and K
         super().__init__(odometer=odometer)
 
     def reset(self) -> None:
@@ -105,47 +102,27 @@ class HybridMotion(MotionStrategy):
         self._since_stop: int | None = None  # frames since a standstill without a road scale
         self._since_ground: int | None = None  # pairs since the last road reading the filter took
 
+    @property
+    def source_camera(self) -> CameraIntrinsics | None:
+        """K (and distortion) of the source frames, once their size is known."""
+        return self.tracking.source if self.tracking is not None else None
+
+    @property
+    def tracking_camera(self) -> CameraIntrinsics | None:
+        """The pinhole K of the undistorted tracking image."""
+        return self.tracking.camera if self.tracking is not None else None
+
     def set_source_size(self, *, width: int, height: int) -> None:
         """Resolve K for source frames of this size (a bad K is an :class:`InputError`) and follow the resize."""
-        if self.source_camera is not None and (self.source_camera.width, self.source_camera.height) == (
-            width,
-            height,
-        ):
+        source = self.source_camera
+        if source is not None and (source.width, source.height) == (width, height):
             return
-        self.source_camera = self.intrinsics.resolve(width=width, height=height)
+        source = self.intrinsics.resolve(width=width, height=height)
         # preprocess_frame resizes the whole frame (no crop), so K scales per axis.
-        self.camera = self.source_camera.scaled(width=self.width, height=self.height)
-        shrink = min(1.0, self.road.tracking_width_px / width)
-        tracking = self.source_camera.scaled(
-            width=max(1, round(width * shrink)), height=max(1, round(height * shrink))
-        )
-        self._undistort_maps = tracking.undistortion_maps() if tracking.distortion else None
-        self.tracking_camera = CameraIntrinsics(
-            tracking.fx, tracking.fy, tracking.cx, tracking.cy, tracking.width, tracking.height
-        )
+        self.camera = source.scaled(width=self.width, height=self.height)
+        self.tracking = TrackingView(source=source, width_px=self.road.tracking_width_px)
         self._footprint = None
         self._prev = None
-
-    def _tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
-        """The float32 gray image the road is scored on: the source frame (shrunk, undistorted), else the model's."""
-        if source_image is None:
-            image = gray_u8(frame_chw)
-        else:
-            image = source_image
-            if image.ndim == 3:
-                code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-                image = image[:, :, 0] if image.shape[2] == 1 else cv2.cvtColor(image, code)
-        size = (self.tracking_camera.width, self.tracking_camera.height)
-        if image.shape[::-1] != size:
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        # On the uint8 scale whatever the source's depth, so the correlation's floor means the same.
-        gain = 255.0 / 65535.0 if image.dtype == np.uint16 else 255.0 if image.dtype.kind == "f" else None
-        image = image.astype(np.float32)
-        if gain is not None:
-            image *= np.float32(gain)
-        if self._undistort_maps is not None:
-            image = cv2.remap(image, *self._undistort_maps, cv2.INTER_LINEAR, borderValue=-1.0)
-        return image
 
     def _gradient(self, image: np.ndarray) -> np.ndarray:
         foe = self.tracking_camera.K @ self.attitude.travel_direction
@@ -165,7 +142,7 @@ class HybridMotion(MotionStrategy):
     def _checked_tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
         if self.camera is None:
             raise InputError("HybridMotion needs the source frame size: call set_source_size() first")
-        return self._tracking_image(frame_chw, source_image)
+        return self.tracking.image(frame_chw, source_image)
 
     def pair_motion(
         self,
@@ -300,10 +277,12 @@ class HybridMotion(MotionStrategy):
             if measurement is not None:
                 self.attitude.add_lean(measurement.lean)
                 self.last_pair = PairDiagnostics(
-                    road_prev_px=self._to_source(measurement.cell_centres_px),
-                    road_curr_px=self._to_source(self._moved(measurement, R, t, self.attitude.normal)),
+                    road_prev_px=self.tracking.to_source(measurement.cell_centres_px),
+                    road_curr_px=self.tracking.to_source(
+                        self._moved(measurement, R, t, self.attitude.normal)
+                    ),
                     road_inlier=measurement.inlier,
-                    horizon_px=self._horizon_px(),
+                    horizon_px=self.tracking.horizon_px(self.attitude.normal),
                 )
         if measurement is not None:
             scale = self.filter.update(measurement.tau * self.camera_height_m)
@@ -337,26 +316,6 @@ class HybridMotion(MotionStrategy):
         moved = x @ R.T + np.outer((x @ normal) * measurement.cell_taus, t)  # (R + tau t n^T) x per cell
         moved = moved @ K.T
         return moved[:, :2] / moved[:, 2:3]
-
-    def _to_source(self, points_px: np.ndarray) -> np.ndarray:
-        """Undistorted tracking pixels -> source pixels (distorted again where the lens has distortion)."""
-        tracking, source = self.tracking_camera, self.source_camera
-        x = (points_px - [tracking.cx, tracking.cy]) / [tracking.fx, tracking.fy]
-        if source.distortion:
-            x3 = np.column_stack([x, np.ones(len(x))])
-            px, _ = cv2.projectPoints(x3, np.zeros(3), np.zeros(3), source.K, np.array(source.distortion))
-            return px.reshape(-1, 2)
-        return x * [source.fx, source.fy] + [source.cx, source.cy]
-
-    def _horizon_px(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Two source pixels on the horizon of the learnt road plane, at the frame's left and right edges."""
-        n, source = self.attitude.normal, self.source_camera
-        ends = []
-        for u in (0.0, float(source.width)):
-            x = (u - source.cx) / source.fx
-            y = -(n[0] * x + n[2]) / n[1]  # the ray (x, y, 1) square to the normal
-            ends.append((u, float(source.cy + y * source.fy)))
-        return ends[0], ends[1]
 
 
 def turn_about(R: np.ndarray, axis: np.ndarray) -> np.ndarray:

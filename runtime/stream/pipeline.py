@@ -121,13 +121,37 @@ class _Warnings:
 
 
 class _Trajectory:
-    """The poses integrated so far, and each row made from them: repaired time, distance, position on the map."""
+    """The poses integrated so far and the counts, and each row made from them: time, distance, place on the map."""
 
     def __init__(self, *, stats: RunStats, georef: CameraGeoreference | None, warnings: _Warnings) -> None:
         self.stats, self.georef, self.warnings = stats, georef, warnings
         self.integrator = PoseIntegrator()
         self.position = np.zeros(3)
         self.last_time_s = -math.inf
+
+    def skip(self, frame: Frame) -> tuple[str, str]:
+        """Count an unusable frame -> its row's motion and scale labels (its pose is held)."""
+        stats = self.stats
+        stats.skipped += 1
+        stats.first_problem = stats.first_problem or frame.problem
+        self.warnings("skip", f"skipped {frame.problem}")
+        return "skipped", "none"
+
+    def take(self, frame: Frame, step: MotionStep | None, seconds: dict[str, float]) -> tuple[str, str]:
+        """Count a usable frame and integrate its step (None: the first; held: the pose is held) -> its labels."""
+        stats = self.stats
+        stats.decoded += 1
+        if step is None:
+            return "start", "none"
+        stats.steps += 1
+        for name, value in seconds.items():  # the step's flow, head and geometry seconds
+            stats.stage_s[name] += value
+        if step.motion_6 is None:
+            stats.held += 1
+            self.warnings("non-finite", f"frame {frame.index}: {step.problem}; LSTM state reset, pose held")
+        else:
+            self.integrator.step(step.motion_6)
+        return step.motion, step.scale
 
     def row(self, frame: Frame, motion: str, scale: str) -> PoseRecord:
         stats, time_s = self.stats, frame.time_s
@@ -188,8 +212,7 @@ def stream_poses(
     is yielded, with its source frame and the pair's (1, 2, H, W) model-resolution flow (None on a
     row without a pair); its time counts as the ``write`` stage.
     """
-    warnings = _Warnings(warn)
-    trajectory = _Trajectory(stats=stats, georef=georef, warnings=warnings)
+    trajectory = _Trajectory(stats=stats, georef=georef, warnings=_Warnings(warn))
     estimator.reset()
     size = {"width": estimator.odometer.width, "height": estimator.odometer.height}
     stage = stats.stage_s
@@ -203,21 +226,11 @@ def stream_poses(
             frame, chw = _preprocessed(frame, **size)
             tick = time.perf_counter()
             stage["preprocess"] += tick - now
-            step = None
             if chw is None:
-                stats.skipped += 1
-                stats.first_problem = stats.first_problem or frame.problem
-                warnings("skip", f"skipped {frame.problem}")
-                motion, scale = "skipped", "none"
+                step, (motion, scale) = None, trajectory.skip(frame)
             else:
                 step = estimator.step(chw, frame.image)
-                stats.decoded += 1
-                if step is None:
-                    motion, scale = "start", "none"
-                else:
-                    motion, scale = _take(step, trajectory, frame, warnings)
-                    for name, seconds in estimator.last_step_s.items():
-                        stage[name] += seconds
+                motion, scale = trajectory.take(frame, step, estimator.last_step_s)
             now = time.perf_counter()
             record = trajectory.row(frame, motion, scale)
             stats.elapsed_s = now - start
@@ -234,14 +247,3 @@ def stream_poses(
     if stats.decoded == 0:
         detail = f": {stats.skipped} skipped, the first was {stats.first_problem}" if stats.skipped else ""
         raise InputError(f"no usable frame in the source{detail}")
-
-
-def _take(step: MotionStep, trajectory: _Trajectory, frame: Frame, warnings: _Warnings) -> tuple[str, str]:
-    """Integrate a pair's step (a held one holds the pose) -> its row's motion and scale labels."""
-    trajectory.stats.steps += 1
-    if step.motion_6 is None:
-        trajectory.stats.held += 1
-        warnings("non-finite", f"frame {frame.index}: {step.problem}; LSTM state reset, pose held")
-    else:
-        trajectory.integrator.step(step.motion_6)
-    return step.motion, step.scale

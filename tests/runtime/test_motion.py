@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, IntrinsicsSpec
+from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics, IntrinsicsSpec
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.preprocess import preprocess_frame
 from deepvo.runtime.model.session import VisualOdometer
@@ -15,6 +15,7 @@ from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.motion.hybrid import HybridMotion, turn_about
 from deepvo.runtime.motion.modes import MOTION_MODES, motion_strategy
 from deepvo.runtime.motion.road import RoadMeasurement
+from deepvo.runtime.motion.tracking import TrackingView
 from deepvo.runtime.poses.se3 import euler_to_matrix, matrix_to_euler
 
 HEAD = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.9])
@@ -198,3 +199,25 @@ def test_hybrid_reset_forgets_the_scale_and_the_road(monkeypatch, tiny_model, ma
     road["tau"] = None
     # No road now, and no scale of the stream before to carry: the head's norm from the first pair.
     assert [scale for *_, scale in pairs(motion, images[:4])] == ["head"] * 3
+
+
+# ------------------------------------------------------------------------ the road's tracking image
+
+
+def test_tracking_pixels_map_back_to_the_distorted_source_and_the_horizon_is_square_to_the_normal():
+    import cv2
+
+    source = CameraIntrinsics(700.0, 700.0, 470.0, 275.0, 960, 540, distortion=(-0.25, 0.08, 0.001, -0.001))
+    view = TrackingView(source=source, width_px=480)
+    assert (view.camera.width, view.camera.height) == (480, 270) and not view.camera.distortion
+    # Source pixels, undistorted into the half-size pinhole tracking image, come back where they were.
+    source_px = np.array([[100.0, 400.0], [470.0, 500.0], [880.0, 300.0]])
+    rays = cv2.undistortPoints(source_px[:, None], source.K, np.array(source.distortion)).reshape(-1, 2)
+    tracking_px = rays * [view.camera.fx, view.camera.fy] + [view.camera.cx, view.camera.cy]
+    np.testing.assert_allclose(view.to_source(tracking_px), source_px, atol=0.05)
+    image = view.image(np.zeros((3, 64, 192), np.float32), np.full((540, 960, 3), 200, np.uint8))
+    assert image.shape == (270, 480) and image.dtype == np.float32 and image[135, 240] == 200.0
+    normal = np.array([0.0, np.cos(0.1), np.sin(0.1)])  # a road pitched 0.1 rad to the camera
+    for u, v in view.horizon_px(normal):
+        ray = np.array([(u - source.cx) / source.fx, (v - source.cy) / source.fy, 1.0])
+        assert abs(ray @ normal) < 1e-12
