@@ -21,7 +21,9 @@ from deepvo.runtime.stream import track as track_module
 from deepvo.runtime.stream.options import TrackOptions
 from deepvo.runtime.stream.track import source_intrinsics
 
-pytest.importorskip("onnx")
+pytest.importorskip(
+    "onnx", reason="builds its test models with onnx: pip install 'deepvo[export]' (or onnx alone)"
+)
 
 KITTI_SEQ = Path("kitti_clip") / "sequences" / "06"
 
