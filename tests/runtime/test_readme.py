@@ -67,6 +67,18 @@ def test_the_quick_start_and_python_examples_run_as_written(tmp_path):
     columns = re.search(r"\*\*The CSV\.\*\* Columns `([^`]+)`", README)[1]
     assert (tmp_path / "runs/00.csv").read_text().splitlines()[0] == columns
     scored = run(score, tmp_path, env).stdout
+    # "vo-run VIDEO with no --out writes into the current directory, named after the source".
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    video_folder = sorted((tmp_path / "build/synth/videos").iterdir())
+    run(f".venv/bin/vo-run {tmp_path / 'build/synth/videos/00.mp4'} --max-frames 10", elsewhere, env)
+    assert sorted(p.name for p in elsewhere.iterdir()) == [
+        "00.csv",
+        "00.geojson",
+        "00.kitti.txt",
+        "00.tum.txt",
+    ]
+    assert sorted((tmp_path / "build/synth/videos").iterdir()) == video_folder
     assert "t_rel" in scored and "ATE" in scored
 
     summary = run(calibrated, tmp_path, env).stderr
