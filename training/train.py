@@ -42,12 +42,13 @@ from .setup import (
     Loaders,
     Optimisation,
     Processes,
-    ProgressLine,
     build_model,
     fill_flow_cache,
     log,
     make_loaders,
     make_optimisation,
+    phase_line,
+    phase_text,
     start_processes,
 )
 
@@ -69,6 +70,17 @@ class TrainResult:
     best_epoch: int
     stopped_early: bool
     history: list[dict[str, float | int | str]]
+
+    @classmethod
+    def of(cls, out_dir: Path, progress: Progress, *, stopped_early: bool) -> TrainResult:
+        return cls(
+            out_dir=out_dir,
+            epochs=progress.epoch,
+            best_value=progress.best_value,
+            best_epoch=progress.best_epoch,
+            stopped_early=stopped_early,
+            history=list(progress.history),
+        )
 
 
 def motion_loss(
@@ -120,7 +132,8 @@ def run_epoch(
     if config.freeze_encoder:
         model.head.encoder.eval()  # its batch norms keep the statistics the features were measured with
     n_batches = len(loader) if limit is None else min(len(loader), limit)
-    progress = ProgressLine(label, total=n_batches, enabled=show)
+    progress = phase_line(enabled=show)
+    pairs = 0
     totals = torch.zeros(2, dtype=torch.float64, device=device)  # (loss x chunks, chunks)
     state: LSTMState | None = None
     previous = None
@@ -152,8 +165,17 @@ def run_epoch(
             state = (new_state[0].detach().float(), new_state[1].detach().float())
             previous = ids
         totals += torch.stack([loss.detach().double() * len(targets), totals.new_tensor(len(targets))])
-        progress.update(i + 1, loss=(totals[0] / totals[1]).item(), pairs=targets.shape[0] * targets.shape[1])
-    progress.close()
+        pairs += targets.shape[0] * targets.shape[1]
+        text = phase_text(
+            label,
+            i + 1,
+            n_batches,
+            pairs=pairs,
+            elapsed_s=progress.elapsed_s,
+            loss=(totals[0] / totals[1]).item(),
+        )
+        progress.update(text, force=i + 1 == n_batches)
+    progress.close(keep=show)
     if dist.is_initialized():
         dist.all_reduce(totals)
     return (totals[0] / totals[1]).item() if totals[1] > 0 else math.nan
@@ -205,6 +227,23 @@ def validate_trajectories(
             "ate_rmse_m": result.ate_rmse_m,
         }
     return scores
+
+
+def standardize_features(
+    model: DeepVO,
+    train_seqs: list[SequenceData],
+    *,
+    cache: FlowCache | None,
+    cfg: TrainConfig,
+    procs: Processes,
+    memos: dict[str, FeatureMemo] | None,
+) -> None:
+    """Set the LSTM input standardisation from the encoder's features over every training pair."""
+    train_cache = None if cfg.augment.enabled else cache  # augmented runs cache validation only
+    flows = (sequence_flows(model, seq, cache=train_cache, device=procs.device) for seq in train_seqs)
+    # The memo keeps what this pass encodes: the frozen encoder then never runs on a training pair again.
+    memo = memos["train"] if memos is not None and train_cache is not None else None
+    set_feature_stats(model, *measure_feature_stats(model, flows, mirror=cfg.mirror > 0, memo=memo))
 
 
 def _mean(values: list[float | None]) -> float | None:
@@ -355,11 +394,7 @@ def train(
             else None
         )
         if resume_from is None and model.head.standardize:
-            train_cache = None if cfg.augment.enabled else cache  # augmented runs cache validation only
-            flows = (sequence_flows(model, seq, cache=train_cache, device=procs.device) for seq in train_seqs)
-            # The memo keeps what this pass encodes: the frozen encoder then never runs on a training pair again.
-            memo = memos["train"] if memos is not None and train_cache is not None else None
-            set_feature_stats(model, *measure_feature_stats(model, flows, mirror=cfg.mirror > 0, memo=memo))
+            standardize_features(model, train_seqs, cache=cache, cfg=cfg, procs=procs, memos=memos)
         loaders = make_loaders(
             train_seqs, val_seqs, cfg=cfg, model_config=model_config, cache=cache, procs=procs
         )
@@ -400,14 +435,7 @@ def train(
                 else "nothing was saved"
             )
             raise TrainingDiverged(f"{exc}; {kept}, the last finite one (try a lower --lr)") from None
-        return TrainResult(
-            out_dir=out_dir,
-            epochs=progress.epoch,
-            best_value=progress.best_value,
-            best_epoch=progress.best_epoch,
-            stopped_early=stopped_early,
-            history=list(progress.history),
-        )
+        return TrainResult.of(out_dir, progress, stopped_early=stopped_early)
     finally:
         if procs.ddp and dist.is_initialized():
             dist.destroy_process_group()
