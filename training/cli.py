@@ -1,7 +1,8 @@
 """``vo-train``: train DeepVO on KITTI-layout data (settings: defaults < --preset < flags).
 
 Every setting flag is made from a field of TrainConfig, ModelConfig or FlowConfig: its type and its
-shown default come from the dataclass, so the command line cannot drift from the configs.
+shown default come from the dataclass (runtime.cli.options builds the flags), so the command line cannot
+drift from the configs. Only the flags given on the command line override a preset or a resumed run.
 """
 
 from __future__ import annotations

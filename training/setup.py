@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 from dataclasses import dataclass
 
 import torch
@@ -15,6 +14,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
+from deepvo.runtime.cli.progress import ProgressLine
 from deepvo.runtime.errors import InputError
 from deepvo.runtime.model.config import ModelConfig
 
@@ -30,34 +30,17 @@ def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-class ProgressLine:
-    """One stderr line per phase: batches done, running loss and throughput, redrawn in place on a terminal."""
+def phase_line(*, enabled: bool) -> ProgressLine:
+    """A phase's progress on stderr: redrawn in place on a terminal; where ``enabled`` off one, its last line."""
+    return ProgressLine(stream=sys.stderr, enabled=enabled and sys.stderr.isatty())
 
-    def __init__(self, label: str, *, total: int, enabled: bool) -> None:
-        self.label, self.total, self.enabled = label, total, enabled
-        self.tty = sys.stderr.isatty()
-        self.start = self.last_draw = time.perf_counter()
-        self.pairs = 0
-        self.text = ""
 
-    def update(self, done: int, *, pairs: int, loss: float | None = None) -> None:
-        self.pairs += pairs
-        now = time.perf_counter()
-        rate = self.pairs / max(now - self.start, 1e-9)
-        shown = "" if loss is None else f" loss {loss:.4f}"
-        self.text = f"{self.label} {done}/{self.total}{shown} {rate:.1f} pairs/s"
-        if self.enabled and self.tty and (now - self.last_draw > 0.2 or done == self.total):
-            print(f"\r{self.text}\033[K", end="", file=sys.stderr, flush=True)
-            self.last_draw = now
-
-    def close(self) -> None:
-        if self.enabled and self.text:
-            print(f"\r{self.text}\033[K" if self.tty else self.text, file=sys.stderr, flush=True)
-
-    def break_line(self) -> None:
-        """On a terminal, end the line being redrawn, so that an error message starts on its own line."""
-        if self.enabled and self.tty and self.text:
-            print(file=sys.stderr, flush=True)
+def phase_text(
+    label: str, done: int, total: int, *, pairs: int, elapsed_s: float, loss: float | None = None
+) -> str:
+    """A phase's line: batches done, the running loss and the pairs per second so far."""
+    shown = "" if loss is None else f" loss {loss:.4f}"
+    return f"{label} {done}/{total}{shown} {pairs / max(elapsed_s, 1e-9):.1f} pairs/s"
 
 
 def resolve_device(name: str, local_rank: int) -> torch.device:
@@ -129,11 +112,14 @@ def build_model(model_config: ModelConfig, cfg: TrainConfig, resume_from: Checkp
 def fill_flow_cache(model: DeepVO, seqs: list[SequenceData], cfg: TrainConfig, procs: Processes) -> FlowCache:
     """The front-end is frozen, so its output per pair is computed once for all epochs and runs."""
     cache = FlowCache(root=cfg.cache_dir, config=model.config, flow_state=model.flow.state_dict())
-    progress = ProgressLine("flow cache", total=0, enabled=procs.master)
+    progress = phase_line(enabled=procs.master)
+    pairs = 0
 
     def on_block(done: int, total: int, computed: int) -> None:
-        progress.total = total
-        progress.update(done, pairs=computed)
+        nonlocal pairs
+        pairs += computed
+        text = phase_text("flow cache", done, total, pairs=pairs, elapsed_s=progress.elapsed_s)
+        progress.update(text, force=done == total)
 
     written = cache.fill(
         [seq.image_paths for seq in seqs],
@@ -143,7 +129,7 @@ def fill_flow_cache(model: DeepVO, seqs: list[SequenceData], cfg: TrainConfig, p
         world_size=procs.world_size,
         on_block=on_block,
     )
-    progress.close()
+    progress.close(keep=procs.master)
     written_t = torch.tensor([written], device=procs.device)
     if dist.is_initialized():
         dist.all_reduce(written_t)  # also the barrier: no rank trains before the cache is whole

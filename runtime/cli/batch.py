@@ -123,40 +123,46 @@ class BatchProgress:
         self.bar.clear()
         _say(message)
 
+    def report(self, written: list[Path], *, not_run: int | None) -> None:
+        """The batch's last line: the counts, the time, what an interrupt left undone and the files written."""
+        counts = self.counts
+        self.say(
+            f"{counts['done']} done, {counts['skipped']} skipped, {counts['failed']} failed of {self.total} "
+            f"videos in {self.bar.elapsed_s:.1f} s"
+            + (f", interrupted ({not_run} not run)" if not_run is not None else "")
+            + "; wrote "
+            + ", ".join(str(p) for p in written)
+        )
+
 
 app = make_app("Run vo-run on a folder of videos in parallel on Dask (the batch extra).")
 
 
+Sources = Annotated[
+    list[str], typer.Argument(help="Video files, folders of videos, or globs.", show_default=False)
+]
+OutDir = Annotated[
+    Path, typer.Option("--out", help="Output folder (created if missing).", show_default=False)
+]
+Workers = Annotated[int | None, typer.Option("--workers", help=WORKERS_HELP, show_default=False)]
+Threads = Annotated[int | None, typer.Option("--threads", help=THREADS_HELP, show_default=False)]
+Address = Annotated[str | None, typer.Option("--address", help=ADDRESS_HELP, show_default=False)]
+Force = Annotated[bool, typer.Option("--force", help=FORCE_HELP)]
+AllGeojson = Annotated[bool, typer.Option("--all-geojson", help=ALL_GEOJSON_HELP)]
+
+
 def vo_batch(
-    sources: Annotated[
-        list[str], typer.Argument(help="Video files, folders of videos, or globs.", show_default=False)
-    ],
-    out: Annotated[
-        Path, typer.Option("--out", help="Output folder (created if missing).", show_default=False)
-    ],
-    workers: Annotated[int | None, typer.Option("--workers", help=WORKERS_HELP, show_default=False)] = None,
-    threads: Annotated[int | None, typer.Option("--threads", help=THREADS_HELP, show_default=False)] = None,
-    address: Annotated[str | None, typer.Option("--address", help=ADDRESS_HELP, show_default=False)] = None,
-    force: Annotated[bool, typer.Option("--force", help=FORCE_HELP)] = False,
-    all_geojson: Annotated[bool, typer.Option("--all-geojson", help=ALL_GEOJSON_HELP)] = False,
+    sources: Sources,
+    out: OutDir,
+    workers: Workers = None,
+    threads: Threads = None,
+    address: Address = None,
+    force: Force = False,
+    all_geojson: AllGeojson = False,
     **flags: Any,
 ) -> None:
     """Plan the batch, skip what is done, run the rest on Dask, and write the summary."""
-    # Every mistake that would fail each video the same way is one line before any work.
-    values = flag_values(TRACK_FLAGS, flags)
-    if values["calib"] is not None:
-        values["calib"] = Path(os.path.abspath(values["calib"]))  # the workers may run elsewhere
-    track_options = TrackOptions.from_flags(values)
-    for option, value in (("--workers", workers), ("--threads", threads)):
-        if value is not None and value < 1:
-            raise InputError(f"{option} must be a positive whole number, got {value}")
-    if address is not None and workers is not None:
-        raise InputError("--workers sizes the local cluster; with --address the cluster's own workers run")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: expected a folder, got a file")
-    model_dir = Path(os.path.abspath(find_model(track_options.model).path))
-    load_manifest(model_dir)  # a broken model is one line here, not a failed row per video
-    options = RunOptions(model_dir=model_dir, track=track_options)
+    options = _checked_options(flags, out=out, workers=workers, threads=threads, address=address)
     jobs = plan_jobs(find_videos(sources), Path(os.path.abspath(out)))
     out.mkdir(parents=True, exist_ok=True)
     fingerprint = options.fingerprint()
@@ -185,16 +191,29 @@ def vo_batch(
         done = [results[j.source] for j in jobs if j.source in results]
         if write_all_geojson(out / ALL_GEOJSON_FILE, done) == 0:
             progress.say(f"{ALL_GEOJSON_FILE} has no features: no run was georeferenced (give --origin)")
-    counts = progress.counts
-    progress.say(
-        f"{counts['done']} done, {counts['skipped']} skipped, {counts['failed']} failed of {len(jobs)} videos "
-        f"in {progress.bar.elapsed_s:.1f} s"
-        + (f", interrupted ({len(jobs) - len(results)} not run)" if interrupted else "")
-        + "; wrote "
-        + ", ".join(str(p) for p in written)
-    )
+    progress.report(written, not_run=len(jobs) - len(results) if interrupted else None)
     if interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _checked_options(
+    flags: dict[str, Any], *, out: Path, workers: int | None, threads: int | None, address: str | None
+) -> RunOptions:
+    """The batch's options, every mistake that would fail each video the same way one line before any work."""
+    values = flag_values(TRACK_FLAGS, flags)
+    if values["calib"] is not None:
+        values["calib"] = Path(os.path.abspath(values["calib"]))  # the workers may run elsewhere
+    track_options = TrackOptions.from_flags(values)
+    for option, value in (("--workers", workers), ("--threads", threads)):
+        if value is not None and value < 1:
+            raise InputError(f"{option} must be a positive whole number, got {value}")
+    if address is not None and workers is not None:
+        raise InputError("--workers sizes the local cluster; with --address the cluster's own workers run")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: expected a folder, got a file")
+    model_dir = Path(os.path.abspath(find_model(track_options.model).path))
+    load_manifest(model_dir)  # a broken model is one line here, not a failed row per video
+    return RunOptions(model_dir=model_dir, track=track_options)
 
 
 def _run(

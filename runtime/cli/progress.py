@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
-from ..stream.pipeline import RunStats
+if TYPE_CHECKING:  # the training loop draws its line too, without loading the runtime's stream
+    from ..stream.pipeline import RunStats
 
 
 class ProgressLine:

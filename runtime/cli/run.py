@@ -42,10 +42,10 @@ COMMAND_HELP = (
 
 OUT_HELP = (
     "Output prefix: writes PREFIX.csv, PREFIX.geojson, PREFIX.kitti.txt and PREFIX.tum.txt (and the map, "
-    "PREFIX.html, with --origin and folium installed). Default: beside "
-    "the source, named after it (video.mp4 -> video.csv ...; FOLDER -> FOLDER/../FOLDERNAME.csv ...; camera N "
-    "-> ./cameraN.csv ...). A folder (., .., or a path ending in /) gets those names inside it (--out runs/ -> "
-    "runs/video.csv ...); an empty --out is refused."
+    "PREFIX.html, with --origin and folium installed). Default: in the current folder, named after the source "
+    "(video.mp4 -> ./video.csv ...; a folder or KITTI sequence .../06 -> ./06.csv ...; camera N -> "
+    "./cameraN.csv ...), never into the source's folder. A folder (., .., or a path ending in /) gets those "
+    "names inside it (--out runs/ -> runs/video.csv ...); an empty --out is refused."
 )
 
 MAP_HELP = (
@@ -111,30 +111,36 @@ def _say(message: str) -> None:
 app = make_app("Estimate a camera trajectory with an exported DeepVO model (onnxruntime only).")
 
 
+def _option(kind: type, flag: str, help: str) -> Any:
+    """An optional ``flag`` of ``kind``, no default shown."""
+    return Annotated[kind | None, typer.Option(flag, help=help, show_default=False)]
+
+
+Source = Annotated[str, typer.Argument(help=f"What to run on: {SOURCE_HELP}.", show_default=False)]
+Out = _option(str, "--out", OUT_HELP)
+CsvPath = _option(Path, "--csv", "CSV path (overrides the prefix's).")
+GeojsonPath = _option(Path, "--geojson", "GeoJSON path (overrides the prefix's).")
+KittiPath = _option(Path, "--kitti", "KITTI pose file path (overrides the prefix's).")
+TumPath = _option(Path, "--tum", "TUM trajectory path (overrides the prefix's).")
+MapPath = _option(Path, "--map", MAP_HELP)
+MapEvery = _option(int, "--map-every", MAP_EVERY_HELP)
+PlotPath = _option(Path, "--plot", PLOT_HELP)
+PreviewPath = _option(Path, "--flow-preview", FLOW_PREVIEW_HELP)
+VideoPath = _option(Path, "--debug-video", DEBUG_VIDEO_HELP)
+
+
 def vo_run(
-    source: Annotated[str, typer.Argument(help=f"What to run on: {SOURCE_HELP}.", show_default=False)],
-    out: Annotated[str | None, typer.Option("--out", help=OUT_HELP, show_default=False)] = None,
-    csv: Annotated[Path | None, typer.Option("--csv", help="CSV path (overrides the prefix's).")] = None,
-    geojson: Annotated[
-        Path | None, typer.Option("--geojson", help="GeoJSON path (overrides the prefix's).")
-    ] = None,
-    kitti: Annotated[
-        Path | None, typer.Option("--kitti", help="KITTI pose file path (overrides the prefix's).")
-    ] = None,
-    tum: Annotated[
-        Path | None, typer.Option("--tum", help="TUM trajectory path (overrides the prefix's).")
-    ] = None,
-    map_path: Annotated[Path | None, typer.Option("--map", help=MAP_HELP, show_default=False)] = None,
-    map_every: Annotated[
-        int | None, typer.Option("--map-every", help=MAP_EVERY_HELP, show_default=False)
-    ] = None,
-    plot: Annotated[Path | None, typer.Option("--plot", help=PLOT_HELP, show_default=False)] = None,
-    preview_path: Annotated[
-        Path | None, typer.Option("--flow-preview", help=FLOW_PREVIEW_HELP, show_default=False)
-    ] = None,
-    video_path: Annotated[
-        Path | None, typer.Option("--debug-video", help=DEBUG_VIDEO_HELP, show_default=False)
-    ] = None,
+    source: Source,
+    out: Out = None,
+    csv: CsvPath = None,
+    geojson: GeojsonPath = None,
+    kitti: KittiPath = None,
+    tum: TumPath = None,
+    map_path: MapPath = None,
+    map_every: MapEvery = None,
+    plot: PlotPath = None,
+    preview_path: PreviewPath = None,
+    video_path: VideoPath = None,
     **flags: Any,
 ) -> None:
     """Stream SOURCE through the model (deepvo.track, the Python API) into the files; report speed and latency."""
@@ -161,39 +167,44 @@ def vo_run(
         _say(f"warning: {message}")
 
     with track(source, options, on_warning=warn, observer=views.observer()) as poses:
-        properties, placement = run_properties(
-            source=source, model_dir=model_dir, lat_lon=options.origin, heading=options.heading
-        )
-        video = views.start(
-            estimator=poses.estimator, fps=options.fps or getattr(poses.source, "video_fps", None)
-        )
-        # The outputs are opened (and locked) before anything is printed: a refused run is one line.
-        with (
-            StopSignals() as stop,
-            TrajectoryWriters(paths=paths, geo_properties=properties, placement=placement) as writers,
-            video or contextlib.nullcontext(),
-        ):
-            _say(poses.describe())
-            for note in ([] if options.origin else [NO_ORIGIN_NOTE]) + ([views.note] if views.note else []):
-                _say(note)
-            _write_poses(poses, writers, views, progress, stop, max_frames=options.max_frames)
-            written = list(writers.paths) + ([video.close()] if video is not None else [])
+        written = _write_run(poses, paths, views, progress)
     stats = poses.stats
-    for line in (
-        [f"warning: {note}" for note in poses.source_notes()] + stats.summary() + poses.estimator.report()
-    ):
+    for line in [f"warning: {note}" for note in poses.source_notes()] + stats.summary():
         _say(line)
-    written += views.finish(
-        name=Path(source).name or source,
-        frames=stats.frames,
-        distance_m=stats.distance_m,
-        interrupted=stats.interrupted,
-        heading_deg=poses.origin.heading_deg if poses.origin is not None else None,
-        warn=warn,
-    )
-    _say("wrote " + ", ".join(str(p) for p in written if p is not None))
+    for line in poses.estimator.report():
+        _say(line)
+    heading = poses.origin.heading_deg if poses.origin is not None else None
+    written += views.finish(stats, name=Path(source).name or source, heading_deg=heading, warn=warn)
+    _say("wrote " + ", ".join(str(p) for p in written))
     if stats.interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _write_run(poses: Track, paths: OutputPaths, views: RunViews, progress: ProgressLine) -> list[Path]:
+    """Open the files and views, say what runs, and stream every pose into them; returns the files written."""
+    options = poses.options
+    properties, placement = run_properties(
+        source=poses.spec.text, model_dir=poses.model.path, lat_lon=options.origin, heading=options.heading
+    )
+    video = views.start(
+        estimator=poses.estimator, fps=options.fps or getattr(poses.source, "video_fps", None)
+    )
+    # The outputs are opened (and locked) before anything is printed: a refused run is one line.
+    with (
+        StopSignals() as stop,
+        TrajectoryWriters(paths=paths, geo_properties=properties, placement=placement) as writers,
+        video or contextlib.nullcontext(),
+    ):
+        _say(poses.describe())
+        if options.origin is None:
+            _say(NO_ORIGIN_NOTE)
+        if views.note is not None:
+            _say(views.note)
+        _write_poses(poses, writers, views, progress, stop, max_frames=options.max_frames)
+        written = list(writers.paths)
+        if video is not None and (path := video.close()) is not None:
+            written.append(path)
+    return written
 
 
 def _write_poses(

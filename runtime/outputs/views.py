@@ -86,9 +86,10 @@ class RunViews:
             self.recorder.write(pose)
 
     def finish(
-        self, *, name: str, frames: int, distance_m: float, interrupted: bool, heading_deg: float | None, warn
+        self, stats, *, name: str, heading_deg: float | None, warn: Callable[[str], None]
     ) -> list[Path]:
-        """Write the end-of-run views (the debug video is closed by then); returns the paths written."""
+        """Write the end-of-run views from the run's ``stats`` (RunStats); returns the paths written."""
+        frames, distance_m, interrupted = stats.frames, stats.distance_m, stats.interrupted
         written = []
         if self.sampler is not None and self.sampler.kept:
             written.append(

@@ -5,9 +5,10 @@
     for pose in track("drive.mp4", model="models/default", origin=(49.05, 8.40), heading=350):
         print(pose.frame, pose.time_s, pose.position_xyz, pose.lat, pose.lon)
 
-``track`` opens what vo-run opens (the same source classes, ``VisualOdometer`` and integrator, in
-:func:`~deepvo.runtime.stream.pipeline.stream_poses`), and vo-run is a loop over it that writes each
-pose to the files. ``track_frames`` does the same for numpy images the caller already holds.
+``track`` opens what vo-run opens (the same sources, model sessions and motion strategy, streamed by
+:func:`~deepvo.runtime.stream.pipeline.stream_poses`) from the same :class:`~.options.TrackOptions`,
+and vo-run is a loop over it that writes each pose to the files. ``track_frames`` does the same for
+numpy images the caller already holds.
 Both return a :class:`Track`: a generator of :class:`~deepvo.runtime.poses.records.PoseRecord`,
 one per source frame (``motion`` says how its pose came about: one of ``records.MOTIONS``),
 computed only when pulled, in constant memory. ``motion="hybrid"`` (the default, as in vo-run)
@@ -106,9 +107,7 @@ class Track(Generator[PoseRecord, None, None]):
     def describe(self) -> str:
         """vo-run's first line: the model (where from, flow, size, precision, providers), the source, the motion."""
         odometer, estimator = self.odometer, self.estimator
-        config, manifest = odometer.manifest.model, odometer.manifest
-        flows = [f"{role} {manifest.precision_of(role)}" for role in manifest.graphs if role != "head"]
-        precision = ", ".join([*flows, f"head {odometer.head_precision} ({odometer.precision_reason})"])
+        config, precision = odometer.manifest.model, precision_text(odometer)
         where = f"{self.model.path} ({self.model.origin}; " if self.model is not None else "("
         line = (
             f"model {where}{config.flow.backend} {config.width}x{config.height}, {precision}, "
@@ -283,6 +282,13 @@ def track_frames(
 
 track.__signature__ = option_keywords(inspect.signature(track))
 track_frames.__signature__ = option_keywords(inspect.signature(track_frames))
+
+
+def precision_text(odometer: VisualOdometer) -> str:
+    """Each graph's precision, the head's with why it runs, e.g. 'flow fp32, head int8 (auto: this CPU has avx2)'."""
+    manifest = odometer.manifest
+    flows = [f"{role} {manifest.precision_of(role)}" for role in manifest.graphs if role != "head"]
+    return ", ".join([*flows, f"head {odometer.head_precision} ({odometer.precision_reason})"])
 
 
 def _odometer(model_dir: Path, options: TrackOptions) -> VisualOdometer:

@@ -209,7 +209,7 @@ def test_bad_calibration_options(dis_checkpoint, tmp_path):
 
 
 def test_vo_run_names_each_graphs_precision(int8_export, dis_export):
-    from deepvo.runtime.cli.run import precision_text
+    from deepvo.runtime.stream.track import precision_text
 
     assert (
         precision_text(VisualOdometer(model_dir=int8_export[0], provider="cpu"))

@@ -438,3 +438,15 @@ def test_without_a_model_default_the_shipped_model_runs(tmp_path, make_frames, m
     assert result.exit_code == 0, result.output
     assert f"model {shipped[0]} (the shipped pretrained model;" in " ".join(result.output.split())
     check_outputs(prefix, 8, geo=True)
+
+
+def test_a_kept_progress_line_ends_once_on_a_terminal_and_prints_once_elsewhere(tmp_path):
+    # vo-train's phases keep their last line: redrawn in place then ended on a terminal, one plain
+    # line in a log (not one per redraw).
+    for enabled, expected in ((True, "\rstep 1\rstep 2\rstep 3\rstep 3\n"), (False, "step 3\n")):
+        with open(tmp_path / "err.txt", "w") as stream:
+            line = ProgressLine(stream=stream, enabled=enabled, interval_s=0.0)
+            for k in (1, 2, 3):
+                line.update(lambda k=k: f"step {k}")
+            line.close(keep=True)
+        assert (tmp_path / "err.txt").read_bytes().decode() == expected

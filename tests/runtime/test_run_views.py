@@ -225,6 +225,7 @@ def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frame
     from typer.testing import CliRunner
 
     from deepvo.runtime.cli import run as run_cli
+    from deepvo.runtime.outputs import plots
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -232,13 +233,13 @@ def test_held_frames_are_marked_on_the_run_plot(make_model, tmp_path, make_frame
         cv2.imwrite(str(folder / f"{k:03d}.png"), image)
     model = make_model(motion=(0, 0, 0, 0, 0, 1), state_gain=1.0, nan_at=2)  # steps 3 and 6 are held
     drawn = {}
-    save_run_plot = run_cli.plots.save_run_plot
+    save_run_plot = plots.save_run_plot
 
     def spy(path, **run):
         drawn.update(run)
         return save_run_plot(path, **run)
 
-    monkeypatch.setattr(run_cli.plots, "save_run_plot", spy)
+    monkeypatch.setattr(plots, "save_run_plot", spy)
     # --motion deepvo: the head's 1 m steps, so the held poses sit at known places.
     args = [
         folder,

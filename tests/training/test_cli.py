@@ -70,6 +70,16 @@ def test_every_config_field_is_a_flag_showing_the_dataclass_default():
     assert options["train_seqs"].default == ",".join(defaults.train_seqs)
 
 
+def test_a_phase_line_reads_batches_loss_and_pairs_per_second():
+    from deepvo.training.setup import phase_text
+
+    assert (
+        phase_text("train", 3, 10, pairs=150, elapsed_s=2.0, loss=0.25)
+        == "train 3/10 loss 0.2500 75.0 pairs/s"
+    )
+    assert phase_text("flow cache", 4, 4, pairs=8, elapsed_s=0.5) == "flow cache 4/4 16.0 pairs/s"
+
+
 def test_help_fits_80_columns_and_shows_defaults_as_the_other_commands():
     # Rich cuts an option name short ("--early-stop-pati…") when one table cannot fit them all, and a
     # default given as text prints in parentheses ("[default: (0.0001)]"), unlike vo-run's "[default: auto]".
