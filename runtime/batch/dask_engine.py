@@ -6,6 +6,16 @@ given with those sessions. A worker that dies takes only its current video with 
 scheduler hands that task to another worker once (``allowed-failures`` 1) and, if that one dies
 too, the video is a failed row; the other videos carry on.
 
+A local cluster's workers are forked from vo-batch's own process, which has already imported the
+runtime. Dask's default start, a fresh interpreter per worker, imports NumPy, SciPy, OpenCV,
+onnxruntime and Dask again in each worker (and in each replacement of a dead one): the 2-core
+machine of ``bench/batch.py`` took 5-8 s to bring up two such workers against 0.4-0.5 s forked,
+under the same load. The fork is safe because this process has started no OpenCV or onnxruntime
+thread pool by then (it reads no frame and loads no model); each worker loads the model itself.
+Dask's nanny also gives its workers an environment of its own (``MALLOC_TRIM_THRESHOLD_`` among
+it, which makes glibc return freed memory at once): vo-run's work cost 22 % more CPU under it
+(2.87 against 2.36 s on a 60-frame video), so a local worker keeps vo-batch's environment.
+
 Imported only when a batch runs (the ``batch`` extra), never by the base install.
 """
 
@@ -15,6 +25,7 @@ import logging
 import os
 import uuid
 from collections.abc import Iterator, Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +40,13 @@ from .jobs import Job, RunOptions, VideoResult, run_video
 PLUGIN_NAME = "deepvo-odometer"
 # Times the scheduler gives a task whose worker died to another one (Dask's default is 3).
 ALLOWED_FAILURES = 1
+# A local cluster's settings (module docstring); Dask's sampling profiler (a stack sample of the
+# running task every 10 ms, for the dashboard, which vo-batch does not open) is off.
+LOCAL_CONFIG = {
+    "distributed.worker.multiprocessing-method": "fork",
+    "distributed.nanny.pre-spawn-environ": {},
+    "distributed.worker.profile.enabled": False,
+}
 # Seconds to reach a scheduler at --address before giving up.
 CONNECT_TIMEOUT_S = 30
 
@@ -72,51 +90,52 @@ def run_batch(
     ``threads`` is each worker's onnxruntime and OpenCV threads. The cluster is shut down when the
     generator is closed, also part way (Ctrl-C).
     """
-    silent = logging.CRITICAL  # a dead worker is reported as its video's row, not as Dask's log lines
-    cluster = None
-    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+    plugin = OdometerPlugin(model_dir=options.model_dir, provider=options.track.provider, threads=threads)
+    with ExitStack() as stack:
+        # For the whole batch: the nanny of a worker that died starts its replacement with them.
+        local = LOCAL_CONFIG if address is None else {}
+        stack.enter_context(
+            dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES} | local)
+        )
         if address is None:
+            # Each worker loads the model as it starts, before it joins: the cluster is up once all are ready.
             cluster = LocalCluster(
                 n_workers=workers,
                 threads_per_worker=1,
                 processes=True,
                 dashboard_address=None,
-                silence_logs=silent,
+                silence_logs=logging.CRITICAL,  # a dead worker is its video's row, not Dask's log lines
+                plugins={plugin},
             )
-            client = Client(cluster)
+            stack.enter_context(cluster)
+            client = stack.enter_context(Client(cluster))
         else:
             try:
-                client = Client(address, timeout=CONNECT_TIMEOUT_S)
+                client = stack.enter_context(Client(address, timeout=CONNECT_TIMEOUT_S))
             except OSError as exc:
                 raise InputError(f"--address {address}: no Dask scheduler answered ({exc})") from None
-    try:
-        client.register_plugin(
-            OdometerPlugin(model_dir=options.model_dir, provider=options.provider, threads=threads)
-        )
-        token = uuid.uuid4().hex[:8]
-        futures = {
-            client.submit(
-                _run_on_worker,
-                job,
-                options,
-                fingerprint,
-                key=f"{job.source.name}-{index}-{token}",
-                pure=False,
-            ): job
-            for index, job in enumerate(jobs)
-        }
-        for future in as_completed(futures):
-            job = futures.pop(future)
-            try:
-                yield future.result()
-            except KilledWorker:
-                yield VideoResult.failed(
-                    job, f"the worker running it died {ALLOWED_FAILURES + 1} times (killed, or out of memory)"
-                )
-            except Exception as exc:  # a bug on one video: its row says so, and the batch goes on
-                yield VideoResult.failed(job, f"{type(exc).__name__}: {exc}")
-            future.release()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+            client.register_plugin(plugin)
+        yield from _results(client, jobs, options, fingerprint)
+
+
+def _results(
+    client: Client, jobs: Sequence[Job], options: RunOptions, fingerprint: dict[str, Any]
+) -> Iterator[VideoResult]:
+    token = uuid.uuid4().hex[:8]
+    futures = {
+        client.submit(
+            _run_on_worker, job, options, fingerprint, key=f"{job.source.name}-{index}-{token}", pure=False
+        ): job
+        for index, job in enumerate(jobs)
+    }
+    for future in as_completed(futures):
+        job = futures.pop(future)
+        try:
+            yield future.result()
+        except KilledWorker:
+            yield VideoResult.failed(
+                job, f"the worker running it died {ALLOWED_FAILURES + 1} times (killed, or out of memory)"
+            )
+        except Exception as exc:  # a bug on one video: its row says so, and the batch goes on
+            yield VideoResult.failed(job, f"{type(exc).__name__}: {exc}")
+        future.release()

@@ -7,6 +7,7 @@ batch extra and skip without it.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import re
 import shutil
@@ -23,6 +24,7 @@ from typer.testing import CliRunner
 from deepvo.runtime.batch.jobs import RunOptions, completed, find_videos, plan_jobs
 from deepvo.runtime.cli.run import app as vo_run_app
 from deepvo.runtime.model.locate import shipped_model_dirs
+from deepvo.runtime.stream.options import TrackOptions
 from deepvo.runtime.synth import generate_dataset
 
 VO_BATCH = "from deepvo.runtime.cli.batch import main\nmain()\n"
@@ -123,32 +125,22 @@ def test_missing_source_is_one_line_before_any_work(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fleet, model):
-    needs_dask()
-    out = tmp_path / "out"
-    result = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
-    assert result.returncode == 0, result.stderr
-    assert "3 done, 0 skipped, 1 failed of 4 videos" in result.stderr
+def assert_vo_run_files(out: Path, fleet: Path, refs: Path, model: Path) -> None:
+    """The fleet's batch in ``out``: each good video's files are vo-run's on it alone, its row their figures."""
     rows = summary_rows(out)
     broken = rows.pop(str(fleet / "broken.mp4"))
     assert broken["status"] == "failed" and "not a video OpenCV can decode" in broken["reason"]
     assert not list(out.glob("broken*"))
-    for name, prefix in (
-        ("car1/clip", "car1/clip"),
-        ("car2/clip", "car2/clip"),
-        ("car2/other", "car2/other"),
-    ):
+    for name in ("car1/clip", "car2/clip", "car2/other"):
         source = fleet / f"{name}.mp4"
         # vo-run on that video alone, with the sidecar as --calib where there is one.
         sidecar = ["--calib", str(fleet / "car1" / "clip.calib.txt")] if name == "car1/clip" else []
-        reference = tmp_path / "ref" / name
+        reference = refs / name
         printed = vo_run(source, reference, model, *sidecar)
         for suffix in OUTPUTS:
-            assert (out / f"{prefix}{suffix}").read_bytes() == Path(f"{reference}{suffix}").read_bytes(), (
-                suffix
-            )
+            assert (out / f"{name}{suffix}").read_bytes() == Path(f"{reference}{suffix}").read_bytes(), suffix
         row = rows[str(source)]
-        assert row["status"] == "done" and row["reason"] == "" and row["outputs"] == str(out / prefix)
+        assert row["status"] == "done" and row["reason"] == "" and row["outputs"] == str(out / name)
         expected = figures_from_csv(Path(f"{reference}.csv"))
         assert int(row["frames"]) == expected["frames"] == 30
         for key in ("duration_s", "distance_m", "mean_speed_mps", "max_speed_mps"):
@@ -163,6 +155,15 @@ def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fle
             assert float(row["road_scale_share"]) == pytest.approx(
                 scales.count("ground") / len(scales), abs=1e-4
             )
+
+
+def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fleet, model):
+    needs_dask()
+    out = tmp_path / "out"
+    result = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
+    assert result.returncode == 0, result.stderr
+    assert "3 done, 0 skipped, 1 failed of 4 videos" in result.stderr
+    assert_vo_run_files(out, fleet, tmp_path / "ref", model)
     # The sidecar was used: the calibrated run differs from one with the default camera.
     default = tmp_path / "ref" / "default"
     vo_run(fleet / "car1" / "clip.mp4", default, model)
@@ -189,13 +190,77 @@ def test_a_changed_source_or_a_lost_output_is_not_done(tmp_path, fleet, model):
     (job,) = plan_jobs([source], out)
     fingerprint = RunOptions(model_dir=model).fingerprint()
     assert completed(job, fingerprint).status == "skipped"
-    assert completed(job, RunOptions(model_dir=model, motion="deepvo").fingerprint()) is None
+    assert (
+        completed(job, RunOptions(model_dir=model, track=TrackOptions(motion="deepvo")).fingerprint()) is None
+    )
     os.utime(source, ns=(source.stat().st_atime_ns, source.stat().st_mtime_ns + 10**9))
     assert completed(job, fingerprint) is None
     assert vo_batch(source, "--out", out, "--workers", "1", "--model", model).returncode == 0
     assert completed(job, fingerprint) is not None
     Path(f"{job.prefix}.tum.txt").write_text("")
     assert completed(job, fingerprint) is None
+
+
+def _stop(process: subprocess.Popen) -> None:
+    process.terminate()
+    try:
+        process.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, log: Path) -> str:
+    """The address `dask scheduler --scheduler-file` wrote, once it has written it whole."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        assert scheduler.poll() is None, log.read_text()
+        try:
+            return json.loads(scheduler_file.read_text())["address"]
+        except (OSError, ValueError, KeyError):
+            time.sleep(0.1)
+    pytest.fail(f"dask scheduler wrote no address in 120 s: {log.read_text()}")
+
+
+def test_address_runs_the_batch_on_a_cluster_started_with_dask_own_commands(tmp_path, fleet, model):
+    """docs/batch.md's cluster: `dask scheduler` and `dask worker` from the batch extra, then vo-batch --address."""
+    distributed = needs_dask()
+    from deepvo.runtime.batch.dask_engine import PLUGIN_NAME
+
+    dask_cli = Path(sys.executable).with_name("dask")  # installed with distributed, beside this interpreter
+    scheduler_file = tmp_path / "scheduler.json"
+    env = os.environ | {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
+    started: list[subprocess.Popen] = []
+
+    def start(*args: str, log: str) -> None:
+        with open(tmp_path / log, "wb") as handle:
+            argv = [str(dask_cli), *args]
+            started.append(subprocess.Popen(argv, env=env, stdout=handle, stderr=subprocess.STDOUT))
+
+    try:
+        start(
+            *("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard"),
+            *("--scheduler-file", str(scheduler_file)),
+            log="scheduler.log",
+        )
+        address = _scheduler_address(scheduler_file, started[0], tmp_path / "scheduler.log")
+        start("worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard", log="worker.log")
+        with distributed.Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+
+        out = tmp_path / "out"
+        result = vo_batch(fleet, "--out", out, "--address", address, "--model", model)
+        assert result.returncode == 0, result.stderr
+        assert f"4 videos on the Dask cluster at {address}" in result.stderr
+        assert "3 done, 0 skipped, 1 failed of 4 videos" in result.stderr
+        with distributed.Client(address, timeout=60) as client:
+            # Both of the cluster's workers loaded the model (the plugin vo-batch registered) and kept it.
+            loaded = client.run(lambda dask_worker: dask_worker.plugins[PLUGIN_NAME].odometer is not None)
+        assert list(loaded.values()) == [True, True]
+        assert_vo_run_files(out, fleet, tmp_path / "ref", model)
+    finally:
+        for process in reversed(started):
+            _stop(process)
 
 
 @pytest.fixture(scope="module")
