@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import uuid
 from collections.abc import Iterator, Sequence
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -52,13 +53,18 @@ CONNECT_TIMEOUT_S = 30
 
 
 class OdometerPlugin(WorkerPlugin):
-    """Loads the model's sessions once per worker process and keeps them for all its videos."""
+    """Loads the model's sessions once per worker process and keeps them for all its videos.
+
+    A video runs on sessions no other video uses at the same time (OpenCV's DIS flow keeps buffers of
+    its own): a worker with more than one thread (``dask worker --nthreads N``) that runs several
+    videos at once loads another copy for each one beyond the first, and keeps it too.
+    """
 
     name = PLUGIN_NAME
 
     def __init__(self, *, model_dir: Path, provider: str, threads: int) -> None:
         self.model_dir, self.provider, self.threads = model_dir, provider, threads
-        self.odometer: VisualOdometer | None = None
+        self.idle: list[VisualOdometer] = []  # the sessions no video is running on
 
     def setup(self, worker) -> None:
         import cv2
@@ -68,12 +74,28 @@ class OdometerPlugin(WorkerPlugin):
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
         cv2.setNumThreads(self.threads)
-        self.odometer = VisualOdometer(model_dir=self.model_dir, provider=self.provider, threads=self.threads)
+        self._lock = threading.Lock()
+        self.idle = [self._load()]
+
+    def _load(self) -> VisualOdometer:
+        return VisualOdometer(model_dir=self.model_dir, provider=self.provider, threads=self.threads)
+
+    @contextmanager
+    def odometer(self) -> Iterator[VisualOdometer]:
+        """Sessions for one video, this worker's own, given back when it ends."""
+        with self._lock:
+            odometer = self.idle.pop() if self.idle else None
+        odometer = odometer or self._load()
+        try:
+            yield odometer
+        finally:
+            with self._lock:
+                self.idle.append(odometer)
 
 
 def _run_on_worker(job: Job, options: RunOptions, fingerprint: dict[str, Any]) -> VideoResult:
-    plugin = get_worker().plugins[PLUGIN_NAME]
-    return run_video(job, options, plugin.odometer, fingerprint=fingerprint)
+    with get_worker().plugins[PLUGIN_NAME].odometer() as odometer:
+        return run_video(job, options, odometer, fingerprint=fingerprint)
 
 
 def run_batch(

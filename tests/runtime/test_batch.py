@@ -29,6 +29,15 @@ from deepvo.runtime.synth import generate_dataset
 
 VO_BATCH = "from deepvo.runtime.cli.batch import main\nmain()\n"
 OUTPUTS = (".csv", ".geojson", ".kitti.txt", ".tum.txt")
+# docs/batch.md's Dask config for a cluster's scheduler and workers.
+DASK_CONFIG_YAML = """\
+distributed:
+  scheduler:
+    allowed-failures: 1
+  nanny:
+    pre-spawn-environ:
+      MALLOC_TRIM_THRESHOLD_: null
+"""
 # A 3x3 K for the sidecar test, in the synthetic videos' pixels (384x128).
 SIDECAR_K = "300 0 192\n0 300 64\n0 0 1\n"
 
@@ -201,6 +210,27 @@ def test_a_changed_source_or_a_lost_output_is_not_done(tmp_path, fleet, model):
     assert completed(job, fingerprint) is None
 
 
+def test_a_worker_running_two_videos_at_once_lends_each_its_own_sessions(model):
+    """A `dask worker --nthreads 2` runs two videos at once: OpenCV's DIS keeps buffers, so they never share one."""
+    needs_dask()
+    import cv2
+
+    from deepvo.runtime.batch.dask_engine import OdometerPlugin
+
+    plugin = OdometerPlugin(model_dir=model, provider="auto", threads=1)
+    threads = cv2.getNumThreads()
+    try:
+        plugin.setup(worker=None)  # what a worker does as it joins
+    finally:
+        cv2.setNumThreads(threads)  # setup sets this process's OpenCV threads; the other tests keep theirs
+    (loaded,) = plugin.idle
+    with plugin.odometer() as first, plugin.odometer() as second:
+        assert first is loaded and second is not first and not plugin.idle
+    assert {id(o) for o in plugin.idle} == {id(first), id(second)}  # both kept for the next videos
+    with plugin.odometer() as again:
+        assert again in (first, second)
+
+
 def _stop(process: subprocess.Popen) -> None:
     process.terminate()
     try:
@@ -225,11 +255,16 @@ def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, log: P
 def test_address_runs_the_batch_on_a_cluster_started_with_dask_own_commands(tmp_path, fleet, model):
     """docs/batch.md's cluster: `dask scheduler` and `dask worker` from the batch extra, then vo-batch --address."""
     distributed = needs_dask()
+    import dask
+
     from deepvo.runtime.batch.dask_engine import PLUGIN_NAME
 
     dask_cli = Path(sys.executable).with_name("dask")  # installed with distributed, beside this interpreter
     scheduler_file = tmp_path / "scheduler.json"
-    env = os.environ | {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
+    # docs/batch.md's config file, read by both commands (Dask reads the YAML files of $DASK_CONFIG).
+    (tmp_path / "dask").mkdir()
+    (tmp_path / "dask" / "deepvo.yaml").write_text(DASK_CONFIG_YAML)
+    env = os.environ | {"DASK_CONFIG": str(tmp_path / "dask")}
     started: list[subprocess.Popen] = []
 
     def start(*args: str, log: str) -> None:
@@ -244,7 +279,7 @@ def test_address_runs_the_batch_on_a_cluster_started_with_dask_own_commands(tmp_
             log="scheduler.log",
         )
         address = _scheduler_address(scheduler_file, started[0], tmp_path / "scheduler.log")
-        start("worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard", log="worker.log")
+        start("worker", address, "--nworkers", "2", "--nthreads", "1", log="worker.log")
         with distributed.Client(address, timeout=60) as client:
             client.wait_for_workers(2, timeout=120)
 
@@ -254,9 +289,14 @@ def test_address_runs_the_batch_on_a_cluster_started_with_dask_own_commands(tmp_
         assert f"4 videos on the Dask cluster at {address}" in result.stderr
         assert "3 done, 0 skipped, 1 failed of 4 videos" in result.stderr
         with distributed.Client(address, timeout=60) as client:
-            # Both of the cluster's workers loaded the model (the plugin vo-batch registered) and kept it.
-            loaded = client.run(lambda dask_worker: dask_worker.plugins[PLUGIN_NAME].odometer is not None)
-        assert list(loaded.values()) == [True, True]
+            # Each of the cluster's workers loaded the model once (the plugin vo-batch registered) and kept it.
+            loaded = client.run(lambda dask_worker: len(dask_worker.plugins[PLUGIN_NAME].idle))
+            trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+            retries = client.run_on_scheduler(
+                lambda: dask.config.get("distributed.scheduler.allowed-failures")
+            )
+        assert list(loaded.values()) == [1, 1]
+        assert list(trim.values()) == [None, None] and retries == 1  # the config file was read
         assert_vo_run_files(out, fleet, tmp_path / "ref", model)
     finally:
         for process in reversed(started):
