@@ -29,7 +29,7 @@ from .onnx_scan import GraphScan, scan_graph
 
 
 def sha256_file(path: str | Path) -> str:
-    """The file's sha256 as 64 lowercase hex digits, read in 1 MiB blocks (a graph's weights may not fit memory twice)."""
+    """The file's sha256 in lowercase hex, read in 1 MiB blocks: a graph's weights need not fit in memory."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
