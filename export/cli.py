@@ -99,7 +99,8 @@ def vo_export(
     from deepvo.runtime.model.folder import load_manifest
     from deepvo.training.checkpoint import load_checkpoint, resolve_checkpoint
 
-    from .exporter import check_export, check_frames, check_replaceable, export_checkpoint
+    from .exporter import check_export, check_frames, export_checkpoint
+    from .folder import check_replaceable
     from .parity import reset_text
 
     check_opset(opset)

@@ -11,15 +11,12 @@ one ONNX ``LSTM`` node.
 
 from __future__ import annotations
 
-import json
 import platform
 import shutil
 import tempfile
 import time
-import uuid
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from importlib import metadata
@@ -34,25 +31,19 @@ import torchvision
 
 from deepvo.runtime.camera.calibration import read_calibration
 from deepvo.runtime.camera.intrinsics import CameraIntrinsics
-from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.files import atomic_write_text, default_file_mode, read_image, umask
+from deepvo.runtime.errors import InputError
+from deepvo.runtime.files import read_image
 from deepvo.runtime.model.config import ModelConfig
-from deepvo.runtime.model.contract import (
-    GRAPH_FILES,
-    MANIFEST_FILE,
-    MANIFEST_FORMAT,
-    fallback_intrinsics,
-    graph_metadata,
-    io_shapes,
-)
-from deepvo.runtime.model.folder import sha256_file
+from deepvo.runtime.model.contract import GRAPH_FILES, fallback_intrinsics, graph_metadata
 from deepvo.runtime.model.manifest import GraphEntry, Manifest
 from deepvo.training.checkpoint import Checkpoint
 from deepvo.training.model import DeepVO
 
+from .folder import save_graph, staged_folder, write_manifest
 from .graphs import example_inputs, graph_modules
 from .limits import DEFAULT_OPSET, CheckOptions, check_opset
 from .parity import (
+    INT8_GATE,
     ParityError,
     ParityReport,
     check_int8_gate,
@@ -61,11 +52,9 @@ from .parity import (
     synthetic_frames,
     torch_flows,
 )
+from .quantize import quantize_export
 
 EXPORTER = "torch.onnx.export(dynamo=False)"
-# Tensors above this many bytes go to the graph's external-data file: every weight matrix, while
-# the small shape constants stay inline where onnx tools can read them.
-EXTERNAL_DATA_THRESHOLD = 1024
 
 
 def versions() -> dict[str, str]:
@@ -83,15 +72,6 @@ def versions() -> dict[str, str]:
         "onnxruntime": onnxruntime.__version__,
         "numpy": np.__version__,
     }
-
-
-def graph_io(model: onnx.ModelProto) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
-    """(inputs, outputs) {name: shape} as the graph itself declares them."""
-
-    def shapes(values) -> dict[str, list[int]]:
-        return {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in values}
-
-    return shapes(model.graph.input), shapes(model.graph.output)
 
 
 def export_graph(
@@ -129,39 +109,6 @@ def export_graph(
         shutil.rmtree(raw_dir, ignore_errors=True)
     onnx.helper.set_model_props(graph, graph_metadata(role, model.config, state_reset_period))
     return save_graph(graph, folder, role=role, config=model.config)
-
-
-def save_graph(
-    graph: onnx.ModelProto, folder: Path, *, role: str, config, file: str | None = None
-) -> tuple[GraphEntry, dict[str, int]]:
-    """Write ``graph`` as ``file`` (default: ``role``'s) and its external data in ``folder``, checked; -> its entry and {file: bytes}."""
-    file = file or GRAPH_FILES[role]
-    data_file = f"{file}.data"
-    for stale in (folder / file, folder / data_file):
-        # onnx appends external data to an existing file; a re-save (the int8 head) starts afresh.
-        stale.unlink(missing_ok=True)
-    onnx.save_model(
-        graph,
-        str(folder / file),
-        save_as_external_data=True,
-        all_tensors_to_one_file=True,
-        location=data_file,
-        size_threshold=EXTERNAL_DATA_THRESHOLD,
-    )
-    # The path form: the checker then reads the external data and checks it too.
-    onnx.checker.check_model(str(folder / file), full_check=True)
-    inputs, outputs = graph_io(graph)
-    expected = io_shapes(role, config)
-    if (inputs, outputs) != expected:
-        raise ContractError(f"exported {file} has I/O {inputs} -> {outputs}, the contract expects {expected}")
-    files = [file] + ([data_file] if (folder / data_file).is_file() else [])
-    for f in files:
-        # onnx writes external data owner-only; the graph and its weights should be equally readable.
-        (folder / f).chmod(default_file_mode())
-    entry = GraphEntry(
-        file=file, sha256={f: sha256_file(folder / f) for f in files}, inputs=inputs, outputs=outputs
-    )
-    return entry, {f: (folder / f).stat().st_size for f in files}
 
 
 def export_model(
@@ -235,98 +182,6 @@ def training_intrinsics(
     return fallback_intrinsics(config)
 
 
-def write_manifest(folder: str | Path, manifest: Manifest) -> None:
-    """Write ``manifest.json`` whole (a rename), so a reader never sees half of it."""
-    atomic_write_text(Path(folder) / MANIFEST_FILE, json.dumps(manifest.to_dict(), indent=2) + "\n")
-
-
-def foreign_entries(out: Path) -> list[str] | None:
-    """What in folder ``out`` an export did not write: None if it is ours (or empty) to replace.
-
-    Ours means a manifest whose ``format`` is deepvo's, beside nothing but the files it lists: a
-    folder of someone else's files that happens to hold a ``manifest.json`` is never ours.
-    """
-    names = sorted(p.name for p in out.iterdir())
-    if not names:
-        return None
-    try:
-        data = json.loads((out / MANIFEST_FILE).read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
-        return names
-    graphs = data.get("graphs") if isinstance(data, dict) else None
-    if not isinstance(graphs, dict) or data.get("format") != MANIFEST_FORMAT:
-        return names
-    alternatives = data.get("alternatives") or {}
-    if not isinstance(alternatives, dict) or not all(isinstance(v, dict) for v in alternatives.values()):
-        return names
-    entries = [
-        *graphs.values(),
-        *(entry for by_precision in alternatives.values() for entry in by_precision.values()),
-    ]
-    listed = {MANIFEST_FILE}
-    for entry in entries:
-        if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), dict):
-            return names
-        listed.update(str(name) for name in entry["sha256"])
-        listed.add(str(entry.get("file")))
-    foreign = [
-        name
-        for name in names
-        if name not in listed or (out / name).is_symlink() or not (out / name).is_file()
-    ]
-    return foreign or None
-
-
-def check_replaceable(out: Path) -> None:
-    """Refuse an ``out`` that exists and is not an earlier export or an empty folder, touching nothing."""
-    if not out.exists() and not out.is_symlink():
-        return
-    if out.is_symlink() or not out.is_dir():
-        raise InputError(f"--out {out} exists and is not a folder; refusing to replace it")
-    foreign = foreign_entries(out)
-    if foreign:
-        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise InputError(
-            f"--out {out} exists and is not a deepvo export (it holds {shown}, which no deepvo manifest "
-            "there lists); refusing to replace it"
-        )
-
-
-@contextmanager
-def staged_folder(out: str | Path) -> Iterator[Path]:
-    """A new folder beside ``out`` that replaces ``out`` only when the block completes.
-
-    The export is written into ``.NAME.*.partial`` and renamed into place at the end, so a
-    crash or a failed parity check never leaves a folder that looks like a complete export; an
-    earlier export is moved aside first and removed after the swap.
-    """
-    out = Path(out)
-    check_replaceable(out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    except OSError as exc:
-        raise InputError(f"cannot write an export at {out} ({exc.strerror or exc})") from None
-    # mkdtemp makes a private folder; the export should get the permissions any new folder gets.
-    staging.chmod(0o777 & ~umask())
-    try:
-        yield staging
-        check_replaceable(out)  # again: the export took minutes, and someone may have written there since
-        old = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.old") if out.exists() else None
-        if old is not None:
-            out.rename(old)
-        try:
-            staging.rename(out)
-        except OSError:
-            if old is not None:
-                old.rename(out)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-
-
 def format_bytes(size: int) -> str:
     return f"{size / 1e6:.1f} MB" if size >= 1e5 else f"{size / 1e3:.1f} kB"
 
@@ -347,8 +202,6 @@ def check_frames(checkpoint: Checkpoint, options: CheckOptions, *, gated: bool, 
     ``gated``: the int8 gate runs, which rolls more steps than parity (a long run's drift). ``int8``:
     the head is calibrated on frames the gate does not see: those after the gate's, or another drive.
     """
-    from .quantize import INT8_GATE
-
     config, camera = checkpoint.model_config, checkpoint.camera
     rolled = max(options.steps, INT8_GATE.steps) if gated else options.steps
     pairs = options.calibration_pairs
@@ -430,8 +283,6 @@ def export_checkpoint(
 ) -> None:
     """Export ``checkpoint`` to ``out``; with ``frames``, check its parity, and with ``int8``, quantise its
     head behind the int8 gate. Nothing is written to ``out`` unless every check passes."""
-    from .quantize import quantize_export
-
     with staged_folder(out) as staging:
         manifest = export_model(
             checkpoint.model,

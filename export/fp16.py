@@ -23,8 +23,9 @@ from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.errors import ContractError, InputError
 from deepvo.runtime.model.contract import HEAD_GRAPH_FILE
 from deepvo.runtime.model.folder import load_manifest
+from deepvo.training.checkpoint import load_checkpoint
 
-from .exporter import save_graph, staged_folder, write_manifest
+from .folder import save_graph, staged_folder, write_manifest
 from .limits import MIN_STEPS
 from .parity import TF32, ParityError, check_parity, read_frames, synthetic_frames
 
@@ -105,8 +106,6 @@ def command(
     steps: Annotated[int, typer.Option("--steps", help=f"Frame pairs compared (>= {MIN_STEPS}).")] = 40,
 ) -> None:
     """Convert, then compare onnxruntime on the float16 folder with PyTorch on the checkpoint."""
-    from deepvo.training.checkpoint import load_checkpoint
-
     if steps < MIN_STEPS:
         raise InputError(f"--steps must be at least {MIN_STEPS}, got {steps}")
     checkpoint = load_checkpoint(checkpoint_path)

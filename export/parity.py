@@ -100,6 +100,38 @@ TF32 = Tolerances(
 TOLERANCES = {"cpu": FLOAT32, "cuda": TF32}
 
 
+@dataclass(frozen=True)
+class Int8Gate:
+    """How far the int8 model's trajectory may move from the float32 model's on the gate frames.
+
+    End to end over at least ``steps`` steps (the runtime's own session, state fed back and reset
+    as trained): every integrated position within ``position_fraction`` of the float32 path length,
+    and every step's angles within ``angle_rad``. At 2 % a 1 km drive may drift 20 m further than
+    the float32 model does: about the float32 model's own error on KITTI, so int8 at most doubles
+    it; 5e-3 rad (0.29 deg) per step is a tenth of a typical KITTI step's turn at speed.
+
+    A roll of a hundred steps does not bound a long run by itself: a small systematic error grows
+    with the length. Two more figures bound it at ``horizon_steps``. A distance bias (int8 steps
+    a fixed fraction longer or shorter) keeps its fraction at every length, so the int8 path may
+    differ from the float32 one by at most ``position_fraction``. A heading bias of r rad per step
+    moves the end of an n-step path sideways by about r n / 2 of its length, so the rotation the
+    int8 model has drifted from the float32 one by the end of the roll, per step, may be at most
+    ``2 position_fraction / horizon_steps``.
+    """
+
+    position_fraction: float = 0.02
+    angle_rad: float = 5e-3
+    steps: int = 100
+    horizon_steps: int = 1000
+
+    @property
+    def rotation_drift_rad_per_step(self) -> float:
+        return 2.0 * self.position_fraction / self.horizon_steps
+
+
+INT8_GATE = Int8Gate()
+
+
 def reset_text(period: int) -> str:
     return f"state reset every {period} steps" if period else "state never reset"
 
@@ -268,17 +300,12 @@ def _onnx_head_roll(odometer: VisualOdometer, flows: list[np.ndarray]) -> dict[s
     return {name: np.stack(values) for name, values in rows.items()}
 
 
-def _onnx_end_to_end(
-    odometer: VisualOdometer, frames: list[np.ndarray]
-) -> tuple[list[np.ndarray], np.ndarray]:
+def roll(odometer: VisualOdometer, frames: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Preprocessed ``frames`` through the runtime's session as vo-run rolls them -> ((2, H, W) flows, (steps, 6) motions)."""
     odometer.reset()
     odometer.prime(frames[0])
-    flows, motions = [], []
-    for frame in frames[1:]:
-        motion, flow = odometer.step(frame)
-        flows.append(flow[0])
-        motions.append(motion)
-    return flows, np.stack(motions)
+    steps = [odometer.step(frame) for frame in frames[1:]]
+    return [flow[0] for _, flow in steps], np.stack([motion for motion, _ in steps])
 
 
 def check_model_matches(model: DeepVO, manifest, *, state_reset_period: int, camera: int) -> None:
@@ -330,7 +357,7 @@ def _provider_figures(
     provider: str, odometer: VisualOdometer, frames: list[np.ndarray], ref: _Reference, tolerances: Tolerances
 ) -> list[Figure]:
     """Every figure of one provider; NonFiniteOutput propagates from the odometer."""
-    onnx_flows, onnx_motions = _onnx_end_to_end(odometer, frames)
+    onnx_flows, onnx_motions = roll(odometer, frames)
     onnx_head = _onnx_head_roll(odometer, ref.head_flows)
 
     flow_diff = np.stack(onnx_flows).astype(np.float64) - ref.flows  # (steps, 2, H, W)
@@ -403,7 +430,7 @@ def check_parity(
     )
 
 
-def int8_gate_figures(motions: np.ndarray, int8_motions: np.ndarray, *, gate) -> list[Figure]:
+def int8_gate_figures(motions: np.ndarray, int8_motions: np.ndarray, *, gate: Int8Gate) -> list[Figure]:
     """The gate's figures: the int8 model's (steps, 6) motions, integrated, against the float32 model's."""
     poses = relative_to_absolute(motions)  # (steps + 1, 4, 4)
     positions = poses[:, :3, 3]
@@ -450,15 +477,13 @@ def check_int8_gate(
     frames_source: str,
     state_reset_period: int,
     camera: int,
-    gate=None,
+    gate: Int8Gate | None = None,
 ) -> ParityReport:
     """The int8 export in ``model_dir`` against ``model`` (PyTorch, float32) on ``frames``, end to end.
 
     The runtime's own session runs the int8 graphs on CPU, flow and state fed back and reset as in
-    vo-run; its trajectory is compared with the float32 model's under ``quantize.INT8_GATE``.
+    vo-run; its trajectory is compared with the float32 model's under :data:`INT8_GATE`.
     """
-    from .quantize import INT8_GATE
-
     gate = gate or INT8_GATE
     if len(frames) - 1 < gate.steps:
         raise InputError(f"the int8 gate needs at least {gate.steps + 1} frames, got {len(frames)}")
@@ -471,7 +496,7 @@ def check_int8_gate(
     odometer = VisualOdometer(model_dir=model_dir, provider="cpu", precision=manifest.precision_of("head"))
     notes: list[str] = []
     try:
-        _, int8_motions = _onnx_end_to_end(odometer, frames)
+        _, int8_motions = roll(odometer, frames)
     except NonFiniteOutput as exc:
         notes.append(f"cpu: {exc}")
         figures = [Figure("head output finite", "cpu", math.inf, 0.0, "")]

@@ -16,7 +16,7 @@ and AMX where the CPU has them:
   float32 the drift was 8e-6 rad per step.
 
 int8 cannot meet the float32 parity tolerances (the outputs move by a few per cent of their
-magnitude), so the int8 graph has its own gate, on the trajectory it produces (``INT8_GATE``).
+magnitude), so the int8 graph has its own gate, on the trajectory it produces (``parity.INT8_GATE``).
 
 ``python -m deepvo.export.quantize MODEL --data DIR --sequence XX`` adds the int8 head to a float32
 model folder beside its float32 one (the manifest's ``alternatives``), for the runtime to choose
@@ -33,7 +33,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -51,11 +51,14 @@ from onnxruntime.quantization import (
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.errors import ContractError, InputError
-from deepvo.runtime.model.contract import HEAD_INPUTS, META_PRECISION
+from deepvo.runtime.model.contract import GRAPH_FILES, HEAD_INPUTS, META_PRECISION
 from deepvo.runtime.model.folder import load_manifest
 from deepvo.runtime.model.manifest import GraphEntry, Manifest
+from deepvo.runtime.model.session import VisualOdometer
 
-from .exporter import GRAPH_FILES, save_graph, write_manifest
+from .folder import save_graph, write_manifest
+from .fp16 import float16_weights
+from .parity import INT8_GATE, Int8Gate, ParityError, ParityReport, int8_gate_figures, read_frames, roll
 
 METHOD = (
     "static QDQ on conv 2-5 (per-channel s8 weights, u8 activations, MinMax calibration; conv 1, the LSTM "
@@ -63,36 +66,6 @@ METHOD = (
 )
 
 
-@dataclass(frozen=True)
-class Int8Gate:
-    """How far the int8 model's trajectory may move from the float32 model's on the gate frames.
-
-    End to end over at least ``steps`` steps (the runtime's own session, state fed back and reset
-    as trained): every integrated position within ``position_fraction`` of the float32 path length,
-    and every step's angles within ``angle_rad``. At 2 % a 1 km drive may drift 20 m further than
-    the float32 model does: about the float32 model's own error on KITTI, so int8 at most doubles
-    it; 5e-3 rad (0.29 deg) per step is a tenth of a typical KITTI step's turn at speed.
-
-    A roll of a hundred steps does not bound a long run by itself: a small systematic error grows
-    with the length. Two more figures bound it at ``horizon_steps``. A distance bias (int8 steps
-    a fixed fraction longer or shorter) keeps its fraction at every length, so the int8 path may
-    differ from the float32 one by at most ``position_fraction``. A heading bias of r rad per step
-    moves the end of an n-step path sideways by about r n / 2 of its length, so the rotation the
-    int8 model has drifted from the float32 one by the end of the roll, per step, may be at most
-    ``2 position_fraction / horizon_steps``.
-    """
-
-    position_fraction: float = 0.02
-    angle_rad: float = 5e-3
-    steps: int = 100
-    horizon_steps: int = 1000
-
-    @property
-    def rotation_drift_rad_per_step(self) -> float:
-        return 2.0 * self.position_fraction / self.horizon_steps
-
-
-INT8_GATE = Int8Gate()
 # The int8 head beside a float32 one in the same folder.
 INT8_HEAD_FILE = "head_int8.onnx"
 
@@ -265,20 +238,10 @@ def share_weights(graph: onnx.ModelProto, folder: Path, entry: GraphEntry) -> st
     return shared
 
 
-def roll(odometer, frames: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
-    """Preprocessed ``frames`` through the runtime's session as vo-run rolls them -> ((2, H, W) flows, (steps, 6) motions)."""
-    odometer.reset()
-    odometer.prime(frames[0])
-    steps = [odometer.step(frame) for frame in frames[1:]]
-    return [flow[0] for _, flow in steps], np.stack([motion for motion, _ in steps])
-
-
 def _int8_graph(
     folder: Path, manifest: Manifest, work: Path, *, flows: list[np.ndarray], float16_stored: bool
 ) -> tuple[onnx.ModelProto, str]:
     """``folder``'s float32 head with convolutions 2-5 in int8, calibrated on ``flows``; -> it and conv 1."""
-    from .fp16 import float16_weights
-
     with _quiet_quantizer():
         source = float32_initializers(onnx.load(str(folder / manifest.graphs["head"].file)))
         onnx.save_model(
@@ -354,10 +317,6 @@ def add_int8_head(
 
     The gate rolls ``frames`` through the runtime with each graph; a failed gate leaves the folder as it was.
     """
-    from deepvo.runtime.model.session import VisualOdometer
-
-    from .parity import ParityReport, int8_gate_figures
-
     manifest = load_manifest(folder)
     if manifest.precision_of("head") != "fp32" or manifest.alternatives:
         raise InputError(
@@ -407,8 +366,6 @@ def command(
     ] = 24,
 ) -> None:
     """Calibrate on the frames after the gate's, quantise, gate against the folder's float32 head, write."""
-    from .parity import ParityError, read_frames
-
     manifest = load_manifest(model_dir)
     count = INT8_GATE.steps + 1 + calibration_pairs + 1
     frames = read_frames(data, sequence, camera=manifest.camera, count=count, config=manifest.model)

@@ -12,7 +12,8 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
 onnx = pytest.importorskip("onnx", reason="needs the export extra: pip install 'deepvo[export]'")
 
-from deepvo.export.exporter import EXPORTER, EXTERNAL_DATA_THRESHOLD, export_model, staged_folder  # noqa: E402
+from deepvo.export.exporter import EXPORTER, export_model  # noqa: E402
+from deepvo.export.folder import EXTERNAL_DATA_THRESHOLD, staged_folder  # noqa: E402
 from deepvo.export.graphs import graph_modules  # noqa: E402
 from deepvo.export.limits import DEFAULT_OPSET, check_opset  # noqa: E402
 from deepvo.runtime.errors import InputError  # noqa: E402

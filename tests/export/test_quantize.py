@@ -29,14 +29,14 @@ def vo_export(*args) -> tuple[int, str]:
 # A random head quantises far worse than a trained one (its heading drifts ~1e-4 rad per step
 # against the trained shipped model's 6e-6, bench/results/int8_accuracy.json), so the tests of the
 # int8 plumbing gate it with a short horizon; the real gate's figures are tested on their own below.
-LENIENT_GATE = quantize.Int8Gate(horizon_steps=quantize.INT8_GATE.steps)
+LENIENT_GATE = parity.Int8Gate(horizon_steps=parity.INT8_GATE.steps)
 
 
 @pytest.fixture(scope="module")
 def int8_export(dis_checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "onnx"
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(quantize, "INT8_GATE", LENIENT_GATE)
+        patch.setattr(parity, "INT8_GATE", LENIENT_GATE)
         code, output = vo_export(dis_checkpoint, "--out", out, "--int8", "--calibration-pairs", "6")
     assert code == 0, output
     return out, output
@@ -55,7 +55,7 @@ def test_int8_export_passes_parity_then_its_gate(int8_export):
         "flow_fields": 6,
     }
     assert head["gate"]["passed"] and [f["unit"] for f in head["gate"]["figures"]] == ["m", "rad", "", "rad"]
-    assert head["gate"]["head_steps"] == quantize.INT8_GATE.steps
+    assert head["gate"]["head_steps"] == parity.INT8_GATE.steps
     assert manifest.parity["passed"]  # the float32 report is kept beside the int8 one
     data = json.loads((out / MANIFEST_FILE).read_text())
     assert data["precision"] == {"head": "int8"}
@@ -102,7 +102,7 @@ def test_check_only_gates_an_int8_export_with_the_int8_gate(dis_checkpoint, int8
     code, output = vo_export(dis_checkpoint, "--out", out, "--check-only")
     # The real gate: the random head's heading drift would leave a 1000-step run > 2 % off its path.
     assert code == 1 and "int8 rotation drift per step" in output.strip().splitlines()[-1], output
-    monkeypatch.setattr(quantize, "INT8_GATE", LENIENT_GATE)
+    monkeypatch.setattr(parity, "INT8_GATE", LENIENT_GATE)
     code, output = vo_export(dis_checkpoint, "--out", out, "--check-only")
     assert code == 0, output
     assert "int8 gate: passed" in output and "parity: passed" not in output
@@ -112,7 +112,7 @@ def test_an_int8_head_that_misses_the_gate_is_refused(dis_checkpoint, dis_export
     out = tmp_path / "onnx"
     shutil.copytree(dis_export, out)
     before = (out / MANIFEST_FILE).read_text()
-    monkeypatch.setattr(quantize, "INT8_GATE", quantize.Int8Gate(position_fraction=1e-9, angle_rad=1e-9))
+    monkeypatch.setattr(parity, "INT8_GATE", parity.Int8Gate(position_fraction=1e-9, angle_rad=1e-9))
     code, output = vo_export(dis_checkpoint, "--out", out, "--int8", "--calibration-pairs", "2")
     assert code == 1, output
     last = output.strip().splitlines()[-1]
@@ -128,7 +128,7 @@ def test_calibration_frames_follow_the_parity_frames_in_data(dis_checkpoint, kit
     code, output = vo_export(
         dis_checkpoint, "--out", tmp_path / "onnx", "--int8", "--data", kitti_clip, "--sequence", "00"
     )
-    count = quantize.INT8_GATE.steps + 1 + 25
+    count = parity.INT8_GATE.steps + 1 + 25
     assert code == 1 and f"parity needs {count} frames, the sequence has 21" in output, output
 
 
@@ -136,7 +136,7 @@ def test_the_int8_gate_needs_a_rolled_sequence(dis_checkpoint, int8_export, dis_
     from deepvo.training.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(dis_checkpoint)
-    with pytest.raises(parity.InputError, match=f"needs at least {quantize.INT8_GATE.steps + 1} frames"):
+    with pytest.raises(parity.InputError, match=f"needs at least {parity.INT8_GATE.steps + 1} frames"):
         parity.check_int8_gate(
             checkpoint.model,
             int8_export[0],
@@ -173,7 +173,7 @@ def test_the_gate_catches_a_small_bias_that_grows_over_a_long_run(dis_checkpoint
     from deepvo.training.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(dis_checkpoint)
-    gate = quantize.INT8_GATE
+    gate = parity.INT8_GATE
     frames = parity.synthetic_frames(count=gate.steps + 1, config=checkpoint.model_config)
 
     def figures(folder):
@@ -240,7 +240,7 @@ def test_an_int8_head_ships_beside_the_float32_one_behind_its_gate(dis_export, t
         )
 
     # A gate no int8 graph can meet: the folder is left exactly as it was.
-    strict = quantize.Int8Gate(position_fraction=1e-12, angle_rad=1e-12)
+    strict = parity.Int8Gate(position_fraction=1e-12, angle_rad=1e-12)
     assert not add(strict).passed
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
 
@@ -255,16 +255,12 @@ def test_an_int8_head_ships_beside_the_float32_one_behind_its_gate(dis_export, t
     assert {p.key: p.value for p in int8.metadata_props}[META_PRECISION] == "int8"
     assert "QuantizeLinear" in {node.op_type for node in int8.graph.node}
     # The runtime runs either from the one folder, and the two differ only by quantisation.
-    motions = {
-        precision: quantize.roll(
-            VisualOdometer(model_dir=folder, provider="cpu", precision=precision), frames
-        )[1]
-        for precision in ("fp32", "int8")
-    }
+    odometers = {p: VisualOdometer(model_dir=folder, provider="cpu", precision=p) for p in ("fp32", "int8")}
+    motions = {precision: parity.roll(odometer, frames)[1] for precision, odometer in odometers.items()}
     assert 0 < np.max(np.abs(motions["int8"][:, :3] - motions["fp32"][:, :3])) < LENIENT_GATE.angle_rad
     with pytest.raises(InputError, match="expected a float32 head and no alternative graphs"):
         add(LENIENT_GATE)
-    from deepvo.export.exporter import foreign_entries
+    from deepvo.export.folder import foreign_entries
 
     assert (
         foreign_entries(folder) is None
