@@ -129,7 +129,7 @@ def test_torch_free_vo_run_on_an_mp4_matches_pytorch(
     video = tmp_path / "drive.mp4"
     h, w = images[0].shape[:2]
     video_writer(video, [cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) for image in images])
-    run_torch_free(video, "--model", dis_export, *ORIGIN)
+    run_torch_free(video, "--model", dis_export, "--out", tmp_path / "drive", *ORIGIN)
     assert_all_outputs(tmp_path / "drive")
     decoded = decode_video(video)
     assert len(decoded) == len(images)
