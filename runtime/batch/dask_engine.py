@@ -41,11 +41,16 @@ from .jobs import Job, RunOptions, VideoResult, run_video
 PLUGIN_NAME = "deepvo-odometer"
 # Times the scheduler gives a task whose worker died to another one (Dask's default is 3).
 ALLOWED_FAILURES = 1
-# A local cluster's settings (module docstring); Dask's sampling profiler (a stack sample of the
-# running task every 10 ms, for the dashboard, which vo-batch does not open) is off.
+# A local cluster's settings: forked workers in vo-batch's environment (module docstring); a worker
+# gets its next video only when it finishes one (Dask sends a second ahead by default, which can sit
+# behind a long video while another worker idles: 0.6-1.4 s idle at the end of bench/batch.py's
+# batch); no work stealing, with nothing waiting on a worker to steal; Dask's sampling profiler (a
+# stack sample every 10 ms, for the dashboard, which vo-batch does not open) off.
 LOCAL_CONFIG = {
     "distributed.worker.multiprocessing-method": "fork",
     "distributed.nanny.pre-spawn-environ": {},
+    "distributed.scheduler.worker-saturation": 1.0,
+    "distributed.scheduler.work-stealing": False,
     "distributed.worker.profile.enabled": False,
 }
 # Seconds to reach a scheduler at --address before giving up.

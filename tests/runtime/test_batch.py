@@ -34,6 +34,7 @@ DASK_CONFIG_YAML = """\
 distributed:
   scheduler:
     allowed-failures: 1
+    worker-saturation: 1.0
   nanny:
     pre-spawn-environ:
       MALLOC_TRIM_THRESHOLD_: null
