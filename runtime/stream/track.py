@@ -35,7 +35,7 @@ from ..model.session import VisualOdometer, default_threads
 from ..motion.modes import motion_strategy
 from ..motion.scale import DEFAULT_CAMERA_HEIGHT_M, KITTI_CAMERA_HEIGHT_M
 from ..motion.strategy import MotionStrategy
-from ..poses.geodesy import CameraGeoreference, GeoOrigin
+from ..poses.geodesy import GeoOrigin
 from ..poses.records import PoseRecord
 from ..sources.frames import Frame, FrameSource
 from ..sources.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
@@ -53,8 +53,9 @@ class Track(Generator[PoseRecord, None, None]):
 
     A generator (iterate it, ``next()``, ``close()``) and a context manager. It owns the source and
     the model's sessions; ``stats`` holds the running totals (frames, distance, skipped and held
-    frames, per-stage seconds), read at any time. The source is released when the stream ends,
-    fails or is closed early, and on leaving a ``with`` block.
+    frames, per-stage seconds), read at any time; ``options`` are the run's and ``model`` says which
+    model folder it loaded and why. The source is released when the stream ends, fails or is closed
+    early, and on leaving a ``with`` block.
     """
 
     def __init__(
@@ -63,23 +64,21 @@ class Track(Generator[PoseRecord, None, None]):
         source: FrameSource,
         odometer: VisualOdometer,
         estimator: MotionStrategy,
-        georef: CameraGeoreference | None = None,
-        max_frames: int | None = None,
-        on_warning: Callable[[str], None] | None = None,
-        spec: SourceSpec | None = None,
-        observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
-        model: ModelChoice | None = None,
         options: TrackOptions | None = None,
+        model: ModelChoice | None = None,
+        spec: SourceSpec | None = None,
+        on_warning: Callable[[str], None] | None = None,
+        observer: Callable[[Frame, PoseRecord, np.ndarray | None], None] | None = None,
     ) -> None:
         self.source = source
-        self.model = model
-        self.options = options if options is not None else TrackOptions()
         self.odometer = odometer
         self.estimator = estimator
-        self.georef = georef
+        self.options = options if options is not None else TrackOptions()
+        self.model = model
         self.spec = spec
+        self.georef = self.options.georeference()
         self.stats = RunStats()
-        self._poses = self._stream(max_frames, on_warning or logger.warning, observer)
+        self._poses = self._stream(self.options.max_frames, on_warning or logger.warning, observer)
 
     def _stream(self, max_frames: int | None, warn: Callable[[str], None], observer):
         try:
@@ -226,13 +225,11 @@ def track(
         source=frames,
         odometer=odometer,
         estimator=estimator,
-        georef=options.georeference(),
-        max_frames=options.max_frames,
-        on_warning=on_warning,
-        spec=spec,
-        observer=observer,
-        model=model,
         options=options,
+        model=model,
+        spec=spec,
+        on_warning=on_warning,
+        observer=observer,
     )
 
 
@@ -271,12 +268,10 @@ def track_frames(
         source=source,
         odometer=odometer,
         estimator=estimator,
-        georef=options.georeference(),
-        max_frames=options.max_frames,
+        options=options,
+        model=model,
         on_warning=on_warning,
         observer=observer,
-        model=model,
-        options=options,
     )
 
 
