@@ -48,11 +48,12 @@ HEADING_HELP = (
 PROVIDER_HELP = f"onnxruntime provider: {'|'.join(PROVIDERS)} (auto: CUDA if present)."
 THREADS_HELP = (
     "onnxruntime intra-op threads. Default: the physical cores this process may use, at most "
-    f"{MAX_DEFAULT_THREADS}. On a machine busy with other work, 1 can be faster (README, Speed)."
+    f"{MAX_DEFAULT_THREADS}. 1 leaves a core to other work; it is not faster, even on a busy machine "
+    "(docs/speed.md, Threads)."
 )
 PRECISION_HELP = (
     f"Head graph: {'|'.join(HEAD_PRECISIONS)}. auto: int8 where the model ships one and the CPU has int8 dot "
-    "products (AVX2, VNNI, AMX), else fp32 (README, Speed). The first line says which ran and why. fp32 is the "
+    "products (AVX2, VNNI, AMX), else fp32 (docs/speed.md). The first line says which ran and why. fp32 is the "
     "exported model exactly (with --motion deepvo, the trained DeepVO bit for bit)."
 )
 FPS_HELP = (
