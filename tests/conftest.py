@@ -204,6 +204,20 @@ def write_video(path: Path, frames: list, *, fourcc: str = "mp4v", fps: float = 
 
 
 @pytest.fixture(scope="session")
+def help_text() -> Callable[..., str]:
+    """``help_text(app, columns=200)`` -> a typer app's ``--help``, its words joined by single spaces."""
+
+    def text(app, columns: int = 200) -> str:
+        from typer.testing import CliRunner
+
+        result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": str(columns)})
+        assert result.exit_code == 0, result.output
+        return " ".join(result.output.split())
+
+    return text
+
+
+@pytest.fixture(scope="session")
 def video_writer() -> Callable[..., Path]:
     """``video_writer(path, frames, *, fourcc='mp4v', fps=10.0) -> path``."""
     return write_video

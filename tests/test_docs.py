@@ -93,45 +93,45 @@ def sequence_by_number(row: dict) -> str:
     return re.search(r"\b(h?\d\d)\b", first)[1]
 
 
-def test_accuracy_table_is_the_record():
-    rows = table_after(read("docs/results.md"), "| test drive | method | t_rel % (none) | t_rel % (sim3) |")
-    assert len(rows) == 12
-    names = {"DeepVO quickstart": "deepvo (quickstart)", "DeepVO dis": "deepvo (dis)"}
+# docs/results.md's tables of the bench records: (header, rows, record, the doc's method names -> the record's).
+RESULT_TABLES = {
+    "accuracy": (
+        "| test drive | method | t_rel % (none) | t_rel % (sim3) |",
+        12,
+        "accuracy.json",
+        {"DeepVO quickstart": "deepvo (quickstart)", "DeepVO dis": "deepvo (dis)"},
+    ),
+    "hybrid": (
+        "| test drive | method | t_rel % (none) | ATE m (none) |",
+        15,
+        "accuracy_hybrid.json",
+        {
+            "DeepVO head alone": "deepvo (quickstart)",
+            "hybrid, head scale": "hybrid head scale (quickstart)",
+            "hybrid, ground scale (vo-run's default)": "hybrid ground scale (quickstart)",
+        },
+    ),
+    "shipped model": (
+        "| test | method | ATE m (none) | distance ratio |",
+        15,
+        "pretrained_accuracy.json",
+        {
+            "DeepVO (pure, `--motion deepvo`)": "deepvo",
+            "hybrid, ground scale (vo-run's default)": "hybrid ground scale",
+            "hybrid, head scale": "hybrid head scale",
+        },
+    ),
+}
+
+
+@pytest.mark.parametrize("table", RESULT_TABLES)
+def test_results_table_is_the_record(table):
+    header, count, json_file, names = RESULT_TABLES[table]
+    rows = table_after(read("docs/results.md"), header)
+    assert len(rows) == count
     check_table(
         rows,
-        json_tables(record("accuracy.json")["tables_markdown"]),
-        sequence_by_number,
-        lambda row: names.get(row["method"], row["method"]),
-    )
-
-
-def test_hybrid_table_is_the_record():
-    rows = table_after(read("docs/results.md"), "| test drive | method | t_rel % (none) | ATE m (none) |")
-    assert len(rows) == 15
-    names = {
-        "DeepVO head alone": "deepvo (quickstart)",
-        "hybrid, head scale": "hybrid head scale (quickstart)",
-        "hybrid, ground scale (vo-run's default)": "hybrid ground scale (quickstart)",
-    }
-    check_table(
-        rows,
-        json_tables(record("accuracy_hybrid.json")["tables_markdown"]),
-        sequence_by_number,
-        lambda row: names.get(row["method"], row["method"]),
-    )
-
-
-def test_shipped_model_table_is_the_record():
-    rows = table_after(read("docs/results.md"), "| test | method | ATE m (none) | distance ratio |")
-    assert len(rows) == 15
-    names = {
-        "DeepVO (pure, `--motion deepvo`)": "deepvo",
-        "hybrid, ground scale (vo-run's default)": "hybrid ground scale",
-        "hybrid, head scale": "hybrid head scale",
-    }
-    check_table(
-        rows,
-        json_tables(record("pretrained_accuracy.json")["tables_markdown"]),
+        json_tables(record(json_file)["tables_markdown"]),
         sequence_by_number,
         lambda row: names.get(row["method"], row["method"]),
     )

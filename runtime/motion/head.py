@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
-from .strategy import MotionStrategy
+from .strategy import HeadCall, MotionStrategy, PairMotion
 
 
 class HeadMotion(MotionStrategy):
@@ -16,10 +14,6 @@ class HeadMotion(MotionStrategy):
         """Nothing to keep: the previous frame's flow input is the strategy's own."""
 
     def pair_motion(
-        self,
-        frame_chw: np.ndarray,
-        flow: np.ndarray,
-        head: Callable[[], np.ndarray],
-        source_image: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str, str]:
+        self, frame_chw: np.ndarray, flow: np.ndarray, head: HeadCall, source_image: np.ndarray | None = None
+    ) -> PairMotion:
         return head(), "head", "head"

@@ -21,8 +21,6 @@ The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.t
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import cv2
 import numpy as np
 
@@ -34,7 +32,7 @@ from ..poses.se3 import matrix_to_euler
 from .epipolar import EpipolarConfig, estimate_two_view
 from .road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
 from .scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
-from .strategy import MotionStep, MotionStrategy
+from .strategy import HeadCall, MotionStep, MotionStrategy, PairMotion
 from .tracking import TrackingView
 
 SCALE_SOURCES = ("ground", "head")
@@ -145,12 +143,8 @@ class HybridMotion(MotionStrategy):
         return self.tracking.image(frame_chw, source_image)
 
     def pair_motion(
-        self,
-        frame_chw: np.ndarray,
-        flow: np.ndarray,
-        head: Callable[[], np.ndarray],
-        source_image: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str, str]:
+        self, frame_chw: np.ndarray, flow: np.ndarray, head: HeadCall, source_image: np.ndarray | None = None
+    ) -> PairMotion:
         """Motion from the previous frame to ``frame_chw`` given their (1, 2, H, W) flow.
 
         ``head()`` returns the DeepVO head's motion for the pair; it is called only when that motion

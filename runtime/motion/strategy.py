@@ -21,6 +21,11 @@ from ..model.session import NonFiniteOutput, VisualOdometer
 from ..poses.records import PairDiagnostics
 from .lazy_head import LazyHead
 
+# The head's motion of the pair being judged, computed only if called: (6,) [yaw, pitch, roll, tx, ty, tz].
+HeadCall = Callable[[], np.ndarray]
+# What a mode's rule says of a pair: (motion_6, the CSV's motion label, its scale label).
+PairMotion = tuple[np.ndarray, str, str]
+
 
 @dataclass(frozen=True)
 class MotionStep:
@@ -93,12 +98,8 @@ class MotionStrategy(ABC):
 
     @abstractmethod
     def pair_motion(
-        self,
-        frame_chw: np.ndarray,
-        flow: np.ndarray,
-        head: Callable[[], np.ndarray],
-        source_image: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str, str]:
+        self, frame_chw: np.ndarray, flow: np.ndarray, head: HeadCall, source_image: np.ndarray | None = None
+    ) -> PairMotion:
         """The pair's ``(motion_6, motion label, scale label)`` given its flow; ``head()`` is its head motion.
 
         ``head()`` runs the head only when called, so a mode calls it only where that motion is used.

@@ -37,7 +37,7 @@ def test_unknown_errors_propagate():
     assert result.exit_code == 1 and isinstance(result.exception, RuntimeError)
 
 
-def test_help_shows_square_brackets_as_written():
+def test_help_shows_square_brackets_as_written(help_text):
     app = make_app("test app")
 
     @app.command()
@@ -46,7 +46,7 @@ def test_help_shows_square_brackets_as_written():
     ) -> None:
         """Writes [default] files."""
 
-    text = " ".join(CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"}).output.split())
+    text = help_text(app)
     assert "pip install 'deepvo[map]'" in text and "holds [lon, lat] and [0, 1)" in text
     assert "Writes [default] files." in text and "\\" not in text
 
@@ -62,11 +62,8 @@ def test_help_shows_square_brackets_as_written():
         ("deepvo.export.cli", "--check-parity"),
     ],
 )
-def test_every_command_help_renders_with_its_brackets(module, phrase):
+def test_every_command_help_renders_with_its_brackets(module, phrase, help_text):
     if not module.startswith("deepvo.runtime."):
         pytest.importorskip("torch", reason="needs the train extra: pip install 'deepvo[train]'")
-    app = importlib.import_module(module).app
-    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "400"})
-    assert result.exit_code == 0, result.output
-    text = " ".join(result.output.split())
+    text = help_text(importlib.import_module(module).app, columns=400)
     assert phrase in text and "\\[" not in text

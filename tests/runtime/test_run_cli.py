@@ -80,10 +80,8 @@ def check_outputs(prefix: Path, n_frames: int, *, geo: bool, complete: bool = Tr
     np.testing.assert_allclose(east_north_m, kitti[:, [0, 2], 3], atol=1e-3)
 
 
-def test_help_documents_units_and_the_default_model():
-    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"})
-    assert result.exit_code == 0
-    text = " ".join(result.output.split())
+def test_help_documents_units_and_the_default_model(help_text):
+    text = help_text(app)
     for phrase in (
         "DEGREES",
         "DEEPVO_MODEL",

@@ -105,10 +105,8 @@ def test_parse_sequences():
     assert parse_sequences("00, 01,10") == ["00", "01", "10"]
 
 
-def test_help_shows_every_default():
-    result = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "200"})
-    assert result.exit_code == 0
-    help_text = " ".join(result.stdout.split())
+def test_help_shows_every_default(help_text):
+    text = help_text(app)
     for default in (
         "[default: 00; with --poses the file's name]",
         "[default: 300; with --poses all from --start]",
@@ -119,4 +117,4 @@ def test_help_shows_every_default():
         "[default: 0.0,0.0,0.0]",
         "[default: h264]",
     ):
-        assert default in help_text, default
+        assert default in text, default
