@@ -208,6 +208,27 @@ def test_real_footage_summary_is_the_record():
         assert float(low) <= min(shares) and max(shares) <= float(high)
 
 
+def test_batch_throughput_is_the_record():
+    text = read("docs/batch.md")
+    rows = table_after(text, "| run | wall s (median) |")
+    recorded = record("batch.json")
+    one_thread = recorded["one_worker_one_thread"]
+    expected = [
+        (recorded["median_wall_s"]["1"], recorded["videos_per_s"]["1"], recorded["profile"]["cpu_s"]["1"]),
+        (recorded["median_wall_s"]["2"], recorded["videos_per_s"]["2"], recorded["profile"]["cpu_s"]["2"]),
+        (sorted(one_thread["wall_s"])[len(one_thread["wall_s"]) // 2], None, one_thread["cpu_s"]),
+    ]
+    assert len(rows) == len(expected)
+    for row, figures in zip(rows, expected, strict=True):
+        cells = [row["wall s (median)"], row["videos/s"], row["CPU s"]]
+        assert [number(cell) for cell in cells] == list(figures), row
+    pairwise = recorded["speedup_pairwise"]
+    assert f"gave {recorded['speedup_2_over_1']}x the throughput" in text
+    assert f"pairwise {min(pairwise):.2f}-{max(pairwise):.2f}x" in text
+    assert f"keeps {recorded['profile']['one_worker_cores']} of the 2 cores" in text
+    assert f"two workers are {one_thread['speedup_2_over_it']:.2f}x" in text
+
+
 def test_machine_table_is_each_records_machine():
     rows = table_after(read("docs/speed.md"), "| JSON | CPU | family/model |")
     assert {row["JSON"].strip("`") for row in rows} == {p.name for p in RESULTS.glob("*.json")}
