@@ -169,7 +169,7 @@ def vo_run(
     with track(source, options, on_warning=warn, observer=views.observer()) as poses:
         written = _write_run(poses, paths, views, progress)
     stats = poses.stats
-    for line in [f"warning: {note}" for note in poses.source_notes()] + stats.summary():
+    for line in [f"warning: {note}" for note in poses.source.notes()] + stats.summary():
         _say(line)
     for line in poses.estimator.report():
         _say(line)

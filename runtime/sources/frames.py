@@ -43,6 +43,10 @@ class FrameSource:
     def close(self) -> None:
         """Release the device or file; iterating afterwards is an error."""
 
+    def notes(self) -> list[str]:
+        """What the source repaired, dropped or lost so far, a sentence each, for the end-of-run report."""
+        return []
+
     def __enter__(self) -> FrameSource:
         return self
 

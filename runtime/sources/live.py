@@ -113,6 +113,9 @@ class LiveSource(FrameSource):
             self._thread.join(timeout=STREAM_READ_TIMEOUT_MS / 1000 + 1)
         self.capture.release()
 
+    def notes(self) -> list[str]:
+        return [f"--realtime dropped {self.dropped} frames to keep up"] if self.dropped else []
+
 
 class CameraSource(LiveSource):
     """A live camera (index or device path); timestamps are seconds since its first frame."""
@@ -136,6 +139,10 @@ class CameraSource(LiveSource):
             realtime=realtime,
             max_failures=MAX_CAMERA_READ_FAILURES,
         )
+
+    def notes(self) -> list[str]:
+        stopped = f"{self.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
+        return ([stopped] if self.stopped else []) + super().notes()
 
 
 class StreamSource(LiveSource):
@@ -164,6 +171,10 @@ class StreamSource(LiveSource):
         super().__init__(
             capture=capture, description=f"stream {url}", fps=fps, realtime=realtime, max_failures=1
         )
+
+    def notes(self) -> list[str]:
+        stopped = f"stream {self.url} ended or dropped the connection after {self.frames_read} frames"
+        return ([stopped] if self.stopped else []) + super().notes()
 
     def _time_s(self, position: int, now: float) -> float:
         # Frames arrive in bursts (network buffering), so the stream's presentation time is the better clock.

@@ -126,3 +126,16 @@ class VideoSource(ReadAheadSource):
     def close(self) -> None:
         super().close()  # the reader thread is done with the capture before it is released
         self.capture.release()
+
+    def notes(self) -> list[str]:
+        notes = []
+        if self.missing_at_end:
+            notes.append(
+                f"the video ended {self.missing_at_end} frames before its announced {self.frame_count}"
+            )
+        if self.repaired_times:
+            notes.append(
+                f"{self.repaired_times} video timestamps were missing or not increasing; each was set one "
+                "frame period after the previous"
+            )
+        return notes

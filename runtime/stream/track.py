@@ -38,9 +38,7 @@ from ..motion.strategy import MotionStrategy
 from ..poses.geodesy import GeoOrigin
 from ..poses.records import PoseRecord
 from ..sources.frames import Frame, FrameSource
-from ..sources.live import MAX_CAMERA_READ_FAILURES, CameraSource, LiveSource, StreamSource
 from ..sources.readers import ArraySource, SourceSpec, open_source, parse_source
-from ..sources.video import VideoSource
 from .options import TrackOptions, option_keywords
 from .pipeline import RunStats, stream_poses
 from .selfcal_pass import FILE_KINDS, calibrate_focal
@@ -115,30 +113,6 @@ class Track(Generator[PoseRecord, None, None]):
         if self.options.motion == "hybrid":
             line += f" ({self.options.scale} scale, camera {estimator.intrinsics.origin})"
         return line
-
-    def source_notes(self) -> list[str]:
-        """What the source repaired, dropped or lost, for the end-of-run report."""
-        frames, notes = self.source, []
-        if isinstance(frames, VideoSource) and frames.missing_at_end:
-            notes.append(
-                f"the video ended {frames.missing_at_end} frames before its announced {frames.frame_count}"
-            )
-        if isinstance(frames, VideoSource) and frames.repaired_times:
-            notes.append(
-                f"{frames.repaired_times} video timestamps were missing or not increasing; each was set one "
-                "frame period after the previous"
-            )
-        if isinstance(frames, CameraSource) and frames.stopped:
-            notes.append(
-                f"{frames.description} stopped delivering frames ({MAX_CAMERA_READ_FAILURES} failed reads)"
-            )
-        if isinstance(frames, StreamSource) and frames.stopped:
-            notes.append(
-                f"stream {frames.url} ended or dropped the connection after {frames.frames_read} frames"
-            )
-        if isinstance(frames, LiveSource) and frames.dropped:
-            notes.append(f"--realtime dropped {frames.dropped} frames to keep up")
-        return notes
 
     def send(self, value: None) -> PoseRecord:
         return self._poses.send(value)
