@@ -257,8 +257,7 @@ class HybridMotion(MotionStrategy):
         if prev is not None and prev[0].shape == image.shape:
             footprint = self._current_footprint()
             R = pair.R_prev_curr.T  # X_curr = R X_prev + t
-            # The essential matrix's pitch-rate bias would read the far road long (docs/road_scale.md).
-            R, t = self.attitude.on_road(R, -R @ pair.t_prev_curr_unit)
+            t = -R @ pair.t_prev_curr_unit
             prior = self.filter.value / self.camera_height_m if fresh and self.filter.value else None
             measurement = measure_road(
                 prev[1],
