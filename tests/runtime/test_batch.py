@@ -192,6 +192,42 @@ def test_two_workers_write_vo_run_files_and_record_the_corrupt_one(tmp_path, fle
     }
 
 
+@pytest.mark.slow
+def test_the_dash_video_its_cut_and_a_corrupt_copy_on_two_workers(tmp_path, shared_file, video_writer, model):
+    # The acceptance case on real footage: both good trajectories as vo-run writes them, the
+    # corrupt copy failed with its reason and the batch exit 0, then a rerun that skips in seconds.
+    needs_dask()
+    import cv2
+
+    dash = shared_file("video/solidWhiteRight.mp4")
+    fleet = tmp_path / "fleet"
+    fleet.mkdir()
+    shutil.copy(dash, fleet / "dash.mp4")
+    capture = cv2.VideoCapture(str(dash))
+    frames = [capture.read()[1] for _ in range(60)]
+    capture.release()
+    video_writer(fleet / "cut60.mp4", frames, fps=25.0)
+    (fleet / "corrupt.mp4").write_bytes(dash.read_bytes()[:4096])
+    out = tmp_path / "out"
+    result = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
+    assert result.returncode == 0, result.stderr
+    assert "2 done, 0 skipped, 1 failed of 3 videos" in result.stderr
+    rows = summary_rows(out)
+    assert rows[str(fleet / "corrupt.mp4")]["status"] == "failed"
+    assert rows[str(fleet / "corrupt.mp4")]["reason"]
+    for name in ("dash", "cut60"):
+        reference = tmp_path / "ref" / name
+        vo_run(fleet / f"{name}.mp4", reference, model)
+        for suffix in OUTPUTS:
+            assert (out / f"{name}{suffix}").read_bytes() == Path(f"{reference}{suffix}").read_bytes(), suffix
+    assert int(rows[str(fleet / "dash.mp4")]["frames"]) == 221
+    assert int(rows[str(fleet / "cut60.mp4")]["frames"]) == 60
+    started = time.monotonic()
+    again = vo_batch(fleet, "--out", out, "--workers", "2", "--model", model)
+    assert again.returncode == 0 and "0 done, 2 skipped, 1 failed of 3 videos" in again.stderr, again.stderr
+    assert time.monotonic() - started < 15
+
+
 def test_a_changed_source_or_a_lost_output_is_not_done(tmp_path, fleet, model):
     needs_dask()
     out = tmp_path / "out"
