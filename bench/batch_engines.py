@@ -143,7 +143,7 @@ app = typer.Typer(add_completion=False)
 
 @app.command()
 def main(
-    out: Annotated[Path, typer.Option("--out")] = Path("bench/results/batch_engines.json"),
+    out: Annotated[Path, typer.Option("--out")] = Path("build/bench/batch_engines.json"),
     rounds: Annotated[int, typer.Option("--rounds")] = 3,
     one: Annotated[str | None, typer.Option("--one", hidden=True)] = None,
     videos: Annotated[Path | None, typer.Option("--videos", hidden=True)] = None,

@@ -42,7 +42,7 @@ def _label(image: np.ndarray, text: str) -> np.ndarray:
 @app.command()
 @reports_errors("bench/contact_sheet.py")
 def command(
-    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("bench/results/contact_sheet.png"),
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("build/bench/contact_sheet.png"),
     seed: Annotated[int, typer.Option(help="vo-synth seed of the worlds.")] = 15,
     poses_dir: Annotated[Path, typer.Option(help="KITTI ground-truth poses.")] = SHARED_DATA
     / "kitti_gt_poses",

@@ -76,7 +76,7 @@ def scores(seqs, motions_per_seq: list[np.ndarray]) -> dict[str, Any]:
 @reports_errors("readout_probe.py")
 def main(
     checkpoint_path: Annotated[Path, typer.Argument(help="A vo-train checkpoint (best.pt or last.pt).")],
-    out: Annotated[Path, typer.Option(help="The JSON report.")] = Path("bench/results/readout_probe.json"),
+    out: Annotated[Path, typer.Option(help="The JSON report.")] = Path("build/bench/readout_probe.json"),
 ) -> None:
     import torch
 

@@ -150,7 +150,7 @@ def training_drive(name: str, workdir: Path) -> dict[str, Any]:
 @reports_errors("road_flow.py")
 def main(
     out: Annotated[Path, typer.Option("--out", help="Write the JSON report here.")] = Path(
-        "bench/results/road_flow.json"
+        "build/bench/road_flow.json"
     ),
 ) -> None:
     """Measure DIS's share of the road's true flow, real against synthetic asphalt."""

@@ -509,6 +509,12 @@ def test_the_code_named_exists(page):
         )
 
 
+@pytest.mark.parametrize("script", sorted((REPO / "bench").glob("*.py")), ids=lambda p: p.name)
+def test_no_bench_writes_a_committed_record_by_default(script):
+    # A record in bench/results changes only when someone names it with --out.
+    assert re.search(r'Path\(\s*"bench/results', script.read_text()) is None, script.name
+
+
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
 def test_bench_commands_shown_leave_the_records_alone(page):
     text = " ".join(page.read_text().split())
