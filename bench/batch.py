@@ -93,23 +93,6 @@ def selfcal_seconds(videos: Path) -> list[float]:
         cv2.setNumThreads(threads)
 
 
-def lscpu_model() -> str | None:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return next(
-        (line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("Model name")), None
-    )
-
-
-def uptime() -> str | None:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def med(values: list[float]) -> float:
     return round(statistics.median(values), 2)
 
@@ -144,7 +127,7 @@ def main(
             )
             tiny[workers] = root / "videos"
         selfcal = selfcal_seconds(videos)
-        load_before, uptime_before = machine_load(), uptime()
+        load_before = machine_load()
         runs: dict[str, list[dict[str, Any]]] = {}
 
         def timed(name: str, *args, **kwargs) -> None:
@@ -158,7 +141,7 @@ def main(
             for workers in (1, 2) if round_index % 2 == 0 else (2, 1):
                 timed(f"spawn_{workers}", videos, tmp / "out", model, workers, code=VO_BATCH_SPAWN)
             timed("1_thread_1", videos, tmp / "out", model, 1, threads=1)
-        load_after, uptime_after = machine_load(), uptime()
+        load_after = machine_load()
 
     def column(name: str, key: str) -> list[float]:
         return [round(run[key], 2) for run in runs[name]]
@@ -175,9 +158,7 @@ def main(
         "what": f"vo-batch --force on {VIDEOS} synthetic videos ({WIDTH}x{HEIGHT}, {FRAMES} frames), shipped model, "
         "whole-command wall time, 1 local worker against 2 (each with vo-batch's default threads)",
         "command": command_line(),
-        "machine": machine() | {"lscpu_model_name": lscpu_model()},
-        "uptime_before": uptime_before,
-        "uptime_after": uptime_after,
+        "machine": machine(),
         "load_before": load_before,
         "load_after": load_after,
         "rounds": rounds,
