@@ -337,7 +337,7 @@ def run_video(
 def _write_outputs(
     job: Job, options: RunOptions, odometer: VisualOdometer, on_warning: Callable[[str], None]
 ) -> Figures:
-    """vo-run's loop: every pose into the four files (complete only at the stream's end), and the figures."""
+    """vo-run's loop: every pose into the four files (complete as vo-run says it), its end-of-run warnings, and the figures."""
     paths = job.paths
     check_output_paths([(f"--{key}", path) for key, path in paths.items()], protected_files=[job.source])
     # A sidecar is this video's own camera: it replaces the batch's --calib, --intrinsics or --hfov.
@@ -362,7 +362,9 @@ def _write_outputs(
             for pose in poses:
                 writers.write(pose)
                 figures.add(pose)
-            writers.close(complete=True)
+            writers.close(complete=poses.complete)
+        for note in poses.source.notes():  # what vo-run warns of at the end of the same video
+            on_warning(note)
     return figures
 
 

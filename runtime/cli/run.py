@@ -225,9 +225,7 @@ def _write_poses(
     except KeyboardInterrupt:
         pass  # the second signal: the stream says interrupted, the files close below
     progress.clear()
-    # The GeoJSON says complete only for a stream that reached its end (or --max-frames) and lost none
-    # of the frames its container announced.
-    writers.close(complete=not poses.stats.interrupted and not getattr(poses.source, "missing_at_end", 0))
+    writers.close(complete=poses.complete)
 
 
 command = app.command(help=COMMAND_HELP)(reports_errors(PROG)(with_flags(vo_run, TRACK_FLAGS, after="tum")))

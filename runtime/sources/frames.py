@@ -36,6 +36,7 @@ class FrameSource:
     kind: str = ""
     frame_count: int | None = None
     description: str = ""
+    missing_at_end: int = 0  # frames the source announced and never delivered (a truncated video)
 
     def __iter__(self) -> Iterator[Frame]:
         raise TypeError(f"{type(self).__name__} is not iterable")

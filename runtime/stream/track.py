@@ -98,6 +98,11 @@ class Track(Generator[PoseRecord, None, None]):
             self.source.close()
 
     @property
+    def complete(self) -> bool:
+        """Whether the stream reached its end (or the frame limit) and lost none of the frames its source announced."""
+        return not self.stats.interrupted and not self.source.missing_at_end
+
+    @property
     def origin(self) -> GeoOrigin | None:
         return self.georef.origin if self.georef is not None else None
 

@@ -480,6 +480,28 @@ def test_a_truncated_video_says_so_and_its_geojson_is_incomplete(
     assert props["complete"] is False
 
 
+def test_vo_batch_marks_a_truncated_video_incomplete_and_warns_as_vo_run_does(
+    work, video_writer, make_frames, damaged_container
+):
+    # Input: the same truncated video through vo-batch's per-video function (no engine needed).
+    # Expected: vo-run's warning among the video's warnings, and the GeoJSON's complete: false.
+    from deepvo.runtime.batch.jobs import RunOptions, plan_jobs, run_video
+    from deepvo.runtime.model.session import VisualOdometer
+    from deepvo.runtime.stream.options import TrackOptions
+
+    video_writer(work / "ten.avi", make_frames(10), fourcc="MJPG")
+    damaged_container([0, 100, 200, 300], count=150, stop_after=4)
+    (job,) = plan_jobs([work / "ten.avi"], work / "out")
+    options = RunOptions(model_dir=work / "model", track=TrackOptions(motion="deepvo"))
+    result = run_video(
+        job, options, VisualOdometer(model_dir=work / "model"), fingerprint=options.fingerprint()
+    )
+    assert result.status == "done", result
+    assert "the video ended 146 frames before its announced 150" in result.warnings
+    props = json.loads(Path(f"{job.prefix}.geojson").read_text())["features"][0]["properties"]
+    assert props["complete"] is False
+
+
 @pytest.mark.parametrize("fps", [1e-320, 1e308, 0.0, -25.0, float("nan")])
 def test_an_absurd_container_rate_with_a_good_clock_uses_the_clock(work, fps, video_rows):
     # Input: the 6-frame video claiming `fps`, its clock 0, 100 ... 500 ms. Expected: the clock's times.
