@@ -26,7 +26,7 @@ from deepvo.runtime.model.folder import load_manifest
 from deepvo.training.checkpoint import load_checkpoint
 
 from .folder import save_graph, staged_folder, write_manifest
-from .limits import MIN_STEPS
+from .limits import MIN_STEPS, CheckOptions
 from .parity import TF32, ParityError, check_parity, read_frames, synthetic_frames
 
 MIN_ELEMENTS = 1024  # smaller tensors (biases, shape constants) stay float32
@@ -106,8 +106,7 @@ def command(
     steps: Annotated[int, typer.Option("--steps", help=f"Frame pairs compared (>= {MIN_STEPS}).")] = 40,
 ) -> None:
     """Convert, then compare onnxruntime on the float16 folder with PyTorch on the checkpoint."""
-    if steps < MIN_STEPS:
-        raise InputError(f"--steps must be at least {MIN_STEPS}, got {steps}")
+    CheckOptions(steps=steps)
     checkpoint = load_checkpoint(checkpoint_path)
     config = checkpoint.model_config
     if data is not None:

@@ -58,6 +58,7 @@ from deepvo.runtime.model.session import VisualOdometer
 
 from .folder import save_graph, write_manifest
 from .fp16 import float16_weights
+from .limits import DEFAULT_CALIBRATION_PAIRS, CheckOptions
 from .parity import INT8_GATE, Int8Gate, ParityError, ParityReport, int8_gate_figures, read_frames, roll
 
 METHOD = (
@@ -242,12 +243,16 @@ def _int8_graph(
     folder: Path, manifest: Manifest, work: Path, *, flows: list[np.ndarray], float16_stored: bool
 ) -> tuple[onnx.ModelProto, str]:
     """``folder``'s float32 head with convolutions 2-5 in int8, calibrated on ``flows``; -> it and conv 1."""
+    if not flows:
+        raise ContractError("int8 calibration needs at least one flow field")
     with _quiet_quantizer():
         source = float32_initializers(onnx.load(str(folder / manifest.graphs["head"].file)))
+        convs = conv_nodes(source)
+        if len(convs) < 2:
+            raise ContractError(f"{folder}: expected the head's conv encoder, found Conv nodes {convs}")
         onnx.save_model(
             source, str(work / "fp32.onnx"), save_as_external_data=True, location="fp32.onnx.data"
         )
-        convs = conv_nodes(source)
         _quantize_convs(
             str(work / "fp32.onnx"),
             work / "int8.onnx",
@@ -363,9 +368,10 @@ def command(
     sequence: Annotated[str, typer.Option("--sequence", help="Its sequence (a validation drive).")],
     calibration_pairs: Annotated[
         int, typer.Option("--calibration-pairs", help="Flow fields to calibrate on, after the gate's frames.")
-    ] = 24,
+    ] = DEFAULT_CALIBRATION_PAIRS,
 ) -> None:
     """Calibrate on the frames after the gate's, quantise, gate against the folder's float32 head, write."""
+    CheckOptions(data=data, sequence=sequence, calibration_pairs=calibration_pairs)
     manifest = load_manifest(model_dir)
     count = INT8_GATE.steps + 1 + calibration_pairs + 1
     frames = read_frames(data, sequence, camera=manifest.camera, count=count, config=manifest.model)
