@@ -31,7 +31,7 @@ from ..model.session import physical_cores
 from ..stream.options import TrackOptions
 from .common import make_app, reports_errors
 from .options import dataclass_flags, flag_values, with_flags
-from .progress import ProgressLine
+from .progress import ProgressLine, bar
 from .run import EXIT_INTERRUPTED
 
 PROG = "vo-batch"
@@ -109,12 +109,8 @@ class BatchProgress:
 
     def line(self) -> str:
         finished = sum(self.counts.values())
-        filled = round(30 * finished / self.total) if self.total else 30
         counts = ", ".join(f"{n} {status}" for status, n in self.counts.items())
-        return (
-            f"[{'#' * filled}{'.' * (30 - filled)}] {finished}/{self.total} videos  {counts}  "
-            f"{self.bar.elapsed_s:.0f} s"
-        )
+        return f"{bar(finished, self.total)} {finished}/{self.total} videos  {counts}  {self.bar.elapsed_s:.0f} s"
 
     def draw(self) -> None:
         self.bar.update(self.line, force=True)

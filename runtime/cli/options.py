@@ -66,17 +66,15 @@ class Flag:
         return self.parse(value) if self.parse is not None and isinstance(value, str) else value
 
 
-def dataclass_flags(
-    config: type, *, exclude: Iterable[str] = (), helps: Mapping[str, str] = ()
-) -> list[Flag]:
-    """A flag for each field whose metadata holds a ``flag`` and a ``help`` (``helps`` overrides one)."""
-    helps, exclude = dict(helps), set(exclude)
+def dataclass_flags(config: type, *, exclude: Iterable[str] = ()) -> list[Flag]:
+    """A flag for each field whose metadata holds a ``flag`` and a ``help``."""
+    exclude = set(exclude)
     return [
         Flag(
             name=f.metadata["flag"].replace("-", "_"),
             config=config,
             field=f.name,
-            help=helps.get(f.name, f.metadata["help"]),
+            help=f.metadata["help"],
             parse=f.metadata.get("parse"),
         )
         for f in dataclasses.fields(config)

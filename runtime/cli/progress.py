@@ -1,4 +1,4 @@
-"""The one-line progress display of the commands (vo-run, vo-train), redrawn in place on a terminal."""
+"""The one-line progress display of the commands (vo-run, vo-batch, vo-train), redrawn in place on a terminal."""
 
 from __future__ import annotations
 
@@ -78,6 +78,11 @@ def run_status(stats: RunStats, frame_index: int, *, total: int | None) -> str:
         status += f"  skipped {stats.skipped}  held {stats.held}"
     if total:
         done = min(frame_index + 1, total)
-        filled = round(30 * done / total)
-        return f"[{'#' * filled}{'.' * (30 - filled)}] {done}/{total}  {status}"
+        return f"{bar(done, total)} {done}/{total}  {status}"
     return f"frame {frame_index}  {status}"
+
+
+def bar(done: int, total: int, width: int = 30) -> str:
+    """``[###...]``: ``done`` of ``total`` (a full bar for nothing to do)."""
+    filled = round(width * done / total) if total else width
+    return f"[{'#' * filled}{'.' * (width - filled)}]"

@@ -266,10 +266,6 @@ class VisualOdometer:
         self.state = self.new_head_state()
         self._prev: np.ndarray | tuple[np.ndarray, ...] | None = None
 
-    def reset_state(self) -> None:
-        """Zero the odometer's own LSTM state but keep its previous frame, so the next step still has a pair."""
-        self.state.clear()
-
     def prime(self, frame_chw: np.ndarray) -> None:
         """Take the first frame of a sequence (or a new previous frame after a skipped one)."""
         self._prev = self.flow_input(frame_chw)

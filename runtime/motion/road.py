@@ -168,10 +168,9 @@ def measure_road(
 ) -> RoadMeasurement | None:
     """The pair's ``tau`` from the road, or None when too few cells agree.
 
-    ``R`` and unit ``t`` map the previous camera to the current one (``X_curr = R X_prev + t``),
-    less their bias (:meth:`RoadAttitude.on_road`); ``normal`` is the road's (the footprint may be
-    laid out for a slightly older one); the gradients are :func:`radial_gradient` of the two tracking
-    images. The current one is warped as a gradient: the homography slides the road along the lines
+    ``R`` and unit ``t`` map the previous camera to the current one (``X_curr = R X_prev + t``);
+    ``normal`` is the road's (the footprint may be laid out for a slightly older one); the gradients
+    are :func:`radial_gradient` of the two tracking images. The current one is warped as a gradient: the homography slides the road along the lines
     through the focus of expansion, which keeps a radial gradient radial, so within a cell it differs
     from the warped image's own only by a factor, which the correlation does not see.
 
@@ -357,7 +356,7 @@ class RoadAttitude:
             self._lean = np.median(np.asarray(self._leans), axis=0)
 
     def on_road(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Take a pair's ``R`` and unit ``t`` (``X_curr = R X_prev + t``); return them less the run's median tilt."""
+        """A pair's ``R`` and unit ``t`` (``X_curr = R X_prev + t``) less the run's median tilt; the estimator does not use it (docs/road_scale.md)."""
         # On its road a camera pitches, rolls and travels into the road by nothing on average; the essential
         # matrix does (-0.04 deg a frame of pitch on synthetic dashcam drives), which shifts the far road by
         # much of its motion: the lean took it for a pitched road, the distance read long. A bump stays.

@@ -318,7 +318,7 @@ def test_reset_keeps_the_previous_frame_only_when_asked(write_model, tmp_path):
     sequence = frames(RAFT, 3)
     odometer.prime(sequence[0])
     odometer.step(sequence[1])
-    odometer.reset_state()
+    odometer.state.clear()
     motion, _ = odometer.step(sequence[2])
     assert motion[0] == 1
     odometer.reset()
