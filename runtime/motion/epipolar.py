@@ -1,6 +1,9 @@
 """Two-view motion from dense optical flow: the essential matrix of a sampled flow grid.
 
-A pixel ``p1`` of the previous frame moves to ``p2 = p1 + flow(p1)`` in the current one. With
+A pixel ``p1`` of the previous frame moves to ``p2 = p1 + flow(p1)`` in the current one. Given the
+previous frame, only the better-textured half of a finer grid is used (:func:`textured_correspondences`):
+where the image cannot pin the flow down, dense flow is smoothed in from the neighbours, and the
+essential matrix of all of it was biased. With
 normalised coordinates ``x = K^-1 p``, undistorted where the camera has lens distortion (so a
 non-square pixel, e.g. a squashed frame, costs nothing), ``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
 ``cv2.recoverPose`` keeps the decomposition that puts the points in front of both cameras:
@@ -40,6 +43,14 @@ class EpipolarConfig:
     # they keep about as many points (see grid_step), larger ones keep this step.
     grid_step_px: int = 10
     border_px: int = 4
+    # With the previous frame's texture: a grid this fine (about 900 points at 384x128), of which
+    # this share with the highest Shi-Tomasi score (the structure tensor's smaller eigenvalue) is
+    # kept. DIS fills smooth asphalt and sky, and slides along lane lines (an edge fixes only the
+    # flow across it), by smoothing from the neighbours; on synthetic drives the essential matrix
+    # of the whole grid pitched 0.02-0.04 deg a frame too much (and on the KITTI 06 clip turned
+    # 0.056 deg a frame), the textured half 0.005-0.025 (docs/road_scale.md).
+    textured_grid_step_px: int = 7
+    textured_share: float = 0.5
     ransac_threshold_px: float = 0.5
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 200
@@ -97,6 +108,23 @@ def grid_correspondences(
     keep = np.all(np.isfinite(d), axis=1)
     p1 = grid[keep].astype(np.float64)
     return p1, p1 + d[keep]
+
+
+def texture_score(gray: np.ndarray) -> np.ndarray:
+    """(H, W) float32 Shi-Tomasi score of a gray frame: how well each pixel's neighbourhood fixes both flow components."""
+    return cv2.cornerMinEigenVal(np.asarray(gray, np.float32), 5)
+
+
+def textured_correspondences(
+    flow_2hw: np.ndarray, texture: np.ndarray, *, step_px: int, border_px: int, share: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`grid_correspondences` less all but the ``share`` of them whose ``texture`` (H, W) is highest."""
+    p1, p2 = grid_correspondences(flow_2hw, step_px=step_px, border_px=border_px)
+    if len(p1) == 0:
+        return p1, p2
+    score = texture[p1[:, 1].astype(int), p1[:, 0].astype(int)]
+    keep = score >= np.quantile(score, 1.0 - share)
+    return p1[keep], p2[keep]
 
 
 REFERENCE_PIXELS = 384 * 128  # the frame size the grid steps are given for
@@ -175,15 +203,33 @@ def rotation_only(x1: np.ndarray, x2: np.ndarray, *, outlier_factor: float = 3.0
 
 
 def estimate_two_view(
-    flow_2hw: np.ndarray, camera: CameraIntrinsics, config: EpipolarConfig = EpipolarConfig()
+    flow_2hw: np.ndarray,
+    camera: CameraIntrinsics,
+    config: EpipolarConfig = EpipolarConfig(),
+    *,
+    texture: np.ndarray | None = None,
 ) -> TwoViewMotion:
-    """Relative motion of the frame pair whose (2, H, W) flow at ``camera``'s resolution is given."""
+    """Relative motion of the frame pair whose (2, H, W) flow at ``camera``'s resolution is given.
+
+    ``texture`` is :func:`texture_score` of the previous frame at the flow's resolution; without
+    it every point of the grid is used.
+    """
     if flow_2hw.shape[1:] != (camera.height, camera.width):
         raise ValueError(
             f"flow of shape {flow_2hw.shape} does not match the camera's {camera.width}x{camera.height}"
         )
-    step = grid_step(config.grid_step_px, width=camera.width, height=camera.height)
-    p1, p2 = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
+    if texture is None:
+        step = grid_step(config.grid_step_px, width=camera.width, height=camera.height)
+        p1, p2 = grid_correspondences(flow_2hw, step_px=step, border_px=config.border_px)
+    else:
+        if texture.shape != flow_2hw.shape[1:]:
+            raise ValueError(
+                f"texture of shape {texture.shape} does not match the flow's {flow_2hw.shape[1:]}"
+            )
+        step = grid_step(config.textured_grid_step_px, width=camera.width, height=camera.height)
+        p1, p2 = textured_correspondences(
+            flow_2hw, texture, step_px=step, border_px=config.border_px, share=config.textured_share
+        )
     n = len(p1)
     if n < config.min_inliers:
         return _degenerate("few_inliers", n)

@@ -21,15 +21,15 @@ The road is scored on the source frame, undistorted and shrunk to ``RoadConfig.t
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from ..camera.intrinsics import CameraIntrinsics, IntrinsicsSpec
 from ..errors import InputError
+from ..model.flow_dis import gray_u8
 from ..model.session import VisualOdometer
 from ..poses.records import PairDiagnostics
 from ..poses.se3 import matrix_to_euler
-from .epipolar import EpipolarConfig, estimate_two_view
+from .epipolar import EpipolarConfig, estimate_two_view, texture_score
 from .road import RoadAttitude, RoadConfig, RoadFootprint, measure_road, radial_gradient
 from .scale import KITTI_CAMERA_HEIGHT_M, ScaleFilter
 from .strategy import HeadCall, MotionStep, MotionStrategy, PairMotion
@@ -41,8 +41,6 @@ STOP_HOLD_FRAMES = 9
 # A road scale is carried over at most this many pairs without a road reading (1 s at 25 fps,
 # 2.5 s at 10 Hz); after that the head's norm stands in and the road search starts afresh.
 CARRY_FRAMES = 25
-# Road readings the learnt attitude needs before the pairs' rotations are locked to it.
-ROAD_LOCK_READINGS = 5
 # The footprint is rebuilt when the learnt road normal has moved this far (degrees) since it was built.
 FOOTPRINT_REBUILD_DEG = 0.25
 
@@ -96,7 +94,9 @@ class HybridMotion(MotionStrategy):
         self.filter.reset()
         self.attitude = RoadAttitude()
         self._footprint: RoadFootprint | None = None  # laid out for the attitude's normal
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # tracking image and its gradient
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
+            None  # what _keep keeps of the previous frame
+        )
         self._since_stop: int | None = None  # frames since a standstill without a road scale
         self._since_ground: int | None = None  # pairs since the last road reading the filter took
 
@@ -134,8 +134,11 @@ class HybridMotion(MotionStrategy):
 
     def start(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
         """Take this frame and its source image (None: the road on the model's frame) as the previous one."""
-        image = self._checked_tracking_image(frame_chw, source_image)
-        self._prev = (image, self._gradient(image))
+        self._prev = self._keep(frame_chw, self._checked_tracking_image(frame_chw, source_image))
+
+    def _keep(self, frame_chw: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the next pair needs of this frame: its tracking image, their radial gradient, the model frame's texture."""
+        return image, self._gradient(image), texture_score(gray_u8(frame_chw))
 
     def _checked_tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
         if self.camera is None:
@@ -152,9 +155,11 @@ class HybridMotion(MotionStrategy):
         (None: score the road on the model-resolution frame); pass the same kind to :meth:`start`.
         """
         image = self._checked_tracking_image(frame_chw, source_image)
-        prev, self._prev = self._prev, (image, self._gradient(image))
+        prev, self._prev = self._prev, self._keep(frame_chw, image)
         self.last_pair = None
-        pair = estimate_two_view(flow[0], self.camera, self.epipolar)
+        pair = estimate_two_view(
+            flow[0], self.camera, self.epipolar, texture=prev[2] if prev is not None else None
+        )
         if pair.status in ("static", "low_parallax"):
             # The car stands (or crawls): the speeds before the stop say nothing about those after it.
             # Only where the road has given a scale before is "no scale yet" the car pulling away.
@@ -191,15 +196,7 @@ class HybridMotion(MotionStrategy):
                 scale, label = float(np.linalg.norm(head()[3:])), "head"
         elif label == "ground":
             self._since_stop = None
-        R_prev_curr = pair.R_prev_curr
-        if self.scale_source == "ground" and self.attitude.readings >= ROAD_LOCK_READINGS:
-            # The camera rides on its car on its road: between two frames it turns about the road's
-            # normal, and its pitch and roll to the road stay what the run learnt. The essential
-            # matrix's own pitch and roll rates at the model's resolution are noise with a bias
-            # (0.03-0.07 deg a frame on synthetic dashcam drives, 5-10 deg over 150 frames), so
-            # only its turn about the normal is kept. A hill's crest is then not followed in height.
-            R_prev_curr = turn_about(R_prev_curr, self.attitude.normal)
-        motion = np.concatenate([matrix_to_euler(R_prev_curr), pair.t_prev_curr_unit * scale])
+        motion = np.concatenate([matrix_to_euler(pair.R_prev_curr), pair.t_prev_curr_unit * scale])
         return motion, "essential", label
 
     def assumptions(self) -> list[str]:
@@ -310,9 +307,3 @@ class HybridMotion(MotionStrategy):
         moved = x @ R.T + np.outer((x @ normal) * measurement.cell_taus, t)  # (R + tau t n^T) x per cell
         moved = moved @ K.T
         return moved[:, :2] / moved[:, 2:3]
-
-
-def turn_about(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """The part of rotation ``R`` about the unit ``axis``: its rotation vector projected onto the axis."""
-    rotvec = cv2.Rodrigues(R)[0].ravel()
-    return cv2.Rodrigues((rotvec @ axis) * axis)[0]

@@ -333,7 +333,6 @@ class RoadAttitude:
         self.max_lean_rad = np.radians(max_lean_deg)
         self._directions: deque[np.ndarray] = deque(maxlen=window)
         self._leans: deque[np.ndarray] = deque(maxlen=window)
-        self._tilts: deque[np.ndarray] = deque(maxlen=window)  # (4,) pitch/roll rotation vector, t . n
         self._lean = np.zeros(2)  # radians about the travel axis (roll) and the lateral axis (pitch)
 
     def add_direction(self, t_unit: np.ndarray) -> bool:
@@ -354,17 +353,6 @@ class RoadAttitude:
         self._leans.append(lean)
         if len(self._leans) >= 5:  # a few readings before one can move the normal
             self._lean = np.median(np.asarray(self._leans), axis=0)
-
-    def on_road(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A pair's ``R`` and unit ``t`` (``X_curr = R X_prev + t``) less the run's median tilt; the estimator does not use it (docs/road_scale.md)."""
-        # On its road a camera pitches, rolls and travels into the road by nothing on average; the essential
-        # matrix does (-0.04 deg a frame of pitch on synthetic dashcam drives), which shifts the far road by
-        # much of its motion: the lean took it for a pitched road, the distance read long. A bump stays.
-        n, rotvec = self.normal, cv2.Rodrigues(np.asarray(R, float))[0].ravel()
-        self._tilts.append(np.append(rotvec - (rotvec @ n) * n, t @ n))
-        bias = np.median(np.asarray(self._tilts), axis=0)
-        t = t - bias[3] * n
-        return cv2.Rodrigues(rotvec - (bias[:3] - (bias[:3] @ n) * n))[0], t / np.linalg.norm(t)
 
     @property
     def readings(self) -> int:

@@ -36,7 +36,7 @@ class Script:
         self.k = -1
         self.road_calls = 0
 
-    def two_view(self, flow, camera, config) -> TwoViewMotion:
+    def two_view(self, flow, camera, config, *, texture=None) -> TwoViewMotion:
         self.k += 1
         status = self.steps[self.k][0]
         empty = np.zeros((0, 2))

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from deepvo.runtime.camera.intrinsics import KITTI_INTRINSICS, CameraIntrinsics
-from deepvo.runtime.motion.epipolar import estimate_two_view, percentile, rotation_only
+from deepvo.runtime.motion.epipolar import (
+    estimate_two_view,
+    percentile,
+    rotation_only,
+    texture_score,
+    textured_correspondences,
+)
 from deepvo.runtime.poses.se3 import euler_to_matrix, invert
 from deepvo.runtime.sources.kitti import open_sequence
 from deepvo.runtime.synth import generate_dataset
@@ -57,6 +64,49 @@ def scene_flow(camera: CameraIntrinsics, R_prev_curr: np.ndarray, t_prev_curr: n
     u2 = camera.fx * X_curr[..., 0] / X_curr[..., 2] + camera.cx
     v2 = camera.fy * X_curr[..., 1] / X_curr[..., 2] + camera.cy
     return np.stack([u2 - u, v2 - v]).astype(np.float32)
+
+
+def checkered_speckle(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A (HEIGHT, WIDTH) uint8 frame of speckled blocks between flat grey ones, and the speckled pixels' mask."""
+    v, u = np.mgrid[0:HEIGHT, 0:WIDTH]
+    textured = (u // 24 + v // 16) % 2 == 0
+    gray = np.full((HEIGHT, WIDTH), 120, np.uint8)
+    gray[textured] = np.random.default_rng(seed).integers(0, 255, int(textured.sum()))
+    return gray, textured
+
+
+def test_textured_correspondences_keep_the_best_textured_share_of_the_grid():
+    gray, textured = checkered_speckle()
+    flow = np.zeros((2, HEIGHT, WIDTH), np.float32)
+    score = texture_score(gray)
+    p1, p2 = textured_correspondences(flow, score, step_px=7, border_px=4, share=0.5)
+    v, u = np.mgrid[4 : HEIGHT - 4 : 7, 4 : WIDTH - 4 : 7]
+    assert abs(len(p1) - u.size // 2) <= 2 and np.array_equal(p1, p2)
+    kept = np.zeros((HEIGHT, WIDTH), bool)
+    kept[p1[:, 1].astype(int), p1[:, 0].astype(int)] = True
+    assert score[v, u][kept[v, u]].min() >= score[v, u][~kept[v, u]].max()
+    # Flat blocks have texture only where the speckle is in reach: the points kept are the speckle's.
+    assert textured[kept].mean() > 0.9
+
+
+def test_flow_smoothed_into_flat_regions_bends_the_grid_and_not_the_textured_points():
+    # Dense flow where the image cannot pin it (asphalt, sky, along a lane line) is the neighbours'
+    # smoothed in. Exact where the frame is speckled and blurred elsewhere, the whole grid's
+    # direction is off by a fifth of a degree; the textured half's stays within a twentieth.
+    camera = KITTI_INTRINSICS.scaled(width=WIDTH, height=HEIGHT)
+    R, t = euler_to_matrix(np.array([0.004, 0.001, 0.0])), np.array([0.0, 0.0, 1.0])
+    exact = scene_flow(camera, R, t)
+    gray, textured = checkered_speckle()
+    smoothed = np.stack([cv2.GaussianBlur(f, (0, 0), 8.0) for f in exact])
+    flow = np.where(textured, exact, smoothed)
+    errors = {}
+    for name, texture in (("grid", None), ("textured", texture_score(gray))):
+        pair = estimate_two_view(flow, camera, texture=texture)
+        assert pair.status == "essential"
+        errors[name] = np.degrees(np.arccos(np.clip(pair.t_prev_curr_unit @ t, -1, 1)))
+    assert errors["grid"] > 0.1 and errors["textured"] < 0.05, errors
+    with pytest.raises(ValueError, match="texture of shape"):
+        estimate_two_view(flow, camera, texture=texture_score(gray)[:-1])
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 456])

@@ -12,7 +12,7 @@ from deepvo.runtime.model.session import VisualOdometer
 from deepvo.runtime.motion import hybrid as hybrid_module
 from deepvo.runtime.motion.epipolar import TwoViewMotion
 from deepvo.runtime.motion.head import HeadMotion
-from deepvo.runtime.motion.hybrid import HybridMotion, turn_about
+from deepvo.runtime.motion.hybrid import HybridMotion
 from deepvo.runtime.motion.modes import MOTION_MODES, motion_strategy
 from deepvo.runtime.motion.road import RoadMeasurement
 from deepvo.runtime.motion.tracking import TrackingView
@@ -83,20 +83,6 @@ def test_options_are_checked():
         estimator(scale="gps")
     with pytest.raises(InputError, match="camera height"):
         estimator(camera_height_m=0.0)
-
-
-def test_a_turn_about_the_road_normal_is_kept_and_pitch_and_roll_to_it_are_dropped():
-    import cv2
-
-    normal = np.array([0.02, 0.996, 0.08])
-    normal /= np.linalg.norm(normal)
-    yaw = cv2.Rodrigues(0.03 * normal)[0]
-    np.testing.assert_allclose(turn_about(yaw, normal), yaw, atol=1e-12)
-    across = np.cross(normal, [0.0, 0.0, 1.0])
-    across /= np.linalg.norm(across)
-    np.testing.assert_allclose(turn_about(cv2.Rodrigues(0.01 * across)[0], normal), np.eye(3), atol=1e-12)
-    both = cv2.Rodrigues(0.03 * normal + 0.002 * across)[0]
-    assert np.degrees(np.arccos((np.trace(turn_about(both, normal).T @ yaw) - 1) / 2)) < 0.01
 
 
 # ------------------------------------------------------------ each strategy owns its stream's state
@@ -175,7 +161,7 @@ def test_hybrid_reset_forgets_the_scale_and_the_road(monkeypatch, tiny_model, ma
     forward = np.array([0.0, -np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])
     road = {"tau": 0.8}
 
-    def two_view(flow, camera, config):
+    def two_view(flow, camera, config, *, texture=None):
         return TwoViewMotion(
             "essential", np.eye(3), forward.copy(), np.zeros((0, 2)), np.zeros((0, 2)), 99, 99, 5.0
         )
@@ -221,3 +207,26 @@ def test_tracking_pixels_map_back_to_the_distorted_source_and_the_horizon_is_squ
     for u, v in view.horizon_px(normal):
         ray = np.array([(u - source.cx) / source.fx, (v - source.cy) / source.fy, 1.0])
         assert abs(ray @ normal) < 1e-12
+
+
+def test_the_essential_matrix_gets_the_previous_model_frames_texture(monkeypatch, tiny_model, make_frames):
+    from deepvo.runtime.model.flow_dis import gray_u8
+    from deepvo.runtime.motion.epipolar import estimate_two_view, texture_score
+
+    seen = []
+
+    def two_view(flow, camera, config, *, texture=None):
+        seen.append(texture)
+        return estimate_two_view(flow, camera, config, texture=texture)
+
+    monkeypatch.setattr(hybrid_module, "estimate_two_view", two_view)
+    motion = strategy("hybrid", VisualOdometer(model_dir=tiny_model, provider="cpu"))
+    images = make_frames(4)
+    pairs(motion, images)
+    frames = [
+        preprocess_frame(image, width=motion.odometer.width, height=motion.odometer.height)
+        for image in images
+    ]
+    assert len(seen) == 3
+    for texture, previous in zip(seen, frames):
+        np.testing.assert_array_equal(texture, texture_score(gray_u8(previous)))

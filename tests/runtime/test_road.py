@@ -350,21 +350,6 @@ def test_agrees_within_agree_deg_of_the_run():
     assert not attitude.agrees(-forward)
 
 
-def biased_pairs(attitude: RoadAttitude, *, pitch_bias_deg: float, tilt: float, pairs: int, seed: int = 0):
-    """Feed ``attitude`` the pairs of a drive as a biased essential matrix gives them: yaw about the road's
-    normal, pitched by ``pitch_bias_deg`` a frame and travelling ``tilt`` into the road, each a little noisy.
-
-    Its normal is the road's, as the lean readings make it in a run (the travel directions alone do not).
-    """
-    normal, forward = road_frame()
-    rng = np.random.default_rng(seed)
-    for _ in range(pairs):
-        R_true = cv2.Rodrigues(normal * np.radians(rng.normal(0.0, 0.3)))[0]
-        R, t = biased(R_true, -R_true @ forward, pitch_bias_deg + rng.normal(0.0, 0.02), tilt)
-        attitude.add_direction(forward)
-        attitude.on_road(R, t)
-
-
 def biased(R: np.ndarray, t: np.ndarray, pitch_deg: float, tilt: float) -> tuple[np.ndarray, np.ndarray]:
     """``R`` pitched by ``pitch_deg`` about the camera's x axis, unit ``t`` tilted ``tilt`` into the road."""
     normal, _ = road_frame()
@@ -372,34 +357,14 @@ def biased(R: np.ndarray, t: np.ndarray, pitch_deg: float, tilt: float) -> tuple
     return cv2.Rodrigues(np.array([np.radians(pitch_deg), 0.0, 0.0]))[0] @ R, t / np.linalg.norm(t)
 
 
-def test_a_biased_pitch_rate_reads_tau_wrong_and_on_road_takes_the_bias_out():
-    # The essential matrix at the model's resolution pitches -0.04 deg a frame too much on synthetic dashcam
-    # drives; at 4x that the far cells' readings go astray enough for the consensus to show it.
-    tau, bias_deg, tilt = 0.83, -0.15, 0.004
+def test_a_pitch_rate_error_reads_the_far_road_wrong():
+    # Why the essential matrix's pitch matters to the scale: a pitch error moves every road pixel by
+    # f times it, a small share of the near road's motion and most of the far road's. The essential
+    # matrix of the whole flow grid pitched 0.02-0.04 deg a frame too much on synthetic drives; at
+    # 4x that the readings go astray enough for the consensus to show it.
+    tau = 0.83
     prev, curr, camera, normal, R, t = road_pair(tau)
-    R_biased, t_biased = biased(R, t, bias_deg, tilt)
-    raw, _ = measure(prev, curr, camera, normal, R_biased, t_biased)
-    assert raw is None or abs(raw.tau / tau - 1.0) > 0.02, raw.tau / tau  # the bias bites
-    attitude = RoadAttitude()
-    biased_pairs(attitude, pitch_bias_deg=bias_deg, tilt=tilt, pairs=30)
-    assert attitude.pitch_deg == pytest.approx(PITCH_DOWN_DEG, abs=1e-6)
-    R_road, t_road = attitude.on_road(R_biased, t_biased)
-    reading, _ = measure(prev, curr, camera, normal, R_road, t_road)
-    assert reading is not None
-    assert reading.tau == pytest.approx(tau, rel=0.01)
-    assert abs(t_road @ normal) < 0.001 and np.linalg.norm(t_road) == pytest.approx(1.0)
-
-
-def test_on_road_keeps_the_turn_and_a_bump_and_takes_only_the_runs_median():
-    attitude = RoadAttitude()
-    biased_pairs(attitude, pitch_bias_deg=-0.04, tilt=0.002, pairs=40, seed=1)
-    normal, forward = road_frame()
-    # A bump: this pair really pitches 0.2 deg, and turns 0.5 deg about the road's normal.
-    R_true = cv2.Rodrigues(np.array([np.radians(0.2), 0.0, 0.0]))[0] @ cv2.Rodrigues(normal * 0.5 / 57.3)[0]
-    t_true = -R_true @ forward
-    R, t = attitude.on_road(*biased(R_true, t_true, -0.04, 0.002))
-    error = cv2.Rodrigues(R @ R_true.T)[0].ravel()
-    assert np.degrees(np.linalg.norm(error)) < 0.015  # the bias gone, within the pairs' noise
-    raw_error = cv2.Rodrigues(biased(R_true, t_true, -0.04, 0.002)[0] @ R_true.T)[0].ravel()
-    assert np.degrees(np.linalg.norm(raw_error)) > 0.035
-    assert np.degrees(np.arccos(np.clip(t @ t_true, -1, 1))) < 0.05
+    exact, _ = measure(prev, curr, camera, normal, R, t)
+    assert exact is not None and exact.tau == pytest.approx(tau, rel=0.01)
+    biased_reading, _ = measure(prev, curr, camera, normal, *biased(R, t, -0.15, 0.004))
+    assert biased_reading is None or abs(biased_reading.tau / tau - 1.0) > 0.02, biased_reading.tau / tau
