@@ -123,7 +123,7 @@ def textured_correspondences(
     if len(p1) == 0:
         return p1, p2
     score = texture[p1[:, 1].astype(int), p1[:, 0].astype(int)]
-    keep = score >= np.quantile(score, 1.0 - share)
+    keep = score >= percentile(score, 100.0 * (1.0 - share))
     return p1[keep], p2[keep]
 
 
