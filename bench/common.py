@@ -358,14 +358,14 @@ def _memory_kib(pid: int) -> dict[str, int]:
     return values
 
 
-def run_vo(args: list[str], *, sample_s: float = 0.05) -> VoRun:
-    """Run the real ``vo-run`` CLI with ``args``, sampling its resident memory while it runs.
+def run_vo(args: list[str], *, sample_s: float = 0.05, vo_run: Path = VO_RUN) -> VoRun:
+    """Run the real ``vo-run`` CLI (``vo_run``: another install's) with ``args``, sampling its resident memory while it runs.
 
     The peak is the last VmHWM read before the process exits (at most ``sample_s`` early), not the
     kernel's ``ru_maxrss``: a child forked from this process counts the parent's memory (torch and a
     model loaded) in ``ru_maxrss``, since exec keeps the high-water mark of the memory it replaces.
     """
-    argv = [str(VO_RUN), *args]
+    argv = [str(vo_run), *args]
     samples: list[tuple[float, int]] = []
     peak = 0
     with tempfile.TemporaryFile(mode="w+") as err:
