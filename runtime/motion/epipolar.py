@@ -3,9 +3,9 @@
 A pixel ``p1`` of the previous frame moves to ``p2 = p1 + flow(p1)`` in the current one. Given the
 previous frame, only the better-textured half of a finer grid is used (:func:`textured_correspondences`):
 where the image cannot pin the flow down, dense flow is smoothed in from the neighbours, and the
-essential matrix of all of it was biased. With
-normalised coordinates ``x = K^-1 p``, undistorted where the camera has lens distortion (so a
-non-square pixel, e.g. a squashed frame, costs nothing), ``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
+essential matrix of all of it was biased. With normalised coordinates ``x = K^-1 p``, undistorted
+where the camera has lens distortion (so a non-square pixel, e.g. a squashed frame, costs nothing),
+``cv2.findEssentialMat`` (RANSAC, five-point) finds ``E`` with ``x2^T E x1 = 0`` and
 ``cv2.recoverPose`` keeps the decomposition that puts the points in front of both cameras:
 ``X_curr = R X_prev + t`` with ``|t| = 1``. In deepvo's convention that is
 ``T_prev_curr = inv([R | t])``: rotation ``R^T`` and unit translation ``-R^T t``.
@@ -111,7 +111,7 @@ def grid_correspondences(
 
 
 def texture_score(gray: np.ndarray) -> np.ndarray:
-    """(H, W) float32 Shi-Tomasi score of a gray frame: how well each pixel's neighbourhood fixes both flow components."""
+    """(H, W) float32 Shi-Tomasi score of a gray frame: how well each neighbourhood fixes the flow."""
     return cv2.cornerMinEigenVal(np.asarray(gray, np.float32), 5)
 
 

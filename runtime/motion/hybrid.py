@@ -134,16 +134,19 @@ class HybridMotion(MotionStrategy):
 
     def start(self, frame_chw: np.ndarray, source_image: np.ndarray | None = None) -> None:
         """Take this frame and its source image (None: the road on the model's frame) as the previous one."""
-        self._prev = self._keep(frame_chw, self._checked_tracking_image(frame_chw, source_image))
+        self._prev = self._keep(frame_chw, source_image)
 
-    def _keep(self, frame_chw: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What the next pair needs of this frame: its tracking image, their radial gradient, the model frame's texture."""
-        return image, self._gradient(image), texture_score(gray_u8(frame_chw))
-
-    def _checked_tracking_image(self, frame_chw: np.ndarray, source_image: np.ndarray | None) -> np.ndarray:
+    def _keep(
+        self, frame_chw: np.ndarray, source_image: np.ndarray | None
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+        """This frame as the next pair needs it: road image and gradient (None for head scale), texture."""
         if self.camera is None:
             raise InputError("HybridMotion needs the source frame size: call set_source_size() first")
-        return self.tracking.image(frame_chw, source_image)
+        texture = texture_score(gray_u8(frame_chw))
+        if self.scale_source != "ground":
+            return None, None, texture
+        image = self.tracking.image(frame_chw, source_image)
+        return image, self._gradient(image), texture
 
     def pair_motion(
         self, frame_chw: np.ndarray, flow: np.ndarray, head: HeadCall, source_image: np.ndarray | None = None
@@ -154,8 +157,7 @@ class HybridMotion(MotionStrategy):
         or its norm is used. ``source_image`` is the decoded frame that ``frame_chw`` was made from
         (None: score the road on the model-resolution frame); pass the same kind to :meth:`start`.
         """
-        image = self._checked_tracking_image(frame_chw, source_image)
-        prev, self._prev = self._prev, self._keep(frame_chw, image)
+        prev, self._prev = self._prev, self._keep(frame_chw, source_image)
         self.last_pair = None
         pair = estimate_two_view(
             flow[0], self.camera, self.epipolar, texture=prev[2] if prev is not None else None
@@ -185,7 +187,7 @@ class HybridMotion(MotionStrategy):
         if self.scale_source == "head":
             scale, label = self.filter.update(float(np.linalg.norm(head()[3:]))), "head"
         else:
-            scale, label = self._road_scale(prev if forward else None, image, pair)
+            scale, label = self._road_scale(prev if forward else None, pair)
         if scale is None:
             # No scale yet. Pulling away from a stop, where the road moves too little to measure,
             # the car has barely moved: for a few frames that is zero. Otherwise the head's norm is
@@ -247,11 +249,11 @@ class HybridMotion(MotionStrategy):
         if self._since_ground is not None:
             self._since_ground += 1
 
-    def _road_scale(self, prev, image: np.ndarray, pair) -> tuple[float | None, str]:
+    def _road_scale(self, prev, pair) -> tuple[float | None, str]:
         """This pair's filtered metres per frame and its provenance, from the road if it can say."""
         fresh = self._since_ground is not None and self._since_ground < CARRY_FRAMES
         measurement = None
-        if prev is not None and prev[0].shape == image.shape:
+        if prev is not None and prev[0].shape == self._prev[0].shape:
             footprint = self._current_footprint()
             R = pair.R_prev_curr.T  # X_curr = R X_prev + t
             t = -R @ pair.t_prev_curr_unit

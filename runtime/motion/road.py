@@ -184,7 +184,7 @@ def measure_road(
         return None
     config = footprint.config
     search = functools.partial(
-        _search, prev_gradient, curr_gradient, footprint=footprint, normal=normal, R=R, t=t
+        _search, _Band(prev_gradient, footprint), curr_gradient, footprint=footprint, normal=normal, R=R, t=t
     )
     span = np.geomspace(1.0 / config.prior_span, config.prior_span, config.fine_steps)
     if prior_tau is not None and prior_tau > 0:
@@ -198,8 +198,25 @@ def measure_road(
     return None if fine is None or fine.at_edge else fine
 
 
+class _Band:
+    """The previous frame's side of a pair's searches: its gradient on the band of cells, their energy."""
+
+    def __init__(self, prev_gradient: np.ndarray, footprint: RoadFootprint) -> None:
+        config = footprint.config
+        self.y0, self.y1 = footprint.band
+        self.rows, self.cols = (self.y1 - self.y0) // config.cell_h_px, footprint.cols
+        self.ch, self.cw = config.cell_h_px, config.cell_w_px
+        band = np.s_[self.y0 : self.y1, : self.cols * self.cw]
+        self.a = np.where(footprint.mask[band], prev_gradient[band], 0.0).astype(np.float32)
+        self.saa = self.cell_sum(self.a * self.a)
+
+    def cell_sum(self, x: np.ndarray) -> np.ndarray:
+        """(rows*ch, cols*cw) -> (rows, cols) sums over each cell."""
+        return x.reshape(self.rows, self.ch, self.cols, self.cw).sum(axis=(1, 3))
+
+
 def _search(
-    prev_gradient: np.ndarray,
+    prev: _Band,
     curr_gradient: np.ndarray,
     taus: np.ndarray,
     *,
@@ -214,22 +231,15 @@ def _search(
     taus = taus[_moves_enough(taus, footprint, plane)]
     if len(taus) < 3:
         return None
-    y0, y1 = footprint.band
-    rows, cols, ch, cw = (y1 - y0) // config.cell_h_px, footprint.cols, config.cell_h_px, config.cell_w_px
+    y0, y1, rows, cols, ch, cw = prev.y0, prev.y1, prev.rows, prev.cols, prev.ch, prev.cw
     fill = footprint.cell_fill[y0 // ch : y0 // ch + rows]
     # A cell votes only if all of it stays in the current frame over the whole search (the frame
     # is convex, so its corners at the two ends of the search say): a cell that loses pixels at
     # larger tau would lean to the smaller ones.
     inside = _cell_inside(footprint, plane, (float(taus[0]), float(taus[-1])), rows=rows, y0=y0)
-    band = np.s_[y0:y1, : cols * cw]
-    a = np.where(footprint.mask[band], prev_gradient[band], 0.0).astype(np.float32)
+    a, saa, cell_sum = prev.a, prev.saa, prev.cell_sum
     shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(y0)], [0.0, 0.0, 1.0]])  # band pixels -> frame pixels
     base, rank_one = plane[0] @ shift, plane[1] @ shift
-
-    def cell_sum(x: np.ndarray) -> np.ndarray:  # (rows*ch, cols*cw) -> (rows, cols)
-        return x.reshape(rows, ch, cols, cw).sum(axis=(1, 3))
-
-    saa = cell_sum(a * a)
     scores = np.empty((len(taus), rows, cols), np.float32)
     for k, tau in enumerate(taus):
         b = cv2.warpPerspective(

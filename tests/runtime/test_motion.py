@@ -230,3 +230,20 @@ def test_the_essential_matrix_gets_the_previous_model_frames_texture(monkeypatch
     assert len(seen) == 3
     for texture, previous in zip(seen, frames):
         np.testing.assert_array_equal(texture, texture_score(gray_u8(previous)))
+
+
+def test_head_scale_makes_no_tracking_image(monkeypatch, tiny_model, make_frames):
+    # The tracking image and its gradient serve only the road scale: --scale head skips them.
+    made = []
+    image = TrackingView.image
+    monkeypatch.setattr(TrackingView, "image", lambda self, *args: made.append(1) or image(self, *args))
+    odometer = VisualOdometer(model_dir=tiny_model, provider="cpu")
+    images = make_frames(4)
+    for scale, expected in (("head", 0), ("ground", 4)):
+        made.clear()
+        motion = motion_strategy(
+            "hybrid", odometer=odometer, intrinsics=IntrinsicsSpec("test", hfov_deg=60.0), scale=scale
+        )
+        labels = [label for _, _, label in pairs(motion, images)]
+        assert len(labels) == 3 and (scale == "ground" or set(labels) <= {"head", "none"}), labels
+        assert len(made) == expected, scale

@@ -197,7 +197,7 @@ def test_an_off_plane_patch_votes_elsewhere_and_drops_out():
     foe = camera.K @ forward
     foe = foe[:2] / foe[2]
     coarse = road_module._search(
-        radial_gradient(prev, foe),
+        road_module._Band(radial_gradient(prev, foe), footprint),
         radial_gradient(curr, foe),
         np.linspace(0.0, config.max_tau, config.coarse_steps),
         footprint=footprint,
