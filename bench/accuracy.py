@@ -38,7 +38,6 @@ import datetime
 import hashlib
 import json
 import math
-import os
 import shlex
 import shutil
 import subprocess
@@ -54,6 +53,7 @@ from common import (
     KITTI_CLIP,
     REPO,
     SHARED_DATA,
+    code_state,
     command_line,
     machine,
     machine_load,
@@ -600,24 +600,6 @@ def kitti_section(kitti_clip: Path, workdir: Path) -> dict[str, Any]:
             "distance": mp4["distance_m"] / folder["distance_m"],
         }
     return result
-
-
-def code_state() -> dict[str, Any]:
-    """The checkout's commit, where the runtime was imported from, and the checkout's uncommitted code paths."""
-
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout
-
-    # Porcelain lines are "XY path": the status letters may start with a space, so nothing is stripped.
-    status = git("status", "--porcelain", "--", "runtime", "deepvo", "models").splitlines()
-    imported = Path(synth_package.__file__).resolve().parents[1]
-    return {
-        "commit": git("rev-parse", "HEAD").strip(),
-        # With PYTHONPATH on an unpacked `git archive` of a commit, that code ran, not the checkout's.
-        "pythonpath": os.environ.get("PYTHONPATH"),
-        "runtime_imported_from": str(imported),
-        "uncommitted_code": [line[3:] for line in status] if imported == REPO / "runtime" else None,
-    }
 
 
 def footage_table(report: dict[str, Any]) -> str:

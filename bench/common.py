@@ -25,6 +25,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from deepvo.runtime import synth as synth_package
 from deepvo.runtime.model.config import ModelConfig
 from deepvo.runtime.sources.kitti import list_images
 from deepvo.runtime.synth import generate_dataset
@@ -401,6 +402,24 @@ def synthetic_drive(data: Path, *, frames: int, width: int, height: int) -> tupl
     render_start = time.perf_counter()
     generate_dataset(data, sequences=["00"], frames=frames, seed=0, width=width, height=height, video=True)
     return seq_dir, video, time.perf_counter() - render_start
+
+
+def code_state() -> dict[str, Any]:
+    """The checkout's commit, where the runtime was imported from, and the checkout's uncommitted code paths."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout
+
+    # Porcelain lines are "XY path": the status letters may start with a space, so nothing is stripped.
+    status = git("status", "--porcelain", "--", "runtime", "deepvo", "models").splitlines()
+    imported = Path(synth_package.__file__).resolve().parents[1]
+    return {
+        "commit": git("rev-parse", "HEAD").strip(),
+        # With PYTHONPATH on an unpacked `git archive` of a commit, that code ran, not the checkout's.
+        "pythonpath": os.environ.get("PYTHONPATH"),
+        "runtime_imported_from": str(imported),
+        "uncommitted_code": [line[3:] for line in status] if imported == REPO / "runtime" else None,
+    }
 
 
 def write_report(out: Path, report: dict[str, Any]) -> None:

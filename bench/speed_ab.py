@@ -6,7 +6,7 @@ so a busy spell of the shared machine falls on both; the medians of vo-run's own
 model loading and the self-calibration pre-pass excluded) and of the whole process's wall time are
 quoted, with the pairwise ratios and the machine's load before and after.
 
-    python bench/speed_ab.py --b /tmp/base-venv/bin/vo-run --b-commit 5e99b3f --out bench/results/speed_ab.json
+    python bench/speed_ab.py --b /tmp/base-venv/bin/vo-run --b-commit 9eaf7cc --out bench/results/speed_ab.json
 """
 
 from __future__ import annotations
@@ -16,7 +16,17 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from common import SHARED_DATA, VO_RUN, command_line, machine, machine_load, median, run_vo, write_report
+from common import (
+    SHARED_DATA,
+    VO_RUN,
+    code_state,
+    command_line,
+    machine,
+    machine_load,
+    median,
+    run_vo,
+    write_report,
+)
 
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.errors import InputError
@@ -51,7 +61,7 @@ def main(
         "bench": "speed_ab",
         "command": command_line(),
         "source": str(source),
-        "A": {"vo_run": str(VO_RUN), "code": "this checkout"},
+        "A": {"vo_run": str(VO_RUN), "code": code_state()},
         "B": {"vo_run": str(b), "commit": b_commit},
         "fps": fps,
         "fps_median": {name: median(values) for name, values in fps.items()},

@@ -22,7 +22,9 @@ import cv2
 import numpy as np
 
 from deepvo import track
-from deepvo.runtime.motion.epipolar import estimate_two_view
+from deepvo.runtime.model.flow_dis import gray_u8
+from deepvo.runtime.model.preprocess import preprocess_frame
+from deepvo.runtime.motion.epipolar import estimate_two_view, texture_score
 from deepvo.runtime.motion.road import RoadFootprint, radial_gradient
 
 DOCS = Path(__file__).resolve().parent
@@ -47,7 +49,10 @@ def pair_scores(video: Path, pair: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     camera, attitude = estimator.tracking_camera, estimator.attitude
     images = [estimator.tracking.image(None, captured[k][0]) for k in (pair - 1, pair)]
     footprint = RoadFootprint(camera=camera, normal=attitude.normal, config=estimator.road)
-    two_view = estimate_two_view(captured[pair][1][0], estimator.camera)
+    previous = preprocess_frame(captured[pair - 1][0], width=estimator.width, height=estimator.height)
+    two_view = estimate_two_view(
+        captured[pair][1][0], estimator.camera, texture=texture_score(gray_u8(previous))
+    )
     R = two_view.R_prev_curr.T  # X_curr = R X_prev + t
     t = -R @ two_view.t_prev_curr_unit
     foe = camera.K @ attitude.travel_direction

@@ -204,7 +204,8 @@ def test_real_footage_summary_is_the_record():
         digits = 3 if run.startswith("`") else 2
         assert row[run]["distance / truth"] == f"{min(ratios):.{digits}f}-{max(ratios):.{digits}f}"
         shares = [100 * d["rows"][json_run]["road_scaled_share"] for d in drives]
-        low, high = row[run]["moving rows ground or carried"].rstrip(" %").split("-")
+        shown = row[run]["moving rows ground or carried"].rstrip(" %")
+        low, high = shown.split("-") if "-" in shown else (shown, shown)
         assert float(low) <= min(shares) and max(shares) <= float(high)
 
 

@@ -25,6 +25,7 @@ another motion for them.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -43,12 +44,13 @@ class EpipolarConfig:
     # they keep about as many points (see grid_step), larger ones keep this step.
     grid_step_px: int = 10
     border_px: int = 4
-    # With the previous frame's texture: a grid this fine (about 900 points at 384x128), of which
-    # this share with the highest Shi-Tomasi score (the structure tensor's smaller eigenvalue) is
-    # kept. DIS fills smooth asphalt and sky, and slides along lane lines (an edge fixes only the
-    # flow across it), by smoothing from the neighbours; on synthetic drives the essential matrix
-    # of the whole grid pitched 0.02-0.04 deg a frame too much (and on the KITTI 06 clip turned
-    # 0.056 deg a frame), the textured half 0.005-0.025 (docs/road_scale.md).
+    # With the previous frame's texture: a grid this fine (970 points at 384x128), of which this
+    # share with the highest Shi-Tomasi score (the structure tensor's smaller eigenvalue) is kept.
+    # DIS fills smooth asphalt and sky, and slides along lane lines (an edge fixes only the flow
+    # across it), by smoothing from the neighbours: on the synthetic dashcam drives the essential
+    # matrix of the whole grid pitched 0.036-0.041 deg a frame too much, the textured half's
+    # 0.001-0.007, and on the KITTI 06 clip the whole grid turned 0.056 deg a frame, the textured
+    # half 0.008 (docs/road_scale.md).
     textured_grid_step_px: int = 7
     textured_share: float = 0.5
     ransac_threshold_px: float = 0.5
@@ -123,7 +125,10 @@ def textured_correspondences(
     if len(p1) == 0:
         return p1, p2
     score = texture[p1[:, 1].astype(int), p1[:, 0].astype(int)]
-    keep = score >= percentile(score, 100.0 * (1.0 - share))
+    # Exactly the best ``share``, ties or not: a flat frame (sky, a dark night, black borders) scores
+    # zero over much of the grid, and a threshold on the score would keep all of it.
+    count = min(len(p1), max(1, math.ceil(share * len(p1))))
+    keep = np.sort(np.argpartition(-score, count - 1)[:count])
     return p1[keep], p2[keep]
 
 

@@ -56,8 +56,9 @@ def check_scale_options(*, scale: str, camera_height_m: float) -> None:
 class HybridMotion(MotionStrategy):
     """Each pair's rotation and direction from the essential matrix, its length from the road or the head.
 
-    Besides the previous frame and the head's state it keeps the previous tracking image and its
-    gradient, the scale filter, the learnt road attitude and the stop and carry counters.
+    Besides the previous frame and the head's state it keeps the previous model frame's texture
+    (the essential matrix's) and tracking image and its gradient (the road's), the scale filter,
+    the learnt road attitude and the stop and carry counters.
     ``width`` and ``height`` are the model's input size (the flow's); source frames' K comes from
     ``intrinsics`` at their own size (:meth:`set_source_size`).
     """
@@ -94,9 +95,8 @@ class HybridMotion(MotionStrategy):
         self.filter.reset()
         self.attitude = RoadAttitude()
         self._footprint: RoadFootprint | None = None  # laid out for the attitude's normal
-        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
-            None  # what _keep keeps of the previous frame
-        )
+        # What _keep keeps of the previous frame: tracking image, gradient (None for head scale), texture.
+        self._prev: tuple[np.ndarray | None, np.ndarray | None, np.ndarray] | None = None
         self._since_stop: int | None = None  # frames since a standstill without a road scale
         self._since_ground: int | None = None  # pairs since the last road reading the filter took
 
@@ -120,7 +120,8 @@ class HybridMotion(MotionStrategy):
         self.camera = source.scaled(width=self.width, height=self.height)
         self.tracking = TrackingView(source=source, width_px=self.road.tracking_width_px)
         self._footprint = None
-        self._prev = None
+        # The model frame's texture does not depend on the source's size; the road's images do.
+        self._prev = None if self._prev is None else (None, None, self._prev[2])
 
     def _gradient(self, image: np.ndarray) -> np.ndarray:
         foe = self.tracking_camera.K @ self.attitude.travel_direction
@@ -253,7 +254,7 @@ class HybridMotion(MotionStrategy):
         """This pair's filtered metres per frame and its provenance, from the road if it can say."""
         fresh = self._since_ground is not None and self._since_ground < CARRY_FRAMES
         measurement = None
-        if prev is not None and prev[0].shape == self._prev[0].shape:
+        if prev is not None and prev[0] is not None and prev[0].shape == self._prev[0].shape:
             footprint = self._current_footprint()
             R = pair.R_prev_curr.T  # X_curr = R X_prev + t
             t = -R @ pair.t_prev_curr_unit

@@ -2,7 +2,7 @@
 
 A :class:`MotionStrategy` owns everything of one stream that a step depends on: the previous
 frame's flow input, the head's LSTM state (run lazily, :class:`~.lazy_head.LazyHead`) and whatever
-its mode keeps (the hybrid's previous tracking image, scale filter and learnt road). The flow of a
+its mode keeps (the hybrid's previous frame's texture and tracking image, scale filter and learnt road). The flow of a
 pair is computed once, here, and handed to the mode's rule (:meth:`MotionStrategy.pair_motion`)
 with the head's motion of the same pair on demand. Two strategies over one
 :class:`~deepvo.runtime.model.session.VisualOdometer` share its sessions and nothing else.

@@ -89,6 +89,22 @@ def test_textured_correspondences_keep_the_best_textured_share_of_the_grid():
     assert textured[kept].mean() > 0.9
 
 
+def test_a_mostly_flat_frame_still_keeps_only_the_share_asked_for():
+    # A frame flat over most of it (sky, a dark night, black borders) scores zero there: a threshold
+    # on the score would keep every flat point; the share kept is still the share asked for.
+    gray = np.full((HEIGHT, WIDTH), 120, np.uint8)
+    gray[:, :64] = np.random.default_rng(1).integers(0, 255, (HEIGHT, 64))
+    score = texture_score(gray)
+    flow = np.zeros((2, HEIGHT, WIDTH), np.float32)
+    p1, _ = textured_correspondences(flow, score, step_px=7, border_px=4, share=0.5)
+    v, u = np.mgrid[4 : HEIGHT - 4 : 7, 4 : WIDTH - 4 : 7]
+    assert (score[v, u] == 0).mean() > 0.5  # the flat part ties at zero
+    assert len(p1) == int(np.ceil(0.5 * u.size))
+    textured = score[v, u] > 0
+    kept = score[p1[:, 1].astype(int), p1[:, 0].astype(int)]
+    assert (kept > 0).sum() == textured.sum()  # every textured point is among them
+
+
 def test_flow_smoothed_into_flat_regions_bends_the_grid_and_not_the_textured_points():
     # Dense flow where the image cannot pin it (asphalt, sky, along a lane line) is the neighbours'
     # smoothed in. Exact where the frame is speckled and blurred elsewhere, the whole grid's

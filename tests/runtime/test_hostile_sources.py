@@ -123,8 +123,8 @@ def test_undecodable_frames_keep_their_rows_so_kitti_scores(
         "moved",
         "moved",
     ]
-    # The frames pan a flat texture: a camera turning on the spot, or (the same flow, exactly) one
-    # moving sideways past a wall. Either way the geometry, not the head, gives every moved row.
+    # The frames pan a flat texture: exactly a camera moving sideways past a wall, or nearly one
+    # turning on the spot. Either way the geometry, not the head, gives every moved row.
     assert set(motions) <= {"skipped", "start", "rotation", "essential"}
     stamps, _ = read_tum_trajectory(work / "o.tum.txt")
     assert np.all(np.isfinite(stamps)) and np.all(np.diff(stamps) >= 0)

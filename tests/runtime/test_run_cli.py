@@ -126,7 +126,16 @@ def test_installed_console_script():
 
 def test_dash_video_torch_free_all_four_outputs(torch_free, shared_data, tiny_model, tmp_path):
     result = torch_free.run(
-        shared_data / DASH, "--model", tiny_model, "--out", tmp_path / "dash", "--max-frames", 15, *ORIGIN
+        shared_data / DASH,
+        "--model",
+        tiny_model,
+        "--out",
+        tmp_path / "dash",
+        "--max-frames",
+        15,
+        "--scale",
+        "head",
+        *ORIGIN,
     )
     assert result.returncode == 0, result.stderr
     check_outputs(tmp_path / "dash", 15, geo=True)
@@ -135,18 +144,15 @@ def test_dash_video_torch_free_all_four_outputs(torch_free, shared_data, tiny_mo
     doc = json.loads((tmp_path / "dash.geojson").read_text())
     props = doc["features"][0]["properties"]
     assert props["source"] == str(shared_data / DASH) and props["model"] == str(tiny_model)
-    # The tiny model's 192x64 flow of the squashed frame is too coarse for a trustworthy essential
-    # matrix, so the road reads a scale on few pairs if any; where it reads none the head's 1 m per
-    # frame is the step. A pair with too little parallax for a direction turns on the spot.
+    # With --scale head the tiny model's 1 m per frame is every moving row's step (its 192x64 flow
+    # of the squashed frame is too coarse for the road to be trusted); a pair with too little
+    # parallax for a direction turns on the spot.
     rows = list(csv.DictReader((tmp_path / "dash.csv").open()))
     labels = [row["motion"] for row in rows]
     moving = sum(label in ("essential", "head") for label in labels)
     assert moving >= 10 and set(labels[1:]) <= {"essential", "head", "rotation"}
-    xyz = np.array([[float(row[axis]) for axis in "xyz"] for row in rows])
-    steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
-    head_steps = [step for step, row in zip(steps, rows[1:]) if row["scale"] == "head"]
-    np.testing.assert_allclose(head_steps, 1.0, rtol=1e-4)
-    assert props["heading"] == 350.0 and props["distance_m"] == pytest.approx(steps.sum(), abs=1e-3)
+    assert {row["scale"] for row in rows[1:] if row["motion"] != "rotation"} == {"head"}
+    assert props["heading"] == 350.0 and props["distance_m"] == pytest.approx(float(moving), rel=1e-4)
     lon, lat = doc["features"][0]["geometry"]["coordinates"][0]
     assert (lat, lon) == pytest.approx((49.049526, 8.396598))
     for stage in ("decode", "flow", "head"):

@@ -57,8 +57,8 @@ def test_scale_filter_is_not_thrown_by_a_noisy_start_or_a_gap():
 
 
 # Six drives that cruise and then brake (1.0 -> 0.3 m per frame), 40 frames each at KITTI's size,
-# whose road the 384x128 hybrid reads on every pair (other seeds render a road it reads on 3-16 of
-# them). A drive this short is mostly the start of a run, before the road's attitude is learnt, and
+# whose road the 384x128 hybrid reads on every pair, with the textured half of the flow and with the
+# whole grid before it (seeds 8-19 else render a road it reads on 3-16 pairs). A drive this short is mostly the start of a run, before the road's attitude is learnt, and
 # one drive is a noisy judge: the textured half of the flow reads them 1.020-1.061, the whole grid
 # of the commit before it 0.998-1.037 (docs/road_scale.md).
 SHORT_DRIVE_SEEDS = (8, 10, 11, 16, 18, 19)
