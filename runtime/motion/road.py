@@ -170,9 +170,10 @@ def measure_road(
 
     ``R`` and unit ``t`` map the previous camera to the current one (``X_curr = R X_prev + t``);
     ``normal`` is the road's (the footprint may be laid out for a slightly older one); the gradients
-    are :func:`radial_gradient` of the two tracking images. The current one is warped as a gradient: the homography slides the road along the lines
-    through the focus of expansion, which keeps a radial gradient radial, so within a cell it differs
-    from the warped image's own only by a factor, which the correlation does not see.
+    are :func:`radial_gradient` of the two tracking images. The current one is warped as a
+    gradient: the homography slides the road along the lines through the focus of expansion, which
+    keeps a radial gradient radial, so within a cell it differs from the warped image's own only by
+    a factor, which the correlation does not see.
 
     With a prior the search spans ``prior_span`` either side of it. No reading there, or a
     consensus at the edge of that span, is a prior that may exclude the truth, so the search
