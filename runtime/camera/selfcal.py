@@ -4,8 +4,8 @@ A pair's fundamental matrix fixes the camera only up to what the motion reveals.
 point at the centre and square pixels, one unknown is left, the focal ``f``: for each candidate
 ``f`` the pixels are normalised, an essential matrix is fit (five-point RANSAC on the pair's
 fundamental-matrix inliers) and its robust Sampson error, in pixels, is that pair's cost at ``f``.
-The estimate minimises the cost summed over the pairs, on a log-spaced grid of ``f`` refined by a
-parabola.
+The estimate minimises the cost summed over the pairs (each pair's rise over its own minimum
+capped, so that no one pair outvotes the rest), on a log-spaced grid of ``f`` refined by a parabola.
 
 What makes ``f`` observable is rotation, and enough of it. Straight forward motion leaves the
 pair's geometry the same for any ``f`` (the cost curve is flat up to noise); a few degrees of turn
@@ -36,6 +36,8 @@ class SelfCalConfig:
     # Pairs turning less than this (at the search range's middle focal) say little about f and are
     # left out: their cost curves are flat, and any bias in them (a rolling shutter) would steer it.
     min_rotation_deg: float = 0.5
+    # More than this between two frames 0.1 s apart is no car's turn: a wrong fit, left out.
+    max_rotation_deg: float = 20.0
     min_pairs: int = 8
     bootstrap: int = 200
     confident_tolerance: float = 0.05  # relative focal error the bootstrap is asked about
@@ -43,6 +45,10 @@ class SelfCalConfig:
     # The summed cost, in units of each pair's noise variance (a chi-square), must rise by this much
     # at f*1.25 and f/1.25: less, and the focal is not observed, whatever the pairs agree on.
     min_rise: float = 25.0
+    # No pair adds more than this to the summed cost (chi-square over its own minimum): one pair
+    # whose noise is not what its residuals say (a moving object, a track slipping along an edge)
+    # would otherwise outvote all the others.
+    pair_cap: float = 25.0
     max_points: int = 300  # per pair: an even subsample beyond this
     seed: int = 0
 
@@ -188,6 +194,41 @@ def pair_cost_curve(
     return cost
 
 
+def _rotation_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _pair_motion(p1, p2, *, centre, nominal, config):
+    """A pair's fundamental-matrix inliers, its motion at the ``nominal`` focal and its essential-matrix inliers; None if unusable.
+
+    None also where the pair turns by less than ``min_rotation_deg`` or more than ``max_rotation_deg``.
+    """
+    try:
+        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.threshold_px, 0.999, 1000)
+        if F is None or mask is None or int(mask.sum()) < config.min_points:
+            return None
+        keep = mask.ravel() > 0
+        p1, p2 = p1[keep], p2[keep]
+        x1, x2 = (p1 - centre) / nominal, (p2 - centre) / nominal
+        E, inliers = cv2.findEssentialMat(
+            x1, x2, np.eye(3), method=cv2.USAC_ACCURATE, threshold=config.threshold_px / nominal
+        )
+        if E is None:
+            return None
+        R_a, R_b, t0 = cv2.decomposeEssentialMat(E[:3])
+    except cv2.error:
+        # OpenCV's USAC asserts on some degenerate point sets (tracks along one line, mostly one
+        # plane) instead of returning no model: such a pair says nothing about the focal.
+        return None
+    # An essential matrix allows two rotations, the motion and the motion turned half round the
+    # baseline; on far points the cheirality test cannot tell them apart, and a car never turns
+    # anywhere near 180 deg between two close frames, so the one nearer the identity is the motion.
+    R0 = min((R_a, R_b), key=_rotation_deg)
+    if not config.min_rotation_deg <= _rotation_deg(R0) <= config.max_rotation_deg:
+        return None
+    return p1, p2, R0, t0.ravel(), np.flatnonzero(inliers.ravel() > 0)
+
+
 def _refined_argmin(log_f: np.ndarray, cost: np.ndarray) -> float:
     """The grid minimum of ``cost``, refined by the parabola through it and its neighbours (log focal)."""
     k = int(np.argmin(cost))
@@ -234,30 +275,19 @@ def estimate_focal(
         if len(p1) < config.min_points:
             continue
         considered += 1
-        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.threshold_px, 0.999, 1000)
-        if F is None or mask is None or int(mask.sum()) < config.min_points:
+        motion = _pair_motion(p1, p2, centre=centre, nominal=nominal, config=config)
+        if motion is None:
             continue
-        keep = mask.ravel() > 0
-        p1, p2 = p1[keep], p2[keep]
-        x1, x2 = (p1 - centre) / nominal, (p2 - centre) / nominal
-        E, inliers = cv2.findEssentialMat(
-            x1, x2, np.eye(3), method=cv2.USAC_ACCURATE, threshold=config.threshold_px / nominal
-        )
-        if E is None:
-            continue
-        _, R0, t0, _ = cv2.recoverPose(E[:3], x1, x2, np.eye(3))
-        turn_deg = math.degrees(math.acos(float(np.clip((np.trace(R0) - 1.0) / 2.0, -1.0, 1.0))))
-        if turn_deg < config.min_rotation_deg:
-            continue
-        inliers = np.flatnonzero(inliers.ravel() > 0)
+        p1, p2, R0, t0, inliers = motion
         sub = inliers[:: max(1, len(inliers) // config.max_points)]
         if len(sub) < config.min_points:
             continue
         curve = pair_cost_curve(
             p1[sub], p2[sub], focals, centre=centre, R0=R0, t0=t0, nominal=nominal, config=config
         )
-        # Each pair in units of its own noise: the residual variance at its best focal.
-        curves.append(curve / max(curve.min() / (len(sub) - 5), 1e-12))
+        # Each pair in units of its own noise (the residual variance at its best focal), capped.
+        curve = curve / max(curve.min() / (len(sub) - 5), 1e-12)
+        curves.append(np.minimum(curve - curve.min(), config.pair_cap))
     used = len(curves)
     if used < config.min_pairs:
         return result(

@@ -67,7 +67,9 @@ class DashcamConfig:
     roll_deg: float = 1.5  # about the optical axis; positive turns image-right down towards the road
     camera_height_m: float = 1.3  # camera centre over the road surface
     speed_mps: float = 27.0
-    min_curve_radius_m: float = 1500.0  # tightest curve; inf drives straight
+    min_curve_radius_m: float = (
+        1500.0  # tightest curve, 50 m (a winding road, a ramp) or more; inf drives straight
+    )
     curve_wavelength_m: float = 2000.0  # the road swings left and right over this distance
     distortion: tuple[float, float, float] = (0.0, 0.0, 0.0)  # OpenCV radial k1, k2, k3
     roadside: bool = True  # poles, verges, trees and buildings beside the road
@@ -84,7 +86,7 @@ class DashcamConfig:
             "roll_deg": (self.roll_deg, -20.0, 20.0),
             "camera_height_m": (self.camera_height_m, 0.3, 5.0),
             "speed_mps": (self.speed_mps, 0.0, 70.0),
-            "min_curve_radius_m": (self.min_curve_radius_m, 200.0, math.inf),
+            "min_curve_radius_m": (self.min_curve_radius_m, 50.0, math.inf),
             "curve_wavelength_m": (self.curve_wavelength_m, 100.0, 1e6),
         }
         for name, (value, lo, hi) in checks.items():

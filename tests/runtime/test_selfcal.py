@@ -19,14 +19,14 @@ def _project(points, focal):
     return points[:, :2] / points[:, 2:3] * focal + [WIDTH / 2, HEIGHT / 2]
 
 
-def _pairs(motions, *, noise_px=0.2, seed=0):
-    """Pixel tracks of random points in front of the camera, seen before and after each (R, t): X2 = R X1 + t."""
+def _pairs(motions, *, noise_px=0.2, seed=0, focal=FOCAL):
+    """Pixel tracks of random points in front of a camera of this focal, before and after each (R, t): X2 = R X1 + t."""
     rng = np.random.default_rng(seed)
     pairs = []
     for R, t in motions:
         X1 = np.column_stack([rng.uniform(-25, 25, 500), rng.uniform(-3, 2, 500), rng.uniform(5, 60, 500)])
         X2 = X1 @ R.T + t
-        p1, p2 = _project(X1, FOCAL), _project(X2, FOCAL)
+        p1, p2 = _project(X1, focal), _project(X2, focal)
         inside = np.all((p1 >= 0) & (p1 < [WIDTH, HEIGHT]) & (p2 >= 0) & (p2 < [WIDTH, HEIGHT]), axis=1)
         inside &= X2[:, 2] > 1
         pairs.append(
@@ -41,13 +41,9 @@ def _pairs(motions, *, noise_px=0.2, seed=0):
 def test_general_rotations_give_the_focal_within_5_percent_and_confident():
     # Turning about axes that are not the optical axis (bumps, a pitched mount) and translating
     # forward: the focal is observable.
-    rng = np.random.default_rng(1)
-    motions = []
-    for _ in range(20):
-        axis = rng.normal(size=3)
-        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(4.0))[0]
-        motions.append((R, np.array([0.05, 0.0, 1.0]) + rng.normal(0, 0.05, 3)))
-    estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
+    estimate = estimate_focal(
+        _pairs(_general_motions(np.random.default_rng(1), 20)), width=WIDTH, height=HEIGHT
+    )
     assert estimate.confident, estimate.reason
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
     assert estimate.confidence >= 0.9 and estimate.pairs_used == 20
@@ -61,10 +57,10 @@ def test_straight_driving_is_not_confident_and_gives_no_number():
     assert "not observable" in estimate.reason
 
 
-@pytest.mark.parametrize("turn_deg", [3.0, 6.0])
+@pytest.mark.parametrize("turn_deg", [1.5, 3.0, 6.0])
 def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
     # A forward-looking camera on a circle (a level car in a steady curve), turning this much per
-    # pair: 6 degrees pin the focal down; 3 degrees, under 0.2 px noise, do not, and must say so.
+    # pair: 3 and 6 degrees pin the focal down under 0.2 px noise; 1.5 degrees do not, and must say so.
     motions = []
     for _ in range(20):
         yaw = math.radians(turn_deg)
@@ -74,7 +70,60 @@ def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
     estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
     assert estimate.fx_px is not None and math.isfinite(estimate.fx_px)
     assert not estimate.confident or abs(estimate.fx_px / FOCAL - 1) < 0.05, estimate
-    assert estimate.confident == (turn_deg == 6.0), estimate.reason
+    assert estimate.confident == (turn_deg >= 3.0), estimate.reason
+
+
+def _general_motions(rng, count):
+    motions = []
+    for _ in range(count):
+        axis = rng.normal(size=3)
+        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(4.0))[0]
+        motions.append((R, np.array([0.05, 0.0, 1.0]) + rng.normal(0, 0.05, 3)))
+    return motions
+
+
+def test_two_pairs_of_another_camera_do_not_outvote_twenty():
+    # Two pairs seen through a 1.5x longer focal with a tenth of the noise: uncapped, their sharp
+    # cost curves outweighed the twenty others (the estimate came out 1.52x); each is one vote now.
+    rng = np.random.default_rng(1)
+    good = _pairs(_general_motions(rng, 20))
+    odd = _pairs(_general_motions(rng, 2), noise_px=0.02, seed=5, focal=FOCAL * 1.5)
+    estimate = estimate_focal(good + odd, width=WIDTH, height=HEIGHT)
+    assert estimate.pairs_used == 22
+    assert estimate.confident, estimate.reason
+    assert abs(estimate.fx_px / FOCAL - 1) < 0.05
+
+
+def test_pairs_turning_on_the_spot_by_less_than_the_minimum_are_not_used():
+    # Hardly any translation: the cheirality test cannot tell the 0.3 deg turn from its twin turned
+    # half round the baseline, and a 180 deg "turn" used to pass the minimum (9 of these 20 pairs).
+    R = cv2.Rodrigues(np.array([0.0, math.radians(0.3), 0.0]))[0]
+    estimate = estimate_focal(
+        _pairs([(R, np.array([0.0, 0.0, -0.01]))] * 20, seed=3), width=WIDTH, height=HEIGHT
+    )
+    assert estimate.pairs_used == 0 and not estimate.confident
+    assert "not observable" in estimate.reason
+
+
+def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
+    # OpenCV's USAC raises on some degenerate point sets (seen on a winding dashcam drive) instead
+    # of returning no model; that pair is dropped and the others still give the focal.
+    rng = np.random.default_rng(1)
+    pairs = _pairs(_general_motions(rng, 20))
+    fit = cv2.findFundamentalMat
+    calls = []
+
+    def failing_first(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise cv2.error("setModelParameters: !model.empty()")
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", failing_first)
+    estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
+    assert len(calls) == 20
+    assert estimate.pairs_used == 19 and estimate.confident
+    assert abs(estimate.fx_px / FOCAL - 1) < 0.05
 
 
 def test_the_search_range_bounds_the_answer():
