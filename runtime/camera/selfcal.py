@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..poses.se3 import rotation_angle
+
 
 @dataclass(frozen=True)
 class SelfCalConfig:
@@ -194,10 +196,6 @@ def pair_cost_curve(
     return cost
 
 
-def _rotation_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def _pair_motion(p1, p2, *, centre, nominal, config):
     """A pair's fundamental-matrix inliers, its motion at the ``nominal`` focal and its essential-matrix inliers; None if unusable.
 
@@ -223,8 +221,8 @@ def _pair_motion(p1, p2, *, centre, nominal, config):
     # An essential matrix allows two rotations, the motion and the motion turned half round the
     # baseline; on far points the cheirality test cannot tell them apart, and a car never turns
     # anywhere near 180 deg between two close frames, so the one nearer the identity is the motion.
-    R0 = min((R_a, R_b), key=_rotation_deg)
-    if not config.min_rotation_deg <= _rotation_deg(R0) <= config.max_rotation_deg:
+    R0 = min((R_a, R_b), key=rotation_angle)
+    if not config.min_rotation_deg <= math.degrees(rotation_angle(R0)) <= config.max_rotation_deg:
         return None
     return p1, p2, R0, t0.ravel(), np.flatnonzero(inliers.ravel() > 0)
 

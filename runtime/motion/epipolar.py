@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from ..camera.intrinsics import CameraIntrinsics
+from ..poses.se3 import rotation_angle
 
 STATUSES = ("essential", "static", "few_inliers", "low_parallax")
 
@@ -151,15 +152,10 @@ def percentile(values: np.ndarray, q: float) -> float:
     return float(part[low] + (position - low) * (part[high] - part[low]))
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    """The rotation angle of ``R`` in degrees."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def _small_rotation_pose(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E's decomposition with the smaller rotation, ``t`` signed to put more of the (N, 2) points in front."""
     R1, R2, t = cv2.decomposeEssentialMat(E)
-    R = R1 if _angle_deg(R1) <= _angle_deg(R2) else R2
+    R = R1 if rotation_angle(R1) <= rotation_angle(R2) else R2
     h1, h2 = np.column_stack([x1, np.ones(len(x1))]), np.column_stack([x2, np.ones(len(x2))])
     a = np.cross(h2, h1 @ R.T)  # depth z1 of each point solves z1 a = -(x2 x t)
     b = np.cross(h2, np.broadcast_to(t.ravel(), h2.shape))
@@ -265,12 +261,12 @@ def estimate_two_view(
     # Several solutions come stacked (3k, 3) when the five-point problem is ambiguous; USAC returns one.
     subset = np.flatnonzero(keep)[:: max(1, inliers // config.cheirality_points)]
     _, R, t, _ = cv2.recoverPose(E[:3], x1[subset], x2[subset], np.eye(3))
-    if _angle_deg(R) > config.max_rotation_deg:
+    if math.degrees(rotation_angle(R)) > config.max_rotation_deg:
         # The twisted pair: far points barely move, so cheirality can prefer E's 180-degree
         # decomposition. A car turns little between frames: take E's smaller rotation, and the
         # sign of t that puts more inliers in front.
         R, t = _small_rotation_pose(E[:3], x1[keep], x2[keep])
-    if _angle_deg(R) > config.max_rotation_deg:
+    if math.degrees(rotation_angle(R)) > config.max_rotation_deg:
         return _degenerate("low_parallax", n, inliers, R_prev_curr=rotation_only(x1, x2))
     x1_in, x2_in = x1[keep], x2[keep]
     # Parallax: what is left of the flow once the rotation is removed (x1 rotated into frame 2).
