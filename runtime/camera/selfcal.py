@@ -287,6 +287,14 @@ def estimate_focal(
         curve = curve / max(curve.min() / (len(sub) - 5), 1e-12)
         curves.append(np.minimum(curve - curve.min(), config.pair_cap))
     used = len(curves)
+    if considered == 0:
+        return result(
+            None,
+            0.0,
+            False,
+            0,
+            f"no pair of {len(pairs)} has {config.min_points} tracks (frames too small, flat or dark)",
+        )
     if used < config.min_pairs:
         return result(
             None,

@@ -126,6 +126,14 @@ def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
 
 
+def test_pairs_with_too_few_tracks_say_so():
+    # A black or tiny video leaves the tracker a handful of corners: the reason is that, not straight driving.
+    pairs = _pairs([(np.eye(3), np.array([0.0, 0.0, 1.0]))] * 5)
+    estimate = estimate_focal([(p1[:10], p2[:10]) for p1, p2 in pairs], width=WIDTH, height=HEIGHT)
+    assert estimate.fx_px is None and not estimate.confident
+    assert estimate.reason == "no pair of 5 has 40 tracks (frames too small, flat or dark)"
+
+
 def test_the_search_range_bounds_the_answer():
     estimate = estimate_focal([], width=WIDTH, height=HEIGHT)
     assert not estimate.confident and estimate.fx_px is None and estimate.confidence == 0.0
