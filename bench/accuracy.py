@@ -80,6 +80,7 @@ from deepvo.runtime.poses.formats import read_kitti_poses
 from deepvo.runtime.poses.se3 import absolute_to_relative, path_length, relative_to_absolute
 from deepvo.runtime.sources.kitti import KittiSequence, is_sequence_dir, open_sequence
 from deepvo.runtime.synth import UDACITY_DISTORTION, DashcamConfig, generate_dataset, render_dashcam
+from deepvo.runtime.synth.kitti_views import derive_kitti_view
 from deepvo.training.checkpoint import BEST_FILE, LAST_FILE, Checkpoint, load_checkpoint
 from deepvo.training.config import TrainConfig, build_model_config, build_train_config, load_preset
 from deepvo.training.data import read_frame
@@ -424,6 +425,13 @@ DASHCAM_DRIVES = {
     ),
 }
 KITTI_H264_CRF = "23"
+# The KITTI 06 clip as other cameras (runtime/synth/kitti_views.py): a centred crop to a 55 deg
+# lens, and the camera turned 8 deg down and rolled 3 deg (as large a crop as stays inside the
+# frames). The issue's acceptance kinds, made from real frames.
+KITTI_VIEWS = {
+    "kitti_06_crop_55deg": {"width": 736, "height": 370},
+    "kitti_06_pitched_8_rolled_3": {"width": 700, "height": 120, "pitch_down_deg": 8.0, "roll_deg": 3.0},
+}
 
 
 def run_default(source: Path, **options: Any) -> dict[str, Any]:
@@ -616,6 +624,37 @@ def kitti_section(kitti_clip: Path, workdir: Path) -> dict[str, Any]:
     return result
 
 
+def kitti_views_section(kitti_clip: Path, workdir: Path) -> dict[str, Any]:
+    """vo-run on KITTI_VIEWS of the clip: the crop with nothing, the height, and both given; the turned view with its calib."""
+    if not is_sequence_dir(kitti_clip / "sequences" / KITTI_CLIP_SEQUENCE):
+        return {"present": False, "reason": f"no KITTI sequence {KITTI_CLIP_SEQUENCE} at {kitti_clip}"}
+    results: dict[str, Any] = {"present": True}
+    for name, view_args in KITTI_VIEWS.items():
+        view = derive_kitti_view(kitti_clip, workdir / "kitti_views" / name, **view_args)
+        seq_dir = view.root / "sequences" / KITTI_CLIP_SEQUENCE
+        gt = read_kitti_poses(view.root / "poses" / f"{KITTI_CLIP_SEQUENCE}.txt")
+        calib = {"calib": seq_dir / "calib.txt", "camera_height_m": KITTI_CAMERA_HEIGHT_M}
+        if "pitch_down_deg" in view_args:
+            runs = {
+                "vo-run, --calib calib.txt --camera-height 1.65": run_default(seq_dir / "image_0", **calib)
+            }
+        else:
+            runs = {
+                "vo-run, nothing given (the frames alone)": run_default(seq_dir / "image_0"),
+                "vo-run, --camera-height 1.65": run_default(
+                    seq_dir / "image_0", camera_height_m=KITTI_CAMERA_HEIGHT_M
+                ),
+                "vo-run, --calib calib.txt --camera-height 1.65": run_default(seq_dir / "image_0", **calib),
+            }
+        results[name] = {
+            "view": view_args,
+            "true_hfov_deg": math.degrees(2 * math.atan(view.intrinsics.width / (2 * view.intrinsics.fx))),
+            "true_length_m": float(path_length(gt[:, :3, 3])[-1]),
+            "rows": scored_runs(gt, runs),
+        }
+    return results
+
+
 def footage_table(report: dict[str, Any]) -> str:
     lines = [
         "| footage | run | distance ratio | ATE m (none) | ATE % of path | ATE m (sim3) | ground+carried % | "
@@ -629,6 +668,8 @@ def footage_table(report: dict[str, Any]) -> str:
     sections = list(report["dashcam_synthetic"].items())
     if report["kitti_06"].get("present"):
         sections.append(("kitti_06", report["kitti_06"]))
+    if report["kitti_06_views"].get("present"):
+        sections += [(name, report["kitti_06_views"][name]) for name in KITTI_VIEWS]
     for name, section in sections:
         for run, row in section["rows"].items():
             attitude = row.get("attitude", {})
@@ -654,7 +695,7 @@ def footage_table(report: dict[str, Any]) -> str:
 
 
 def score_footage(*, out: Path, kitti_clip: Path, workdir: Path) -> None:
-    """vo-run's defaults on the dashcam-like drives, the dash video and the KITTI 06 clip (folder and H.264)."""
+    """vo-run's defaults on the dashcam-like drives, the dash video, the KITTI 06 clip (folder and H.264) and its views."""
     started = time.perf_counter()
     load_start = machine_load()
     report: dict[str, Any] = {
@@ -678,6 +719,7 @@ def score_footage(*, out: Path, kitti_clip: Path, workdir: Path) -> None:
     report["dashcam_synthetic"] = dashcam_section(workdir)
     report["dash_video"] = dash_video_section()
     report["kitti_06"] = kitti_section(kitti_clip, workdir)
+    report["kitti_06_views"] = kitti_views_section(kitti_clip, workdir)
     report["seconds"] = time.perf_counter() - started
     report["machine"] = machine()
     report["load"] = {"start": load_start, "end": machine_load()}
