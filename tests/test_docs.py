@@ -209,6 +209,21 @@ def test_real_footage_summary_is_the_record():
         assert float(low) <= min(shares) and max(shares) <= float(high)
 
 
+def test_kitti_views_rows_are_the_record():
+    views = record("real_footage.json")["kitti_06_views"]
+    rows = table_after(read("docs/results.md"), "| footage | run | distance / truth |")
+    shown = [(row["distance / truth"], row["ATE, none"]) for row in rows]
+    for name, run in (
+        ("kitti_06_crop_55deg", "vo-run, nothing given (the frames alone)"),
+        ("kitti_06_crop_55deg", "vo-run, --camera-height 1.65"),
+        ("kitti_06_crop_55deg", "vo-run, --calib calib.txt --camera-height 1.65"),
+        ("kitti_06_pitched_8_rolled_3", "vo-run, --calib calib.txt --camera-height 1.65"),
+    ):
+        row = views[name]["rows"][run]
+        ate = f"{row['align_none']['ate_rmse_m']:.2f} m ({row['ate_none_pct_of_path']:.1f} %)"
+        assert (f"{row['distance_ratio']:.3f}", ate) in shown, (name, run)
+
+
 def test_batch_throughput_is_the_record():
     text = read("docs/batch.md")
     rows = table_after(text, "| run | wall s (median) |")

@@ -15,12 +15,16 @@ import numpy as np
 import pytest
 
 from deepvo.runtime.camera.intrinsics import IntrinsicsSpec
+from deepvo.runtime.evaluation.metrics import evaluate
 from deepvo.runtime.motion import hybrid as motion_module
 from deepvo.runtime.motion.epipolar import TwoViewMotion
 from deepvo.runtime.motion.head import HeadMotion
 from deepvo.runtime.motion.hybrid import CARRY_FRAMES, STOP_HOLD_FRAMES, HybridMotion
 from deepvo.runtime.motion.road import RoadMeasurement
+from deepvo.runtime.poses.formats import read_kitti_poses
+from deepvo.runtime.poses.se3 import path_length
 from deepvo.runtime.stream.track import camera_height, track, track_frames
+from deepvo.runtime.synth.kitti_views import derive_kitti_view
 
 HEAD = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.6])  # the head's motion: 0.6 m, never the road's
 HEIGHT_M = 1.3
@@ -261,6 +265,28 @@ def test_dashcam_distance_scales_with_the_camera_height(dashcam):
         with track(drive.video_path, calib=drive.calib_yaml, camera_height_m=height) as poses:
             distances[height] = list(poses)[-1].distance_m
     assert distances[2.6] / distances[1.3] == pytest.approx(2.0, rel=0.02)
+
+
+# ------------------------------------------------------------- real KITTI frames through a turned camera
+
+
+@pytest.mark.slow
+def test_pitched_and_rolled_kitti_view_is_scaled_by_the_road(shared_data, tmp_path):
+    # The acceptance kind from real frames: the camera turned 8 deg down and rolled 3 deg,
+    # given its intrinsics. Bar: >= 80 % of moving rows road-scaled, distance within 5 %, ATE <= 3 %.
+    view = derive_kitti_view(
+        shared_data / "kitti_clip", tmp_path, width=700, height=120, pitch_down_deg=8.0, roll_deg=3.0
+    )
+    seq_dir = view.root / "sequences" / "06"
+    gt = read_kitti_poses(view.root / "poses" / "06.txt")
+    with track(seq_dir / "image_0", calib=seq_dir / "calib.txt", camera_height_m=1.65) as poses:
+        records = list(poses)
+    counts = scales_of(records)
+    assert road_share(counts) >= 0.8, counts
+    length_m = float(path_length(gt[:, :3, 3])[-1])
+    assert records[-1].distance_m == pytest.approx(length_m, rel=0.05)
+    predicted = np.stack([r.T_world_cam for r in records])
+    assert evaluate(gt, predicted, align="none").ate_rmse_m <= 0.03 * length_m
 
 
 # ------------------------------------------------------------------------------------ the real dash video
