@@ -32,13 +32,15 @@ class SelfCalConfig:
     """Search range, pair selection, robust cost and the bar for a confident answer."""
 
     hfov_range_deg: tuple[float, float] = (30.0, 120.0)
-    grid_points: int = 16
+    # 32 focals over the range, 4.4 % apart: on 16 (9 % apart) a pair sharper than the grid had its
+    # capped curve flat at both neighbours, and clean tracks gave confident answers 4-6 % off.
+    grid_points: int = 32
     min_points: int = 40  # fundamental-matrix inliers a pair needs
     threshold_px: float = 1.0  # RANSAC threshold; the cost truncates at 3x this
     # Pairs turning less than this (at the search range's middle focal) say little about f and are
     # left out: their cost curves are flat, and any bias in them (a rolling shutter) would steer it.
     min_rotation_deg: float = 0.5
-    # More than this between two frames 0.1 s apart is no car's turn: a wrong fit, left out.
+    # More than this between two close frames (the pre-pass's are 0.1 s apart) is no car's turn.
     max_rotation_deg: float = 20.0
     min_pairs: int = 8
     bootstrap: int = 200
@@ -196,11 +198,10 @@ def pair_cost_curve(
     return cost
 
 
-def _pair_motion(p1, p2, *, centre, nominal, config):
-    """A pair's fundamental-matrix inliers, its motion at the ``nominal`` focal and its essential-matrix inliers; None if unusable.
-
-    None also where the pair turns by less than ``min_rotation_deg`` or more than ``max_rotation_deg``.
-    """
+def _pair_motion(
+    p1: np.ndarray, p2: np.ndarray, *, centre: np.ndarray, nominal: float, config: SelfCalConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """A pair's F inliers (p1, p2), its motion ``R0, t0`` at ``nominal`` and its E inliers; None if unusable or not turning."""
     try:
         F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.threshold_px, 0.999, 1000)
         if F is None or mask is None or int(mask.sum()) < config.min_points:
@@ -287,6 +288,8 @@ def estimate_focal(
         curve = curve / max(curve.min() / (len(sub) - 5), 1e-12)
         curves.append(np.minimum(curve - curve.min(), config.pair_cap))
     used = len(curves)
+    if not pairs:
+        return result(None, 0.0, False, 0, "no frame pairs")
     if considered == 0:
         return result(
             None,
@@ -301,7 +304,7 @@ def estimate_focal(
             0.0,
             False,
             used,
-            f"{used} of {considered} pairs turn by at least {config.min_rotation_deg:g} deg; "
+            f"{used} of {considered} pairs turn by {config.min_rotation_deg:g}-{config.max_rotation_deg:g} deg; "
             f"{config.min_pairs} are needed (the focal is not observable from straight driving)",
         )
     curves = np.array(curves)

@@ -67,9 +67,8 @@ class DashcamConfig:
     roll_deg: float = 1.5  # about the optical axis; positive turns image-right down towards the road
     camera_height_m: float = 1.3  # camera centre over the road surface
     speed_mps: float = 27.0
-    min_curve_radius_m: float = (
-        1500.0  # tightest curve, 50 m (a winding road, a ramp) or more; inf drives straight
-    )
+    # The tightest curve: 50 m (a winding road, a ramp) or more; inf drives straight.
+    min_curve_radius_m: float = 1500.0
     curve_wavelength_m: float = 2000.0  # the road swings left and right over this distance
     distortion: tuple[float, float, float] = (0.0, 0.0, 0.0)  # OpenCV radial k1, k2, k3
     roadside: bool = True  # poles, verges, trees and buildings beside the road

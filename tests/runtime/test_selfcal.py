@@ -73,11 +73,12 @@ def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
     assert estimate.confident == (turn_deg >= 3.0), estimate.reason
 
 
-def _general_motions(rng, count):
+def _general_motions(rng, count, *, turn_deg=(4.0, 4.0)):
+    """``count`` turns about random axes, by ``turn_deg`` (a range), each with a forward step."""
     motions = []
     for _ in range(count):
         axis = rng.normal(size=3)
-        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(4.0))[0]
+        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(rng.uniform(*turn_deg)))[0]
         motions.append((R, np.array([0.05, 0.0, 1.0]) + rng.normal(0, 0.05, 3)))
     return motions
 
@@ -103,6 +104,34 @@ def test_pairs_turning_on_the_spot_by_less_than_the_minimum_are_not_used():
     )
     assert estimate.pairs_used == 0 and not estimate.confident
     assert "not observable" in estimate.reason
+
+
+def test_clean_tracks_give_the_focal_between_grid_points():
+    # Nearly noiseless pairs have cost curves sharper than the grid: capped on a coarse grid they
+    # were flat at both neighbours and the answer snapped to a grid point, 5-6 % off and confident.
+    for seed in (1, 2):
+        pairs = _pairs(
+            _general_motions(np.random.default_rng(seed), 20, turn_deg=(4.0, 8.0)), noise_px=0.01, seed=seed
+        )
+        estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
+        assert estimate.confident and abs(estimate.fx_px / FOCAL - 1) < 0.03, estimate.fx_px / FOCAL
+
+
+def test_the_turn_of_a_pair_is_its_smaller_rotation():
+    # Turning 1 deg on the spot: all 20 pairs count. With cheirality's choice (recoverPose) some
+    # came out turned 180 deg the other way and were dropped as implausible.
+    R = cv2.Rodrigues(np.array([0.0, math.radians(1.0), 0.0]))[0]
+    estimate = estimate_focal(
+        _pairs([(R, np.array([0.0, 0.0, -0.01]))] * 20, seed=3), width=WIDTH, height=HEIGHT
+    )
+    assert estimate.pairs_used == 20
+
+
+def test_pairs_turning_past_the_maximum_are_left_out():
+    rng = np.random.default_rng(4)
+    pairs = _pairs(_general_motions(rng, 12) + _general_motions(rng, 5, turn_deg=(25.0, 30.0)))
+    estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
+    assert estimate.pairs_used == 12
 
 
 def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
