@@ -85,7 +85,7 @@ def _general_motions(rng, count, *, turn_deg=(4.0, 4.0)):
 
 def test_two_pairs_of_another_camera_do_not_outvote_twenty():
     # Two pairs seen through a 1.5x longer focal with a tenth of the noise: uncapped, their sharp
-    # cost curves outweighed the twenty others (the estimate came out 1.52x); each is one vote now.
+    # cost curves outweighed the twenty others (the estimate came out 1.50x); each is one vote now.
     rng = np.random.default_rng(1)
     good = _pairs(_general_motions(rng, 20))
     odd = _pairs(_general_motions(rng, 2), noise_px=0.02, seed=5, focal=FOCAL * 1.5)
