@@ -201,24 +201,19 @@ def pair_cost_curve(
 def _pair_motion(
     p1: np.ndarray, p2: np.ndarray, *, centre: np.ndarray, nominal: float, config: SelfCalConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """A pair's F inliers (p1, p2), its motion ``R0, t0`` at ``nominal`` and its E inliers; None if unusable or not turning."""
-    try:
-        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.threshold_px, 0.999, 1000)
-        if F is None or mask is None or int(mask.sum()) < config.min_points:
-            return None
-        keep = mask.ravel() > 0
-        p1, p2 = p1[keep], p2[keep]
-        x1, x2 = (p1 - centre) / nominal, (p2 - centre) / nominal
-        E, inliers = cv2.findEssentialMat(
-            x1, x2, np.eye(3), method=cv2.USAC_ACCURATE, threshold=config.threshold_px / nominal
-        )
-        if E is None:
-            return None
-        R_a, R_b, t0 = cv2.decomposeEssentialMat(E[:3])
-    except cv2.error:
-        # OpenCV's USAC asserts on some degenerate point sets (tracks along one line, mostly one
-        # plane) instead of returning no model: such a pair says nothing about the focal.
+    """The F inliers (p1, p2), the turn ``R0, t0`` at ``nominal`` and the E inliers; None if unusable or not turning."""
+    F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.threshold_px, 0.999, 1000)
+    if F is None or mask is None or int(mask.sum()) < config.min_points:
         return None
+    keep = mask.ravel() > 0
+    p1, p2 = p1[keep], p2[keep]
+    x1, x2 = (p1 - centre) / nominal, (p2 - centre) / nominal
+    E, inliers = cv2.findEssentialMat(
+        x1, x2, np.eye(3), method=cv2.USAC_ACCURATE, threshold=config.threshold_px / nominal
+    )
+    if E is None:
+        return None
+    R_a, R_b, t0 = cv2.decomposeEssentialMat(E[:3])
     # An essential matrix allows two rotations, the motion and the motion turned half round the
     # baseline; on far points the cheirality test cannot tell them apart, and a car never turns
     # anywhere near 180 deg between two close frames, so the one nearer the identity is the motion.
@@ -259,13 +254,15 @@ def estimate_focal(
     nominal = math.sqrt(lo * hi)
 
     def result(fx, confidence, confident, used, reason, cost=()):
+        if unfit:
+            reason = f"{reason}; OpenCV could not fit {unfit} of the {considered} pairs with tracks"
         hfov = hfov_from_focal(fx, width) if fx is not None else None
         searched = tuple(float(f) for f in focals) if len(cost) else ()
         return FocalEstimate(
             fx, hfov, confidence, confident, used, reason, width, height, searched, tuple(map(float, cost))
         )
 
-    curves, considered = [], 0
+    curves, considered, unfit = [], 0, 0
     for p1, p2 in pairs:
         p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)
         p2 = np.asarray(p2, dtype=np.float64).reshape(-1, 2)
@@ -274,7 +271,13 @@ def estimate_focal(
         if len(p1) < config.min_points:
             continue
         considered += 1
-        motion = _pair_motion(p1, p2, centre=centre, nominal=nominal, config=config)
+        try:
+            motion = _pair_motion(p1, p2, centre=centre, nominal=nominal, config=config)
+        except cv2.error:
+            # OpenCV's USAC asserts on some degenerate point sets instead of returning no model:
+            # such a pair says nothing about the focal. Counted, so that the reason can say so.
+            unfit += 1
+            continue
         if motion is None:
             continue
         p1, p2, R0, t0, inliers = motion

@@ -153,6 +153,7 @@ def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
     assert len(calls) == 20
     assert estimate.pairs_used == 19 and estimate.confident
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
+    assert estimate.reason.endswith("; OpenCV could not fit 1 of the 20 pairs with tracks")
 
 
 def test_pairs_with_too_few_tracks_say_so():
