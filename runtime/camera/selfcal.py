@@ -53,6 +53,9 @@ class SelfCalConfig:
     # whose noise is not what its residuals say (a moving object, a track slipping along an edge)
     # would otherwise outvote all the others.
     pair_cap: float = 25.0
+    # Where a lens' principal point may be, as a share of the width from the centre (KITTI's is 0.9 %
+    # off): an answer that moves by more than confident_tolerance within this is not confident.
+    principal_point_tolerance: float = 0.01
     max_points: int = 300  # per pair: an even subsample beyond this
     seed: int = 0
 
@@ -262,7 +265,7 @@ def estimate_focal(
             fx, hfov, confidence, confident, used, reason, width, height, searched, tuple(map(float, cost))
         )
 
-    curves, considered, unfit = [], 0, 0
+    kept, considered, unfit = [], 0, 0
     for p1, p2 in pairs:
         p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)
         p2 = np.asarray(p2, dtype=np.float64).reshape(-1, 2)
@@ -284,13 +287,20 @@ def estimate_focal(
         sub = inliers[:: max(1, len(inliers) // config.max_points)]
         if len(sub) < config.min_points:
             continue
-        curve = pair_cost_curve(
-            p1[sub], p2[sub], focals, centre=centre, R0=R0, t0=t0, nominal=nominal, config=config
-        )
-        # Each pair in units of its own noise (the residual variance at its best focal), capped.
-        curve = curve / max(curve.min() / (len(sub) - 5), 1e-12)
-        curves.append(np.minimum(curve - curve.min(), config.pair_cap))
-    used = len(curves)
+        kept.append((p1[sub], p2[sub], R0, t0))
+
+    def cost_curves(principal_point: np.ndarray) -> np.ndarray:
+        """(pairs, focals): each pair's cost in units of its own noise (its best focal's residual variance), capped."""
+        curves = []
+        for q1, q2, R0, t0 in kept:
+            curve = pair_cost_curve(
+                q1, q2, focals, centre=principal_point, R0=R0, t0=t0, nominal=nominal, config=config
+            )
+            curve = curve / max(curve.min() / (len(q1) - 5), 1e-12)
+            curves.append(np.minimum(curve - curve.min(), config.pair_cap))
+        return np.array(curves)
+
+    used = len(kept)
     if not pairs:
         return result(None, 0.0, False, 0, "no frame pairs")
     if considered == 0:
@@ -310,7 +320,7 @@ def estimate_focal(
             f"{used} of {considered} pairs turn by {config.min_rotation_deg:g}-{config.max_rotation_deg:g} deg; "
             f"{config.min_pairs} are needed (the focal is not observable from straight driving)",
         )
-    curves = np.array(curves)
+    curves = cost_curves(centre)
     total = curves.sum(axis=0)
     best = _refined_argmin(log_f, total)
     fx = math.exp(best)
@@ -330,6 +340,21 @@ def estimate_focal(
     else:
         reason = f"chi-square rise {rise:.0f} over a 25 % change"
     confident = not edge and rise >= config.min_rise and confidence >= config.min_confidence
+    if confident:
+        # Under a car's turns the focal trades against the principal point's column: the same
+        # tracks, read with it a little to either side, must give the same focal, or the answer
+        # rests on the assumption that it is at the centre.
+        shift = np.array([config.principal_point_tolerance * width, 0.0])
+        band = [
+            math.exp(_refined_argmin(log_f, cost_curves(centre + s * shift).sum(axis=0))) for s in (-1, 1)
+        ]
+        if max(abs(f / fx - 1.0) for f in band) > config.confident_tolerance:
+            confident = False
+            lo_deg, hi_deg = sorted(hfov_from_focal(f, width) for f in band)
+            reason = (
+                f"the focal trades against the principal point: {lo_deg:.1f}-{hi_deg:.1f} deg with it "
+                f"{100 * config.principal_point_tolerance:g} % of the width either side of the centre"
+            )
     return result(fx, confidence, bool(confident), used, reason, total)
 
 

@@ -39,10 +39,13 @@ def _pairs(motions, *, noise_px=0.2, seed=0, focal=FOCAL):
 
 
 def test_general_rotations_give_the_focal_within_5_percent_and_confident():
-    # Turning about axes that are not the optical axis (bumps, a pitched mount) and translating
-    # forward: the focal is observable.
+    # Turning 8-12 deg about axes that are not the optical axis and translating forward: the focal
+    # is observable, and does not move with the principal point (1.014x; 0.992-1.043x with it 1 % of
+    # the width to either side). At 4 deg it moves 1.7 % one way and 5.3 % the other.
     estimate = estimate_focal(
-        _pairs(_general_motions(np.random.default_rng(1), 20)), width=WIDTH, height=HEIGHT
+        _pairs(_general_motions(np.random.default_rng(1), 20, turn_deg=(8.0, 12.0))),
+        width=WIDTH,
+        height=HEIGHT,
     )
     assert estimate.confident, estimate.reason
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
@@ -58,9 +61,12 @@ def test_straight_driving_is_not_confident_and_gives_no_number():
 
 
 @pytest.mark.parametrize("turn_deg", [1.5, 3.0, 6.0])
-def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
+def test_a_level_camera_in_a_curve_is_not_confident(turn_deg):
     # A forward-looking camera on a circle (a level car in a steady curve), turning this much per
-    # pair: 3 and 6 degrees pin the focal down under 0.2 px noise; 1.5 degrees do not, and must say so.
+    # pair under 0.2 px noise. At 3 and 6 degrees the estimate is right with the principal point at
+    # the centre, but a car's yaw trades the focal against the principal point's column (6 deg:
+    # 0.92-1.08x with it 1 % of the width either side), so it is not confident; at 1.5 degrees the
+    # cost is flat.
     motions = []
     for _ in range(20):
         yaw = math.radians(turn_deg)
@@ -69,8 +75,12 @@ def test_a_level_camera_in_a_curve_is_right_or_not_confident(turn_deg):
         motions.append((R, -R @ chord))
     estimate = estimate_focal(_pairs(motions), width=WIDTH, height=HEIGHT)
     assert estimate.fx_px is not None and math.isfinite(estimate.fx_px)
-    assert not estimate.confident or abs(estimate.fx_px / FOCAL - 1) < 0.05, estimate
-    assert estimate.confident == (turn_deg >= 3.0), estimate.reason
+    assert not estimate.confident
+    if turn_deg >= 3.0:
+        assert abs(estimate.fx_px / FOCAL - 1) < 0.02
+        assert estimate.reason.startswith("the focal trades against the principal point"), estimate.reason
+    else:
+        assert estimate.reason.startswith("the cost is flat"), estimate.reason
 
 
 def _general_motions(rng, count, *, turn_deg=(4.0, 4.0)):
@@ -91,7 +101,6 @@ def test_two_pairs_of_another_camera_do_not_outvote_twenty():
     odd = _pairs(_general_motions(rng, 2), noise_px=0.02, seed=5, focal=FOCAL * 1.5)
     estimate = estimate_focal(good + odd, width=WIDTH, height=HEIGHT)
     assert estimate.pairs_used == 22
-    assert estimate.confident, estimate.reason
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
 
 
@@ -108,13 +117,13 @@ def test_pairs_turning_on_the_spot_by_less_than_the_minimum_are_not_used():
 
 def test_clean_tracks_give_the_focal_between_grid_points():
     # Nearly noiseless pairs have cost curves sharper than the grid: capped on a coarse grid they
-    # were flat at both neighbours and the answer snapped to a grid point, 5-6 % off and confident.
+    # were flat at both neighbours and the answer snapped to a grid point, 5-6 % off.
     for seed in (1, 2):
         pairs = _pairs(
             _general_motions(np.random.default_rng(seed), 20, turn_deg=(4.0, 8.0)), noise_px=0.01, seed=seed
         )
         estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
-        assert estimate.confident and abs(estimate.fx_px / FOCAL - 1) < 0.03, estimate.fx_px / FOCAL
+        assert abs(estimate.fx_px / FOCAL - 1) < 0.03, estimate.fx_px / FOCAL
 
 
 def test_the_turn_of_a_pair_is_its_smaller_rotation():
@@ -151,7 +160,7 @@ def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
     monkeypatch.setattr(cv2, "findFundamentalMat", failing_first)
     estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
     assert len(calls) == 20
-    assert estimate.pairs_used == 19 and estimate.confident
+    assert estimate.pairs_used == 19
     assert abs(estimate.fx_px / FOCAL - 1) < 0.05
     assert estimate.reason.endswith("; OpenCV could not fit 1 of the 20 pairs with tracks")
 
