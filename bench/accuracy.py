@@ -409,21 +409,17 @@ DASHCAM_DRIVES = {
         distortion=UDACITY_DISTORTION,
         seed=13,
     ),
-    # A winding road at town speed: the drive that turns enough for the focal self-calibration to
-    # have something to see (up to 13.8 deg/s, 1.4 deg between frames 0.1 s apart).
-    "dash58_p4.5_r1.5_h1.35_12mps_r50": DashcamConfig(
-        frames=150,
-        hfov_deg=58.0,
-        pitch_down_deg=4.5,
-        roll_deg=1.5,
-        camera_height_m=1.35,
-        speed_mps=12.0,
-        min_curve_radius_m=50.0,
-        curve_wavelength_m=400.0,
-        distortion=UDACITY_DISTORTION,
-        seed=14,
-    ),
 }
+# A winding road at town speed, through the first drive's camera: the drive that turns enough for
+# the focal self-calibration to have something to see (up to 13.8 deg/s, 1.4 deg between frames
+# 0.1 s apart).
+DASHCAM_DRIVES["dash58_p4.5_r1.5_h1.35_12mps_r50"] = dataclasses.replace(
+    DASHCAM_DRIVES["dash58_p4.5_r1.5_h1.35_27mps"],
+    speed_mps=12.0,
+    min_curve_radius_m=50.0,
+    curve_wavelength_m=400.0,
+    seed=14,
+)
 KITTI_H264_CRF = "23"
 # The KITTI 06 clip as other cameras (runtime/synth/kitti_views.py): a centred crop to a 55 deg
 # lens, and the camera turned 8 deg down and rolled 3 deg (as large a crop as stays inside the
