@@ -63,6 +63,7 @@ from common import (
 
 from deepvo.runtime import synth as synth_package
 from deepvo.runtime.camera.calibration import read_calibration
+from deepvo.runtime.camera.selfcal import hfov_from_focal
 from deepvo.runtime.cli.common import make_app, reports_errors
 from deepvo.runtime.evaluation.alignment import relative_to_first
 from deepvo.runtime.evaluation.baselines import (
@@ -644,7 +645,7 @@ def kitti_views_section(kitti_clip: Path, workdir: Path) -> dict[str, Any]:
             }
         results[name] = {
             "view": view_args,
-            "true_hfov_deg": math.degrees(2 * math.atan(view.intrinsics.width / (2 * view.intrinsics.fx))),
+            "true_hfov_deg": hfov_from_focal(view.intrinsics.fx, view.intrinsics.width),
             "true_length_m": float(path_length(gt[:, :3, 3])[-1]),
             "rows": scored_runs(gt, runs),
         }

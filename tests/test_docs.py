@@ -212,16 +212,36 @@ def test_real_footage_summary_is_the_record():
 def test_kitti_views_rows_are_the_record():
     views = record("real_footage.json")["kitti_06_views"]
     rows = table_after(read("docs/results.md"), "| footage | run | distance / truth |")
-    shown = [(row["distance / truth"], row["ATE, none"]) for row in rows]
-    for name, run in (
-        ("kitti_06_crop_55deg", "vo-run, nothing given (the frames alone)"),
-        ("kitti_06_crop_55deg", "vo-run, --camera-height 1.65"),
-        ("kitti_06_crop_55deg", "vo-run, --calib calib.txt --camera-height 1.65"),
-        ("kitti_06_pitched_8_rolled_3", "vo-run, --calib calib.txt --camera-height 1.65"),
-    ):
-        row = views[name]["rows"][run]
-        ate = f"{row['align_none']['ate_rmse_m']:.2f} m ({row['ate_none_pct_of_path']:.1f} %)"
-        assert (f"{row['distance_ratio']:.3f}", ate) in shown, (name, run)
+    first = next(
+        i for i, row in enumerate(rows) if row["footage"].startswith("the clip cropped to a 55° lens")
+    )
+    expected = [
+        (
+            "kitti_06_crop_55deg",
+            "vo-run, nothing given (the frames alone)",
+            "the frames alone (58°, 1.35 m assumed)",
+        ),
+        ("kitti_06_crop_55deg", "vo-run, --camera-height 1.65", "`--camera-height 1.65`"),
+        (
+            "kitti_06_crop_55deg",
+            "vo-run, --calib calib.txt --camera-height 1.65",
+            "`--calib`, `--camera-height 1.65`",
+        ),
+        (
+            "kitti_06_pitched_8_rolled_3",
+            "vo-run, --calib calib.txt --camera-height 1.65",
+            "`--calib`, `--camera-height 1.65`",
+        ),
+    ]
+    for row, (name, run, shown_run) in zip(rows[first : first + len(expected)], expected, strict=True):
+        recorded = views[name]["rows"][run]
+        assert row["run"] == shown_run, row
+        assert row["distance / truth"] == f"{recorded['distance_ratio']:.3f}", row
+        ate = f"{recorded['align_none']['ate_rmse_m']:.2f} m ({recorded['ate_none_pct_of_path']:.1f} %)"
+        assert row["ATE, none"] == ate, row
+        shares = f"{100 * recorded['road_scaled_share']:.0f} %"
+        assert row["moving rows ground or carried"].startswith(shares), row
+    assert rows[first + 3]["footage"].startswith("the clip turned 8° down and rolled 3°")
 
 
 def test_batch_throughput_is_the_record():

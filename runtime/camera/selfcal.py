@@ -12,8 +12,9 @@ pair's geometry the same for any ``f`` (the cost curve is flat up to noise); a f
 per pair pin it down (docs/self_calibration.md has the measurements). A flat or noisy curve must
 not give a number: the confidence is a bootstrap over the pairs (the share of resampled sets of
 pairs whose minimum lies within ``confident_tolerance`` of the estimate), and the estimate is used
-only when it is high, the minimum is inside the searched range and the cost, in units of each
-pair's noise, rises on both sides of it by ``min_rise``.
+only when it is high, the minimum is inside the searched range, the cost, in units of each pair's
+noise, rises on both sides of it by ``min_rise``, and the estimate holds with the principal point's
+column ``principal_point_tolerance`` to either side (a car's yaw trades the focal against it).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class SelfCalConfig:
     """Search range, pair selection, robust cost and the bar for a confident answer."""
 
     hfov_range_deg: tuple[float, float] = (30.0, 120.0)
-    # 32 focals over the range, 4.4 % apart: on 16 (9 % apart) a pair sharper than the grid had its
+    # 32 focals over the range, 6.2 % apart: on 16 (13 % apart) a pair sharper than the grid had its
     # capped curve flat at both neighbours, and clean tracks gave confident answers 4-6 % off.
     grid_points: int = 32
     min_points: int = 40  # fundamental-matrix inliers a pair needs
@@ -53,8 +54,9 @@ class SelfCalConfig:
     # whose noise is not what its residuals say (a moving object, a track slipping along an edge)
     # would otherwise outvote all the others.
     pair_cap: float = 25.0
-    # Where a lens' principal point may be, as a share of the width from the centre (KITTI's is 0.9 %
-    # off): an answer that moves by more than confident_tolerance within this is not confident.
+    # How far a lens' principal point may sit from the centre column, as a share of the width
+    # (KITTI's is 0.9 % off): an answer that moves by more than confident_tolerance when the column
+    # is read this far to either side is not confident.
     principal_point_tolerance: float = 0.01
     max_points: int = 300  # per pair: an even subsample beyond this
     seed: int = 0
@@ -257,7 +259,7 @@ def estimate_focal(
     nominal = math.sqrt(lo * hi)
 
     def result(fx, confidence, confident, used, reason, cost=()):
-        if unfit:
+        if 0 < unfit < considered:
             reason = f"{reason}; OpenCV could not fit {unfit} of the {considered} pairs with tracks"
         hfov = hfov_from_focal(fx, width) if fx is not None else None
         searched = tuple(float(f) for f in focals) if len(cost) else ()
@@ -301,7 +303,7 @@ def estimate_focal(
         return np.array(curves)
 
     used = len(kept)
-    if not pairs:
+    if len(pairs) == 0:
         return result(None, 0.0, False, 0, "no frame pairs")
     if considered == 0:
         return result(
@@ -311,6 +313,8 @@ def estimate_focal(
             0,
             f"no pair of {len(pairs)} has {config.min_points} tracks (frames too small, flat or dark)",
         )
+    if considered and unfit == considered:
+        return result(None, 0.0, False, 0, f"OpenCV could not fit any of the {considered} pairs with tracks")
     if used < config.min_pairs:
         return result(
             None,
@@ -343,7 +347,8 @@ def estimate_focal(
     if confident:
         # Under a car's turns the focal trades against the principal point's column: the same
         # tracks, read with it a little to either side, must give the same focal, or the answer
-        # rests on the assumption that it is at the centre.
+        # rests on the assumption that it is at the centre. Each pair's motion is refitted there,
+        # from the one found at the centre.
         shift = np.array([config.principal_point_tolerance * width, 0.0])
         band = [
             math.exp(_refined_argmin(log_f, cost_curves(centre + s * shift).sum(axis=0))) for s in (-1, 1)

@@ -22,7 +22,8 @@ from ..sources.readers import SourceSpec, open_source
 
 FILE_KINDS = ("video", "images", "glob", "kitti")
 MAX_PAIRS = 30
-# The pass is paid before the first row; 30 pairs at 480 px cost about a second on two cores.
+# The pass is paid before the first row; 30 pairs at 480 px cost 0.5-2 s on two cores
+# (docs/self_calibration.md; the most where many pairs turn).
 # Every frame up to the last sampled one is decoded (the sources read in order): this bounds the
 # pass's cost on a long video (24 s of 25 fps footage; about 2 s of decoding at 960x540).
 MAX_FRAMES = 600

@@ -15,18 +15,18 @@ from deepvo.runtime.stream.selfcal_pass import calibrate_focal
 WIDTH, HEIGHT, FOCAL = 1226, 370, 707.0
 
 
-def _project(points, focal):
-    return points[:, :2] / points[:, 2:3] * focal + [WIDTH / 2, HEIGHT / 2]
+def _project(points, focal, cx_px=WIDTH / 2):
+    return points[:, :2] / points[:, 2:3] * focal + [cx_px, HEIGHT / 2]
 
 
-def _pairs(motions, *, noise_px=0.2, seed=0, focal=FOCAL):
+def _pairs(motions, *, noise_px=0.2, seed=0, focal=FOCAL, cx_px=WIDTH / 2):
     """Pixel tracks of random points in front of a camera of this focal, before and after each (R, t): X2 = R X1 + t."""
     rng = np.random.default_rng(seed)
     pairs = []
     for R, t in motions:
         X1 = np.column_stack([rng.uniform(-25, 25, 500), rng.uniform(-3, 2, 500), rng.uniform(5, 60, 500)])
         X2 = X1 @ R.T + t
-        p1, p2 = _project(X1, focal), _project(X2, focal)
+        p1, p2 = _project(X1, focal, cx_px), _project(X2, focal, cx_px)
         inside = np.all((p1 >= 0) & (p1 < [WIDTH, HEIGHT]) & (p2 >= 0) & (p2 < [WIDTH, HEIGHT]), axis=1)
         inside &= X2[:, 2] > 1
         pairs.append(
@@ -41,7 +41,7 @@ def _pairs(motions, *, noise_px=0.2, seed=0, focal=FOCAL):
 def test_general_rotations_give_the_focal_within_5_percent_and_confident():
     # Turning 8-12 deg about axes that are not the optical axis and translating forward: the focal
     # is observable, and does not move with the principal point (1.014x; 0.992-1.043x with it 1 % of
-    # the width to either side). At 4 deg it moves 1.7 % one way and 5.3 % the other.
+    # the width to either side). At 4 deg it is 1.013x but moves to 0.983-1.066x.
     estimate = estimate_focal(
         _pairs(_general_motions(np.random.default_rng(1), 20, turn_deg=(8.0, 12.0))),
         width=WIDTH,
@@ -137,10 +137,43 @@ def test_the_turn_of_a_pair_is_its_smaller_rotation():
 
 
 def test_pairs_turning_past_the_maximum_are_left_out():
+    # Rolls of 25-30 deg about the optical axis keep their tracks in view (325-360 of each pair).
     rng = np.random.default_rng(4)
-    pairs = _pairs(_general_motions(rng, 12) + _general_motions(rng, 5, turn_deg=(25.0, 30.0)))
-    estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
+    rolls = [
+        (
+            cv2.Rodrigues(np.array([0.0, 0.0, math.radians(rng.uniform(25.0, 30.0))]))[0],
+            np.array([0.0, 0.0, 1.0]),
+        )
+        for _ in range(5)
+    ]
+    estimate = estimate_focal(_pairs(_general_motions(rng, 12) + rolls), width=WIDTH, height=HEIGHT)
     assert estimate.pairs_used == 12
+
+
+def test_a_principal_point_off_the_centre_keeps_a_pinned_focal_and_unpins_a_cars():
+    # The tracks of a lens whose principal point is 0.9 % of the width right of the centre (KITTI's
+    # offset), read as if it were centred: turns about random axes still give the focal, confident;
+    # a level car's turns give no confident answer.
+    cx_px = WIDTH / 2 + 0.009 * WIDTH
+    general = _pairs(_general_motions(np.random.default_rng(1), 20, turn_deg=(8.0, 12.0)), cx_px=cx_px)
+    estimate = estimate_focal(general, width=WIDTH, height=HEIGHT)
+    assert estimate.confident and abs(estimate.fx_px / FOCAL - 1) < 0.05, estimate.reason
+    yaw = math.radians(6.0)
+    R = cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0]
+    curve = [(R, -R @ np.array([math.sin(yaw / 2), 0.0, math.cos(yaw / 2)]))] * 20
+    estimate = estimate_focal(_pairs(curve, cx_px=cx_px), width=WIDTH, height=HEIGHT)
+    assert not estimate.confident
+
+
+def test_every_pair_opencv_cannot_fit_says_so(monkeypatch):
+    def failing(*args, **kwargs):
+        raise cv2.error("setModelParameters: !model.empty()")
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", failing)
+    pairs = _pairs(_general_motions(np.random.default_rng(1), 5))
+    estimate = estimate_focal(pairs, width=WIDTH, height=HEIGHT)
+    assert estimate.fx_px is None and not estimate.confident
+    assert estimate.reason == "OpenCV could not fit any of the 5 pairs with tracks"
 
 
 def test_a_pair_opencv_cannot_fit_is_left_out(monkeypatch):
@@ -173,9 +206,10 @@ def test_pairs_with_too_few_tracks_say_so():
     assert estimate.reason == "no pair of 5 has 40 tracks (frames too small, flat or dark)"
 
 
-def test_the_search_range_bounds_the_answer():
+def test_no_pairs_give_no_answer():
     estimate = estimate_focal([], width=WIDTH, height=HEIGHT)
     assert not estimate.confident and estimate.fx_px is None and estimate.confidence == 0.0
+    assert estimate.reason == "no frame pairs"
     assert focal_from_hfov(90.0, 1000) == pytest.approx(500.0)
 
 
