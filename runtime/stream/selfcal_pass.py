@@ -91,6 +91,12 @@ def calibrate_focal(spec: SourceSpec, *, camera: int = 0, fps: float | None = No
         )
         return SelfCalibration(IntrinsicsSpec(origin, hfov_deg=estimate.hfov_deg), False, estimate, seconds)
     reason = estimate.reason if estimate is not None else "no frame pair could be read"
+    if estimate is not None and estimate.hfov_deg is not None:
+        # The rejected estimate too, so that a user can judge it against the lens they know.
+        reason = (
+            f"{estimate.hfov_deg:.1f} deg, confidence {estimate.confidence:.2f} from "
+            f"{estimate.pairs_used} pairs; {reason}"
+        )
     fallback = default_intrinsics()
     fallback = replace(fallback, origin=f"{fallback.origin}; self-calibration not confident: {reason}")
     return SelfCalibration(fallback, True, estimate, seconds)

@@ -219,3 +219,17 @@ def test_the_straight_dash_video_falls_back_to_the_default(shared_data):
     assert calibration.defaulted
     assert calibration.intrinsics.hfov_deg == 58.0
     assert "self-calibration not confident" in calibration.intrinsics.origin
+
+
+def test_a_rejected_estimate_is_reported_with_its_reason(tmp_path):
+    # A texture sliding sideways past the camera looks like a turn with an endless focal: the pass
+    # rejects it (the minimum sits at the range's edge) and the camera's origin still says what it found.
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (400, 1200)).astype(np.uint8), (0, 0), 2)
+    for i in range(40):
+        cv2.imwrite(str(tmp_path / f"{i:06d}.png"), texture[40:280, 10 + 12 * i : 330 + 12 * i])
+    calibration = calibrate_focal(parse_source(str(tmp_path)))
+    assert calibration.defaulted and calibration.intrinsics.hfov_deg == 58.0
+    origin = calibration.intrinsics.origin
+    assert "self-calibration not confident: 30.0 deg, confidence " in origin, origin
+    assert origin.endswith("the cost is lowest at the edge of the searched 30-120 deg"), origin
