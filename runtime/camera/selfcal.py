@@ -313,7 +313,7 @@ def estimate_focal(
             0,
             f"no pair of {len(pairs)} has {config.min_points} tracks (frames too small, flat or dark)",
         )
-    if considered and unfit == considered:
+    if unfit == considered:
         return result(None, 0.0, False, 0, f"OpenCV could not fit any of the {considered} pairs with tracks")
     if used < config.min_pairs:
         return result(
